@@ -1,0 +1,224 @@
+"""Read-only observers of a co-simulation: CSV and in-memory recorders, a text progress bar.
+
+Recorders sample the state at tick 0 (in ``on_start``) and at every tick k with
+``k % every == 0``; the time column is ``t_k`` as the master computes it.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Sequence, TextIO
+
+import numpy as np
+
+__all__ = ["Observer", "CsvRecorder", "MemoryRecorder", "ProgressBar"]
+
+
+class Observer:
+    """Base class with no-op hooks; observers must not change the co-simulation."""
+
+    def on_start(self, cosim) -> None:
+        """Called once after set-up, with the state at tick 0."""
+
+    def on_tick(self, k: int, t: float) -> None:
+        """Called when the state has reached tick ``k`` >= 1, at time ``t = t_k``."""
+
+    def on_end(self, cosim, status: str) -> None:
+        """Called once at the end, also after an error or an interrupt."""
+
+
+def _check_every(every: int) -> int:
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
+        raise ValueError(f"every must be an integer >= 1, got {every!r}")
+    return int(every)
+
+
+class CsvRecorder(Observer):
+    """Stream sampled values to a CSV file while the run goes.
+
+    The header is ``time`` followed by the variable names; values are written with
+    ``repr(float)`` (shortest round-trip form). Complete rows are flushed at least every
+    ``flush_seconds`` of wall time and at the end, so a run stopped by an error or Ctrl-C leaves
+    a valid file up to its last sampled tick. The file is opened in ``on_start``.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file (overwritten).
+    variables : list of str
+        ``"comp.var"`` names to record.
+    every : int
+        Sample every ``every`` ticks (tick 0 included).
+    flush_seconds : float
+        Longest wall time between flushes; 0 flushes every row.
+    """
+
+    def __init__(self, path, variables: Sequence[str], every: int = 1,
+                 flush_seconds: float = 0.2):
+        self.path = Path(path)
+        self.variables = list(variables)
+        self.every = _check_every(every)
+        self.flush_seconds = float(flush_seconds)
+        self.rows_written = 0
+        self._file: TextIO | None = None
+        self._pending: list[str] = []
+
+    def on_start(self, cosim) -> None:
+        self._read = cosim.reader(self.variables)
+        self._file = open(self.path, "w", newline="", encoding="utf-8")
+        self._file.write(",".join(["time", *self.variables]) + "\n")
+        self._file.flush()
+        self._last_flush = time.monotonic()
+        self._sample(cosim.time)
+
+    def _sample(self, t: float) -> None:
+        values = self._read()
+        self._pending.append(",".join([repr(float(t)), *map(repr, values.tolist())]) + "\n")
+        if time.monotonic() - self._last_flush >= self.flush_seconds:
+            self._flush()
+
+    def _flush(self) -> None:
+        # whole rows only reach the file, so it stays valid whenever it is read
+        self._file.write("".join(self._pending))
+        self._file.flush()
+        self.rows_written += len(self._pending)
+        self._pending.clear()
+        self._last_flush = time.monotonic()
+
+    def on_tick(self, k: int, t: float) -> None:
+        if k % self.every == 0:
+            self._sample(t)
+
+    def on_end(self, cosim, status: str) -> None:
+        if self._file is not None:
+            try:
+                self._flush()
+            finally:
+                self._file.close()
+                self._file = None
+
+
+class MemoryRecorder(Observer):
+    """Keep sampled values in memory as numpy arrays.
+
+    Parameters
+    ----------
+    variables : list of str
+        ``"comp.var"`` names to record.
+    every : int
+        Sample every ``every`` ticks (tick 0 included).
+
+    Attributes
+    ----------
+    time : numpy.ndarray
+        Sample times, shape (n,).
+    values : numpy.ndarray
+        Samples, shape (n, len(variables)); column j is ``variables[j]``.
+    """
+
+    def __init__(self, variables: Sequence[str], every: int = 1):
+        self.variables = list(variables)
+        self.every = _check_every(every)
+        self._t = np.zeros(0)
+        self._v = np.zeros((0, len(self.variables)))
+        self._n = 0
+
+    def on_start(self, cosim) -> None:
+        self._read = cosim.reader(self.variables)
+        capacity = (cosim.stop_tick - cosim.tick) // self.every + 1
+        self._t = np.empty(capacity)
+        self._v = np.empty((capacity, len(self.variables)))
+        self._n = 0
+        self._sample(cosim.time)
+
+    def _sample(self, t: float) -> None:
+        if self._n == len(self._t):  # only if stepped past the planned length
+            self._t = np.concatenate([self._t, np.empty(max(16, self._n))])
+            self._v = np.concatenate([self._v, np.empty((max(16, self._n), self._v.shape[1]))])
+        self._t[self._n] = t
+        self._v[self._n] = self._read()
+        self._n += 1
+
+    def on_tick(self, k: int, t: float) -> None:
+        if k % self.every == 0:
+            self._sample(t)
+
+    @property
+    def time(self) -> np.ndarray:
+        return self._t[: self._n]
+
+    @property
+    def values(self) -> np.ndarray:
+        return self._v[: self._n]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        """Column of ``name`` (a ``"comp.var"`` string)."""
+        return self.values[:, self.variables.index(name)]
+
+
+class ProgressBar(Observer):
+    """One-line text progress: percentage, simulated time, real-time factor and ETA.
+
+    Shown only once a run has taken ``min_seconds`` of wall time, and only on a terminal
+    unless ``force`` is true; redrawn at most every ``interval`` seconds.
+
+    Parameters
+    ----------
+    min_seconds : float
+        Wall time before the bar appears.
+    stream : text stream
+        Where to draw; default ``sys.stderr``.
+    force : bool
+        Draw even if ``stream`` is not a TTY.
+    interval : float
+        Seconds between redraws.
+    """
+
+    def __init__(self, min_seconds: float = 2.0, stream: TextIO | None = None,
+                 force: bool = False, interval: float = 0.5):
+        self.min_seconds = float(min_seconds)
+        self.stream = stream
+        self.force = force
+        self.interval = float(interval)
+        self.shown = False
+
+    def on_start(self, cosim) -> None:
+        stream = self.stream if self.stream is not None else sys.stderr
+        self._stream = stream
+        isatty = getattr(stream, "isatty", None)
+        self._active = self.force or bool(isatty and isatty() and os.environ.get("TERM") != "dumb")
+        self._cosim = cosim
+        self._k0 = cosim.tick
+        self._total = cosim.stop_tick - cosim.tick
+        self._t0 = cosim.time
+        self._wall0 = time.monotonic()
+        self._next = self._wall0 + self.min_seconds
+
+    def on_tick(self, k: int, t: float) -> None:
+        if not self._active:
+            return
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + self.interval
+        self._draw(k, t, now)
+
+    def _draw(self, k: int, t: float, now: float) -> None:
+        wall = now - self._wall0
+        done = k - self._k0
+        frac = done / self._total if self._total else 1.0
+        rtf = (t - self._t0) / wall if wall > 0 else float("inf")
+        eta = wall * (1 - frac) / frac if frac > 0 else float("inf")
+        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta != float("inf") else "--:--:--"
+        self._stream.write(f"\r{100 * frac:5.1f}%  t = {t:.3f} s  RTF {rtf:.2f}x  "
+                           f"ETA {eta_s}  ")
+        self._stream.flush()
+        self.shown = True
+
+    def on_end(self, cosim, status: str) -> None:
+        if self._active and self.shown:
+            self._draw(cosim.tick, cosim.time, time.monotonic())
+            self._stream.write(f"{status}\n")
+            self._stream.flush()
