@@ -1,0 +1,18 @@
+# Arduino Uno build of the morphsurf firmware with Debian's arduino-mk.
+# Normally run by hardware/build.py, which first generates protocol_gen.h into GEN_DIR:
+#   make -C hardware/firmware OBJDIR=$PWD/build/hardware/firmware GEN_DIR=$PWD/build/hardware/gen
+# Flash a real board: add `upload MONITOR_PORT=/dev/ttyACM0` (your port).
+ARDUINO_DIR   = /usr/share/arduino
+ARDMK_DIR     = /usr/share/arduino
+AVR_TOOLS_DIR = /usr
+BOARD_TAG     = uno
+TARGET        = morphsurf_fw
+ARDUINO_LIBS  =
+OBJDIR       ?= $(abspath ../../build/hardware/firmware)
+GEN_DIR      ?= $(abspath ../../build/hardware/gen)
+CPPFLAGS     += -I$(GEN_DIR) -Wall
+# Debian's gcc-avr 5.4 defines DECIMAL_DIG only for C99; core 1.8.7 needs it in C++.
+CXXFLAGS     += -DDECIMAL_DIG=__DECIMAL_DIG__
+# make's built-in '%: %.cpp' rule would delete the packaged core header 'new'.
+MAKEFLAGS    += --no-builtin-rules
+include /usr/share/arduino/Arduino.mk
