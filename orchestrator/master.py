@@ -304,7 +304,10 @@ class Cosimulation:
 
     def read(self, names: Sequence[str]) -> np.ndarray:
         """Current values of ``"comp.var"`` outputs (a copy), in the order given."""
-        return self.reader(names)()
+        r = self.reader(names)
+        if not self._set_up or self._closed:
+            raise ConfigError("read() needs a set-up, not yet closed co-simulation")
+        return r()
 
     @property
     def time(self) -> float:
