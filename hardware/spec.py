@@ -143,6 +143,7 @@ def generate_header(spec: Spec | None = None) -> str:
         f"#define MS_N_ACT {s.n_actuators}",
         f"#define MS_N_CELLS {len(s.cells)}",
         f"#define MS_STROKE {act['stroke']}",
+        f"#define MS_ACT_SPEED {act['speed']}",
         f"#define MS_PULSE_MIN_US {act['pulse_min_us']}",
         f"#define MS_PULSE_MAX_US {act['pulse_max_us']}",
         f"#define MS_FRAME_US {act['frame_us']}UL",

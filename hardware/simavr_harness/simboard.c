@@ -1,0 +1,346 @@
+/* morphsurf simulated board: the firmware ELF on libsimavr (ATmega328P, 16 MHz).
+ *
+ * UART0 is bridged to a pseudo-terminal (one per run; optionally symlinked to --link PATH).
+ * The ten servo pins of protocol_gen.h are watched through their IRQs: each pulse width is
+ * measured in CPU cycles and drives a Firgelli L12-I model (position follows the commanded
+ * position at up to MS_ACT_SPEED). Time is simulated time. In stepped mode (--speed 0, the
+ * default) the simulation advances only on `run`, while UART bytes are pending, and for a
+ * grace period after the last UART byte, so a test paces itself on simulated time.
+ *
+ * Control: one command per line on stdin, one reply line on stdout:
+ *   run MS | time | state | reset_stats | pace SPEED | unplug | quit
+ */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <fcntl.h>
+#include <poll.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <simavr/sim_avr.h>
+#include <simavr/sim_elf.h>
+#include <simavr/sim_irq.h>
+#include <simavr/sim_cycle_timers.h>
+#include <simavr/avr_ioport.h>
+#include <simavr/avr_uart.h>
+#include <simavr/avr_extint.h>
+
+#include "protocol_gen.h"
+
+#define F_CPU_HZ 16000000ULL
+#define RXBUF (1 << 20)
+
+typedef struct {
+    int level;
+    avr_cycle_count_t rise;
+    double width_us;     /* last complete pulse */
+    double cmd_mm;       /* position commanded by the last pulse */
+    double pos_mm;       /* actuator model position */
+    avr_cycle_count_t updated;
+    uint64_t npulse;
+    double minw, maxw, minpos, maxpos;
+} channel_t;
+
+static avr_t *avr;
+static FILE *ctl;
+static channel_t ch[MS_N_ACT];
+static double speed_mm_s = MS_ACT_SPEED / 10.0;
+static double stroke_mm = MS_STROKE / 10.0;
+static int master = -1, slave = -1;
+static char ptyname[128], linkpath[512];
+static uint8_t *rxq;                 /* bytes from the pty waiting for the AVR */
+static size_t rx_head, rx_tail;
+static uint8_t txq[1 << 16];         /* bytes from the AVR waiting for the pty */
+static size_t tx_len;
+static int xon, feeding;
+static avr_irq_t *uart_in;
+static avr_cycle_count_t last_activity, byte_cycles, grace_cycles;
+static double pace_speed;            /* 0: stepped */
+static struct timespec pace_wall0;
+static avr_cycle_count_t pace_cyc0;
+
+static double now_s(void) { return (double)avr->cycle / F_CPU_HZ; }
+
+static void model_advance(channel_t *c) {
+    double dt = (double)(avr->cycle - c->updated) / F_CPU_HZ;
+    double step = speed_mm_s * dt, d = c->cmd_mm - c->pos_mm;
+    c->pos_mm += d > step ? step : (d < -step ? -step : d);
+    if (c->pos_mm < 0) c->pos_mm = 0;           /* mechanical end stops */
+    if (c->pos_mm > stroke_mm) c->pos_mm = stroke_mm;
+    c->updated = avr->cycle;
+    if (c->pos_mm < c->minpos) c->minpos = c->pos_mm;
+    if (c->pos_mm > c->maxpos) c->maxpos = c->pos_mm;
+}
+
+static void reset_stats(void) {
+    for (int k = 0; k < MS_N_ACT; k++) {
+        model_advance(&ch[k]);
+        ch[k].npulse = 0;
+        ch[k].minw = 1e9; ch[k].maxw = -1e9;
+        ch[k].minpos = ch[k].maxpos = ch[k].pos_mm;
+    }
+}
+
+static void pin_hook(avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq;
+    channel_t *c = &ch[(intptr_t)param];
+    int v = value ? 1 : 0;
+    if (v == c->level) return;
+    c->level = v;
+    if (v) { c->rise = avr->cycle; return; }
+    double w = (double)(avr->cycle - c->rise) * 1e6 / F_CPU_HZ;
+    model_advance(c);
+    c->width_us = w;
+    c->cmd_mm = (w - MS_PULSE_MIN_US) / (MS_PULSE_MAX_US - MS_PULSE_MIN_US) * stroke_mm;
+    c->npulse++;
+    if (w < c->minw) c->minw = w;
+    if (w > c->maxw) c->maxw = w;
+}
+
+static void uart_out_hook(avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq; (void)param;
+    if (tx_len < sizeof(txq)) txq[tx_len++] = (uint8_t)value;
+    last_activity = avr->cycle;
+}
+static void xon_hook(avr_irq_t *irq, uint32_t v, void *p) { (void)irq; (void)v; (void)p; xon = 1; }
+static void xoff_hook(avr_irq_t *irq, uint32_t v, void *p) { (void)irq; (void)v; (void)p; xon = 0; }
+
+/* One byte per byte-time into the UART, like a real line at the baud rate. */
+static avr_cycle_count_t feed_timer(avr_t *a, avr_cycle_count_t when, void *param) {
+    (void)a; (void)param;
+    if (rx_head == rx_tail) { feeding = 0; return 0; }
+    if (xon) {
+        avr_raise_irq(uart_in, rxq[rx_head]);
+        rx_head = (rx_head + 1) % RXBUF;
+        last_activity = avr->cycle;
+    }
+    return when + byte_cycles;
+}
+
+static void start_feeding(void) {
+    if (!feeding && rx_head != rx_tail) {
+        feeding = 1;
+        avr_cycle_timer_register(avr, byte_cycles, feed_timer, NULL);
+    }
+}
+
+static int open_pty(void) {
+    master = posix_openpt(O_RDWR | O_NOCTTY);
+    if (master < 0 || grantpt(master) || unlockpt(master)) return -1;
+    snprintf(ptyname, sizeof ptyname, "%s", ptsname(master));
+    slave = open(ptyname, O_RDWR | O_NOCTTY);  /* held open: a client may come and go */
+    if (slave < 0) return -1;
+    struct termios t;
+    tcgetattr(slave, &t);
+    cfmakeraw(&t);
+    tcsetattr(slave, TCSANOW, &t);
+    fcntl(master, F_SETFL, fcntl(master, F_GETFL) | O_NONBLOCK);
+    if (linkpath[0]) {
+        unlink(linkpath);
+        if (symlink(ptyname, linkpath)) return -1;
+    }
+    return 0;
+}
+
+static void close_pty(void) {
+    if (master >= 0) close(master);
+    if (slave >= 0) close(slave);
+    master = slave = -1;
+    rx_head = rx_tail = 0;
+    tx_len = 0;
+}
+
+static void flush_tx(void) {
+    if (!tx_len || master < 0) return;
+    ssize_t n = write(master, txq, tx_len);
+    if (n > 0) {
+        memmove(txq, txq + n, tx_len - (size_t)n);
+        tx_len -= (size_t)n;
+    }
+}
+
+static void read_pty(void) {
+    uint8_t buf[4096];
+    for (;;) {
+        size_t used = (rx_tail + RXBUF - rx_head) % RXBUF;
+        if (used + sizeof buf >= RXBUF) break;
+        ssize_t n = read(master, buf, sizeof buf);
+        if (n <= 0) break;
+        for (ssize_t i = 0; i < n; i++) {
+            rxq[rx_tail] = buf[i];
+            rx_tail = (rx_tail + 1) % RXBUF;
+        }
+    }
+    start_feeding();
+}
+
+static const char *cpu_state(void) {
+    return avr->state == cpu_Crashed ? "crashed" : (avr->state == cpu_Done ? "done" : "running");
+}
+
+static void print_state(void) {
+    fprintf(ctl, "ok t=%llu cpu=%s", (unsigned long long)(avr->cycle * 1000ULL / 16ULL), cpu_state());
+    const char *names[] = {"w", "pos", "minw", "maxw", "minpos", "maxpos", "n"};
+    for (int f = 0; f < 7; f++) {
+        fprintf(ctl, " %s=", names[f]);
+        for (int k = 0; k < MS_N_ACT; k++) {
+            channel_t *c = &ch[k];
+            if (f == 1) model_advance(c);
+            double v[] = {c->width_us, c->pos_mm, c->minw, c->maxw, c->minpos, c->maxpos,
+                          (double)c->npulse};
+            fprintf(ctl, f == 6 ? "%s%.0f" : "%s%.4f", k ? "," : "", v[f]);
+        }
+    }
+    fprintf(ctl, "\n");
+}
+
+static int uart_busy(void) {
+    return rx_head != rx_tail || avr->cycle < last_activity + grace_cycles;
+}
+
+static void pace_reset(void) {
+    clock_gettime(CLOCK_MONOTONIC, &pace_wall0);
+    pace_cyc0 = avr->cycle;
+}
+
+static void pace_sleep(void) {
+    struct timespec w;
+    clock_gettime(CLOCK_MONOTONIC, &w);
+    double wall = (w.tv_sec - pace_wall0.tv_sec) + (w.tv_nsec - pace_wall0.tv_nsec) * 1e-9;
+    double sim = (double)(avr->cycle - pace_cyc0) / F_CPU_HZ / pace_speed;
+    if (sim > wall + 2e-4) usleep((useconds_t)((sim - wall) * 1e6));
+}
+
+int main(int argc, char **argv) {
+    const char *elf = NULL;
+    double initial_mm = MS_SAFE_HEIGHT / 10.0, grace_ms = 5.0;
+    long baud = MS_BAUDRATE;
+    for (int i = 1; i < argc; i++) {
+        if (!strcmp(argv[i], "--elf") && i + 1 < argc) elf = argv[++i];
+        else if (!strcmp(argv[i], "--link") && i + 1 < argc) snprintf(linkpath, sizeof linkpath, "%s", argv[++i]);
+        else if (!strcmp(argv[i], "--initial-mm") && i + 1 < argc) initial_mm = atof(argv[++i]);
+        else if (!strcmp(argv[i], "--grace-ms") && i + 1 < argc) grace_ms = atof(argv[++i]);
+        else if (!strcmp(argv[i], "--speed") && i + 1 < argc) pace_speed = atof(argv[++i]);
+        else if (!strcmp(argv[i], "--baud") && i + 1 < argc) baud = atol(argv[++i]);
+        else { fprintf(stderr, "usage: %s --elf FILE [--link PATH] [--initial-mm MM] [--grace-ms MS] [--speed X] [--baud B]\n", argv[0]); return 2; }
+    }
+    if (!elf) { fprintf(stderr, "--elf is required\n"); return 2; }
+    /* Replies go to the original stdout; simavr's own messages (it logs to stdout) to stderr. */
+    ctl = fdopen(dup(1), "w");
+    dup2(2, 1);
+    setvbuf(ctl, NULL, _IOLBF, 0);
+    rxq = malloc(RXBUF);
+
+    elf_firmware_t fw;
+    memset(&fw, 0, sizeof fw);
+    if (elf_read_firmware(elf, &fw)) { fprintf(stderr, "cannot read %s\n", elf); return 1; }
+    snprintf(fw.mmcu, sizeof fw.mmcu, "atmega328p");  /* Arduino ELFs carry no .mmcu section */
+    fw.frequency = F_CPU_HZ;
+    avr = avr_make_mcu_by_name(fw.mmcu);
+    if (!avr) return 1;
+    avr_init(avr);
+    avr_load_firmware(avr, &fw);
+    avr->log = 1;
+    /* INT0/INT1 level-trigger polling on D2/D3 costs a factor ~5 in speed; the pins are outputs. */
+    avr_extint_set_strict_lvl_trig(avr, 0, 0);
+    avr_extint_set_strict_lvl_trig(avr, 1, 0);
+
+    uint32_t flags = 0;
+    avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &flags);
+    flags &= ~AVR_UART_FLAG_STDIO;
+    avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS('0'), &flags);
+    uart_in = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT), uart_out_hook, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON), xon_hook, NULL);
+    avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF), xoff_hook, NULL);
+    byte_cycles = (avr_cycle_count_t)(F_CPU_HZ * 10 / baud) + 1;
+    grace_cycles = (avr_cycle_count_t)(grace_ms * 1e-3 * F_CPU_HZ);
+
+    for (int k = 0; k < MS_N_ACT; k++) {
+        int pin = MS_PINS[k];
+        char port = pin < 8 ? 'D' : (pin < 14 ? 'B' : 'C');
+        int bit = pin < 8 ? pin : (pin < 14 ? pin - 8 : pin - 14);
+        avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(port), bit), pin_hook, (void *)(intptr_t)k);
+        ch[k].pos_mm = ch[k].cmd_mm = initial_mm;
+    }
+    reset_stats();
+
+    if (open_pty()) { perror("pty"); return 1; }
+    fprintf(ctl, "ready pty=%s\n", ptyname);
+
+    char line[256];
+    size_t line_len = 0;
+    avr_cycle_count_t run_until = 0;
+    int run_pending = 0, quit = 0;
+    pace_reset();
+    while (!quit) {
+        int active = pace_speed > 0 || run_pending || uart_busy();
+        if (active && avr->state != cpu_Crashed && avr->state != cpu_Done) {
+            avr_cycle_count_t end = avr->cycle + F_CPU_HZ / 1000;  /* 1 ms chunks */
+            if (run_pending && run_until < end && run_until > avr->cycle) end = run_until;
+            while (avr->cycle < end) {
+                int st = avr_run(avr);
+                if (st == cpu_Crashed || st == cpu_Done) break;
+            }
+            if (pace_speed > 0) pace_sleep();
+        } else if (avr->state == cpu_Crashed || avr->state == cpu_Done) {
+            active = 0;
+            if (run_pending) { run_pending = 0; fprintf(ctl, "err cpu=%s t=%llu\n", cpu_state(), (unsigned long long)(avr->cycle * 1000ULL / 16ULL)); }
+        }
+        struct pollfd p[2] = {{0, POLLIN, 0}, {master, POLLIN | (tx_len ? POLLOUT : 0), 0}};
+        int timeout = active ? 0 : 100;
+        if (poll(p, 2, timeout) < 0 && errno != EINTR) break;
+        if (p[1].revents & POLLIN) read_pty();
+        if (p[1].revents & POLLOUT || tx_len) flush_tx();
+        if (p[0].revents & (POLLIN | POLLHUP)) {
+            ssize_t n = read(0, line + line_len, sizeof line - 1 - line_len);
+            if (n <= 0) break;  /* the controlling process went away */
+            line_len += (size_t)n;
+            char *nl;
+            while ((nl = memchr(line, '\n', line_len))) {
+                *nl = 0;
+                double arg = 0;
+                if (sscanf(line, "run %lf", &arg) == 1) {
+                    run_until = avr->cycle + (avr_cycle_count_t)(arg * 1e-3 * F_CPU_HZ);
+                    run_pending = 1;
+                } else if (!strcmp(line, "time")) {
+                    fprintf(ctl, "ok t=%llu\n", (unsigned long long)(avr->cycle * 1000ULL / 16ULL));
+                } else if (!strcmp(line, "state")) {
+                    print_state();
+                } else if (!strcmp(line, "reset_stats")) {
+                    reset_stats();
+                    fprintf(ctl, "ok\n");
+                } else if (sscanf(line, "pace %lf", &arg) == 1) {
+                    pace_speed = arg;
+                    pace_reset();
+                    fprintf(ctl, "ok\n");
+                } else if (!strcmp(line, "unplug")) {
+                    close_pty();
+                    if (open_pty()) { fprintf(ctl, "err pty\n"); } else fprintf(ctl, "ok pty=%s\n", ptyname);
+                } else if (!strcmp(line, "quit")) {
+                    quit = 1;
+                    break;
+                } else {
+                    fprintf(ctl, "err unknown command '%s'\n", line);
+                }
+                size_t used = (size_t)(nl - line) + 1;
+                memmove(line, nl + 1, line_len - used);
+                line_len -= used;
+            }
+            if (line_len >= sizeof line - 1) line_len = 0;
+        }
+        if (run_pending && avr->cycle >= run_until) {
+            run_pending = 0;
+            fprintf(ctl, "ok t=%llu\n", (unsigned long long)(avr->cycle * 1000ULL / 16ULL));
+        }
+        (void)now_s;
+    }
+    if (linkpath[0]) unlink(linkpath);
+    close_pty();
+    return 0;
+}
