@@ -1,0 +1,61 @@
+"""One layout definition: the spec is consistent, and the C header built from it agrees."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import pytest
+
+from hardware import protocol as P
+from hardware.spec import SPEC_PATH, generate_header, load_spec
+
+
+def test_actuator_order_is_row_major_over_the_present_nodes_of_the_T():
+    s = load_spec()
+    assert s.cells == ((1, 2), (2, 2), (3, 2), (2, 1))
+    expected = sorted({(i + di, j + dj) for i, j in s.cells for di in (0, 1) for dj in (0, 1)},
+                      key=lambda n: (n[1], n[0]))
+    assert list(s.actuators) == expected and len(expected) == 10
+    # C(2,1): Z1 = (2,1), Z2 = (3,1), Z3 = (3,2), Z4 = (2,2)
+    assert s.cell_corners[3] == tuple(s.actuators.index(n) for n in [(2, 1), (3, 1), (3, 2), (2, 2)])
+
+
+def test_header_in_the_build_is_the_one_the_spec_generates(artifacts):
+    assert artifacts.header.read_text() == generate_header()
+    assert f"#define MS_SPEC_HASH 0x{load_spec().hash:08X}UL" in artifacts.header.read_text()
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a host C compiler")
+def test_c_struct_offsets_equal_the_python_layout(artifacts, tmp_path):
+    """Compile the generated header on the host (packed, so the same as on the AVR) and compare
+    every field's offset and size with the Python struct layout."""
+    s = load_spec()
+    lines = ['#include <stdio.h>', '#include <stddef.h>', '#include "protocol_gen.h"', 'int main(void){']
+    expect = []
+    for m in s.messages.values():
+        off = 0
+        for f in m.fields:
+            cname = f"ms_{m.name.lower()}_t"
+            lines.append(f'printf("%zu %zu\\n", offsetof({cname}, {f.name}), sizeof((({cname}*)0)->{f.name}));')
+            expect.append(f"{off} {f.size}")
+            off += f.size
+        assert off == m.size
+    lines.append("return 0;}")
+    src = tmp_path / "layout.c"
+    src.write_text("\n".join(lines))
+    exe = tmp_path / "layout"
+    subprocess.run(["cc", "-std=c11", "-I", str(artifacts.header.parent), str(src), "-o", str(exe)], check=True)
+    out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split("\n")
+    assert out[:-1] == expect
+
+
+def test_dataclasses_pack_to_the_spec_sizes():
+    assert len(P.SetHeights((0,) * 10).pack()) == load_spec().messages["SET_HEIGHTS"].size == 20
+    assert len(P.Status(0, 0, 0, 0, (0,) * 10, (0,) * 10, 0, 0, 0, (0,) * 7, 0, 0).pack()) == 71
+
+
+def test_inconsistent_spec_is_refused(tmp_path):
+    bad = tmp_path / "spec.toml"
+    bad.write_text(SPEC_PATH.read_text().replace("[1, 3], [2, 3], [3, 3], [4, 3]]", "[1, 3], [2, 3], [3, 3], [1, 1]]"))
+    with pytest.raises(ValueError, match="present nodes"):
+        load_spec(bad)
