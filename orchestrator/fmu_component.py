@@ -6,7 +6,9 @@ Transfers call the FMI C functions with value-reference and value arrays built o
 from __future__ import annotations
 
 import ctypes
+import itertools
 import logging
+import weakref
 import shutil
 import tempfile
 from collections import deque
@@ -25,6 +27,7 @@ from fmpy.fmi2 import (
     fmi2ValueReference,
 )
 from fmpy import calloc, free
+from fmpy.fmi1 import printLogMessage
 
 from .component import Component, ConfigError, MorphsurfError, StepError, UnknownVariableError
 
@@ -35,6 +38,24 @@ _LOG_LEVELS = {"debug": 0, "ok": 0, "info": 0, "warning": 1, "discard": 2, "erro
 _PY_LEVEL = [logging.INFO, logging.WARNING, logging.WARNING, logging.ERROR, logging.CRITICAL,
              logging.INFO]
 _log = logging.getLogger("morphsurf.fmu")
+
+# fmpy's logger proxy (it formats the variadic message in C) keeps ONE global target function,
+# so every instance must share one logger that lives as long as the process; it dispatches on
+# the componentEnvironment each instance is given. A per-instance ctypes callback would be
+# freed with its component while the proxy still points at it (a segfault on the next message).
+_instances: "weakref.WeakValueDictionary[int, FmuComponent]" = weakref.WeakValueDictionary()
+_next_env = itertools.count(1)
+
+
+def _dispatch_log(env, instance_name, status, category, message):
+    comp = _instances.get(env or 0)
+    if comp is not None:
+        comp._on_log(status, message)
+    else:  # an FMU instantiated by other code with fmpy's defaults
+        printLogMessage(env, instance_name, status, category, message)
+
+
+_LOGGER = fmi2CallbackLoggerTYPE(_dispatch_log)
 
 
 class FmuHandle:
@@ -145,7 +166,7 @@ class FmuComponent(Component):
                                      "input", "independent"), "an output")
 
     # -- life cycle ------------------------------------------------------------------------
-    def _logger(self, env, instance_name, status, category, message):
+    def _on_log(self, status, message):
         text = message.decode("utf-8", "replace") if message else ""
         label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
         self.messages.append((label, text))
@@ -170,8 +191,11 @@ class FmuComponent(Component):
         self._unzipdir = tempfile.mkdtemp(prefix=f"morphsurf_{self.name}_")
         try:
             extract(str(self.path), self._unzipdir)
+            self._env = next(_next_env)
+            _instances[self._env] = self
             self._callbacks = fmi2CallbackFunctions()
-            self._callbacks.logger = fmi2CallbackLoggerTYPE(self._logger)
+            self._callbacks.logger = _LOGGER
+            self._callbacks.componentEnvironment = self._env
             self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
             self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
             from fmpy.logging import addLoggerProxy  # formats the variadic message in C

@@ -283,7 +283,7 @@ def test_step_error_stops_run_and_csv_is_complete(fmus, tmp_path, in_process):
         cs.run()
     assert err.value.component == "cnt" and err.value.t == 3 * 0.1
     if not in_process:
-        assert "fmi2DoStep" in str(err.value) and "fatal" in str(err.value)
+        assert "returned discard" in str(err.value) and "told to fail at n = 4" in str(err.value)
     rows = read_csv(path)
     assert rows[0] == ["time", "cnt.n", "x.x"]
     # ticks 0..3 are complete (x stepped at tick 3 before cnt failed, but tick 3 never ended)

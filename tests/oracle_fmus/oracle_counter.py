@@ -1,8 +1,11 @@
 """Oracle FMU: stair counter. Each doStep adds 1 to n; t_start and h record the step's arguments.
 
-A parameter fail_at > 0 makes the step that would bring n to fail_at raise (fmi2Error).
+A parameter fail_at > 0 makes the step that would bring n to fail_at fail: it logs an error
+and returns False (fmi2Discard). It does not raise: an exception raised in a pythonfmu 0.7
+do_step corrupts reference counts (a later garbage collection segfaults).
 """
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu.enums import Fmi2Status
 
 
 class OracleCounter(Fmi2Slave):
@@ -21,7 +24,8 @@ class OracleCounter(Fmi2Slave):
 
     def do_step(self, current_time, step_size):
         if self.fail_at > 0 and self.n + 1 >= self.fail_at:
-            raise RuntimeError(f"oracle counter told to fail at n = {self.fail_at}")
+            self.log(f"oracle counter told to fail at n = {self.fail_at}", Fmi2Status.error)
+            return False
         self.n += 1.0
         self.t_start = current_time
         self.h = step_size
