@@ -8,9 +8,9 @@ from __future__ import annotations
 import ctypes
 import itertools
 import logging
-import weakref
 import shutil
 import tempfile
+import weakref
 from collections import deque
 from pathlib import Path
 from typing import Sequence
@@ -56,6 +56,8 @@ def _dispatch_log(env, instance_name, status, category, message):
 
 
 _LOGGER = fmi2CallbackLoggerTYPE(_dispatch_log)
+_CALLOC = fmi2CallbackAllocateMemoryTYPE(calloc)
+_FREE = fmi2CallbackFreeMemoryTYPE(free)
 
 
 class FmuHandle:
@@ -196,8 +198,8 @@ class FmuComponent(Component):
             self._callbacks = fmi2CallbackFunctions()
             self._callbacks.logger = _LOGGER
             self._callbacks.componentEnvironment = self._env
-            self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-            self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            self._callbacks.allocateMemory = _CALLOC
+            self._callbacks.freeMemory = _FREE
             from fmpy.logging import addLoggerProxy  # formats the variadic message in C
             addLoggerProxy(ctypes.byref(self._callbacks))
             fmu = FMU2Slave(guid=md.guid, modelIdentifier=md.coSimulation.modelIdentifier,

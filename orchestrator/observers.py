@@ -5,6 +5,7 @@ Recorders sample the state at tick 0 (in ``on_start``) and at every tick k with
 """
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -211,7 +212,11 @@ class ProgressBar(Observer):
         frac = done / self._total if self._total else 1.0
         rtf = (t - self._t0) / wall if wall > 0 else float("inf")
         eta = wall * (1 - frac) / frac if frac > 0 else float("inf")
-        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta != float("inf") else "--:--:--"
+        if math.isfinite(eta):
+            m, sec = divmod(int(eta), 60)
+            eta_s = f"{m // 60:d}:{m % 60:02d}:{sec:02d}"
+        else:
+            eta_s = "-:--:--"
         self._stream.write(f"\r{100 * frac:5.1f}%  t = {t:.3f} s  RTF {rtf:.2f}x  "
                            f"ETA {eta_s}  ")
         self._stream.flush()

@@ -388,3 +388,26 @@ def test_fmu_component_errors(fmus):
         FmuComponent(fmus["counter"], name="c").set_parameters({"fail_at": 2.5})
     assert isinstance(StepError("a", 0.0, "m"), (MorphsurfError, RuntimeError))
     assert issubclass(UnknownVariableError, KeyError) and issubclass(ConfigError, ValueError)
+
+
+def test_fmu_log_messages_reach_their_own_instance(fmus):
+    # fmpy's C logger proxy has one global target: messages must still land per instance
+    a = FmuComponent(fmus["counter"], name="a")
+    b = FmuComponent(fmus["counter"], name="b")
+    a.set_parameters({"fail_at": 2})
+    b.set_parameters({"fail_at": 3})
+    a.setup(0.0, None)
+    b.setup(0.0, None)
+    try:
+        a.do_step(0.0, H)
+        b.do_step(0.0, H)
+        b.do_step(H, H)
+        with pytest.raises(StepError, match="fail at n = 2"):
+            a.do_step(H, H)
+        with pytest.raises(StepError, match="fail at n = 3"):
+            b.do_step(2 * H, H)
+        assert [m for _, m in a.messages if "fail" in m] == ["oracle counter told to fail at n = 2"]
+        assert [m for _, m in b.messages if "fail" in m] == ["oracle counter told to fail at n = 3"]
+    finally:
+        a.terminate()
+        b.terminate()
