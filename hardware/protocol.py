@@ -19,7 +19,7 @@ __all__ = [
     "crc16", "crc16_reference", "cobs_encode", "cobs_decode",
     "encode_frame", "encode", "decode_message",
     "Ping", "SetHeights", "Level", "Stop", "GetStatus", "Pong", "Status", "Reject",
-    "Frame", "Rejection", "FrameParser", "check_heights", "mm_to_fixed", "fixed_to_mm",
+    "Frame", "Rejection", "FrameParser", "check_heights", "separable_heights", "mm_to_fixed", "fixed_to_mm",
 ]
 
 SPEC = load_spec()
@@ -367,6 +367,11 @@ def mm_to_fixed(heights_mm: Sequence[float] | np.ndarray) -> np.ndarray:
 
 def fixed_to_mm(values: Sequence[int]) -> np.ndarray:
     return np.asarray(values, dtype=float) / 10.0
+
+
+def separable_heights(zc: Sequence[float], zr: Sequence[float]) -> np.ndarray:
+    """Heights z = zc(Ia) + zr(Ja) of every actuator (spec order): all cells exactly flat."""
+    return np.array([zc[ia - 1] + zr[ja - 1] for ia, ja in SPEC.actuators], dtype=float)
 
 
 def check_heights(height: Sequence[int]) -> tuple[tuple[int, ...], int, int, int | None]:

@@ -36,6 +36,7 @@ class BoardState:
     min_position_mm: np.ndarray
     max_position_mm: np.ndarray
     pulses: np.ndarray
+    frame_pulse_us: np.ndarray   # the ten widths of the last complete pulse frame
 
 
 class SimBoard:
@@ -171,7 +172,7 @@ class SimBoard:
             return np.array([float(v) for v in kv[key].split(",")])
 
         st = BoardState(int(kv["t"]) * 1e-9, kv["cpu"], arr("w"), arr("pos"), arr("minw"),
-                        arr("maxw"), arr("minpos"), arr("maxpos"), arr("n").astype(int))
+                        arr("maxw"), arr("minpos"), arr("maxpos"), arr("n").astype(int), arr("fw"))
         if st.cpu != "running":
             raise SimBoardError(f"simulated CPU {st.cpu}; log:\n{self.log()[-2000:]}")
         return st
@@ -183,6 +184,21 @@ class SimBoard:
     def reset_stats(self) -> None:
         """Restart the min/max pulse and position records and the pulse counts."""
         self._cmd("reset_stats")
+
+    def hold(self, link, duration: float, period: float = 0.2, sample=None) -> float:
+        """Advance ``duration`` s of simulated time, pinging over ``link`` every ``period`` s
+        so the firmware watchdog stays fed. ``sample(state)`` is called after every step.
+        Returns the simulated time at the end."""
+        end = self.time() + duration
+        while True:
+            now = self.time()
+            if now >= end - 1e-9:
+                return now
+            self.run(min(period, end - now))
+            if sample is not None:
+                sample(self.state())
+            if self.time() < end - 1e-9:
+                link.ping()
 
     def unplug(self) -> str:
         """Replace the pty by a new one (like a USB cable pulled and plugged back)."""

@@ -18,12 +18,14 @@
 #define SLOT_TICKS ((uint16_t)(MS_FRAME_US / MS_N_ACT * TICKS_PER_US))
 #define EARLY_TICKS 32
 #define MERGE_TICKS 80
-#define GUARD_TICKS 8
+#define GUARD_TICKS 40
 static_assert(MS_FRAME_US / MS_N_ACT >= MS_PULSE_MAX_US, "a slot must hold the longest pulse");
 
 static volatile uint8_t *pin_port[MS_N_ACT];
 static uint8_t pin_mask[MS_N_ACT];
-static volatile uint16_t pulse_ticks[MS_N_ACT];
+static uint16_t pulse_ticks[MS_N_ACT];           // widths of the frame being sent (ISR only)
+static volatile uint16_t pulse_next[MS_N_ACT];   // next frame's widths, from the main loop
+static volatile uint8_t pulse_new;               // pulse_next complete: latch at frame start
 static volatile uint8_t frame_flag;
 static volatile uint32_t frame_count;
 static uint8_t isr_ch, isr_high;
@@ -41,6 +43,12 @@ ISR(TIMER1_COMPA_vect) {
             *port |= mask;
             isr_high = 1;
             isr_next = t + pulse_ticks[isr_ch];
+            if (isr_ch == MS_N_ACT - 1 && pulse_new) {
+                // Whole frames only: every channel of a frame comes from one control tick,
+                // so a frame of flat cells is sent flat. Channel 0's rise is >= 1 ms away.
+                for (uint8_t i = 0; i < MS_N_ACT; i++) pulse_ticks[i] = pulse_next[i];
+                pulse_new = 0;
+            }
         } else {
             *port &= (uint8_t)~mask;
             isr_high = 0;
@@ -80,7 +88,8 @@ static void publish_pulses() {
     uint16_t t[MS_N_ACT];
     for (uint8_t i = 0; i < MS_N_ACT; i++) t[i] = ticks_for(pos_q[i]);
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
-        for (uint8_t i = 0; i < MS_N_ACT; i++) pulse_ticks[i] = t[i];
+        for (uint8_t i = 0; i < MS_N_ACT; i++) pulse_next[i] = t[i];
+        pulse_new = 1;
     }
 }
 
@@ -323,6 +332,7 @@ void setup() {
         pos_q[i] = (int32_t)MS_SAFE_HEIGHT * Q;
     }
     publish_pulses();
+    for (uint8_t i = 0; i < MS_N_ACT; i++) pulse_ticks[i] = pulse_next[i];
     Serial.begin(MS_BAUDRATE);
     cli();
     TCCR1A = 0;

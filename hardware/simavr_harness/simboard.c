@@ -49,13 +49,14 @@ typedef struct {
 static avr_t *avr;
 static FILE *ctl;
 static channel_t ch[MS_N_ACT];
+static double frame_w[MS_N_ACT];     /* all widths of the last complete pulse frame */
 static double speed_mm_s = MS_ACT_SPEED / 10.0;
 static double stroke_mm = MS_STROKE / 10.0;
 static int master = -1, slave = -1;
 static char ptyname[128], linkpath[512];
 static uint8_t *rxq;                 /* bytes from the pty waiting for the AVR */
 static size_t rx_head, rx_tail;
-static uint8_t txq[1 << 16];         /* bytes from the AVR waiting for the pty */
+static uint8_t txq[1 << 20];         /* bytes from the AVR waiting for the pty */
 static size_t tx_len;
 static int xon, feeding;
 static avr_irq_t *uart_in;
@@ -100,6 +101,8 @@ static void pin_hook(avr_irq_t *irq, uint32_t value, void *param) {
     c->npulse++;
     if (w < c->minw) c->minw = w;
     if (w > c->maxw) c->maxw = w;
+    if ((intptr_t)param == MS_N_ACT - 1)  /* channels pulse in index order: a frame is done */
+        for (int k = 0; k < MS_N_ACT; k++) frame_w[k] = ch[k].width_us;
 }
 
 static void uart_out_hook(avr_irq_t *irq, uint32_t value, void *param) {
@@ -185,14 +188,14 @@ static const char *cpu_state(void) {
 
 static void print_state(void) {
     fprintf(ctl, "ok t=%llu cpu=%s", (unsigned long long)(avr->cycle * 1000ULL / 16ULL), cpu_state());
-    const char *names[] = {"w", "pos", "minw", "maxw", "minpos", "maxpos", "n"};
-    for (int f = 0; f < 7; f++) {
+    const char *names[] = {"w", "pos", "minw", "maxw", "minpos", "maxpos", "n", "fw"};
+    for (int f = 0; f < 8; f++) {
         fprintf(ctl, " %s=", names[f]);
         for (int k = 0; k < MS_N_ACT; k++) {
             channel_t *c = &ch[k];
             if (f == 1) model_advance(c);
             double v[] = {c->width_us, c->pos_mm, c->minw, c->maxw, c->minpos, c->maxpos,
-                          (double)c->npulse};
+                          (double)c->npulse, frame_w[k]};
             fprintf(ctl, f == 6 ? "%s%.0f" : "%s%.4f", k ? "," : "", v[f]);
         }
     }
@@ -292,7 +295,12 @@ int main(int argc, char **argv) {
             active = 0;
             if (run_pending) { run_pending = 0; fprintf(ctl, "err cpu=%s t=%llu\n", cpu_state(), (unsigned long long)(avr->cycle * 1000ULL / 16ULL)); }
         }
-        struct pollfd p[2] = {{0, POLLIN, 0}, {master, POLLIN | (tx_len ? POLLOUT : 0), 0}};
+        /* Stepped mode reads new input (commands, pty bytes) only when the simulation is
+         * paused, so every input lands at a simulated instant that does not depend on wall
+         * time: runs are reproducible to the cycle. */
+        int listen = pace_speed > 0 || !active;
+        struct pollfd p[2] = {{listen ? 0 : -1, POLLIN, 0},
+                              {master, (listen ? POLLIN : 0) | (tx_len ? POLLOUT : 0), 0}};
         int timeout = active ? 0 : 100;
         if (poll(p, 2, timeout) < 0 && errno != EINTR) break;
         if (p[1].revents & POLLIN) read_pty();
