@@ -1,0 +1,85 @@
+"""Variable table and step of the actuator-dynamics FMU (adapter-free; see fmus.common.block)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..common.block import Block, BlockError
+from ..common.geometry import Grid
+from . import core
+
+__all__ = ["ActuatorBlock"]
+
+
+class ActuatorBlock(Block):
+    """One first-order, slew-limited, clamped actuator per existing node, with faults."""
+
+    model_name = "MorphsurfActuators"
+    description = ("Linear actuators at the surface nodes: first-order lag tau, slew limit, "
+                   "stroke clamp [0, l], injected faults (stuck, dead).")
+
+    def __init__(self, structure: dict):
+        super().__init__(structure)
+        g = Grid(int(structure["n"]), int(structure["m"]), 1.0, 1.0, structure.get("mask"))
+        self.grid = g
+        p = structure.get("params", {})
+        d = core.ActuatorParams()
+        self.add("tau", "parameter", p.get("tau", d.tau), "time", "time constant of the lag (0: ideal)")
+        self.add("v_max", "parameter", p.get("v_max", d.v_max), "speed", "slew limit (0: none)")
+        self.add("stroke", "parameter", p.get("stroke", d.stroke), "length", "stroke l: positions in [0, l]")
+        self.add("z_start", "parameter", p.get("z_start", 0.0), "length", "initial height of every node")
+        nodes = g.nodes
+        for Ia, Ja in nodes:
+            self.add(f"fault_mode[{Ia},{Ja}]", "parameter", 0, None,
+                     f"fault of node ({Ia},{Ja}): 0 none, 1 stuck at fault_z, 2 dead (retracted)",
+                     kind="integer", group="fault_mode")
+        for Ia, Ja in nodes:
+            self.add(f"fault_z[{Ia},{Ja}]", "parameter", 0.0, "length",
+                     f"height at which node ({Ia},{Ja}) sticks (fault_mode 1)", group="fault_z")
+        for Ia, Ja in nodes:
+            self.add(f"fault_time[{Ia},{Ja}]", "parameter", 0.0, "time",
+                     f"time from which the fault of node ({Ia},{Ja}) acts", group="fault_time")
+        for Ia, Ja in nodes:
+            self.add(f"z_cmd[{Ia},{Ja}]", "input", 0.0, "length",
+                     f"commanded height of node ({Ia},{Ja}); unconnected: 0 (retracted)", group="cmd")
+        for Ia, Ja in nodes:
+            self.add(f"z[{Ia},{Ja}]", "output", p.get("z_start", 0.0), "length",
+                     f"height of node ({Ia},{Ja})", group="z")
+        for Ia, Ja in nodes:
+            self.add(f"v[{Ia},{Ja}]", "output", 0.0, "speed",
+                     f"mean speed of node ({Ia},{Ja}) over the last step", group="v")
+        self.add("travel", "output", 0.0, "length", "total distance moved by all actuators")
+        self.add("max_error", "output", 0.0, "length", "largest |z_cmd - z| after the last step")
+
+    def initialize(self, buf: np.ndarray, t0: float) -> None:
+        try:
+            self.params = core.ActuatorParams(
+                tau=self.param(buf, "tau", lo=0.0), v_max=self.param(buf, "v_max", lo=0.0),
+                stroke=self.param(buf, "stroke", lo=0.0, lo_open=True))
+        except ValueError as e:
+            raise BlockError(str(e)) from None
+        self.param(buf, "z_start", lo=0.0, hi=self.params.stroke)
+        fm = buf[self.group("fault_mode")]
+        bad = np.flatnonzero(~np.isin(fm, (0, 1, 2)))
+        if bad.size:
+            k = self.group("fault_mode").start + int(bad[0])
+            raise BlockError(f"parameter {self.vars[k].name} must be 0, 1 or 2, got {buf[k]!r}")
+        self.fault_mode = fm.astype(np.int8)
+        self.fault_z = buf[self.group("fault_z")].copy()
+        self.fault_time = buf[self.group("fault_time")].copy()
+        self._cmd, self._z, self._v = self.group("cmd"), self.group("z"), self.group("v")
+        self._itr, self._ierr = self.index("travel"), self.index("max_error")
+        buf[self._z] = self.param(buf, "z_start")
+        buf[self._v] = 0.0
+        buf[self._itr] = 0.0
+        buf[self._ierr] = 0.0
+
+    def step(self, buf: np.ndarray, t: float, h: float) -> None:
+        z = buf[self._z]
+        cmd = buf[self._cmd]
+        modes = np.where(self.fault_time <= t + 1e-12, self.fault_mode, 0) if self.fault_mode.any() else None
+        znew = core.step(z, cmd, h, self.params, modes, self.fault_z)
+        dz = znew - z
+        buf[self._v] = dz / h
+        buf[self._itr] += np.abs(dz).sum()
+        buf[self._z] = znew
+        buf[self._ierr] = np.abs(np.clip(cmd, 0.0, self.params.stroke) - znew).max()

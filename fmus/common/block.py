@@ -1,0 +1,136 @@
+"""A block: the variable table and the step of one component, over one flat value buffer.
+
+All FMI plumbing is shared: the pythonfmu adapter (:mod:`.slave`) and the orchestrator's
+in-process component wrap the same block, so the two run the same arithmetic bit for bit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Var", "Block", "BlockError", "units_for"]
+
+
+class BlockError(ValueError):
+    """Bad parameter or input value of a block; the message names the variable."""
+
+
+@dataclass(frozen=True)
+class Var:
+    """One scalar interface variable.
+
+    ``causality`` is 'parameter', 'input' or 'output'; ``kind`` is 'real' or 'integer';
+    ``group`` collects the elements of one array (``z[1,1]``, ``z[2,1]``, ...).
+    """
+
+    name: str
+    causality: str
+    start: float
+    unit: str | None = None
+    description: str = ""
+    kind: str = "real"
+    group: str | None = None
+
+
+def units_for(length: str) -> dict[str, tuple[str, dict]]:
+    """Unit names used by the blocks for a length unit ('m' or 'cm'), with FMI BaseUnit attributes."""
+    f = {"m": 1.0, "cm": 0.01, "mm": 0.001}.get(length)
+    if f is None:
+        raise BlockError(f"length_unit must be 'm', 'cm' or 'mm', got {length!r}")
+    L = length
+    return {
+        "length": (L, {"m": "1", "factor": repr(f)}),
+        "speed": (f"{L}/s", {"m": "1", "s": "-1", "factor": repr(f)}),
+        "accel": (f"{L}/s2", {"m": "1", "s": "-2", "factor": repr(f)}),
+        "time": ("s", {"s": "1"}),
+        "rate": ("1/s", {"s": "-1"}),
+        "mass": ("kg", {"kg": "1"}),
+        "friction": ("kg/s", {"kg": "1", "s": "-1"}),
+        "one": ("1", {}),
+    }
+
+
+class Block:
+    """Base class: subclasses fill ``self.vars`` in ``__init__`` and implement
+    :meth:`initialize` and :meth:`step` over the buffer ``buf`` (index = position in vars)."""
+
+    #: FMI model name / model identifier of the FMU built from this block
+    model_name = "Block"
+    description = ""
+
+    def __init__(self, structure: dict):
+        self.structure = dict(structure)
+        self.vars: list[Var] = []
+        self._groups: dict[str, list[int]] = {}
+        self.units = units_for(self.structure.get("length_unit", "m"))
+
+    # --- declaration ----------------------------------------------------------------------
+    def add(self, name, causality, start=0.0, unit=None, description="", kind="real",
+            group=None) -> int:
+        u = self.units[unit][0] if unit else None
+        self.vars.append(Var(name, causality, float(start), u, description, kind, group))
+        idx = len(self.vars) - 1
+        if group is not None:
+            self._groups.setdefault(group, []).append(idx)
+        return idx
+
+    def group(self, name: str) -> slice:
+        """Contiguous slice of the buffer that holds the array ``name``."""
+        idx = self._groups[name]
+        if idx != list(range(idx[0], idx[-1] + 1)):
+            raise RuntimeError(f"group {name} is not contiguous")
+        return slice(idx[0], idx[-1] + 1)
+
+    def index(self, name: str) -> int:
+        for k, v in enumerate(self.vars):
+            if v.name == name:
+                return k
+        raise KeyError(name)
+
+    def start_values(self) -> np.ndarray:
+        return np.array([v.start for v in self.vars], dtype=float)
+
+    def names(self, causality: str) -> list[str]:
+        return [v.name for v in self.vars if v.causality == causality]
+
+    def indices(self, causality: str) -> np.ndarray:
+        return np.array([k for k, v in enumerate(self.vars) if v.causality == causality],
+                        dtype=np.intp)
+
+    # --- behaviour ------------------------------------------------------------------------
+    def initialize(self, buf: np.ndarray, t0: float) -> None:
+        """Read parameters from ``buf``, validate them (BlockError naming the parameter), set
+        up the state and write the initial outputs into ``buf``."""
+        raise NotImplementedError
+
+    def step(self, buf: np.ndarray, t: float, h: float) -> None:
+        """Read inputs from ``buf``, advance from t to t + h, write outputs into ``buf``."""
+        raise NotImplementedError
+
+    def check_inputs(self, buf: np.ndarray) -> None:
+        """BlockError naming the first non-finite input."""
+        idx = self.indices("input") if not hasattr(self, "_inputs") else self._inputs
+        self._inputs = idx
+        vals = buf[idx]
+        if not np.all(np.isfinite(vals)):
+            k = idx[int(np.flatnonzero(~np.isfinite(vals))[0])]
+            raise BlockError(f"input {self.vars[k].name} is not finite ({buf[k]!r})")
+
+    def param(self, buf, name, *, lo=None, hi=None, lo_open=False, integer=False):
+        """Parameter value by name, checked against a range (BlockError naming it)."""
+        if not hasattr(self, "_pidx"):
+            self._pidx = {v.name: k for k, v in enumerate(self.vars) if v.causality == "parameter"}
+        val = float(buf[self._pidx[name]])
+        bad = not np.isfinite(val)
+        if lo is not None:
+            bad |= val <= lo if lo_open else val < lo
+        if hi is not None:
+            bad |= val > hi
+        if integer and not bad:
+            bad |= val != round(val)
+        if bad:
+            rng = "" if lo is None else (f" > {lo}" if lo_open else f" >= {lo}")
+            rng += "" if hi is None else f" and <= {hi}"
+            raise BlockError(f"parameter {name} must be finite{rng}, got {val!r}")
+        return int(round(val)) if integer else val

@@ -1,0 +1,102 @@
+"""Variable table and step of the controller FMU (adapter-free; see fmus.common.block)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..common.block import Block, BlockError
+from ..common.geometry import Grid
+from . import core
+
+__all__ = ["ControllerBlock"]
+
+_LAW_NAMES = {v: k for k, v in core.LAWS.items()}
+
+
+class ControllerBlock(Block):
+    """Sampled surface controller: measured object states in, node height commands out."""
+
+    model_name = "MorphsurfController"
+    description = ("Morphing-surface controllers (static funnel, distributed allocation, wave, "
+                   "single-cell reference point), sampled and held.")
+
+    def __init__(self, structure: dict):
+        super().__init__(structure)
+        g = Grid(int(structure["n"]), int(structure["m"]), 1.0, 1.0, structure.get("mask"))
+        self.grid0 = g
+        K = int(structure["objects"])
+        if K < 1:
+            raise BlockError(f"objects must be >= 1, got {K}")
+        p = structure.get("params", {})
+        d = core.ControlParams()
+        law = p.get("law", d.law)
+        self.add("law", "parameter", core.LAWS[law] if isinstance(law, str) else law, None,
+                 "control law: " + ", ".join(f"{v} {k}" for k, v in core.LAWS.items()), kind="integer")
+        self.add("Ir", "parameter", p.get("Ir", d.Ir), None, "reference cell column I_r (1-based)", kind="integer")
+        self.add("Jr", "parameter", p.get("Jr", d.Jr), None, "reference cell row J_r (1-based)", kind="integer")
+        self.add("exit_side", "parameter", p.get("exit_side", d.exit_side), None,
+                 "exit on the reference cell: 0 none, 1 W, 2 E, 3 S, 4 N", kind="integer")
+        self.add("W", "parameter", p.get("W", 1.0), "length", "cell width along x")
+        self.add("L", "parameter", p.get("L", 1.0), "length", "cell length along y")
+        self.add("stroke", "parameter", p.get("stroke", d.stroke), "length", "actuator stroke l")
+        self.add("a", "parameter", p.get("a", d.a), "one", "share of the stroke for x (b = 1 - a for y)")
+        self.add("period", "parameter", p.get("period", 1.0 / 11.0), "time", "sample period")
+        for name, unit, what in (("Kx", "one", "position gain x"), ("Ky", "one", "position gain y"),
+                                 ("Mx", "length", "saturation of the x error"),
+                                 ("My", "length", "saturation of the y error"),
+                                 ("Dx", "time", "velocity gain x"), ("Dy", "time", "velocity gain y"),
+                                 ("xr", "length", "reference point x"), ("yr", "length", "reference point y")):
+            self.add(name, "parameter", p.get(name, getattr(d, name)), unit, "single-cell law: " + what)
+        self.add("exit_tilt", "parameter", p.get("exit_tilt", d.exit_tilt), "one",
+                 "share of the stroke tilting the reference cell towards its exit")
+        for name, unit, what in (("x", "length", "measured x position"), ("y", "length", "measured y position"),
+                                 ("vx", "speed", "measured x velocity"), ("vy", "speed", "measured y velocity"),
+                                 ("delivered", "one", "1 if delivered (ignored by the laws)")):
+            for k in range(K):
+                self.add(f"obj[{k + 1}].{name}", "input", 0.0, unit, f"{what} of object {k + 1}; unconnected: 0",
+                         group="in_" + name)
+        for Ia, Ja in g.nodes:
+            self.add(f"z_cmd[{Ia},{Ja}]", "output", 0.0, "length", f"commanded height of node ({Ia},{Ja})",
+                     group="cmd")
+        for I in range(1, g.n + 1):
+            self.add(f"dz1[{I}]", "output", 0.0, "length", f"height difference Z1 - Z2 of column {I}", group="dz1")
+        for J in range(1, g.m + 1):
+            self.add(f"dz2[{J}]", "output", 0.0, "length", f"height difference Z1 - Z4 of row {J}", group="dz2")
+        self.add("samples", "output", 0.0, "one", "number of samples taken")
+        self._ia, self._ja = g.node_index
+
+    def initialize(self, buf: np.ndarray, t0: float) -> None:
+        g0 = self.grid0
+        law = self.param(buf, "law", lo=0, hi=max(core.LAWS.values()), integer=True)
+        W = self.param(buf, "W", lo=0.0, lo_open=True)
+        L = self.param(buf, "L", lo=0.0, lo_open=True)
+        self.grid = Grid(g0.n, g0.m, W, L, g0.mask)
+        p = core.ControlParams(
+            law=_LAW_NAMES[law],
+            Ir=self.param(buf, "Ir", integer=True), Jr=self.param(buf, "Jr", integer=True),
+            stroke=self.param(buf, "stroke"), a=self.param(buf, "a"),
+            **{k: self.param(buf, k) for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy", "xr", "yr", "exit_tilt")},
+            exit_side=self.param(buf, "exit_side", integer=True))
+        try:
+            p.validate(self.grid)
+        except ValueError as e:
+            raise BlockError(str(e)) from None
+        self.params = p
+        self.sampler = core.Sampler(self.param(buf, "period", lo=0.0, lo_open=True), t0)
+        self._in = {k: self.group("in_" + k) for k in ("x", "y", "vx", "vy", "delivered")}
+        self._cmd, self._d1, self._d2 = self.group("cmd"), self.group("dz1"), self.group("dz2")
+        self._is = self.index("samples")
+        buf[self._cmd] = 0.0
+        buf[self._d1] = 0.0
+        buf[self._d2] = 0.0
+        buf[self._is] = 0.0
+
+    def step(self, buf: np.ndarray, t: float, h: float) -> None:
+        if not self.sampler.due(t):
+            return
+        i = self._in
+        Z, d1, d2 = core.command(self.grid, self.params, buf[i["x"]], buf[i["y"]],
+                                 buf[i["vx"]], buf[i["vy"]], buf[i["delivered"]] < 0.5)
+        buf[self._cmd] = Z[self._ia, self._ja]
+        buf[self._d1] = d1
+        buf[self._d2] = d2
+        buf[self._is] += 1

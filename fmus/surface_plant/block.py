@@ -1,0 +1,128 @@
+"""Variable table and step of the surface-plant FMU (adapter-free; see fmus.common.block)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..common.block import Block, BlockError
+from ..common.geometry import Grid, non_planarity
+from . import core
+
+__all__ = ["PlantBlock", "plant_structure_model"]
+
+
+def plant_structure_model(structure: dict, W: float = 1.0, L: float = 1.0,
+                          params: core.PlantParams | None = None) -> core.PlantModel:
+    """The core PlantModel for a build structure (validates grid, mask and exits)."""
+    grid = Grid(int(structure["n"]), int(structure["m"]), W, L, structure.get("mask"))
+    exits = tuple(core.Exit(int(e["I"]), int(e["J"]), str(e["side"]), float(e.get("lo", 0.0)),
+                            float(e.get("hi", 1.0))) for e in structure.get("exits", ()))
+    return core.PlantModel(grid, params or core.PlantParams(), exits)
+
+
+class PlantBlock(Block):
+    """Objects on the surface: inputs node heights z[Ia,Ja], outputs object states."""
+
+    model_name = "MorphsurfPlant"
+    description = ("Point masses on a morphing surface of flat cells tilted by actuators "
+                   "(bilinear patch where cells are not flat), viscous/Coulomb friction, "
+                   "elastic barriers on the outline, exits.")
+
+    def __init__(self, structure: dict):
+        super().__init__(structure)
+        self.model0 = plant_structure_model(structure)
+        g = self.model0.grid
+        K = int(structure["objects"])
+        if K < 1:
+            raise BlockError(f"objects must be >= 1, got {K}")
+        self.K = K
+        d = core.PlantParams()
+        p = structure.get("params", {})
+        self.add("W", "parameter", p.get("W", 1.0), "length", "cell width along x")
+        self.add("L", "parameter", p.get("L", 1.0), "length", "cell length along y")
+        self.add("g", "parameter", p.get("g", d.g), "accel", "gravity")
+        self.add("b", "parameter", p.get("b", d.b), "friction", "viscous friction coefficient b_f (F = -b v)")
+        self.add("mass", "parameter", p.get("mass", d.mass), "mass", "object mass")
+        self.add("mu_s", "parameter", p.get("mu_s", d.mu_s), "one", "static Coulomb friction coefficient (0: none)")
+        self.add("mu_k", "parameter", p.get("mu_k", d.mu_k), "one", "kinetic Coulomb friction coefficient (0: none)")
+        self.add("h_max", "parameter", p.get("h_max", d.h_max), "time",
+                 "largest internal step on non-flat cells or with Coulomb friction")
+        x0 = structure.get("x0") or [None] * K
+        y0 = structure.get("y0") or [None] * K
+        if len(x0) != K or len(y0) != K:
+            raise BlockError(f"x0 and y0 need {K} values (objects), got {len(x0)} and {len(y0)}")
+        cells = g.cells
+        for name, vals, what in (("x0", x0, "initial x position"), ("y0", y0, "initial y position")):
+            for k in range(K):
+                v = vals[k]
+                if v is None:  # default: the centre of a present cell, cyclically
+                    I, J = cells[k % len(cells)]
+                    v = (I - 0.5) * p.get("W", 1.0) if name == "x0" else (J - 0.5) * p.get("L", 1.0)
+                self.add(f"obj[{k + 1}].{name}", "parameter", v, "length", f"{what} of object {k + 1}",
+                         group=name)
+        for name, what in (("vx0", "initial x velocity"), ("vy0", "initial y velocity")):
+            for k in range(K):
+                self.add(f"obj[{k + 1}].{name}", "parameter", 0.0, "speed", f"{what} of object {k + 1}",
+                         group=name)
+        for Ia, Ja in g.nodes:
+            self.add(f"z[{Ia},{Ja}]", "input", 0.0, "length",
+                     f"height of the actuator tip at node ({Ia},{Ja}); unconnected: 0", group="z")
+        for name, unit, what in (("x", "length", "x position"), ("y", "length", "y position"),
+                                 ("vx", "speed", "x velocity"), ("vy", "speed", "y velocity"),
+                                 ("z", "length", "surface height under the object"),
+                                 ("delivered", "one", "1 once delivered through an exit, else 0"),
+                                 ("t_delivered", "time", "time of delivery, -1 before")):
+            for k in range(K):
+                self.add(f"obj[{k + 1}].{name}", "output", -1.0 if name == "t_delivered" else 0.0,
+                         unit, f"{what} of object {k + 1}", group="out_" + name)
+        for I, J in g.cells:
+            self.add(f"nonplanarity[{I},{J}]", "output", 0.0, "length",
+                     f"|Z1 - Z2 + Z3 - Z4| of cell C({I},{J}): 0 when flat", group="np")
+        self.add("max_nonplanarity", "output", 0.0, "length", "largest nonplanarity of any cell")
+        self.add("impacts", "output", 0.0, "one", "number of barrier impacts so far")
+        self._ia, self._ja = g.node_index
+        self._ci, self._cj = g.cell_index
+
+    def initialize(self, buf: np.ndarray, t0: float) -> None:
+        pos = dict(lo=0.0, lo_open=True)
+        W = self.param(buf, "W", **pos)
+        L = self.param(buf, "L", **pos)
+        params = core.PlantParams(
+            g=self.param(buf, "g", **pos), b=self.param(buf, "b", lo=0.0),
+            mass=self.param(buf, "mass", **pos), mu_s=self.param(buf, "mu_s", lo=0.0),
+            mu_k=self.param(buf, "mu_k", lo=0.0), h_max=self.param(buf, "h_max", **pos))
+        self.model = plant_structure_model(self.structure, W, L, params)
+        try:
+            self.state = core.initial_state(
+                self.model, buf[self.group("x0")], buf[self.group("y0")],
+                buf[self.group("vx0")], buf[self.group("vy0")])
+        except ValueError as e:
+            raise BlockError(str(e)) from None
+        g = self.model.grid
+        self.Z = np.zeros((g.n + 1, g.m + 1))
+        self._zs = self.group("z")
+        self._out = {k: self.group("out_" + k) for k in
+                     ("x", "y", "vx", "vy", "z", "delivered", "t_delivered")}
+        self._np = self.group("np")
+        self._imax = self.index("max_nonplanarity")
+        self._iimp = self.index("impacts")
+        self._write(buf)
+
+    def step(self, buf: np.ndarray, t: float, h: float) -> None:
+        self.Z[self._ia, self._ja] = buf[self._zs]
+        core.step(self.model, self.state, self.Z, t, h)
+        self._write(buf)
+
+    def _write(self, buf: np.ndarray) -> None:
+        s, o = self.state, self._out
+        self.Z[self._ia, self._ja] = buf[self._zs]
+        buf[o["x"]] = s.x
+        buf[o["y"]] = s.y
+        buf[o["vx"]] = s.vx
+        buf[o["vy"]] = s.vy
+        buf[o["z"]] = core.surface_height(self.model, self.Z, s.x, s.y, s.ci, s.cj)
+        buf[o["delivered"]] = ~s.active
+        buf[o["t_delivered"]] = np.where(s.active, -1.0, s.t_delivered)
+        npl = non_planarity(self.Z)[self._ci, self._cj]
+        buf[self._np] = npl
+        buf[self._imax] = npl.max()
+        buf[self._iimp] = s.impacts
