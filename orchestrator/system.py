@@ -1,0 +1,171 @@
+"""Assemble a scenario into components and connections, run it, and measure it.
+
+``mode='fmu'`` co-simulates the three built FMUs on fmpy; ``mode='inprocess'`` runs the same
+blocks without FMI (the reference run). Both share every connection name and parameter.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fmus.actuator_dynamics.block import ActuatorBlock
+from fmus.build import build_all
+from fmus.controller.block import ControllerBlock
+from fmus.controller.core import LAWS
+from fmus.surface_plant.block import PlantBlock
+
+from .component import ConfigError
+from .fmu_component import FmuComponent
+from .inprocess import BlockComponent, Camera
+from .master import Connection, CosimConfig, Cosimulation
+from .metrics import Metrics, compute_metrics
+from .observers import CsvRecorder, MemoryRecorder, ProgressBar
+from .scenario import Scenario, _exit_side, initial_positions, timing
+
+__all__ = ["structure_of", "parameters_of", "build_fmus", "assemble", "RunResult", "run"]
+
+_FIELDS = ("x", "y", "vx", "vy", "delivered")
+
+
+def structure_of(sc: Scenario) -> dict:
+    """The build-time structure of a scenario's FMUs (what FMI cannot resize)."""
+    s = sc.data["surface"]
+    g = sc.grid()
+    return {"n": g.n, "m": g.m, "mask": g.mask.tolist(), "objects": sc["objects.count"],
+            "exits": [dict(e) for e in s["exits"]], "length_unit": sc["length_unit"]}
+
+
+def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
+    """FMI parameter values of every component for one run."""
+    s, o, a, c = (sc.data[k] for k in ("surface", "objects", "actuators", "controller"))
+    plant = {"W": s["W"], "L": s["L"], "g": o["g"], "b": o["b"], "mass": o["mass"],
+             "mu_s": o["mu_s"], "mu_k": o["mu_k"], "h_max": o["h_max"]}
+    for k in range(len(x0)):
+        plant[f"obj[{k + 1}].x0"] = float(x0[k])
+        plant[f"obj[{k + 1}].y0"] = float(y0[k])
+    act = {"tau": a["tau"], "v_max": a["v_max"], "stroke": s["stroke"], "z_start": a["z_start"]}
+    xr, yr = (c["target_point"] if c.get("target_point") else
+              ((c["reference"][0] - 0.5) * s["W"], (c["reference"][1] - 0.5) * s["L"]))
+    ctrl = {"law": LAWS[c["law"]], "Ir": c["reference"][0], "Jr": c["reference"][1],
+            "exit_side": _exit_side(sc.data), "W": s["W"], "L": s["L"], "stroke": s["stroke"],
+            "a": c["a"], "period": 1.0 / c["rate_hz"], "exit_tilt": c["exit_tilt"],
+            "xr": xr, "yr": yr, **{k: c[k] for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy")}}
+    return {"plant": plant, "actuators": act, "controller": ctrl}
+
+
+def build_fmus(sc: Scenario, out_dir) -> dict[str, Path]:
+    """Build the scenario's three FMUs into ``out_dir``."""
+    return build_all(structure_of(sc), out_dir)
+
+
+def assemble(sc: Scenario, mode: str = "fmu", fmu_paths: dict | None = None):
+    """Components (controller, actuators, plant[, camera]) and their connections."""
+    st = structure_of(sc)
+    K = st["objects"]
+    if mode == "fmu":
+        if fmu_paths is None:
+            raise ConfigError("mode 'fmu' needs fmu_paths (see build_fmus)")
+        comps = {k: FmuComponent(fmu_paths[k], name=k) for k in ("controller", "actuators", "plant")}
+    elif mode == "inprocess":
+        comps = {"controller": BlockComponent(ControllerBlock(st), "controller"),
+                 "actuators": BlockComponent(ActuatorBlock(st), "actuators"),
+                 "plant": BlockComponent(PlantBlock(st), "plant")}
+    else:
+        raise ConfigError(f"mode must be 'fmu' or 'inprocess', got {mode!r}")
+    g = sc.grid()
+    conns = [Connection(f"controller.z_cmd[{i},{j}]", f"actuators.z_cmd[{i},{j}]") for i, j in g.nodes]
+    conns += [Connection(f"actuators.z[{i},{j}]", f"plant.z[{i},{j}]") for i, j in g.nodes]
+    order = ["controller", "actuators", "plant"]
+    meas = "plant"
+    if sc["measurement.rate_hz"] > 0:
+        comps["camera"] = Camera("camera", K, sc["measurement.noise"], sc["run.seed"])
+        conns += [Connection(f"plant.obj[{k}].{f}", f"camera.obj[{k}].{f}")
+                  for f in _FIELDS for k in range(1, K + 1)]
+        order = ["camera"] + order
+        meas = "camera"
+    conns += [Connection(f"{meas}.obj[{k}].{f}", f"controller.obj[{k}].{f}")
+              for f in _FIELDS for k in range(1, K + 1)]
+    return comps, conns, order
+
+
+@dataclass
+class RunResult:
+    """What one run produced: resolved scenario, metrics, trajectories, timings."""
+
+    scenario: dict
+    x0: np.ndarray
+    y0: np.ndarray
+    metrics: Metrics
+    time: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    delivered: np.ndarray
+    z_time: np.ndarray
+    z: np.ndarray
+    wall_time: float
+    mode: str
+    status: str
+    extra: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        return {"scenario": self.scenario, "mode": self.mode, "status": self.status,
+                "initial_positions": {"x": self.x0.tolist(), "y": self.y0.tolist()},
+                **self.metrics.as_dict(), "wall_time_s": self.wall_time,
+                "real_time_factor": (self.scenario["run"]["stop_time"] / self.wall_time
+                                     if self.wall_time > 0 else None), **self.extra}
+
+
+def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: dict | None = None,
+        out_dir: str | Path | None = None, progress: bool = False, record_z: bool = True) -> RunResult:
+    """Run a scenario once; with ``out_dir``, stream ``results.csv`` there as it goes."""
+    seed = sc["run.seed"] if seed is None else seed
+    x0, y0 = initial_positions(sc, seed)
+    tm = timing(sc)
+    comps, conns, order = assemble(sc, mode, fmu_paths)
+    params = parameters_of(sc, x0, y0)
+    for name, p in params.items():
+        comps[name].set_parameters(p)
+    K = len(x0)
+    g = sc.grid()
+    dec = {"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
+    if "camera" in comps:
+        dec["camera"] = tm.dec_camera
+    cfg = CosimConfig(base_step=tm.base_step, stop_time=tm.stop_time, decimation=dec, order=order,
+                      method=sc["run.method"])
+    names = [f"plant.obj[{k}].{f}" for f in _FIELDS for k in range(1, K + 1)]
+    extra_names = ["plant.max_nonplanarity", "actuators.travel", "actuators.max_error"]
+    every = sc["run.record_every"]
+    rec = MemoryRecorder(names + extra_names, every=every)
+    z_names = [f"actuators.z[{i},{j}]" for i, j in g.nodes]
+    zrec = MemoryRecorder(z_names, every=tm.dec_controller) if record_z else None
+    observers = [rec] + ([zrec] if zrec else [])
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        observers.append(CsvRecorder(out_dir / "results.csv", names + extra_names, every=every))
+    if progress:
+        observers.append(ProgressBar())
+    cosim = Cosimulation(list(comps.values()), conns, cfg, observers)
+    t0 = time.perf_counter()
+    try:
+        status = cosim.run()
+    finally:
+        wall = time.perf_counter() - t0
+    V = rec.values
+    cols = {f: V[:, i * K:(i + 1) * K] for i, f in enumerate(_FIELDS)}
+    resolved = json.loads(json.dumps(sc.data))
+    resolved["run"]["seed"] = seed
+    resolved["run"]["base_step"] = tm.base_step
+    resolved["run"]["decimation"] = dec
+    resolved["run"]["stop_time"] = tm.stop_time
+    metrics = compute_metrics(rec.time, cols["x"], cols["y"], cols["delivered"] > 0.5, g,
+                              sc["controller.reference"], V[:, 5 * K], V[:, 5 * K + 1])
+    return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
+                     cols["delivered"] > 0.5, zrec.time if zrec else np.array([]),
+                     zrec.values if zrec else np.zeros((0, len(z_names))), wall, mode, status)
