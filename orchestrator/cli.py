@@ -1,0 +1,259 @@
+"""``morphsurf`` command line: build FMUs, run a scenario, compare controllers, sweep lag, and
+the main job (scenario A co-simulated for the three controllers, with tables and plots)."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fmus.build import BuildError, build_all
+from fmus.common.geometry import GeometryError
+
+from .component import MorphsurfError
+from . import experiments as ex
+from .scenario import load
+from . import system
+
+__all__ = ["main"]
+
+
+def _read_mask(path: str):
+    """Mask file: one line per row from north to south, '1'/'#' present, '0'/'.' absent."""
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        line = line.split("#")[0].strip() if not set(line.strip()) <= {"#", ".", " "} else line.strip()
+        if not line:
+            continue
+        cells = line.replace(" ", "").replace(",", "")
+        bad = set(cells) - set("10#.")
+        if bad:
+            raise BuildError(f"--mask {path}: unexpected characters {''.join(sorted(bad))!r}")
+        rows.append([c in "1#" for c in cells])
+    if not rows or len({len(r) for r in rows}) != 1:
+        raise BuildError(f"--mask {path}: rows must be non-empty and of equal length")
+    return np.array(rows[::-1], dtype=bool).T  # [I-1, J-1]
+
+
+def cmd_build(a) -> int:
+    if a.scenario:
+        sc = load(a.scenario).with_overrides(a.set or [])
+        st = system.structure_of(sc)
+        params = {}
+        for p in system.parameters_of(sc, *_positions(sc, a.seed)).values():
+            params.update(p)
+        st["params"] = {k: v for k, v in params.items() if not k.startswith("obj[")}
+    else:
+        if a.cols is None or a.rows is None or a.objects is None:
+            raise BuildError("give a SCENARIO or all of --cols, --rows and --objects")
+        st = {"n": a.cols, "m": a.rows, "objects": a.objects, "params": {}}
+        if a.mask:
+            st["mask"] = _read_mask(a.mask).tolist()
+        if a.ref:
+            I, J = (int(v) for v in a.ref.split(","))
+            st["params"].update(Ir=I, Jr=J)
+        for k in ("stroke", "tau", "W", "L"):
+            if getattr(a, k) is not None:
+                st["params"][k] = getattr(a, k)
+    paths = build_all(st, a.out)
+    for kind, p in paths.items():
+        print(f"{kind:<11} {p}")
+    return 0
+
+
+def _positions(sc, seed):
+    from .scenario import initial_positions
+    return initial_positions(sc, seed)
+
+
+def _scenario(a):
+    sc = load(a.scenario)
+    over = list(a.set or [])
+    if getattr(a, "controller", None):
+        over.append(f"controller.law='{a.controller}'")
+    return sc.with_overrides(over) if over else sc
+
+
+def cmd_run(a) -> int:
+    from .plots import plot_run
+
+    sc = _scenario(a)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = None
+    if not a.inprocess:
+        paths = system.build_fmus(sc, out / "fmus")
+    seed = sc["run.seed"] if a.seed is None else a.seed
+    try:
+        r = system.run(sc, seed=seed, mode="inprocess" if a.inprocess else "fmu", fmu_paths=paths,
+                       out_dir=out, progress=True)
+    except KeyboardInterrupt:
+        print(f"interrupted: partial results in {out / 'results.csv'}", file=sys.stderr)
+        return 130
+    summary = r.summary()
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    figs = plot_run(r, sc.grid(), sc["controller.reference"], out, sc["run.snapshots"], sc["length_unit"])
+    ct = r.metrics.convergence_time_s
+    print(f"{sc.name} [{sc['units']} units] law={sc['controller.law']} seed={seed} mode={r.mode}: "
+          + (f"converged in {ct:.2f} s" if ct is not None else f"did not converge within {r.time[-1]:g} s")
+          + f"; {r.metrics.delivered} delivered; wall {r.wall_time:.2f} s "
+          f"({summary['real_time_factor']:.0f}x real time)")
+    print(f"wrote {out / 'results.csv'}, {out / 'summary.json'}, " + ", ".join(str(f) for f in figs))
+    return 0
+
+
+def _table(sc, stats, title):
+    wave = next((s.mean() for s in stats if s.law == "wave"), None)
+    rows = [s.row(wave) for s in stats]
+    return rows, ex.format_table(rows, title)
+
+
+def cmd_compare(a) -> int:
+    from .plots import plot_distributions
+
+    sc = _scenario(a)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
+    seeds = list(range(a.first_seed, a.first_seed + a.seeds))
+    stats = ex.compare(sc, seeds, a.mode, paths, workers=a.workers)
+    rows, text = _table(sc, stats, f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, mode {a.mode}")
+    print(text)
+    ex.write_table(rows, out / "compare.csv")
+    (out / "compare.json").write_text(json.dumps({"scenario": sc.data, "seeds": seeds, "rows": rows,
+                                                   "times": {s.law: s.times for s in stats}}, indent=2))
+    plot_distributions({f"{sc.name} ({sc['units']})": stats}, out / "compare.png", "convergence time")
+    print(f"wrote {out / 'compare.csv'}, {out / 'compare.json'}, {out / 'compare.png'}")
+    return 0
+
+
+def cmd_sweep(a) -> int:
+    from .plots import plot_lag_sweep
+
+    sc = _scenario(a)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    taus = [float(t) for t in a.taus.split(",")]
+    seeds = list(range(a.seeds))
+    sweep = ex.lag_sweep(sc, taus, seeds, a.slew, workers=a.workers)
+    rows = []
+    for (law, tau), st in sweep.items():
+        rows.append({"law": law, "tau_s": tau, "slew": a.slew or 0.0, "runs": len(st.times),
+                     "mean_s": st.mean(), "never_settled": st.never,
+                     "share_never": st.never / len(st.times), "max_nonplanarity": st.nonplanarity})
+    ex.write_table(rows, out / "lag_sweep.csv")
+    print(f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, slew {a.slew or 'none'}")
+    print(f"{'law':<12}{'tau s':>7}{'mean s':>9}{'never':>7}{'share':>7}{'max nonplanarity':>18}")
+    for r in rows:
+        print(f"{r['law']:<12}{r['tau_s']:>7g}{r['mean_s']:>9.1f}{r['never_settled']:>7}"
+              f"{r['share_never']:>7.2f}{r['max_nonplanarity']:>18.3g}")
+    plot_lag_sweep(sweep, taus, out / "lag_sweep.png",
+                   f"{sc.name} ({sc['units']}): convergence against actuator lag")
+    print(f"wrote {out / 'lag_sweep.csv'}, {out / 'lag_sweep.png'}")
+    return 0
+
+
+def cmd_main(a) -> int:
+    """Scenario A co-simulated (FMUs) for the three controllers, plots; then the table over
+    many layouts in the paper's units and in SI."""
+    from .plots import plot_distributions, plot_run
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tables = {}
+    report = {}
+    for name in ("paper_grid", "paper_grid_si"):
+        sc = load(name)
+        paths = system.build_fmus(sc, out / name / "fmus")
+        for law in ex.LAW_ORDER:
+            s2 = sc.with_overrides({"controller.law": law})
+            d = out / name / law
+            r = system.run(s2, seed=0, mode="fmu", fmu_paths=paths, out_dir=d, progress=True)
+            (d / "summary.json").write_text(json.dumps(r.summary(), indent=2))
+            plot_run(r, s2.grid(), s2["controller.reference"], d, s2["run.snapshots"], s2["length_unit"])
+            ct = r.metrics.convergence_time_s
+            print(f"{name} [{sc['units']}] {law:<12} layout 0: "
+                  + (f"converged in {ct:.1f} s" if ct is not None else "did not converge")
+                  + f" (co-simulation wall {r.wall_time:.1f} s, {r.summary()['real_time_factor']:.0f}x real time)")
+        seeds = list(range(a.seeds))
+        stats = ex.compare(sc, seeds, "fmu", paths, workers=a.workers)
+        rows, text = _table(sc, stats, f"\n{name} [{sc['units']} units]: {len(seeds)} random layouts, FMU co-simulation")
+        print(text)
+        ex.write_table(rows, out / f"{name}_table.csv")
+        tables[f"{name} ({sc['units']})"] = stats
+        report[name] = rows
+    plot_distributions(tables, out / "convergence.png", "Scenario A: convergence time over random layouts")
+    paper = {r["law"]: r["mean_s"] for r in report["paper_grid"]}
+    target = {"wave": 70.0, "distributed": 130.0, "funnel": 200.0}
+    print("\npaper units vs the paper's table: " + ", ".join(
+        f"{k} {paper[k]:.0f} s (paper {v:.0f} s, {100 * (paper[k] / v - 1):+.0f} %)" for k, v in target.items()))
+    si = {r["law"]: r["mean_s"] for r in report["paper_grid_si"]}
+    order_si = " < ".join(sorted(si, key=si.get))
+    print(f"SI units: fastest to slowest {order_si}. With consistent SI units gravity is 100x stronger\n"
+          "than in the paper's run (lengths in cm, g = 9.81 in the same unit): objects reach speed fast,\n"
+          "overshoot the reference cell through the large wave/distributed slopes and bounce back, so\n"
+          "the static funnel's steady gentle slopes win (DESIGN.md §7).")
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    print(f"wrote {out}/ (per-run results.csv, summary.json, plots; tables; convergence.png)")
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="morphsurf", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    b = sub.add_parser("build", help="build the plant, actuator and controller FMUs")
+    b.add_argument("scenario", nargs="?")
+    b.add_argument("--cols", type=int)
+    b.add_argument("--rows", type=int)
+    b.add_argument("--objects", type=int)
+    b.add_argument("--mask", help="mask file: rows north to south, 1/# present, 0/. absent")
+    b.add_argument("--ref", help="reference cell I,J (default start value)")
+    b.add_argument("--stroke", type=float)
+    b.add_argument("--tau", type=float)
+    b.add_argument("--W", type=float)
+    b.add_argument("--L", type=float)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--set", action="append", metavar="KEY=VALUE")
+    b.add_argument("--out", required=True)
+    r = sub.add_parser("run", help="run one scenario")
+    r.add_argument("scenario")
+    r.add_argument("--controller", choices=["funnel", "distributed", "wave", "single_cell"])
+    r.add_argument("--seed", type=int)
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario field")
+    r.add_argument("--inprocess", action="store_true", help="run the cores without FMUs")
+    r.add_argument("--out", required=True)
+    c = sub.add_parser("compare", help="compare the controllers over random layouts")
+    c.add_argument("scenario")
+    c.add_argument("--seeds", type=int, default=20)
+    c.add_argument("--first-seed", type=int, default=0)
+    c.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu")
+    c.add_argument("--workers", type=int)
+    c.add_argument("--set", action="append", metavar="KEY=VALUE")
+    c.add_argument("--out", required=True)
+    s = sub.add_parser("sweep", help="convergence against actuator lag for each controller")
+    s.add_argument("scenario")
+    s.add_argument("--taus", default="0,0.1,0.3,1,3")
+    s.add_argument("--seeds", type=int, default=10)
+    s.add_argument("--slew", type=float)
+    s.add_argument("--workers", type=int)
+    s.add_argument("--set", action="append", metavar="KEY=VALUE")
+    s.add_argument("--out", required=True)
+    m = sub.add_parser("main", help="the main job: scenario A, three controllers, tables and plots")
+    m.add_argument("--seeds", type=int, default=20)
+    m.add_argument("--workers", type=int)
+    m.add_argument("--out", default="results/main")
+    a = p.parse_args(argv)
+    try:
+        return {"build": cmd_build, "run": cmd_run, "compare": cmd_compare, "sweep": cmd_sweep,
+                "main": cmd_main}[a.cmd](a)
+    except (MorphsurfError, BuildError, GeometryError) as e:
+        print(f"morphsurf: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""Many-run experiments: controllers over random layouts, and the actuator-lag sweep.
+
+Runs go to a process pool (one co-simulation per task; FMUs are built once by the caller).
+Single layouts are chaotic, so laws are compared on means and spreads over layouts.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .scenario import Scenario
+from . import system
+
+__all__ = ["LAW_ORDER", "Stats", "run_many", "compare", "lag_sweep", "write_table"]
+
+LAW_ORDER = ("wave", "distributed", "funnel")
+
+
+@dataclass
+class Stats:
+    law: str
+    times: list
+    nonplanarity: float = 0.0
+
+    @property
+    def converged(self):
+        return [t for t in self.times if t is not None]
+
+    @property
+    def never(self) -> int:
+        return sum(t is None for t in self.times)
+
+    def mean(self):
+        c = self.converged
+        return float(np.mean(c)) if c else math.nan
+
+    def row(self, ref_mean=None) -> dict:
+        c = self.converged
+        return {"law": self.law, "runs": len(self.times), "mean_s": self.mean(),
+                "std_s": float(np.std(c)) if c else math.nan,
+                "min_s": float(min(c)) if c else math.nan, "max_s": float(max(c)) if c else math.nan,
+                "never_converged": self.never,
+                "ratio_to_wave": self.mean() / ref_mean if ref_mean else math.nan,
+                "max_nonplanarity": self.nonplanarity}
+
+
+def _task(args):
+    sc, seed, mode, paths = args
+    r = system.run(sc, seed=seed, mode=mode, fmu_paths=paths, record_z=False)
+    return r.metrics.convergence_time_s, r.metrics.max_nonplanarity, r.wall_time
+
+
+def run_many(tasks, workers: int | None = None, label: str = "runs"):
+    """Run (scenario, seed, mode, fmu_paths) tasks in a process pool, with progress on stderr."""
+    workers = workers or min(2, os.cpu_count() or 1)
+    out = [None] * len(tasks)
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(workers) as ex:
+        futs = {ex.submit(_task, t): i for i, t in enumerate(tasks)}
+        done = 0
+        from concurrent.futures import as_completed
+        for f in as_completed(futs):
+            out[futs[f]] = f.result()
+            done += 1
+            if sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS"):
+                el = time.perf_counter() - t0
+                sys.stderr.write(f"\r{label}: {done}/{len(tasks)}  {el:5.0f} s elapsed, "
+                                 f"ETA {el / done * (len(tasks) - done):5.0f} s ")
+                sys.stderr.flush()
+    if sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS"):
+        sys.stderr.write("\n")
+    return out
+
+
+def compare(sc: Scenario, seeds, mode: str = "inprocess", fmu_paths=None, laws=LAW_ORDER,
+            workers=None) -> list[Stats]:
+    """Convergence statistics of each law over the layouts of ``seeds``."""
+    tasks = [(sc.with_overrides({"controller.law": law}), s, mode, fmu_paths) for law in laws for s in seeds]
+    res = run_many(tasks, workers, f"compare {sc.name}")
+    n = len(seeds)
+    return [Stats(law, [r[0] for r in res[i * n:(i + 1) * n]], max(r[1] for r in res[i * n:(i + 1) * n]))
+            for i, law in enumerate(laws)]
+
+
+def lag_sweep(sc: Scenario, taus, seeds, slew: float | None = None, mode="inprocess", fmu_paths=None,
+              laws=LAW_ORDER, workers=None):
+    """{(law, tau): Stats} with actuator time constant tau (and optional slew limit)."""
+    tasks, keys = [], []
+    for law in laws:
+        for tau in taus:
+            over = {"controller.law": law, "actuators.tau": float(tau)}
+            if slew is not None:
+                over["actuators.v_max"] = float(slew)
+            s2 = sc.with_overrides(over)
+            for s in seeds:
+                tasks.append((s2, s, mode, fmu_paths))
+                keys.append((law, tau))
+    res = run_many(tasks, workers, f"lag sweep {sc.name}")
+    out = {}
+    for (law, tau), r in zip(keys, res):
+        st = out.setdefault((law, tau), Stats(law, []))
+        st.times.append(r[0])
+        st.nonplanarity = max(st.nonplanarity, r[1])
+    return out
+
+
+def write_table(rows: list[dict], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def format_table(rows: list[dict], title: str) -> str:
+    head = f"{'law':<12}{'runs':>5}{'mean s':>9}{'std s':>8}{'min s':>8}{'max s':>8}{'never':>7}{'/wave':>7}"
+    lines = [title, head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['law']:<12}{r['runs']:>5}{r['mean_s']:>9.1f}{r['std_s']:>8.1f}{r['min_s']:>8.1f}"
+                     f"{r['max_s']:>8.1f}{r['never_converged']:>7}{r['ratio_to_wave']:>7.2f}")
+    return "\n".join(lines)
