@@ -79,9 +79,17 @@ static uint8_t flags = MS_FLAG_WATCHDOG;         // power-up: safe pose until th
 static uint8_t last_seq, have_seq;
 static uint16_t frames_silent;
 
+// Positions are never negative, so rounding to 0.1 mm is a shift (a 32-bit division costs
+// ~40 us on the AVR, and status replies and pulse updates need ten of them).
+static uint16_t tenths(int32_t q) { return (uint16_t)(((uint32_t)q + Q / 2) >> 8); }
+
 static uint16_t ticks_for(int32_t q) {
-    int32_t span = (int32_t)(MS_PULSE_MAX_US - MS_PULSE_MIN_US) * TICKS_PER_US;
-    return (uint16_t)(MS_PULSE_MIN_US * TICKS_PER_US + (q * span / MS_STROKE + Q / 2) / Q);
+#define SPAN_TICKS ((int32_t)(MS_PULSE_MAX_US - MS_PULSE_MIN_US) * TICKS_PER_US)
+#if (MS_PULSE_MAX_US - MS_PULSE_MIN_US) * TICKS_PER_US == 2 * MS_STROKE
+    return (uint16_t)(MS_PULSE_MIN_US * TICKS_PER_US + (((uint32_t)q + Q / 4) >> 7));
+#else
+    return (uint16_t)(MS_PULSE_MIN_US * TICKS_PER_US + (q * SPAN_TICKS / MS_STROKE + Q / 2) / Q);
+#endif
 }
 
 static void publish_pulses() {
@@ -138,7 +146,7 @@ static void send_status(uint8_t seq) {
     s.time_ms = frames * (MS_FRAME_US / 1000);
     for (uint8_t i = 0; i < MS_N_ACT; i++) {
         s.target[i] = target[i];
-        s.output[i] = (uint16_t)((pos_q[i] + Q / 2) / Q);
+        s.output[i] = tenths(pos_q[i]);
     }
     s.clamped_low = clamped_low;
     s.clamped_high = clamped_high;
@@ -268,7 +276,7 @@ static void handle_chunk() {
         case MS_MSG_STOP:
             accept(seq);
             for (uint8_t i = 0; i < MS_N_ACT; i++) {
-                target[i] = (int16_t)((pos_q[i] + Q / 2) / Q);
+                target[i] = (int16_t)tenths(pos_q[i]);
                 pos_q[i] = (int32_t)target[i] * Q;
             }
             publish_pulses();

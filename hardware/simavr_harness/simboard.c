@@ -61,6 +61,7 @@ static size_t tx_len;
 static int xon, feeding;
 static avr_irq_t *uart_in;
 static avr_cycle_count_t last_activity, byte_cycles, grace_cycles;
+static int trace;                    /* --trace: every UART byte with its cycle, on stderr */
 static double pace_speed;            /* 0: stepped */
 static struct timespec pace_wall0;
 static avr_cycle_count_t pace_cyc0;
@@ -108,6 +109,7 @@ static void pin_hook(avr_irq_t *irq, uint32_t value, void *param) {
 static void uart_out_hook(avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq; (void)param;
     if (tx_len < sizeof(txq)) txq[tx_len++] = (uint8_t)value;
+    if (trace) fprintf(stderr, "tx %llu %02x\n", (unsigned long long)avr->cycle, value & 0xFF);
     last_activity = avr->cycle;
 }
 static void xon_hook(avr_irq_t *irq, uint32_t v, void *p) { (void)irq; (void)v; (void)p; xon = 1; }
@@ -119,6 +121,7 @@ static avr_cycle_count_t feed_timer(avr_t *a, avr_cycle_count_t when, void *para
     if (rx_head == rx_tail) { feeding = 0; return 0; }
     if (xon) {
         avr_raise_irq(uart_in, rxq[rx_head]);
+        if (trace) fprintf(stderr, "rx %llu %02x\n", (unsigned long long)avr->cycle, rxq[rx_head]);
         rx_head = (rx_head + 1) % RXBUF;
         last_activity = avr->cycle;
     }
@@ -230,7 +233,8 @@ int main(int argc, char **argv) {
         else if (!strcmp(argv[i], "--grace-ms") && i + 1 < argc) grace_ms = atof(argv[++i]);
         else if (!strcmp(argv[i], "--speed") && i + 1 < argc) pace_speed = atof(argv[++i]);
         else if (!strcmp(argv[i], "--baud") && i + 1 < argc) baud = atol(argv[++i]);
-        else { fprintf(stderr, "usage: %s --elf FILE [--link PATH] [--initial-mm MM] [--grace-ms MS] [--speed X] [--baud B]\n", argv[0]); return 2; }
+        else if (!strcmp(argv[i], "--trace")) trace = 1;
+        else { fprintf(stderr, "usage: %s --elf FILE [--link PATH] [--initial-mm MM] [--grace-ms MS] [--speed X] [--baud B] [--trace]\n", argv[0]); return 2; }
     }
     if (!elf) { fprintf(stderr, "--elf is required\n"); return 2; }
     /* Replies go to the original stdout; simavr's own messages (it logs to stdout) to stderr. */
@@ -284,7 +288,8 @@ int main(int argc, char **argv) {
     while (!quit) {
         int active = pace_speed > 0 || run_pending || uart_busy();
         if (active && avr->state != cpu_Crashed && avr->state != cpu_Done) {
-            avr_cycle_count_t end = avr->cycle + F_CPU_HZ / 1000;  /* 1 ms chunks */
+            /* 1 ms chunks; 100 us when paced, so the pty sees bytes about when a wire would */
+            avr_cycle_count_t end = avr->cycle + (pace_speed > 0 ? F_CPU_HZ / 10000 : F_CPU_HZ / 1000);
             if (run_pending && run_until < end && run_until > avr->cycle) end = run_until;
             while (avr->cycle < end) {
                 int st = avr_run(avr);
