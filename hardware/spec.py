@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-__all__ = ["SPEC_PATH", "FieldSpec", "MessageSpec", "Spec", "load_spec", "generate_header"]
+__all__ = ["SPEC_PATH", "FieldSpec", "MessageSpec", "Spec", "load_spec", "generate_header",
+           "markdown_tables"]
 
 SPEC_PATH = Path(__file__).with_name("protocol_spec.toml")
 
@@ -180,5 +181,25 @@ def generate_header(spec: Spec | None = None) -> str:
     return "\n".join(out)
 
 
-if __name__ == "__main__":  # python -m hardware.spec > protocol_gen.h
-    print(generate_header(), end="")
+def markdown_tables(spec: Spec | None = None) -> str:
+    """The message, rejection and actuator tables of hardware/README.md, from the spec."""
+    s = spec or load_spec()
+    out = ["| id | message | direction | reply | payload (little-endian) | bytes |",
+           "|---|---|---|---|---|---|"]
+    for m in s.messages.values():
+        fields = ", ".join(f"{f.name}: {f.type}" + (f"[{f.count}]" if f.count > 1 else "") for f in m.fields)
+        arrow = "PC → board" if m.dir == "to_board" else "board → PC"
+        out.append(f"| 0x{m.id:02X} | {m.name} | {arrow} | {m.reply or ''} | {fields or '—'} | {m.size} |")
+    out += ["", "| code | rejection |", "|---|---|"]
+    out += [f"| {code} | {name} |" for name, code in s.reject.items()]
+    out += ["", "| index | node (Ia, Ja) | Uno pin |", "|---|---|---|"]
+    out += [f"| {k} | ({a[0]}, {a[1]}) | D{p} |" for k, (a, p) in enumerate(zip(s.actuators, s["surface"]["pins"]))]
+    out += ["", "| cell (I, J) | corners Z1, Z2, Z3, Z4 (actuator index) |", "|---|---|"]
+    out += [f"| C({c[0]},{c[1]}) | {', '.join(map(str, z))} |" for c, z in zip(s.cells, s.cell_corners)]
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":  # python -m hardware.spec [--markdown] > protocol_gen.h
+    import sys
+
+    print(markdown_tables() if "--markdown" in sys.argv else generate_header(), end="")

@@ -59,3 +59,25 @@ def test_inconsistent_spec_is_refused(tmp_path):
     bad.write_text(SPEC_PATH.read_text().replace("[1, 3], [2, 3], [3, 3], [4, 3]]", "[1, 3], [2, 3], [3, 3], [1, 1]]"))
     with pytest.raises(ValueError, match="present nodes"):
         load_spec(bad)
+
+
+def test_readme_tables_are_the_generated_ones():
+    from hardware.spec import markdown_tables
+    text = (SPEC_PATH.parent / "README.md").read_text()
+    begin, end = "<!-- spec-tables:begin -->\n", "<!-- spec-tables:end -->"
+    assert text[text.index(begin) + len(begin):text.index(end)] == markdown_tables()
+
+
+def test_install_script_does_nothing_when_everything_is_installed(artifacts, tmp_path):
+    """The packages are present (the build just used them): the script must not call apt."""
+    fake = tmp_path / "apt-get"
+    fake.write_text("#!/bin/sh\necho apt-get called >&2\nexit 97\n")
+    fake.chmod(0o755)
+    script = SPEC_PATH.parent / "install_debian_deps.sh"
+    assert script.stat().st_mode & 0o111
+    import os
+    env = dict(os.environ, PATH=f"{tmp_path}:{os.environ['PATH']}")
+    res = subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True,
+                         stdin=subprocess.DEVNULL, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "apt-get called" not in res.stderr
