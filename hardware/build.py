@@ -5,6 +5,7 @@ dependency tracking keeps rebuilds cheap. Run ``python -m hardware.build`` to bu
 """
 from __future__ import annotations
 
+import fcntl
 import os
 import subprocess
 import threading
@@ -49,24 +50,29 @@ def build(force: bool = False) -> Artifacts:
             return _cached
         gen = BUILD_DIR / "gen"
         gen.mkdir(parents=True, exist_ok=True)
-        header = gen / "protocol_gen.h"
-        text = generate_header()
-        if not header.exists() or header.read_text() != text:  # keep mtime when unchanged
-            header.write_text(text)
-        fw_dir = BUILD_DIR / "firmware"
-        _make(HERE / "firmware", f"OBJDIR={fw_dir}", f"GEN_DIR={gen}")
-        # arduino-mk does not track the generated header: relink when it is newer.
-        elf = fw_dir / "morphsurf_fw.elf"
-        if elf.exists() and header.stat().st_mtime > elf.stat().st_mtime:
-            for stale in fw_dir.glob("morphsurf_fw.*"):
-                stale.unlink()
-            _make(HERE / "firmware", f"OBJDIR={fw_dir}", f"GEN_DIR={gen}")
-        _make(HERE / "simavr_harness", f"OUT={BUILD_DIR / 'harness'}", f"GEN_DIR={gen}")
-        _cached = Artifacts(header, elf, fw_dir / "morphsurf_fw.hex", BUILD_DIR / "harness" / "simboard")
-        for p in (_cached.elf, _cached.harness):
-            if not p.exists():
-                raise BuildError(f"build finished but {p} is missing")
+        # Another process (a second test run in the same tree) may be building right now.
+        with open(BUILD_DIR / ".lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            _cached = _build_locked(gen)
         return _cached
+
+
+def _build_locked(gen: Path) -> Artifacts:
+    header = gen / "protocol_gen.h"
+    text = generate_header()
+    if not header.exists() or header.read_text() != text:  # keep mtime when unchanged
+        header.write_text(text)
+    fw_dir = BUILD_DIR / "firmware"
+    _make(HERE / "firmware", f"OBJDIR={fw_dir}", f"GEN_DIR={gen}")
+    _make(HERE / "simavr_harness", f"OUT={BUILD_DIR / 'harness'}", f"GEN_DIR={gen}")
+    art = Artifacts(header, fw_dir / "morphsurf_fw.elf", fw_dir / "morphsurf_fw.hex",
+                    BUILD_DIR / "harness" / "simboard")
+    for p in (art.elf, art.harness):
+        if not p.exists():
+            raise BuildError(f"build finished but {p} is missing")
+    if header.stat().st_mtime > art.elf.stat().st_mtime:
+        raise BuildError(f"{art.elf} is older than {header}: make missed the dependency")
+    return art
 
 
 if __name__ == "__main__":

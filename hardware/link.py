@@ -107,6 +107,7 @@ class SerialLink:
                 if time.monotonic() > deadline:
                     raise LinkError(f"cannot open {self.url}: {exc}") from exc
                 time.sleep(0.05)
+        self._ser.reset_input_buffer()  # bytes of an earlier session are no answer
         self._parser.reset()
         self._handshake(deadline)
         return self

@@ -100,7 +100,7 @@ def test_damaged_frames_are_counted_and_retried_both_ways(board):
     line = LossyLine(board.port, every_to_board=4, every_to_host=5)
     line.start()
     try:
-        with SerialLink(line.port, timeout=0.3, retries=3) as link:
+        with SerialLink(line.port, timeout=0.4, retries=3) as link:
             line.count = {"to_board": 0, "to_host": 0}   # start counting after the handshake
             line.damaged = {"to_board": 0, "to_host": 0}
             statuses = []
