@@ -356,7 +356,9 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
         state.vx[live], state.vy[live] = vxn, vyn
         elapsed[live] += te
         rem[live] -= te
-        rem[live[~(ev_x | ev_y)]] = 0.0
+        # a step capped at h_max (warped cell, Coulomb friction) continues; only an
+        # uncapped step without an event has used up its time
+        rem[live[~(ev_x | ev_y) & ~capped]] = 0.0
         for ev, sd, axis in ((ev_x, sx, 0), (ev_y, sy, 1)):
             for q in np.flatnonzero(ev):
                 _cross(model, state, pad, int(live[q]), axis, int(sd[q]), t0 + elapsed[live[q]])
