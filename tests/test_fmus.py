@@ -151,32 +151,43 @@ def test_plant_fmu_on_the_t_delivers_through_the_exit(fmu_paths, tmp_path):
     np.testing.assert_array_equal(res["obj[3].y"], 0.4)
 
 
-def test_controller_fmu_matches_core(fmu_paths, tmp_path):
-    """S(5,6) wave law, reference C(3,1), period 1/11 s, FMU stepped at h = 0.01 for 1 s;
-    20 objects moving on straight lines across cells, object 20 delivered from t = 0.5."""
-    g = _grid("S56")
-    K = 20
+_CTRL = {  # structure -> core parameters equal to the FMU's start values
+    "S56": ccore.ControlParams(law="wave", Ir=3, Jr=1, stroke=1.0, a=0.5),
+    "T": ccore.ControlParams(law="distributed", Ir=2, Jr=1, stroke=0.1, a=0.5),
+    "S1_10": ccore.ControlParams(law="wave", Ir=1, Jr=10, stroke=1.0, a=0.5),
+    "S11": ccore.ControlParams(law="single_cell", stroke=1.0),
+}
+
+
+@pytest.mark.parametrize("name", sorted(_CTRL))
+def test_controller_fmu_matches_core(fmu_paths, tmp_path, name):
+    """Period 1/11 s, FMU stepped at h = 0.01 for 1 s; objects moving on straight lines across
+    cells (clipped to the bounding box), the last one delivered from t = 0.5 (S(1,1): none)."""
+    g = _grid(name)
+    K = STRUCTURES[name]["objects"]
+    W, L = g.size
     h, n_steps = 0.01, 100
     t, hs = comm_grid(h, n_steps)
     rng = np.random.default_rng(5)
-    x0, y0 = rng.uniform(0.1, 9.9, K), rng.uniform(0.1, 11.9, K)
-    vx, vy = rng.uniform(-4, 4, K), rng.uniform(-4, 4, K)
-    X = np.clip(x0 + np.outer(t, vx), 0.0, 10.0)
-    Y = np.clip(y0 + np.outer(t, vy), 0.0, 12.0)
+    x0, y0 = rng.uniform(0.01, 0.99, K) * W, rng.uniform(0.01, 0.99, K) * L
+    vx, vy = rng.uniform(-0.4, 0.4, K) * W, rng.uniform(-0.4, 0.4, K) * L
+    X = np.clip(x0 + np.outer(t, vx), 0.0, W)
+    Y = np.clip(y0 + np.outer(t, vy), 0.0, L)
     VX = np.repeat(vx[None, :], t.size, 0)
     VY = np.repeat(vy[None, :], t.size, 0)
     D = np.zeros_like(X)
-    D[t >= 0.5 - 1e-9, K - 1] = 1.0
+    if K > 1:
+        D[t >= 0.5 - 1e-9, K - 1] = 1.0
     cols = {}
     for f, arr in (("x", X), ("y", Y), ("vx", VX), ("vy", VY), ("delivered", D)):
         for k in range(K):
             cols[f"obj[{k + 1}].{f}"] = arr[:, k]
     sig = write_input_csv(tmp_path / "meas.csv", t, cols)
-    outs = ([f"z_cmd[{a},{b}]" for a, b in g.nodes] + [f"dz1[{I}]" for I in range(1, 6)]
-            + [f"dz2[{J}]" for J in range(1, 7)] + ["samples"])
-    res = fmpy.simulate_fmu(str(fmu_paths("controller", "S56")), start_time=0.0, stop_time=t[-1],
+    outs = ([f"z_cmd[{a},{b}]" for a, b in g.nodes] + [f"dz1[{I}]" for I in range(1, g.n + 1)]
+            + [f"dz2[{J}]" for J in range(1, g.m + 1)] + ["samples"])
+    res = fmpy.simulate_fmu(str(fmu_paths("controller", name)), start_time=0.0, stop_time=t[-1],
                             output_interval=h, input=sig, output=outs)
-    p = ccore.ControlParams(law="wave", Ir=3, Jr=1, stroke=1.0, a=0.5)
+    p = _CTRL[name]
     sampler = ccore.Sampler(1.0 / 11.0, 0.0)
     ia, ja = g.node_index
     held = np.zeros(len(outs))
@@ -188,6 +199,7 @@ def test_controller_fmu_matches_core(fmu_paths, tmp_path):
             held = np.concatenate([Z[ia, ja], d1, d2, [n_samples]])
         got = np.array([res[o][k + 1] for o in outs])
         np.testing.assert_allclose(got, held, rtol=0, atol=TOL)
+    assert max(np.ptp(res[o]) for o in outs[:len(g.nodes)]) > 0  # the command did change
     # 11 sample instants j/11 < 1 s, each taken by the first step starting at or after it
     assert res["samples"][-1] == 11.0 == n_samples
 
