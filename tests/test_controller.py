@@ -200,3 +200,21 @@ def test_bad_control_params_name_the_parameter(kw, word):
     p = ControlParams(**{**dict(law="wave", Ir=3, Jr=1), **kw})
     with pytest.raises(ValueError, match=word):
         p.validate(Grid(5, 4))
+
+
+@pytest.mark.parametrize("side", [1, 2, 3, 4])
+@pytest.mark.parametrize("law", ["funnel", "distributed", "wave"])
+def test_exit_tilt_keeps_cells_flat_and_tips_in_stroke(law, side):
+    # the reference cell tilts towards its exit by exit_tilt·l: W -> Z1 - Z2 = -t·l,
+    # E -> +t·l, S -> Z1 - Z4 = -t·l, N -> +t·l; all tips in [0, l] and the lowest at 0
+    for grid, pd, x, y, active in _random_layouts(60, seed=side):
+        p = ControlParams(law=law, exit_side=side, exit_tilt=0.3, **pd)
+        Z, dz1, dz2 = command(grid, p, x, y, active=active)
+        tilt = 0.3 * p.stroke
+        ref = {1: (dz1, -tilt), 2: (dz1, tilt), 3: (dz2, -tilt), 4: (dz2, tilt)}[side]
+        arr, val = ref
+        idx = (p.Ir if side <= 2 else p.Jr) - 1
+        assert arr[idx] == pytest.approx(val, abs=TOL)
+        assert non_planarity(Z).max() <= TOL
+        tips = Z[grid.node_mask]
+        assert abs(tips.min()) <= TOL and tips.max() <= p.stroke + TOL
