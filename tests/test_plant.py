@@ -264,3 +264,27 @@ def test_bad_positions_and_params():
                      (dict(mu_s=0.1, mu_k=0.2), "mu_k")):
         with pytest.raises(ValueError, match=word):
             P.PlantParams(**kw)
+
+
+def test_warped_cell_against_independent_euler():
+    # bilinear patch (non-planarity 0.7), b = 0.1, 1 s, no wall reached. The plant freezes the
+    # gradient over internal steps of h_max = 1 ms (first order): observed 1.3e-4 against a
+    # 1e-5 s semi-implicit Euler on the bilinear gradient; bound 3e-4.
+    W = L = 4.0
+    Zw = np.array([[0.0, 0.3], [0.2, 1.2]])
+    m = P.PlantModel(Grid(1, 1, W, L), P.PlantParams(b=0.1, h_max=1e-3))
+    s = P.initial_state(m, [1.5], [2.0], [0.5], [0.0])
+    P.step(m, s, Zw, 0.0, 1.0)
+    z1, z2, z3, z4 = 0.0, 0.2, 1.2, 0.3
+    x, y, vx, vy, dt = 1.5, 2.0, 0.5, 0.0, 1e-5
+    for _ in range(100000):
+        u, v = x / W, y / L
+        gx = ((z2 - z1) * (1 - v) + (z3 - z4) * v) / W
+        gy = ((z4 - z1) * (1 - u) + (z3 - z2) * u) / L
+        den = 1.0 + gx * gx + gy * gy
+        vx += dt * (-9.81 * gx / den - 0.1 * vx)
+        vy += dt * (-9.81 * gy / den - 0.1 * vy)
+        x += dt * vx
+        y += dt * vy
+    assert s.events == 0
+    np.testing.assert_allclose(_state_vector(s), [x, y, vx, vy], rtol=0, atol=3e-4)
