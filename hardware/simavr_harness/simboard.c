@@ -66,8 +66,6 @@ static double pace_speed;            /* 0: stepped */
 static struct timespec pace_wall0;
 static avr_cycle_count_t pace_cyc0;
 
-static double now_s(void) { return (double)avr->cycle / F_CPU_HZ; }
-
 static void model_advance(channel_t *c) {
     double dt = (double)(avr->cycle - c->updated) / F_CPU_HZ;
     double step = speed_mm_s * dt, d = c->cmd_mm - c->pos_mm;
@@ -351,7 +349,6 @@ int main(int argc, char **argv) {
             run_pending = 0;
             fprintf(ctl, "ok t=%llu\n", (unsigned long long)(avr->cycle * 1000ULL / 16ULL));
         }
-        (void)now_s;
     }
     if (linkpath[0]) unlink(linkpath);
     close_pty();

@@ -18,6 +18,7 @@ def test_crc_check_value_matches_spec_and_reference_loop():
     assert P.crc16_reference(b"123456789") == 0x29B1
 
 
+@settings(deadline=None)  # timing varies on a shared CI machine; the test is about values
 @given(st.binary(max_size=300))
 def test_crc_table_and_bitwise_loop_agree(data):
     assert P.crc16(data) == P.crc16_reference(data)
@@ -35,6 +36,7 @@ def test_cobs_known_vectors():
     assert P.cobs_decode(b"\xff" + block + b"\x01") == block
 
 
+@settings(deadline=None)  # timing varies on a shared CI machine; the test is about values
 @given(st.binary(max_size=600))
 def test_cobs_roundtrip_has_no_zero_and_bounded_overhead(data):
     enc = P.cobs_encode(data)
@@ -66,6 +68,7 @@ messages = st.one_of(
 )
 
 
+@settings(deadline=None)  # timing varies on a shared CI machine; the test is about values
 @given(messages, u8)
 def test_every_message_roundtrips_through_the_parser(msg, seq):
     direction = msg.spec().dir
@@ -80,7 +83,7 @@ def _chunks(stream: bytes) -> int:
     return sum(1 for c in stream.split(b"\x00")[:-1] if c)
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=2000), st.sampled_from(["to_board", "to_host"]))
 def test_random_streams_never_raise_and_every_chunk_is_counted(stream, direction):
     parser = P.FrameParser(direction)
@@ -94,7 +97,7 @@ def test_random_streams_never_raise_and_every_chunk_is_counted(stream, direction
 valid_frames = st.builds(lambda h, s: P.encode(P.SetHeights(h), s), st.tuples(*[int16s] * 10), u8)
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(valid_frames, st.data())
 def test_corrupted_frames_are_all_rejected(frame, data):
     """One bit flipped, truncated or spliced: never accepted, always counted as rejected."""
@@ -119,6 +122,7 @@ def test_corrupted_frames_are_all_rejected(frame, data):
     assert parser.frames_ok == 0 and parser.rejected_total == len(events) == _chunks(bad + b"\x00")
 
 
+@settings(deadline=None)  # timing varies on a shared CI machine; the test is about values
 @given(st.binary(max_size=200), valid_frames)
 def test_parser_resynchronises_on_the_next_delimiter(garbage, frame):
     parser = P.FrameParser("to_board")
@@ -128,7 +132,7 @@ def test_parser_resynchronises_on_the_next_delimiter(garbage, frame):
     assert parser.frames_ok == 1 + sum(isinstance(e, P.Frame) for e in events[:-1])
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(st.tuples(*[int16s] * 10))
 def test_safety_rule_output_stays_in_stroke_and_flat(heights):
     clamped, low, high, bad_cell = P.check_heights(heights)
