@@ -71,10 +71,12 @@ class SerialLink:
     retries : extra attempts per request after a timeout or a damaged frame.
     open_timeout : seconds the handshake may take (a real Uno resets when the port opens
         and its bootloader needs about a second).
+    seed : seed of the PING nonces (a fixed seed makes the byte stream, and so a stepped
+        simulation, reproducible).
     """
 
     def __init__(self, url: str, baudrate: int = P.SPEC["protocol"]["baudrate"], timeout: float = 0.5,
-                 retries: int = 3, open_timeout: float = 5.0,
+                 retries: int = 3, open_timeout: float = 5.0, seed: int | None = None,
                  serial_for_url: Callable[..., serial.SerialBase] = serial.serial_for_url):
         self.url = url
         self.baudrate = baudrate
@@ -82,6 +84,7 @@ class SerialLink:
         self.retries = retries
         self.open_timeout = open_timeout
         self._serial_for_url = serial_for_url
+        self._rng = random.Random(seed)
         self._ser: serial.SerialBase | None = None
         self._parser = P.FrameParser("to_host")
         self._seq = 0
@@ -133,7 +136,7 @@ class SerialLink:
         self.open()
 
     def _handshake(self, deadline: float) -> None:
-        nonce = random.getrandbits(32)
+        nonce = self._rng.getrandbits(32)
         while time.monotonic() < deadline:
             seq = self._send(P.Ping(nonce))
             try:
@@ -215,7 +218,7 @@ class SerialLink:
 
     # ------------------------------------------------------------------ commands
     def ping(self) -> P.Pong:
-        nonce = random.getrandbits(32)
+        nonce = self._rng.getrandbits(32)
         reply = self.request(P.Ping(nonce), P.Pong)
         if reply.nonce != nonce:
             raise LinkError("PONG with a foreign nonce")

@@ -28,7 +28,7 @@ def test_actuator_model_follows_the_pulse_at_its_own_speed(artifacts):
 
 
 def _scripted_run() -> tuple[float, np.ndarray, np.ndarray, tuple]:
-    with SimBoard() as board, SerialLink(board.port, timeout=2.0) as link:
+    with SimBoard() as board, SerialLink(board.port, timeout=2.0, seed=7) as link:
         link.set_heights(P.separable_heights([0, 4, 8, 12], [0, 3, 6]) + 40.0)
         board.hold(link, 0.45, period=0.15)
         link.stop()
@@ -38,7 +38,8 @@ def _scripted_run() -> tuple[float, np.ndarray, np.ndarray, tuple]:
 
 
 def test_stepped_time_makes_runs_reproducible(artifacts):
-    """Two runs of the same script agree exactly: time, positions and pulses to the cycle."""
+    """Two runs of the same script (same bytes: seeded PING nonces) agree exactly: time,
+    positions and pulses to the cycle, whatever the load on the machine."""
     a, b = _scripted_run(), _scripted_run()
     assert a[0] == b[0]
     np.testing.assert_array_equal(a[1], b[1])
