@@ -141,7 +141,7 @@ def test_watchdog_levels_the_surface_after_the_link_goes_silent(board, link):
     t_last = board.time()                                    # last valid frame (reply received)
     board.run(WATCHDOG - 0.06)                               # silent, still inside the timeout
     np.testing.assert_allclose(pulse_mm(board.state()), target, atol=PULSE_STEP_MM)
-    board.run(0.12)                                          # past the timeout: tripped, levelling
+    board.run(0.06 + 0.02 + LATENCY + 0.06)                  # past the timeout (+1 frame), +latency: levelling
     moved = np.abs(pulse_mm(board.state()) - target)
     assert moved.max() > 0.5
     board.run(10.0 / SLEW + LATENCY + FRAME)
