@@ -202,7 +202,7 @@ def _advance(p0, v0, a, c, t):
 
 def _turn_time(v0, a, c):
     """Time > 0 at which the velocity component reverses, +inf if it never does."""
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         opposite = (v0 * a) < 0
         if c == 0.0:
             t = -v0 / a
