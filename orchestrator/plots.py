@@ -84,7 +84,7 @@ def plot_distributions(tables: dict[str, list], path: Path, title: str) -> Path:
     fig, axs = plt.subplots(1, len(tables), figsize=(5 * len(tables), 4), squeeze=False)
     for a, (name, stats) in zip(axs[0], tables.items()):
         data = [s.converged or [np.nan] for s in stats]
-        a.boxplot(data, labels=[f"{s.law}\n(never {s.never})" for s in stats])
+        a.boxplot(data, tick_labels=[f"{s.law}\n(never {s.never})" for s in stats])
         for i, d in enumerate(data):
             a.plot(np.full(len(d), i + 1) + np.random.default_rng(0).uniform(-0.08, 0.08, len(d)), d,
                    ".", alpha=0.5)

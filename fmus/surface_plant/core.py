@@ -96,10 +96,12 @@ class PlantModel:
     params: PlantParams = PlantParams()
     exits: tuple[Exit, ...] = ()
     _exit_table: dict = field(init=False, repr=False)
+    pad: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
         table: dict[tuple[int, int, str], list[tuple[float, float]]] = {}
         pad = self.grid.padded_mask()
+        object.__setattr__(self, "pad", pad)
         for k, e in enumerate(self.exits):
             if e.side not in _SIDES:
                 raise GeometryError(f"exits[{k}].side must be one of W, E, S, N, got {e.side!r}")
@@ -175,66 +177,69 @@ def initial_state(model: PlantModel, x, y, vx=None, vy=None) -> PlantState:
 
 
 # --- closed form on one cell ------------------------------------------------------------------
-def _E(c: float, t):
-    """(1 - exp(-c t)) / c, t when c = 0."""
-    if c == 0.0:
-        return t
-    return -np.expm1(-c * t) / c
+# Callers run under np.errstate(all="ignore"): infinities from vanishing accelerations are
+# filtered explicitly.
+_SERIES = 1e-2  # below c·t = 0.01 the series of G is used (5 terms: error < 1e-14 relative)
 
 
-def _G(c: float, t):
-    """(t - E(t)) / c = ∫0^t E, t²/2 when c = 0 (series for small c·t against cancellation)."""
-    t = np.asarray(t, float)
+def _EG(c: float, t):
+    """E(t) = (1 - exp(-c t)) / c and G(t) = ∫0^t E = (t - E) / c (t and t²/2 when c = 0)."""
     if c == 0.0:
-        return 0.5 * t * t
+        return t, 0.5 * t * t
     ct = c * t
-    series = t * t * (0.5 - ct / 6.0 + ct * ct / 24.0 - ct ** 3 / 120.0 + ct ** 4 / 720.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        direct = (t + np.expm1(-ct) / c) / c
-    return np.where(ct < 1e-2, series, direct)
+    E = -np.expm1(-ct) / c
+    if ct.size and ct.max() < _SERIES:
+        G = t * t * (0.5 - ct * (1 / 6 - ct * (1 / 24 - ct * (1 / 120 - ct / 720))))
+    else:
+        G = (t - E) / c
+        small = ct < _SERIES
+        if small.any():
+            cs, ts = ct[small], t[small]
+            G[small] = ts * ts * (0.5 - cs * (1 / 6 - cs * (1 / 24 - cs * (1 / 120 - cs / 720))))
+    return E, G
 
 
 def _advance(p0, v0, a, c, t):
     """Position and velocity after time t under constant a and viscous decay c."""
-    E = _E(c, t)
-    return p0 + v0 * E + a * _G(c, t), v0 * np.exp(-c * t) + a * E
+    E, G = _EG(c, t)
+    return p0 + v0 * E + a * G, v0 * (1.0 - c * E) + a * E
 
 
 def _turn_time(v0, a, c):
     """Time > 0 at which the velocity component reverses, +inf if it never does."""
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        opposite = (v0 * a) < 0
-        if c == 0.0:
-            t = -v0 / a
-        else:
-            t = np.log1p(-c * v0 / a) / c
+    opposite = (v0 * a) < 0
+    t = -v0 / a if c == 0.0 else np.log1p(-c * v0 / a) / c
     return np.where(opposite & np.isfinite(t) & (t > 0), t, np.inf)
 
 
 def _root(p0, v0, a, c, bound, ta, tb):
     """First time in [ta, tb] where p(t) = bound, p monotone on [ta, tb] (vectorised).
 
-    Safeguarded Newton on the closed form; bracket kept in (lo, hi)."""
+    Safeguarded Newton on the closed form, started from the secant of the bracket."""
     lo = ta.copy()
     hi = tb.copy()
-    pa, _ = _advance(p0, v0, a, c, lo)
-    sgn = np.sign(_advance(p0, v0, a, c, hi)[0] - bound)  # side reached at tb
-    done = (pa - bound) * sgn >= 0  # already at or past the bound at ta
-    t = np.where(done, lo, 0.5 * (lo + hi))
+    fa = _advance(p0, v0, a, c, lo)[0] - bound
+    fb = _advance(p0, v0, a, c, hi)[0] - bound
+    sgn = np.sign(fb)  # side reached at tb
+    done = fa * sgn >= 0  # already at or past the bound at ta
+    denom = fb - fa
+    t = np.where(done | (denom == 0), lo, lo - fa * (hi - lo) / np.where(denom == 0, 1.0, denom))
+    t = np.clip(t, lo, hi)
     for _ in range(60):
         if done.all():
             break
         p, v = _advance(p0, v0, a, c, t)
         f = (p - bound) * sgn
-        # f >= 0: at or past the bound -> root <= t
-        hi = np.where(~done & (f >= 0), t, hi)
-        lo = np.where(~done & (f < 0), t, lo)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tn = t - (p - bound) / v
+        past = f >= 0  # at or past the bound -> root <= t
+        hi = np.where(~done & past, t, hi)
+        lo = np.where(~done & ~past, t, lo)
+        tn = t - (p - bound) / v
         ok = np.isfinite(tn) & (tn > lo) & (tn < hi)
         tn = np.where(ok, tn, 0.5 * (lo + hi))
-        conv = ~done & ((np.abs(tn - t) <= 1e-15 * np.maximum(1.0, np.abs(t))) | (hi - lo <= 1e-15 * np.maximum(1.0, hi)))
-        t = np.where(done, t, tn)
+        scale = np.maximum(1.0, np.abs(t))
+        exact = f == 0  # t is the root: keep it
+        conv = exact | (np.abs(tn - t) <= 1e-15 * scale) | (hi - lo <= 1e-15 * scale)
+        t = np.where(done | exact, t, tn)
         done = done | conv
     return t
 
@@ -244,20 +249,19 @@ def _crossing(p0, v0, a, c, lo_b, hi_b, tau):
     K = p0.shape[0]
     t_cross = np.full(K, np.inf)
     side = np.zeros(K, dtype=np.int8)
-    if K == 0:
-        return t_cross, side
     ts = _turn_time(v0, a, c)
     has_turn = ts < tau
     ts_c = np.where(has_turn, ts, tau)
-    p_s, _ = _advance(p0, v0, a, c, ts_c)
     p_e, _ = _advance(p0, v0, a, c, tau)
+    p_s = np.where(has_turn, _advance(p0, v0, a, c, ts_c)[0], p_e) if has_turn.any() else p_e
     out_s = (p_s < lo_b) | (p_s > hi_b)
     out_e = (p_e < lo_b) | (p_e > hi_b)
+    if not (out_s.any() or out_e.any()):
+        return t_cross, side
     # case 1: leaves before (or without) the turn -> root in [0, ts_c]
-    c1 = out_s
     # case 2: inside at the turn, out at the end -> root in [ts, tau]
     c2 = ~out_s & out_e & has_turn
-    for sel, ta, tb, pref in ((c1, np.zeros(K), ts_c, p_s), (c2, ts_c, tau, p_e)):
+    for sel, ta, tb, pref in ((out_s, np.zeros(K), ts_c, p_s), (c2, ts_c, tau, p_e)):
         idx = np.flatnonzero(sel)
         if idx.size == 0:
             continue
@@ -313,60 +317,70 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
     """
     if not h > 0:
         raise ValueError(f"step size must be > 0, got {h!r}")
+    with np.errstate(all="ignore"):
+        _step(model, state, Z, t0, float(h), max_events)
+    return state
+
+
+def _step(model: PlantModel, state: PlantState, Z, t0: float, h: float, max_events: int):
     g = model.grid
     p = model.params
     c = p.c
     W, L = g.W, g.L
-    pad = g.padded_mask()
-    rem = np.where(state.active, float(h), 0.0)
+    pad = model.pad
+    rem = np.where(state.active, h, 0.0)
     elapsed = np.zeros_like(rem)
     for _ in range(max_events):
         live = np.flatnonzero(rem > 0.0)
-        if live.size == 0:
-            break
+        K = live.size
+        if K == 0:
+            return
         x, y = state.x[live], state.y[live]
         vx, vy = state.vx[live], state.vy[live]
         i, j = state.ci[live], state.cj[live]
         x_lo, y_lo = i * W, j * L
-        x_hi, y_hi = x_lo + W, y_lo + L
         gx, gy, nonflat = _gradient(model, Z, x, y, i, j)
         den = 1.0 + gx * gx + gy * gy
         ax = -p.g * gx / den
         ay = -p.g * gy / den
-        tau = rem[live].copy()
+        tau = rem[live]
         capped = nonflat
         if p.coulomb:
             ax, ay, vx, vy = _coulomb(p, gx, gy, ax, ay, vx, vy)
             capped = np.ones_like(nonflat)
-        tau = np.where(capped, np.minimum(tau, p.h_max), tau)
+        if capped.any():
+            tau = np.where(capped, np.minimum(tau, p.h_max), tau)
         _rest(model, Z, pad, x, y, i, j, vx, vy, ax, ay)
-        tx, sx = _crossing(x, vx, ax, c, x_lo, x_hi, tau)
-        ty, sy = _crossing(y, vy, ay, c, y_lo, y_hi, tau)
+        # both axes at once: positions, velocities, accelerations and bounds stacked
+        P0 = np.concatenate((x, y))
+        V0 = np.concatenate((vx, vy))
+        A = np.concatenate((ax, ay))
+        LO = np.concatenate((x_lo, y_lo))
+        HI = LO + np.concatenate((np.full(K, W), np.full(K, L)))
+        TAU = np.concatenate((tau, tau))
+        tc, sd = _crossing(P0, V0, A, c, LO, HI, TAU)
+        tx, ty = tc[:K], tc[K:]
         te = np.minimum(np.minimum(tx, ty), tau)
-        xn, vxn = _advance(x, vx, ax, c, te)
-        yn, vyn = _advance(y, vy, ay, c, te)
+        Pn, Vn = _advance(P0, V0, A, c, np.concatenate((te, te)))
+        Pn = np.minimum(np.maximum(Pn, LO), HI)  # keep inside the cell against round-off
         if p.coulomb:
-            vxn, vyn = _coulomb_stop(vx, vy, vxn, vyn)
-        # keep inside the cell against round-off
-        xn = np.clip(xn, x_lo, x_hi)
-        yn = np.clip(yn, y_lo, y_hi)
-        ev_x = (tx <= te) & (tx <= ty)
-        ev_y = (ty <= te) & ~ev_x
-        state.x[live], state.y[live] = xn, yn
-        state.vx[live], state.vy[live] = vxn, vyn
+            Vn[:K], Vn[K:] = _coulomb_stop(vx, vy, Vn[:K], Vn[K:])
+        state.x[live], state.y[live] = Pn[:K], Pn[K:]
+        state.vx[live], state.vy[live] = Vn[:K], Vn[K:]
         elapsed[live] += te
         rem[live] -= te
+        ev_x = (tx <= te) & (tx <= ty)
+        ev_y = (ty <= te) & ~ev_x
         # a step capped at h_max (warped cell, Coulomb friction) continues; only an
         # uncapped step without an event has used up its time
         rem[live[~(ev_x | ev_y) & ~capped]] = 0.0
-        for ev, sd, axis in ((ev_x, sx, 0), (ev_y, sy, 1)):
+        for ev, sides, axis in ((ev_x, sd[:K], 0), (ev_y, sd[K:], 1)):
             for q in np.flatnonzero(ev):
-                _cross(model, state, pad, int(live[q]), axis, int(sd[q]), t0 + elapsed[live[q]])
-                if not state.active[live[q]]:
-                    rem[live[q]] = 0.0
-    else:
-        raise RuntimeError(f"more than {max_events} events in one step of {h} s at t = {t0}")
-    return state
+                k = int(live[q])
+                _cross(model, state, pad, k, axis, int(sides[q]), t0 + elapsed[k])
+                if not state.active[k]:
+                    rem[k] = 0.0
+    raise RuntimeError(f"more than {max_events} events in one step of {h} s at t = {t0}")
 
 
 def _open(model, i, j, axis, side, x, y) -> bool:
@@ -404,6 +418,9 @@ def _rest(model: PlantModel, Z, pad, x, y, i, j, vx, vy, ax, ay):
     out, with too little normal speed to leave by more than ``rest_length``, stays on the line
     when the other side is a wall or pushes back (a crease). Prevents zero-time event loops."""
     g = model.grid
+    on_line = (x == i * g.W) | (x == (i + 1) * g.W) | (y == j * g.L) | (y == (j + 1) * g.L)
+    if not on_line.any():
+        return
     rl = model.params.rest_length
     for axis, pos, vel, acc, size, base in ((0, x, vx, ax, g.W, i), (1, y, vy, ay, g.L, j)):
         for side in (-1, +1):
