@@ -16,7 +16,7 @@ from fmus.common.geometry import GeometryError
 
 from .component import MorphsurfError
 from . import experiments as ex
-from .scenario import load
+from .scenario import initial_positions, load
 from . import system
 
 __all__ = ["main"]
@@ -44,7 +44,7 @@ def cmd_build(a) -> int:
         sc = load(a.scenario).with_overrides(a.set or [])
         st = system.structure_of(sc)
         params = {}
-        for p in system.parameters_of(sc, *_positions(sc, a.seed)).values():
+        for p in system.parameters_of(sc, *initial_positions(sc, a.seed)).values():
             params.update(p)
         st["params"] = {k: v for k, v in params.items() if not k.startswith("obj[")}
     else:
@@ -63,11 +63,6 @@ def cmd_build(a) -> int:
     for kind, p in paths.items():
         print(f"{kind:<11} {p}")
     return 0
-
-
-def _positions(sc, seed):
-    from .scenario import initial_positions
-    return initial_positions(sc, seed)
 
 
 def _scenario(a):

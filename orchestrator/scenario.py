@@ -209,9 +209,6 @@ def validate(data: dict, source: str = "scenario") -> Scenario:
     for k, e in enumerate(data["surface"]["exits"]):
         if not isinstance(e, dict) or not {"I", "J", "side"} <= set(e):
             raise ScenarioError(f"{source}: surface.exits[{k}] = {e!r} needs I, J and side")
-    side = _exit_side(data)
-    if side and data["controller"]["exit_tilt"] == 0.0:
-        pass  # an exit the controller does not tilt towards: objects may still leave by chance
     if o["mu_k"] > o["mu_s"]:
         raise ScenarioError(f"{source}: objects.mu_k = {o['mu_k']} must not exceed objects.mu_s = {o['mu_s']}")
     timing(sc)  # rates must fit one base step

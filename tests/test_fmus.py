@@ -254,6 +254,26 @@ def test_non_finite_input_is_refused_by_do_step(fmu_paths, tmp_path, kind, name,
         fmu.freeInstance()
 
 
+def test_do_step_at_an_unexpected_communication_point_is_refused(fmu_paths, tmp_path):
+    """A step must start where the previous one ended (to 1e-9 relative): a skipped or
+    repeated communication point fails with a log message naming both times."""
+    fmu, md = instantiate_slave(fmu_paths("plant", "S11"), tmp_path / "x")
+    try:
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.1)
+        fmu.doStep(currentCommunicationPoint=0.1, communicationStepSize=0.25)
+        mark = len(LOG)
+        with pytest.raises(FMICallException) as info:
+            fmu.doStep(currentCommunicationPoint=0.5, communicationStepSize=0.1)  # expected 0.35
+        assert info.value.status != fmi2OK
+        assert any("expected a step starting at t = 0.35" in m for _, m in LOG[mark:]), LOG[mark:]
+    finally:
+        fmu.terminate()
+        fmu.freeInstance()
+
+
 def test_bad_parameter_at_run_time_is_refused_with_its_name(fmu_paths, tmp_path):
     fmu, md = instantiate_slave(fmu_paths("actuators", "S11"), tmp_path / "x")
     vr = {v.name: v.valueReference for v in md.modelVariables}

@@ -153,6 +153,13 @@ class BlockSlave(Fmi2Slave):
         self._t0 = float(start_time)
 
     def do_step(self, current_time, step_size):
+        # refuse a step that does not start where the previous one ended (FMI 2.0 §4.2.2)
+        expect = getattr(self, "_t_next", getattr(self, "_t0", current_time))
+        if abs(current_time - expect) > 1e-9 * max(1.0, abs(expect)) or not step_size > 0:
+            self._error(f"doStep at t = {current_time!r} with h = {step_size!r}: expected a step "
+                        f"starting at t = {expect!r} with h > 0")
+            return False
+        self._t_next = current_time + step_size
         try:
             self.block.check_inputs(self.buf)
             self.block.step(self.buf, current_time, step_size)

@@ -99,11 +99,6 @@ def occupied(grid: Grid, x, y, active=None) -> tuple[np.ndarray, np.ndarray]:
     return cols, rows
 
 
-def _split(count: int, r: int, share: float):
-    idx = np.arange(1, count + 1)
-    return idx < r, idx > r, share
-
-
 def funnel(grid: Grid, p: ControlParams):
     """Static funnel: every column left of Ir gets a·l/(Ir-1), right of it -a·l/(n-Ir);
     rows likewise with b = 1 - a. Returns (dz1, dz2)."""

@@ -105,6 +105,7 @@ class PlantBlock(Block):
         self._np = self.group("np")
         self._imax = self.index("max_nonplanarity")
         self._iimp = self.index("impacts")
+        self.Z[self._ia, self._ja] = buf[self._zs]
         self._write(buf)
 
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
@@ -114,7 +115,6 @@ class PlantBlock(Block):
 
     def _write(self, buf: np.ndarray) -> None:
         s, o = self.state, self._out
-        self.Z[self._ia, self._ja] = buf[self._zs]
         buf[o["x"]] = s.x
         buf[o["y"]] = s.y
         buf[o["vx"]] = s.vx
