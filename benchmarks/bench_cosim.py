@@ -52,8 +52,9 @@ def main():
               f"{stop / rc.wall_time:>11.0f}{c if c is not None else float('nan'):>9.2f}"
               f"{cf if cf is not None else float('nan'):>10.2f}{diff:>8.2f}")
     print("\nGrowth of cost per simulated second (funnel law, ideal actuators, plant at 11 Hz):")
-    print(f"{'structure':<20}{'nodes+obj':>10}{'inproc ms/s':>12}{'cosim ms/s':>12}{'ratio':>7}{'us/(node+obj)/s':>17}")
-    for n, m, K, T in ((5, 6, 20, 60.0), (20, 20, 200, 20.0), (100, 100, 1000, 4.0)):
+    print(f"{'structure':<20}{'nodes+obj':>10}{'inproc ms/s':>12}{'cosim ms/s':>12}{'ratio':>7}"
+          f"{'us/(node+obj)/s':>17}{'FMU setup s':>13}")
+    for n, m, K, T in ((5, 6, 20, 60.0), (20, 20, 200, 30.0), (100, 100, 1000, 10.0)):
         sc = validate({"name": f"S{n}x{m}", "surface": {"cols": n, "rows": m, "W": 2.0, "L": 2.0, "stroke": 1.0},
                        "objects": {"count": K, "layout": "random"},
                        "controller": {"reference": [max(1, n // 2), 1], "law": "funnel"},
@@ -63,7 +64,9 @@ def main():
         rc = timed(sc, "fmu", p)
         size = (n + 1) * (m + 1) + K
         print(f"S({n},{m})/{K:<10}{size:>10}{1e3 * ri.wall_time / T:>12.2f}{1e3 * rc.wall_time / T:>12.2f}"
-              f"{rc.wall_time / ri.wall_time:>7.2f}{1e6 * ri.wall_time / T / size:>17.2f}")
+              f"{rc.wall_time / ri.wall_time:>7.2f}{1e6 * ri.wall_time / T / size:>17.2f}"
+              f"{rc.extra['setup_time_s']:>13.2f}")
+    print("(stepping only; the FMU set-up, pythonfmu declaring every variable, is listed apart)")
 
 
 if __name__ == "__main__":

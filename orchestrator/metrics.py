@@ -1,7 +1,8 @@
 """Run metrics: convergence time, per-object arrival times, non-planarity, actuator travel.
 
-Convergence time is the first recorded time after which every object stays inside the
-reference cell (or has been delivered through an exit) until the end of the run.
+Convergence time is the first sample time after which every object stays inside the
+reference cell (or has been delivered through an exit) until the end of the run; the
+orchestrator samples at the controller's instants.
 """
 from __future__ import annotations
 

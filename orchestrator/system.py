@@ -109,6 +109,7 @@ class RunResult:
     z_time: np.ndarray
     z: np.ndarray
     wall_time: float
+    """Wall time of the stepping (set-up excluded, see extra['setup_time_s'])."""
     mode: str
     status: str
     extra: dict = field(default_factory=dict)
@@ -141,7 +142,10 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
     names = [f"plant.obj[{k}].{f}" for f in _FIELDS for k in range(1, K + 1)]
     extra_names = ["plant.max_nonplanarity", "actuators.travel", "actuators.max_error"]
     every = sc["run.record_every"]
-    rec = MemoryRecorder(names + extra_names, every=every)
+    # Metrics and plots sample at the control instants, whatever the plant's substeps: the
+    # convergence time is then a property of the physics, not of the recording rate (an object
+    # resting a few µm from the reference cell's edge would otherwise flip it with the rate).
+    rec = MemoryRecorder(names + extra_names, every=tm.dec_controller)
     z_names = [f"actuators.z[{i},{j}]" for i, j in g.nodes]
     zrec = MemoryRecorder(z_names, every=tm.dec_controller) if record_z else None
     observers = [rec] + ([zrec] if zrec else [])
@@ -153,10 +157,12 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
         observers.append(ProgressBar())
     cosim = Cosimulation(list(comps.values()), conns, cfg, observers)
     t0 = time.perf_counter()
+    cosim.setup()  # instantiation and initialisation, timed apart from the stepping
+    t1 = time.perf_counter()
     try:
         status = cosim.run()
     finally:
-        wall = time.perf_counter() - t0
+        wall = time.perf_counter() - t1
     V = rec.values
     cols = {f: V[:, i * K:(i + 1) * K] for i, f in enumerate(_FIELDS)}
     resolved = json.loads(json.dumps(sc.data))
@@ -168,4 +174,5 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
                               sc["controller.reference"], V[:, 5 * K], V[:, 5 * K + 1])
     return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
                      cols["delivered"] > 0.5, zrec.time if zrec else np.array([]),
-                     zrec.values if zrec else np.zeros((0, len(z_names))), wall, mode, status)
+                     zrec.values if zrec else np.zeros((0, len(z_names))), wall, mode, status,
+                     {"setup_time_s": t1 - t0})
