@@ -134,7 +134,7 @@ def cmd_sweep(a) -> int:
     out.mkdir(parents=True, exist_ok=True)
     taus = [float(t) for t in a.taus.split(",")]
     seeds = list(range(a.seeds))
-    sweep = ex.lag_sweep(sc, taus, seeds, a.slew, workers=a.workers)
+    sweep = ex.lag_sweep(sc, taus, seeds, a.slew, workers=a.workers, laws=tuple(a.laws.split(",")))
     rows = []
     for (law, tau), st in sweep.items():
         rows.append({"law": law, "tau_s": tau, "slew": a.slew or 0.0, "runs": len(st.times),
@@ -216,7 +216,7 @@ def main(argv=None) -> int:
     b.add_argument("--out", required=True)
     r = sub.add_parser("run", help="run one scenario")
     r.add_argument("scenario")
-    r.add_argument("--controller", choices=["funnel", "distributed", "wave", "single_cell"])
+    r.add_argument("--controller", choices=["funnel", "distributed", "wave", "single_cell", "blend"])
     r.add_argument("--seed", type=int)
     r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario field")
     r.add_argument("--inprocess", action="store_true", help="run the cores without FMUs")
@@ -232,6 +232,7 @@ def main(argv=None) -> int:
     s = sub.add_parser("sweep", help="convergence against actuator lag for each controller")
     s.add_argument("scenario")
     s.add_argument("--taus", default="0,0.1,0.3,1,3")
+    s.add_argument("--laws", default="wave,distributed,funnel,blend")
     s.add_argument("--seeds", type=int, default=10)
     s.add_argument("--slew", type=float)
     s.add_argument("--workers", type=int)

@@ -100,8 +100,8 @@ def plot_distributions(tables: dict[str, list], path: Path, title: str) -> Path:
 
 def plot_lag_sweep(sweep: dict, taus, path: Path, title: str) -> Path:
     """Mean convergence time and share of never-settled layouts against actuator tau."""
-    laws = sorted({k[0] for k in sweep}, key=lambda s: ("wave", "distributed", "funnel").index(s)
-                  if s in ("wave", "distributed", "funnel") else 9)
+    order = ("wave", "distributed", "funnel", "blend")
+    laws = sorted({k[0] for k in sweep}, key=lambda s: order.index(s) if s in order else 9)
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     x = np.arange(len(taus))
     for law in laws:

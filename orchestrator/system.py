@@ -52,7 +52,7 @@ def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
               ((c["reference"][0] - 0.5) * s["W"], (c["reference"][1] - 0.5) * s["L"]))
     ctrl = {"law": LAWS[c["law"]], "Ir": c["reference"][0], "Jr": c["reference"][1],
             "exit_side": _exit_side(sc.data), "W": s["W"], "L": s["L"], "stroke": s["stroke"],
-            "a": c["a"], "period": 1.0 / c["rate_hz"], "exit_tilt": c["exit_tilt"],
+            "a": c["a"], "period": 1.0 / c["rate_hz"], "exit_tilt": c["exit_tilt"], "blend": c["blend"],
             "xr": xr, "yr": yr, **{k: c[k] for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy")}}
     return {"plant": plant, "actuators": act, "controller": ctrl}
 

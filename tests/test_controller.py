@@ -109,7 +109,7 @@ def _random_layouts(count, seed=7):
         yield grid, p, x, y, rng.random(K) < 0.8
 
 
-@pytest.mark.parametrize("law", ["funnel", "distributed", "wave"])
+@pytest.mark.parametrize("law", ["funnel", "distributed", "wave", "blend"])
 def test_multicell_surfaces_are_constraint_compliant(law):
     count = 0
     for grid, pd, x, y, active in _random_layouts(300):
@@ -218,3 +218,20 @@ def test_exit_tilt_keeps_cells_flat_and_tips_in_stroke(law, side):
         assert non_planarity(Z).max() <= TOL
         tips = Z[grid.node_mask]
         assert abs(tips.min()) <= TOL and tips.max() <= p.stroke + TOL
+
+
+def test_blend_is_the_convex_combination_of_funnel_and_wave():
+    """S(5,4), reference C(3,1), objects in columns 1, 2, 4 and rows 2, 3: beta = 0.25 of
+    each side's stroke as the funnel, 0.75 as the wave (a = 0.6, l = 1)."""
+    g = Grid(5, 4)
+    x = [0.5, 1.5, 3.5]
+    y = [1.5, 2.5, 1.5]
+    p = ControlParams(law="blend", Ir=3, Jr=1, a=0.6, blend=0.25)
+    Z, d1, d2 = command(g, p, x, y)
+    # funnel: dz1 = [0.3, 0.3, 0, -0.3, -0.3], dz2 = [0, -0.4/3]*3 ; wave: dz1 = [0.6, 0, 0, 0, -0.6]
+    # (max(C_r) = 4: column 5 unoccupied), dz2 = [0, 0, -0.4, 0] (max(R_u) = row 3)
+    np.testing.assert_allclose(d1, [0.25 * 0.3 + 0.75 * 0.6, 0.25 * 0.3, 0.0,
+                                    -0.25 * 0.3 - 0.75 * 0.6, -0.25 * 0.3], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(d2, [0.0, -0.25 * 0.4 / 3, -0.25 * 0.4 / 3 - 0.75 * 0.4,
+                                    -0.25 * 0.4 / 3], rtol=0, atol=1e-15)
+    assert Z.min() >= -1e-15 and Z.max() <= 1.0 + 1e-15

@@ -60,6 +60,7 @@ class BlockSlave(Fmi2Slave):
         self.description = block.description
         self.buf = block.start_values()
         n = len(block.vars)
+        self._idx_cache: dict = {}
         self._settable = np.zeros(n, dtype=bool)
         self._is_real = np.zeros(n, dtype=bool)
         for k, v in enumerate(block.vars):
@@ -101,40 +102,43 @@ class BlockSlave(Fmi2Slave):
         return root
 
     # --- vectorised access ---------------------------------------------------------------
+    # An importer asks for the same value-reference lists every step: their index arrays are
+    # built and checked once (keyed by the tuple of references) and reused.
+    def _index(self, vrs, real: bool, setting: bool) -> np.ndarray:
+        key = (tuple(vrs), real, setting)
+        idx = self._idx_cache.get(key)
+        if idx is None:
+            idx = np.asarray(vrs, dtype=np.intp)
+            if idx.size and (idx.min() < 0 or idx.max() >= self.buf.size):
+                raise ValueError(self._error(f"unknown value reference in {list(vrs)[:8]}"))
+            wrong = self._is_real[idx] != real
+            if wrong.any():
+                kind = "Real" if real else "Integer"
+                raise TypeError(self._error(f"value reference {int(idx[wrong][0])} is not {kind}"))
+            if setting and not self._settable[idx].all():
+                name = self.block.vars[int(idx[~self._settable[idx]][0])].name
+                raise ValueError(self._error(f"{name} is an output and cannot be set"))
+            if len(self._idx_cache) < 256:
+                self._idx_cache[key] = idx
+        return idx
+
     def get_real(self, vrs):
-        idx = np.asarray(vrs, dtype=np.intp)
-        if not self._is_real[idx].all():
-            raise TypeError(f"value reference {int(idx[~self._is_real[idx]][0])} is not Real")
-        return self.buf[idx].tolist()
+        return self.buf[self._index(vrs, True, False)].tolist()
 
     def set_real(self, vrs, values):
-        idx = np.asarray(vrs, dtype=np.intp)
-        vals = np.asarray(values, dtype=float)
-        self._check_set(idx, vals, real=True)
-        self.buf[idx] = vals
-
-    def get_integer(self, vrs):
-        idx = np.asarray(vrs, dtype=np.intp)
-        if self._is_real[idx].any():
-            raise TypeError(f"value reference {int(idx[self._is_real[idx]][0])} is not Integer")
-        return [int(v) for v in self.buf[idx]]
-
-    def set_integer(self, vrs, values):
-        idx = np.asarray(vrs, dtype=np.intp)
-        vals = np.asarray(values, dtype=float)
-        self._check_set(idx, vals, real=False)
-        self.buf[idx] = vals
-
-    def _set_one(self, k, x):
-        self._check_set(np.array([k]), np.array([float(x)]), real=self._is_real[k])
-        self.buf[k] = x
-
-    def _check_set(self, idx, vals, real):
-        if not self._settable[idx].all():
-            name = self.block.vars[int(idx[~self._settable[idx]][0])].name
-            raise ValueError(self._error(f"{name} is an output and cannot be set"))
         # A non-finite input is stored and refused by the next doStep with fmi2Error and a
         # log message naming it (an exception here would surface as fmi2Fatal).
+        self.buf[self._index(vrs, True, True)] = values
+
+    def get_integer(self, vrs):
+        return [int(v) for v in self.buf[self._index(vrs, False, False)]]
+
+    def set_integer(self, vrs, values):
+        self.buf[self._index(vrs, False, True)] = values
+
+    def _set_one(self, k, x):
+        self._index([k], bool(self._is_real[k]), True)
+        self.buf[k] = x
 
     def _error(self, msg: str) -> str:
         self.log(msg, Fmi2Status.error)

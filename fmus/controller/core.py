@@ -13,11 +13,11 @@ import numpy as np
 
 from ..common.geometry import Grid, separable_heights
 
-__all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave",
+__all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave", "blend",
            "single_cell", "command", "Sampler"]
 
 #: law name -> integer code used by the FMU parameter ``law``
-LAWS = {"funnel": 0, "distributed": 1, "wave": 2, "single_cell": 3}
+LAWS = {"funnel": 0, "distributed": 1, "wave": 2, "single_cell": 3, "blend": 4}
 _SIDES = {0: None, 1: "W", 2: "E", 3: "S", 4: "N"}
 
 
@@ -45,6 +45,10 @@ class ControlParams:
         lowest node is at 0).
     exit_tilt : float
         Share of the stroke used to tilt the reference cell towards its exit, in [0, 1).
+    blend : float
+        Law 'blend' (beyond the paper): share beta of each side's stroke laid out as the
+        static funnel, the rest (1 - beta) as the wave. The funnel part keeps a restoring slope
+        on every column and row at all times, which lagging actuators cannot take away.
     """
 
     law: str = "wave"
@@ -62,6 +66,7 @@ class ControlParams:
     yr: float = 0.5
     exit_side: int = 0
     exit_tilt: float = 0.0
+    blend: float = 0.5
 
     def validate(self, grid: Grid) -> None:
         """Raise ValueError naming the parameter that is out of range for ``grid``."""
@@ -80,6 +85,8 @@ class ControlParams:
             raise ValueError(f"exit_side must be 0 (none) or 1..4 (W, E, S, N), got {self.exit_side!r}")
         if not (0.0 <= self.exit_tilt < 1.0):
             raise ValueError(f"exit_tilt must be in [0, 1), got {self.exit_tilt!r}")
+        if not (0.0 <= self.blend <= 1.0):
+            raise ValueError(f"blend must be in [0, 1], got {self.blend!r}")
         if self.law == "single_cell" and (grid.n, grid.m) != (1, 1):
             raise ValueError(f"law 'single_cell' needs an S(1,1) grid, got S({grid.n},{grid.m})")
 
@@ -155,6 +162,14 @@ def _outermost(occ, r, total):
     return d
 
 
+def blend(grid: Grid, p: ControlParams, cols, rows):
+    """beta·funnel + (1 - beta)·wave, beta = ``p.blend``: still separable with the reference
+    cell level, and each side's total stays a·l (b·l), so tips stay in [0, l]."""
+    f1, f2 = funnel(grid, p)
+    w1, w2 = wave(grid, p, cols, rows)
+    return p.blend * f1 + (1.0 - p.blend) * w1, p.blend * f2 + (1.0 - p.blend) * w2
+
+
 def _sat(e, M):
     return np.clip(e, -M, M)
 
@@ -194,7 +209,8 @@ def command(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None):
         dz1, dz2 = funnel(grid, q)
     else:
         cols, rows = occupied(grid, x, y, active)
-        dz1, dz2 = (distributed if p.law == "distributed" else wave)(grid, q, cols, rows)
+        law = {"distributed": distributed, "wave": wave, "blend": blend}[p.law]
+        dz1, dz2 = law(grid, q, cols, rows)
     side = _SIDES[int(p.exit_side)]
     if side is not None:
         tilt = p.exit_tilt * p.stroke
