@@ -207,3 +207,35 @@ def test_lag_breaks_the_wave_but_not_the_funnel():
     st = {s.law: s for s in ex.compare(sc, [0, 1, 2], "inprocess", laws=("wave", "funnel"))}
     assert st["funnel"].never == 0
     assert st["wave"].never >= 2   # at least 2 of the 3 layouts never settle within 150 s
+
+
+def test_build_from_a_mask_file_gives_the_t(tmp_path, capsys):
+    """`morphsurf build --mask FILE`: rows north to south; the T has 4 cells on 10 nodes."""
+    mask = tmp_path / "t.mask"
+    mask.write_text("# the prototype T\n111\n010\n")
+    assert cli(["build", "--cols", "3", "--rows", "2", "--objects", "1", "--mask", str(mask),
+                "--ref", "2,1", "--out", str(tmp_path / "fmus")]) == 0
+    from fmpy import read_model_description
+    md = read_model_description(str(tmp_path / "fmus" / "MorphsurfActuators.fmu"))
+    nodes = sorted(v.name for v in md.modelVariables if v.causality == "output" and v.name.startswith("z["))
+    assert nodes == sorted(f"z[{i},{j}]" for i, j in [(2, 1), (3, 1), (1, 2), (2, 2), (3, 2), (4, 2),
+                                                       (1, 3), (2, 3), (3, 3), (4, 3)])
+    bad = tmp_path / "bad.mask"
+    bad.write_text("11x\n")
+    assert cli(["build", "--cols", "3", "--rows", "1", "--objects", "1", "--mask", str(bad),
+                "--out", str(tmp_path / "f2")]) == 2
+    assert "unexpected characters 'x'" in capsys.readouterr().err
+
+
+def test_compare_writes_table_and_plot(tmp_path, capsys):
+    rc = cli(["compare", "paper_grid_si", "--seeds", "2", "--mode", "inprocess",
+              "--set", "run.stop_time=120.0", "--out", str(tmp_path)])
+    assert rc == 0
+    rows = list(csv.DictReader(open(tmp_path / "compare.csv")))
+    assert [r["law"] for r in rows] == ["wave", "distributed", "funnel"]
+    assert all(int(r["runs"]) == 2 for r in rows)
+    assert float(rows[0]["ratio_to_wave"]) == pytest.approx(1.0, abs=1e-12)
+    data = json.loads((tmp_path / "compare.json").read_text())
+    assert data["seeds"] == [0, 1] and len(data["times"]["funnel"]) == 2
+    assert (tmp_path / "compare.png").stat().st_size > 10000
+    assert "paper_grid_si [SI units], 2 layouts" in capsys.readouterr().out
