@@ -1,8 +1,9 @@
 """Run metrics: convergence time, per-object arrival times, non-planarity, actuator travel.
 
 Convergence time is the first sample time after which every object stays inside the
-reference cell (or has been delivered through an exit) until the end of the run; the
-orchestrator samples at the controller's instants.
+reference cell (or has been delivered through an exit) until the end of the run; for the
+single-cell law, within a tolerance of its target point. The orchestrator samples at the
+controller's instants.
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 
 from fmus.common.geometry import Grid
 
-__all__ = ["Metrics", "settle_time", "compute_metrics"]
+__all__ = ["Metrics", "settle_time", "inside_cell", "near_point", "compute_metrics"]
 
 
 @dataclass
@@ -43,9 +44,15 @@ def inside_cell(grid: Grid, x, y, ref) -> np.ndarray:
             (y >= (J - 1) * grid.L) & (y <= J * grid.L))
 
 
-def compute_metrics(t, x, y, delivered, grid: Grid, ref, nonplanarity, travel) -> Metrics:
-    """Metrics from recorded trajectories (rows = samples, columns = objects)."""
-    ok = inside_cell(grid, x, y, ref) | delivered
+def near_point(x, y, point, tol) -> np.ndarray:
+    """True where an object is within ``tol`` of ``point`` (the single-cell law's target)."""
+    return np.hypot(np.asarray(x) - point[0], np.asarray(y) - point[1]) <= tol
+
+
+def compute_metrics(t, inside, delivered, nonplanarity, travel) -> Metrics:
+    """Metrics from recorded samples (rows = samples, columns = objects): ``inside`` says where
+    an object is at its goal (reference cell, or target point for the single-cell law)."""
+    ok = np.asarray(inside, bool) | delivered
     arrivals = [settle_time(t, ok[:, k]) for k in range(ok.shape[1])]
     return Metrics(settle_time(t, ok.all(axis=1)), arrivals, int(delivered[-1].sum()), ok.shape[1],
                    float(np.max(nonplanarity)), float(travel[-1]))

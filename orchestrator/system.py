@@ -22,7 +22,7 @@ from .component import ConfigError
 from .fmu_component import FmuComponent
 from .inprocess import BlockComponent, Camera
 from .master import Connection, CosimConfig, Cosimulation
-from .metrics import Metrics, compute_metrics
+from .metrics import Metrics, compute_metrics, inside_cell, near_point
 from .observers import CsvRecorder, MemoryRecorder, ProgressBar
 from .scenario import Scenario, _exit_side, initial_positions, timing
 
@@ -170,8 +170,14 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
     resolved["run"]["base_step"] = tm.base_step
     resolved["run"]["decimation"] = dec
     resolved["run"]["stop_time"] = tm.stop_time
-    metrics = compute_metrics(rec.time, cols["x"], cols["y"], cols["delivered"] > 0.5, g,
-                              sc["controller.reference"], V[:, 5 * K], V[:, 5 * K + 1])
+    if sc["controller.law"] == "single_cell":
+        c = params["controller"]
+        tol = sc["controller.target_tolerance"] or 0.02 * min(g.W, g.L)
+        resolved["controller"]["target_tolerance"] = tol
+        inside = near_point(cols["x"], cols["y"], (c["xr"], c["yr"]), tol)
+    else:
+        inside = inside_cell(g, cols["x"], cols["y"], sc["controller.reference"])
+    metrics = compute_metrics(rec.time, inside, cols["delivered"] > 0.5, V[:, 5 * K], V[:, 5 * K + 1])
     return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
                      cols["delivered"] > 0.5, zrec.time if zrec else np.array([]),
                      zrec.values if zrec else np.zeros((0, len(z_names))), wall, mode, status,

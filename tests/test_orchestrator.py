@@ -185,7 +185,8 @@ def test_single_cell_velocity_feedback_settles_where_plain_law_cycles():
     damped, e_damped = _single_cell(0.3)
     assert e_plain > 0.1
     assert e_damped < 0.01
-    assert damped.metrics.convergence_time_s is not None
+    assert plain.metrics.convergence_time_s is None     # never stays within 2 cm
+    assert 0.0 < damped.metrics.convergence_time_s < 60.0
 
 
 def test_prototype_u_turn_delivers_through_the_exit():
