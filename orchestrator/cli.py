@@ -188,10 +188,12 @@ def cmd_main(a) -> int:
         f"{k} {paper[k]:.0f} s (paper {v:.0f} s, {100 * (paper[k] / v - 1):+.0f} %)" for k, v in target.items()))
     si = {r["law"]: r["mean_s"] for r in report["paper_grid_si"]}
     order_si = " < ".join(sorted(si, key=si.get))
-    print(f"SI units: fastest to slowest {order_si}. With consistent SI units gravity is 100x stronger\n"
-          "than in the paper's run (lengths in cm, g = 9.81 in the same unit): objects reach speed fast,\n"
-          "overshoot the reference cell through the large wave/distributed slopes and bounce back, so\n"
-          "the static funnel's steady gentle slopes win (DESIGN.md §7).")
+    print(f"SI units: fastest to slowest {order_si}. In SI, gravity is 100x stronger relative to the\n"
+          "cell size than in the paper's run (lengths in cm with g = 9.81 in that unit), so objects\n"
+          "move ~10x faster and the friction b = 0.1 1/s damps them relatively less. A likely reading\n"
+          "(not separately verified): the steep dynamic slopes of wave/distributed throw objects across\n"
+          "the level reference cell and they come back, while the funnel's gentle fixed slopes do not\n"
+          "(DESIGN.md §7 reports the same reversal).")
     (out / "report.json").write_text(json.dumps(report, indent=2))
     print(f"wrote {out}/ (per-run results.csv, summary.json, plots; tables; convergence.png)")
     return 0
