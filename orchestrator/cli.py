@@ -152,6 +152,16 @@ def cmd_sweep(a) -> int:
     return 0
 
 
+def cmd_ssp(a) -> int:
+    from .ssp import export_ssp
+
+    sc = _scenario(a)
+    seed = sc["run.seed"] if a.seed is None else a.seed
+    path = export_ssp(sc, a.out, seed)
+    print(f"wrote {path}: {sc.name} [{sc['units']} units], layout seed {seed}, law {sc['controller.law']}")
+    return 0
+
+
 def cmd_main(a) -> int:
     """Scenario A co-simulated (FMUs) for the three controllers, plots; then the table over
     many layouts in the paper's units and in SI."""
@@ -240,6 +250,12 @@ def main(argv=None) -> int:
     s.add_argument("--workers", type=int)
     s.add_argument("--set", action="append", metavar="KEY=VALUE")
     s.add_argument("--out", required=True)
+    x = sub.add_parser("ssp", help="export a scenario as an SSP 1.0 archive for other engines")
+    x.add_argument("scenario")
+    x.add_argument("--controller", choices=["funnel", "distributed", "wave", "single_cell", "blend"])
+    x.add_argument("--seed", type=int)
+    x.add_argument("--set", action="append", metavar="KEY=VALUE")
+    x.add_argument("--out", required=True, help="the .ssp file to write")
     m = sub.add_parser("main", help="the main job: scenario A, three controllers, tables and plots")
     m.add_argument("--seeds", type=int, default=20)
     m.add_argument("--workers", type=int)
@@ -247,7 +263,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     try:
         return {"build": cmd_build, "run": cmd_run, "compare": cmd_compare, "sweep": cmd_sweep,
-                "main": cmd_main}[a.cmd](a)
+                "ssp": cmd_ssp, "main": cmd_main}[a.cmd](a)
     except (MorphsurfError, BuildError, GeometryError) as e:
         print(f"morphsurf: error: {e}", file=sys.stderr)
         return 2

@@ -240,3 +240,33 @@ def test_compare_writes_table_and_plot(tmp_path, capsys):
     assert data["seeds"] == [0, 1] and len(data["times"]["funnel"]) == 2
     assert (tmp_path / "compare.png").stat().st_size > 10000
     assert "paper_grid_si [SI units], 2 layouts" in capsys.readouterr().out
+
+
+def test_ssp_export_runs_in_fmpys_ssp_runner_like_our_jacobi_master(tmp_path):
+    """Cross-engine check: the exported SSP validates against the SSP 1.0 schema and FMPy's
+    own SSP runner (single rate, Jacobi coupling, connectors starting at 0) gives the same
+    object trajectories as our master in Jacobi mode, bit for bit. The funnel law is used
+    because it does not read the positions, which FMPy's runner feeds as 0 in its first step."""
+    from fmpy.ssp.ssd import read_ssd
+    from fmpy.ssp.simulation import simulate_ssp
+
+    over = ["controller.law='funnel'", "run.stop_time=8.0", "run.method='jacobi'"]
+    assert cli(["ssp", "paper_grid_si", "--seed", "2", "--set", *over[:1], "--set", over[1],
+                "--set", over[2], "--out", str(tmp_path / "a.ssp")]) == 0
+    ssd = read_ssd(str(tmp_path / "a.ssp"))  # schema-validated
+    assert sorted(c.name for c in ssd.system.elements) == ["actuators", "controller", "plant"]
+    res = simulate_ssp(str(tmp_path / "a.ssp"), stop_time=8.0, step_size=1 / 11)
+    sc = load("paper_grid_si").with_overrides(over)
+    r = system.run(sc, seed=2, mode="inprocess")
+    # FMPy accumulates `time += step_size` and runs while time < stop: 89 steps for 88 ticks
+    assert len(res) == 89
+    n = 88
+    for f, arr in (("x", r.x), ("y", r.y)):
+        theirs = np.array([res[f"plant.obj[{k}].{f}"] for k in range(1, 21)]).T[:n]
+        # FMPy's row k holds the values after its step k (time column = step start)
+        assert np.max(np.abs(theirs - arr[1:n + 1])) <= 1e-12
+
+
+def test_ssp_export_refuses_a_camera_scenario(tmp_path, capsys):
+    assert cli(["ssp", "prototype_t", "--out", str(tmp_path / "t.ssp")]) == 2
+    assert "measurement.rate_hz = 0" in capsys.readouterr().err

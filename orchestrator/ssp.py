@@ -1,0 +1,98 @@
+"""Export a scenario as an SSP 1.0 archive (SystemStructure.ssd + the three FMUs) for other
+engines (FMPy's SSP runner, Ecos, OMSimulator).
+
+The FMUs are built with every parameter of the run as its start value (object positions of
+the chosen layout included), and the same values are written as inline parameter bindings,
+so engines that ignore bindings and engines that apply them run the same experiment.
+"""
+from __future__ import annotations
+
+import tempfile
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+from fmus.build import build_all
+
+from .component import ConfigError
+from .scenario import Scenario, initial_positions, timing
+from . import system
+
+__all__ = ["export_ssp"]
+
+NS = {
+    "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
+    "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
+    "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
+}
+for _p, _u in NS.items():
+    ET.register_namespace(_p, _u)
+
+_INTEGER = {"law", "Ir", "Jr", "exit_side"}
+
+
+def _q(prefix: str, tag: str) -> str:
+    return f"{{{NS[prefix]}}}{tag}"
+
+
+def export_ssp(sc: Scenario, out: str | Path, seed: int | None = None) -> Path:
+    """Write ``out`` (.ssp) for scenario ``sc`` with the layout of ``seed``; returns the path."""
+    if sc["measurement.rate_hz"] > 0:
+        raise ConfigError(f"{sc.name}: SSP export needs measurement.rate_hz = 0 (the camera "
+                          "model is an in-process component, not an FMU)")
+    out = Path(out)
+    seed = sc["run.seed"] if seed is None else seed
+    x0, y0 = initial_positions(sc, seed)
+    params = system.parameters_of(sc, x0, y0)
+    st = system.structure_of(sc)
+    st["x0"], st["y0"] = [float(v) for v in x0], [float(v) for v in y0]
+    merged = {}
+    for p in params.values():
+        merged.update({k: v for k, v in p.items() if not k.startswith("obj[")})
+    st["params"] = merged
+    tm = timing(sc)
+    with tempfile.TemporaryDirectory(prefix="msurf_ssp_") as tmp:
+        paths = build_all(st, tmp)
+        comps, conns, _ = system.assemble(sc, "fmu", paths)
+        root = ET.Element(_q("ssd", "SystemStructureDescription"),
+                          {"version": "1.0", "name": sc.name,
+                           "description": f"{sc['description']} — layout seed {seed}, "
+                                          f"{sc['units']} units, base step {tm.base_step!r} s"})
+        sysel = ET.SubElement(root, _q("ssd", "System"), {"name": sc.name})
+        elements = ET.SubElement(sysel, _q("ssd", "Elements"))
+        used = {}
+        for c in conns:
+            for comp, var in (c.src_parts, c.dst_parts):
+                used.setdefault(comp, {})[var] = "output" if (comp, var) == c.src_parts else "input"
+        for name in ("controller", "actuators", "plant"):
+            ce = ET.SubElement(elements, _q("ssd", "Component"),
+                               {"name": name, "type": "application/x-fmu-sharedlibrary",
+                                "source": f"resources/{paths[name].name}"})
+            cons = ET.SubElement(ce, _q("ssd", "Connectors"))
+            for var, kind in used.get(name, {}).items():
+                cn = ET.SubElement(cons, _q("ssd", "Connector"), {"name": var, "kind": kind})
+                ET.SubElement(cn, _q("ssc", "Real"))
+            pb = ET.SubElement(ET.SubElement(ce, _q("ssd", "ParameterBindings")), _q("ssd", "ParameterBinding"))
+            ps = ET.SubElement(ET.SubElement(pb, _q("ssd", "ParameterValues")), _q("ssv", "ParameterSet"),
+                               {"version": "1.0", "name": f"{name}_parameters"})
+            plist = ET.SubElement(ps, _q("ssv", "Parameters"))
+            for k, v in params[name].items():
+                pe = ET.SubElement(plist, _q("ssv", "Parameter"), {"name": k})
+                if k in _INTEGER:
+                    ET.SubElement(pe, _q("ssv", "Integer"), {"value": str(int(v))})
+                else:
+                    ET.SubElement(pe, _q("ssv", "Real"), {"value": repr(float(v))})
+        connections = ET.SubElement(sysel, _q("ssd", "Connections"))
+        for c in conns:
+            (se, sv), (de, dv) = c.src_parts, c.dst_parts
+            ET.SubElement(connections, _q("ssd", "Connection"),
+                          {"startElement": se, "startConnector": sv, "endElement": de, "endConnector": dv})
+        ET.SubElement(root, _q("ssd", "DefaultExperiment"),
+                      {"startTime": "0.0", "stopTime": repr(tm.stop_time)})
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+            z.writestr("SystemStructure.ssd",
+                       ET.tostring(root, encoding="UTF-8", xml_declaration=True))
+            for p in paths.values():
+                z.write(p, f"resources/{p.name}")
+    return out
