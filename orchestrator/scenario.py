@@ -87,6 +87,7 @@ _SCHEMA = {
     "controller.exit_tilt": (float, 0.0, lambda v: None if 0 <= v < 1 else "must be in [0, 1)"),
     "controller.target_point": (list, None, None),
     "controller.blend": (float, 0.5, _unit),
+    "controller.predict": (float, 0.0, _nonneg),
     "controller.target_tolerance": (float, 0.0, _nonneg),
     "measurement.rate_hz": (float, 0.0, _nonneg),
     "measurement.noise": (float, 0.0, _nonneg),

@@ -53,6 +53,7 @@ def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
     ctrl = {"law": LAWS[c["law"]], "Ir": c["reference"][0], "Jr": c["reference"][1],
             "exit_side": _exit_side(sc.data), "W": s["W"], "L": s["L"], "stroke": s["stroke"],
             "a": c["a"], "period": 1.0 / c["rate_hz"], "exit_tilt": c["exit_tilt"], "blend": c["blend"],
+            "predict": c["predict"],
             "xr": xr, "yr": yr, **{k: c[k] for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy")}}
     return {"plant": plant, "actuators": act, "controller": ctrl}
 

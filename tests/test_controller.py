@@ -235,3 +235,20 @@ def test_blend_is_the_convex_combination_of_funnel_and_wave():
     np.testing.assert_allclose(d2, [0.0, -0.25 * 0.4 / 3, -0.25 * 0.4 / 3 - 0.75 * 0.4,
                                     -0.25 * 0.4 / 3], rtol=0, atol=1e-15)
     assert Z.min() >= -1e-15 and Z.max() <= 1.0 + 1e-15
+
+
+def test_predicted_occupancy_looks_ahead_by_predict_times_velocity():
+    """S(5,4), reference C(3,1), W = L = 1: an object at x = 0.9 moving +x at 1 m/s lies in
+    column 1 now and in column 2 after 0.5 s; with predict = 0.5 s the wave inclines column 2."""
+    g = Grid(5, 4)
+    now = ControlParams(law="wave", Ir=3, Jr=1, a=0.5)
+    ahead = ControlParams(law="wave", Ir=3, Jr=1, a=0.5, predict=0.5)
+    _, d_now, _ = command(g, now, [0.9], [0.5], [1.0], [0.0])
+    _, d_ahead, _ = command(g, ahead, [0.9], [0.5], [1.0], [0.0])
+    np.testing.assert_allclose(d_now, [0.5, 0, 0, 0, 0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(d_ahead, [0, 0.5, 0, 0, 0], rtol=0, atol=1e-15)
+    # the look-ahead is clipped to the surface: a fast object near the edge stays on the grid
+    _, d_edge, _ = command(g, ahead, [4.9], [0.5], [10.0], [0.0])
+    np.testing.assert_allclose(d_edge, [0, 0, 0, 0, -0.5], rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="predict"):
+        ControlParams(law="wave", Ir=3, Jr=1, predict=-1.0).validate(g)

@@ -270,3 +270,13 @@ def test_ssp_export_runs_in_fmpys_ssp_runner_like_our_jacobi_master(tmp_path):
 def test_ssp_export_refuses_a_camera_scenario(tmp_path, capsys):
     assert cli(["ssp", "prototype_t", "--out", str(tmp_path / "t.ssp")]) == 2
     assert "measurement.rate_hz = 0" in capsys.readouterr().err
+
+
+def test_look_ahead_makes_the_wave_settle_under_lag():
+    """Beyond the paper: with tau = 0.5 s the plain wave fails in most layouts (test above);
+    looking ahead by predict = 0.5 s it settles in all 3, within 100 s."""
+    sc = load("paper_grid_si").with_overrides({"actuators.tau": 0.5, "run.plant_substeps": 2,
+                                               "run.stop_time": 150.0, "controller.predict": 0.5})
+    st = ex.compare(sc, [0, 1, 2], "inprocess", laws=("wave",))[0]
+    assert st.never == 0
+    assert max(st.times) < 100.0

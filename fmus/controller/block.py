@@ -48,6 +48,8 @@ class ControllerBlock(Block):
             self.add(name, "parameter", p.get(name, getattr(d, name)), unit, "single-cell law: " + what)
         self.add("exit_tilt", "parameter", p.get("exit_tilt", d.exit_tilt), "one",
                  "share of the stroke tilting the reference cell towards its exit")
+        self.add("predict", "parameter", p.get("predict", d.predict), "time",
+                 "look-ahead horizon of the occupancy of distributed/wave/blend (0: the paper's laws)")
         self.add("blend", "parameter", p.get("blend", d.blend), "one",
                  "law 'blend': share of the stroke laid out as the static funnel (rest: wave)")
         for name, unit, what in (("x", "length", "measured x position"), ("y", "length", "measured y position"),
@@ -77,7 +79,7 @@ class ControllerBlock(Block):
             Ir=self.param(buf, "Ir", integer=True), Jr=self.param(buf, "Jr", integer=True),
             stroke=self.param(buf, "stroke"), a=self.param(buf, "a"),
             **{k: self.param(buf, k) for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy", "xr", "yr",
-                                                 "exit_tilt", "blend")},
+                                                 "exit_tilt", "blend", "predict")},
             exit_side=self.param(buf, "exit_side", integer=True))
         try:
             p.validate(self.grid)

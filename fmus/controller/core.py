@@ -45,6 +45,11 @@ class ControlParams:
         lowest node is at 0).
     exit_tilt : float
         Share of the stroke used to tilt the reference cell towards its exit, in [0, 1).
+    predict : float
+        Beyond the paper: horizon [s] over which distributed, wave and blend look ahead: a
+        column/row counts as occupied where an object will be at x + predict·vx (y likewise).
+        Matching it to the actuator lag keeps the dynamic laws settling under lag; 0 is the
+        paper's law.
     blend : float
         Law 'blend' (beyond the paper): share beta of each side's stroke laid out as the
         static funnel, the rest (1 - beta) as the wave. The funnel part keeps a restoring slope
@@ -67,6 +72,7 @@ class ControlParams:
     exit_side: int = 0
     exit_tilt: float = 0.0
     blend: float = 0.5
+    predict: float = 0.0
 
     def validate(self, grid: Grid) -> None:
         """Raise ValueError naming the parameter that is out of range for ``grid``."""
@@ -85,6 +91,8 @@ class ControlParams:
             raise ValueError(f"exit_side must be 0 (none) or 1..4 (W, E, S, N), got {self.exit_side!r}")
         if not (0.0 <= self.exit_tilt < 1.0):
             raise ValueError(f"exit_tilt must be in [0, 1), got {self.exit_tilt!r}")
+        if not (np.isfinite(self.predict) and self.predict >= 0.0):
+            raise ValueError(f"predict must be finite and >= 0, got {self.predict!r}")
         if not (0.0 <= self.blend <= 1.0):
             raise ValueError(f"blend must be in [0, 1], got {self.blend!r}")
         if self.law == "single_cell" and (grid.n, grid.m) != (1, 1):
@@ -208,7 +216,13 @@ def command(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None):
     if p.law == "funnel":
         dz1, dz2 = funnel(grid, q)
     else:
-        cols, rows = occupied(grid, x, y, active)
+        if p.predict > 0 and vx is not None and vy is not None:
+            # occupancy where the objects will be one actuator lag ahead
+            xs = np.clip(np.asarray(x) + p.predict * np.asarray(vx), 0.0, grid.n * grid.W)
+            ys = np.clip(np.asarray(y) + p.predict * np.asarray(vy), 0.0, grid.m * grid.L)
+            cols, rows = occupied(grid, xs, ys, active)
+        else:
+            cols, rows = occupied(grid, x, y, active)
         law = {"distributed": distributed, "wave": wave, "blend": blend}[p.law]
         dz1, dz2 = law(grid, q, cols, rows)
     side = _SIDES[int(p.exit_side)]
