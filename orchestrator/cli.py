@@ -13,6 +13,7 @@ import numpy as np
 
 from fmus.build import BuildError, build_all
 from fmus.common.geometry import GeometryError
+from fmus.controller.core import LAWS
 
 from .component import MorphsurfError
 from . import experiments as ex
@@ -209,6 +210,16 @@ def cmd_main(a) -> int:
     return 0
 
 
+def _scenario_parser(sub, name: str, help: str):
+    """A sub-command on one scenario run: SCENARIO, --controller, --seed, --set."""
+    q = sub.add_parser(name, help=help)
+    q.add_argument("scenario")
+    q.add_argument("--controller", choices=sorted(LAWS))
+    q.add_argument("--seed", type=int)
+    q.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario field")
+    return q
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="morphsurf", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -226,11 +237,7 @@ def main(argv=None) -> int:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--set", action="append", metavar="KEY=VALUE")
     b.add_argument("--out", required=True)
-    r = sub.add_parser("run", help="run one scenario")
-    r.add_argument("scenario")
-    r.add_argument("--controller", choices=["funnel", "distributed", "wave", "single_cell", "blend"])
-    r.add_argument("--seed", type=int)
-    r.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario field")
+    r = _scenario_parser(sub, "run", "run one scenario")
     r.add_argument("--inprocess", action="store_true", help="run the cores without FMUs")
     r.add_argument("--out", required=True)
     c = sub.add_parser("compare", help="compare the controllers over random layouts")
@@ -250,11 +257,7 @@ def main(argv=None) -> int:
     s.add_argument("--workers", type=int)
     s.add_argument("--set", action="append", metavar="KEY=VALUE")
     s.add_argument("--out", required=True)
-    x = sub.add_parser("ssp", help="export a scenario as an SSP 1.0 archive for other engines")
-    x.add_argument("scenario")
-    x.add_argument("--controller", choices=["funnel", "distributed", "wave", "single_cell", "blend"])
-    x.add_argument("--seed", type=int)
-    x.add_argument("--set", action="append", metavar="KEY=VALUE")
+    x = _scenario_parser(sub, "ssp", "export a scenario as an SSP 1.0 archive for other engines")
     x.add_argument("--out", required=True, help="the .ssp file to write")
     m = sub.add_parser("main", help="the main job: scenario A, three controllers, tables and plots")
     m.add_argument("--seeds", type=int, default=20)

@@ -10,7 +10,7 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,7 +66,6 @@ def run_many(tasks, workers: int | None = None, label: str = "runs"):
     with ProcessPoolExecutor(workers) as ex:
         futs = {ex.submit(_task, t): i for i, t in enumerate(tasks)}
         done = 0
-        from concurrent.futures import as_completed
         for f in as_completed(futs):
             out[futs[f]] = f.result()
             done += 1
