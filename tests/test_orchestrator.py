@@ -280,3 +280,14 @@ def test_look_ahead_makes_the_wave_settle_under_lag():
     st = ex.compare(sc, [0, 1, 2], "inprocess", laws=("wave",))[0]
     assert st.never == 0
     assert max(st.times) < 100.0
+
+
+def test_look_ahead_distributed_beats_the_static_funnel_under_lag():
+    """SI, tau = 0.3 s, 8 layouts: distributed allocation with a 0.5 s look-ahead settles in
+    every layout and faster on average than the lag-immune static funnel (20 layouts gave
+    53.2 ± 4.9 s against 61.6 ± 5.9 s; the margin here is 5 %)."""
+    sc = load("paper_grid_si").with_overrides({"actuators.tau": 0.3, "run.plant_substeps": 2,
+                                               "run.stop_time": 120.0, "controller.predict": 0.5})
+    st = {s.law: s for s in ex.compare(sc, list(range(8)), "inprocess", laws=("distributed", "funnel"))}
+    assert st["distributed"].never == 0 and st["funnel"].never == 0
+    assert st["distributed"].mean() < 0.95 * st["funnel"].mean()
