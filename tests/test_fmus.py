@@ -317,3 +317,41 @@ def test_vectorised_get_real_returns_the_buffer(fmu_paths, tmp_path):
     finally:
         fmu.terminate()
         fmu.freeInstance()
+
+
+def test_fmus_run_on_their_bundled_code_with_numpy_and_the_standard_library_only(fmu_paths, tmp_path):
+    """In a fresh interpreter where the project's own packages cannot be imported, the three
+    FMUs still run: they load their bundled msurf_*_lib packages, and the modules the FMUs
+    add to the process are only those packages, pythonfmu (bundled), numpy and the stdlib."""
+    import subprocess
+    import sys as _sys
+    import textwrap
+
+    paths = {k: str(fmu_paths(k, "T")) for k in ("plant", "actuators", "controller")}
+    code = textwrap.dedent(f"""
+        import sys, importlib.abc
+        class Block(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in ("fmus", "orchestrator", "hardware"):
+                    raise ImportError("project package " + name + " must not be used by an FMU")
+        sys.meta_path.insert(0, Block())
+        import fmpy, fmpy.simulation, fmpy.fmi2, fmpy.validation
+        for p in {list(paths.values())!r}:
+            fmpy.read_model_description(p)  # the importer's own modules (lxml, ...) load here
+        before = set(sys.modules)
+        for p in {list(paths.values())!r}:
+            r = fmpy.simulate_fmu(p, stop_time=0.5, step_size=0.1)
+            assert len(r) >= 5, p
+        added = sorted({{m.split(".")[0] for m in set(sys.modules) - before}})
+        stdlib = set(sys.stdlib_module_names)
+        foreign = [m for m in added if m not in stdlib and not m.startswith("msurf_")
+                   and m not in ("numpy", "pythonfmu", "_distutils_hack")]
+        print("ADDED", added)
+        assert not foreign, foreign
+        libs = sorted(m for m in added if m.startswith("msurf_"))
+        assert {{"msurf_plant_lib", "msurf_actuators_lib", "msurf_controller_lib"}} <= set(libs), libs
+        print("OK")
+    """)
+    out = subprocess.run([_sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=tmp_path)
+    assert out.returncode == 0 and "OK" in out.stdout, out.stdout + out.stderr
