@@ -83,10 +83,13 @@ def validate(structure: dict) -> dict:
                 if not np.isfinite(v) or (v <= lo if strict else v < lo):
                     label = "l (stroke)" if name == "stroke" else name
                     raise BuildError(f"{label} must be {'>' if strict else '>='} {lo:g}, got {v!r}")
-        # let every block check the rest (exits, positions, law names)
-        from .surface_plant.block import PlantBlock, plant_structure_model
+        # the blocks check the rest of the structure (exits, mask, object count) when declared
+        from .actuator_dynamics.block import ActuatorBlock
         from .controller import core as ccore
-        plant_structure_model(s, grid.W, grid.L)
+        from .controller.block import ControllerBlock
+        from .surface_plant.block import PlantBlock
+        for block in (PlantBlock, ActuatorBlock):
+            block(s)
         if "law" in p and isinstance(p["law"], str) and p["law"] not in ccore.LAWS:
             raise BuildError(f"law must be one of {sorted(ccore.LAWS)}, got {p['law']!r}")
         if s.get("x0") is not None and s.get("y0") is not None:
@@ -94,7 +97,7 @@ def validate(structure: dict) -> dict:
             if bad.size:
                 k = int(bad[0])
                 raise BuildError(f"obj[{k + 1}] start ({s['x0'][k]:g}, {s['y0'][k]:g}) is not on a present cell")
-        PlantBlock(s)
+        ControllerBlock(s)  # after the law-name check: it maps the name to its code
     except (GeometryError, BlockError) as e:
         raise BuildError(str(e)) from None
     return s
