@@ -93,13 +93,21 @@ def cmd_run(a) -> int:
     summary = r.summary()
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     figs = plot_run(r, sc.grid(), sc["controller.reference"], out, sc["run.snapshots"], sc["length_unit"])
-    ct = r.metrics.convergence_time_s
     print(f"{sc.name} [{sc['units']} units] law={sc['controller.law']} seed={seed} mode={r.mode}: "
-          + (f"converged in {ct:.2f} s" if ct is not None else f"did not converge within {r.time[-1]:g} s")
+          + _verdict(r)
           + f"; {r.metrics.delivered} delivered; wall {r.wall_time:.2f} s "
           f"({summary['real_time_factor']:.0f}x real time)")
     print(f"wrote {out / 'results.csv'}, {out / 'summary.json'}, " + ", ".join(str(f) for f in figs))
     return 0
+
+
+def _verdict(r) -> str:
+    """One phrase: converged at which time, or why not (docs/metrics.md)."""
+    m = r.metrics
+    if m.converged:
+        return f"converged in {m.convergence_time_s:.2f} s (at rest from {m.rest_time_s:.2f} s)"
+    return (f"not converged within {r.time[-1]:g} s: {m.verdict} (fastest object "
+            f"{m.final_max_speed:.3g} {r.scenario['length_unit']}/s, bound {m.speed_bound:.3g})")
 
 
 def _table(sc, stats, title):
@@ -139,14 +147,15 @@ def cmd_sweep(a) -> int:
     rows = []
     for (law, tau), st in sweep.items():
         rows.append({"law": law, "tau_s": tau, "slew": a.slew or 0.0, "runs": len(st.times),
-                     "mean_s": st.mean(), "never_settled": st.never,
-                     "share_never": st.never / len(st.times), "max_nonplanarity": st.nonplanarity})
+                     "settled": st.settled, "mean_settled_s": st.mean(),
+                     "share_not_settled": st.never / len(st.times), "max_nonplanarity": st.nonplanarity})
     ex.write_table(rows, out / "lag_sweep.csv")
     print(f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, slew {a.slew or 'none'}")
-    print(f"{'law':<12}{'tau s':>7}{'mean s':>9}{'never':>7}{'share':>7}{'max nonplanarity':>18}")
+    print("mean s: convergence time over the settled runs only (docs/metrics.md)")
+    print(f"{'law':<12}{'tau s':>7}{'runs':>6}{'settled':>8}{'mean s':>9}{'max nonplanarity':>18}")
     for r in rows:
-        print(f"{r['law']:<12}{r['tau_s']:>7g}{r['mean_s']:>9.1f}{r['never_settled']:>7}"
-              f"{r['share_never']:>7.2f}{r['max_nonplanarity']:>18.3g}")
+        print(f"{r['law']:<12}{r['tau_s']:>7g}{r['runs']:>6}{r['settled']:>8}{r['mean_settled_s']:>9.1f}"
+              f"{r['max_nonplanarity']:>18.3g}")
     plot_lag_sweep(sweep, taus, out / "lag_sweep.png",
                    f"{sc.name} ({sc['units']}): convergence against actuator lag")
     print(f"wrote {out / 'lag_sweep.csv'}, {out / 'lag_sweep.png'}")
@@ -181,9 +190,7 @@ def cmd_main(a) -> int:
             r = system.run(s2, seed=0, mode="fmu", fmu_paths=paths, out_dir=d, progress=True)
             (d / "summary.json").write_text(json.dumps(r.summary(), indent=2))
             plot_run(r, s2.grid(), s2["controller.reference"], d, s2["run.snapshots"], s2["length_unit"])
-            ct = r.metrics.convergence_time_s
-            print(f"{name} [{sc['units']}] {law:<12} layout 0: "
-                  + (f"converged in {ct:.1f} s" if ct is not None else "did not converge")
+            print(f"{name} [{sc['units']}] {law:<12} layout 0: " + _verdict(r)
                   + f" (co-simulation wall {r.wall_time:.1f} s, {r.summary()['real_time_factor']:.0f}x real time)")
         seeds = list(range(a.seeds))
         stats = ex.compare(sc, seeds, "fmu", paths, workers=a.workers)
@@ -193,11 +200,11 @@ def cmd_main(a) -> int:
         tables[f"{name} ({sc['units']})"] = stats
         report[name] = rows
     plot_distributions(tables, out / "convergence.png", "Scenario A: convergence time over random layouts")
-    paper = {r["law"]: r["mean_s"] for r in report["paper_grid"]}
+    paper = {r["law"]: r["mean_settled_s"] for r in report["paper_grid"]}
     target = {"wave": 70.0, "distributed": 130.0, "funnel": 200.0}
     print("\npaper units vs the paper's table: " + ", ".join(
         f"{k} {paper[k]:.0f} s (paper {v:.0f} s, {100 * (paper[k] / v - 1):+.0f} %)" for k, v in target.items()))
-    si = {r["law"]: r["mean_s"] for r in report["paper_grid_si"]}
+    si = {r["law"]: r["mean_settled_s"] for r in report["paper_grid_si"]}
     order_si = " < ".join(sorted(si, key=si.get))
     print(f"SI units: fastest to slowest {order_si}. In SI, gravity is 100x stronger relative to the\n"
           "cell size than in the paper's run (lengths in cm with g = 9.81 in that unit), so objects\n"

@@ -11,7 +11,7 @@ import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -26,13 +26,24 @@ LAW_ORDER = ("wave", "distributed", "funnel")
 
 @dataclass
 class Stats:
+    """Convergence times of one law over layouts: ``times[i]`` is None when run i did not
+    converge (docs/metrics.md: at the goal and at rest for the hold time); means and spreads
+    are over the converged ("settled") runs only."""
+
     law: str
     times: list
     nonplanarity: float = 0.0
+    entry_times: list = field(default_factory=list)
+    """Time from which every object stayed at its goal, speed ignored (the metric before the
+    hold time and speed bound; for comparison only)."""
 
     @property
     def converged(self):
         return [t for t in self.times if t is not None]
+
+    @property
+    def settled(self) -> int:
+        return len(self.converged)
 
     @property
     def never(self) -> int:
@@ -44,10 +55,11 @@ class Stats:
 
     def row(self, ref_mean=None) -> dict:
         c = self.converged
-        return {"law": self.law, "runs": len(self.times), "mean_s": self.mean(),
-                "std_s": float(np.std(c)) if c else math.nan,
-                "min_s": float(min(c)) if c else math.nan, "max_s": float(max(c)) if c else math.nan,
-                "never_converged": self.never,
+        return {"law": self.law, "runs": len(self.times), "settled": self.settled,
+                "not_settled": self.never, "mean_settled_s": self.mean(),
+                "std_settled_s": float(np.std(c)) if c else math.nan,
+                "min_settled_s": float(min(c)) if c else math.nan,
+                "max_settled_s": float(max(c)) if c else math.nan,
                 "ratio_to_wave": self.mean() / ref_mean if ref_mean else math.nan,
                 "max_nonplanarity": self.nonplanarity}
 
@@ -55,7 +67,8 @@ class Stats:
 def _task(args):
     sc, seed, mode, paths = args
     r = system.run(sc, seed=seed, mode=mode, fmu_paths=paths, record_z=False)
-    return r.metrics.convergence_time_s, r.metrics.max_nonplanarity, r.wall_time
+    m = r.metrics
+    return m.convergence_time_s, m.max_nonplanarity, r.wall_time, m.entry_time_s
 
 
 def run_many(tasks, workers: int | None = None, label: str = "runs"):
@@ -85,7 +98,8 @@ def compare(sc: Scenario, seeds, mode: str = "inprocess", fmu_paths=None, laws=L
     tasks = [(sc.with_overrides({"controller.law": law}), s, mode, fmu_paths) for law in laws for s in seeds]
     res = run_many(tasks, workers, f"compare {sc.name}")
     n = len(seeds)
-    return [Stats(law, [r[0] for r in res[i * n:(i + 1) * n]], max(r[1] for r in res[i * n:(i + 1) * n]))
+    return [Stats(law, [r[0] for r in res[i * n:(i + 1) * n]], max(r[1] for r in res[i * n:(i + 1) * n]),
+                  [r[3] for r in res[i * n:(i + 1) * n]])
             for i, law in enumerate(laws)]
 
 
@@ -107,6 +121,7 @@ def lag_sweep(sc: Scenario, taus, seeds, slew: float | None = None, mode="inproc
     for (law, tau), r in zip(keys, res):
         st = out.setdefault((law, tau), Stats(law, []))
         st.times.append(r[0])
+        st.entry_times.append(r[3])
         st.nonplanarity = max(st.nonplanarity, r[1])
     return out
 
@@ -119,9 +134,13 @@ def write_table(rows: list[dict], path: Path) -> None:
 
 
 def format_table(rows: list[dict], title: str) -> str:
-    head = f"{'law':<12}{'runs':>5}{'mean s':>9}{'std s':>8}{'min s':>8}{'max s':>8}{'never':>7}{'/wave':>7}"
-    lines = [title, head, "-" * len(head)]
+    """A text table of :meth:`Stats.row` rows; times are over the settled runs only."""
+    head = (f"{'law':<12}{'runs':>5}{'settled':>8}{'mean s':>9}{'std s':>8}{'min s':>8}{'max s':>8}"
+            f"{'/wave':>7}")
+    lines = [title, "convergence times over the settled runs only (docs/metrics.md)", head,
+             "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['law']:<12}{r['runs']:>5}{r['mean_s']:>9.1f}{r['std_s']:>8.1f}{r['min_s']:>8.1f}"
-                     f"{r['max_s']:>8.1f}{r['never_converged']:>7}{r['ratio_to_wave']:>7.2f}")
+        lines.append(f"{r['law']:<12}{r['runs']:>5}{r['settled']:>8}{r['mean_settled_s']:>9.1f}"
+                     f"{r['std_settled_s']:>8.1f}{r['min_settled_s']:>8.1f}{r['max_settled_s']:>8.1f}"
+                     f"{r['ratio_to_wave']:>7.2f}")
     return "\n".join(lines)

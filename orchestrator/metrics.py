@@ -1,9 +1,9 @@
-"""Run metrics: convergence time, per-object arrival times, non-planarity, actuator travel.
+"""Run metrics: convergence verdict and time, per-object arrival times, non-planarity, travel.
 
-Convergence time is the first sample time after which every object stays inside the
-reference cell (or has been delivered through an exit) until the end of the run; for the
-single-cell law, within a tolerance of its target point. The orchestrator samples at the
-controller's instants.
+A run has converged when every object is at its goal (inside the reference cell, within the
+target tolerance of the single-cell law's point, or delivered through an exit) and at rest
+(speed at most ``run.speed_bound``) at every sample of a final stretch of at least
+``run.hold_time`` seconds; see docs/metrics.md. Samples are taken at the control instants.
 """
 from __future__ import annotations
 
@@ -13,12 +13,30 @@ import numpy as np
 
 from fmus.common.geometry import Grid
 
-__all__ = ["Metrics", "settle_time", "inside_cell", "near_point", "compute_metrics"]
+__all__ = ["Metrics", "Convergence", "settle_time", "convergence", "inside_cell", "near_point",
+           "compute_metrics", "default_speed_bound"]
+
+#: relative tolerance on sample times when comparing a stretch with the hold time
+_T_TOL = 1e-9
 
 
 @dataclass
 class Metrics:
+    """What :func:`compute_metrics` measured over one run.
+
+    ``convergence_time_s`` is None unless ``converged``; ``entry_time_s`` is the time from which
+    every object stays at its goal to the end, speed ignored (not a verdict: an object crossing
+    the target at the stop time has one).
+    """
+
+    converged: bool
+    verdict: str
     convergence_time_s: float | None
+    rest_time_s: float | None
+    entry_time_s: float | None
+    hold_time_s: float
+    speed_bound: float
+    final_max_speed: float
     arrival_times_s: list
     delivered: int
     objects: int
@@ -29,6 +47,17 @@ class Metrics:
         return asdict(self)
 
 
+@dataclass(frozen=True)
+class Convergence:
+    """Verdict of :func:`convergence`: times are None where the condition never holds to the end."""
+
+    converged: bool
+    verdict: str
+    time: float | None
+    rest_time: float | None
+    entry_time: float | None
+
+
 def settle_time(t: np.ndarray, ok: np.ndarray) -> float | None:
     """First t[i] such that ok[i:] is all True; None if ok[-1] is False."""
     ok = np.asarray(ok, bool)
@@ -36,6 +65,41 @@ def settle_time(t: np.ndarray, ok: np.ndarray) -> float | None:
         return None
     bad = np.flatnonzero(~ok)
     return float(t[0] if bad.size == 0 else t[bad[-1] + 1])
+
+
+def convergence(t, at_goal, slow, hold_time: float) -> Convergence:
+    """Convergence of a run from samples (rows = samples, columns = objects).
+
+    Parameters
+    ----------
+    t : array (n,)
+        Sample times, s, increasing.
+    at_goal, slow : bool arrays (n, K)
+        Object k is at its goal / at rest (speed at most the bound, or delivered) at sample i.
+    hold_time : float
+        s; the final stretch in which every object is at its goal and at rest must last at
+        least this long, else the run ended before it could tell and is not converged.
+
+    Returns
+    -------
+    Convergence
+        ``time`` is the entry time (from which every object stays at its goal to the end,
+        the paper's "conveys the objects to the reference cell") when converged, else None.
+    """
+    t = np.asarray(t, float)
+    at_goal = np.asarray(at_goal, bool).reshape(len(t), -1)
+    settled = at_goal & np.asarray(slow, bool).reshape(len(t), -1)
+    entry = settle_time(t, at_goal.all(axis=1))
+    rest = settle_time(t, settled.all(axis=1))
+    if entry is None:
+        return Convergence(False, "not at the goal at the end", None, None, None)
+    if rest is None:
+        return Convergence(False, "at the goal but still moving at the end", None, None, entry)
+    span = float(t[-1]) - rest
+    if span < hold_time - _T_TOL * max(1.0, hold_time):
+        return Convergence(False, f"ended {span:.3g} s after coming to rest, before the hold time "
+                           f"of {hold_time:g} s", None, rest, entry)
+    return Convergence(True, "converged", entry, rest, entry)
 
 
 def inside_cell(grid: Grid, x, y, ref) -> np.ndarray:
@@ -49,10 +113,27 @@ def near_point(x, y, point, tol) -> np.ndarray:
     return np.hypot(np.asarray(x) - point[0], np.asarray(y) - point[1]) <= tol
 
 
-def compute_metrics(t, inside, delivered, nonplanarity, travel) -> Metrics:
-    """Metrics from recorded samples (rows = samples, columns = objects): ``inside`` says where
-    an object is at its goal (reference cell, or target point for the single-cell law)."""
-    ok = np.asarray(inside, bool) | delivered
-    arrivals = [settle_time(t, ok[:, k]) for k in range(ok.shape[1])]
-    return Metrics(settle_time(t, ok.all(axis=1)), arrivals, int(delivered[-1].sum()), ok.shape[1],
-                   float(np.max(nonplanarity)), float(travel[-1]))
+def default_speed_bound(W: float, L: float) -> float:
+    """Default ``run.speed_bound``: 1 % of the smaller cell side per second (length unit / s)."""
+    return 0.01 * min(W, L)
+
+
+def compute_metrics(t, inside, delivered, nonplanarity, travel, *, vx, vy, hold_time: float,
+                    speed_bound: float) -> Metrics:
+    """Metrics from recorded samples (rows = samples, columns = objects).
+
+    ``inside`` says where an object is at its goal (reference cell, or target point for the
+    single-cell law); ``delivered`` objects are at their goal and at rest. ``vx``, ``vy`` are
+    velocities in length unit / s, ``speed_bound`` in the same unit, ``hold_time`` in s.
+    """
+    delivered = np.asarray(delivered, bool)
+    at_goal = np.asarray(inside, bool) | delivered
+    speed = np.hypot(vx, vy)
+    slow = delivered | (speed <= speed_bound)
+    c = convergence(t, at_goal, slow, hold_time)
+    arrivals = [settle_time(t, at_goal[:, k]) for k in range(at_goal.shape[1])]
+    moving = np.where(delivered[-1], 0.0, speed[-1])
+    return Metrics(c.converged, c.verdict, c.time, c.rest_time, c.entry_time, float(hold_time),
+                   float(speed_bound), float(moving.max()) if moving.size else 0.0, arrivals,
+                   int(delivered[-1].sum()), at_goal.shape[1], float(np.max(nonplanarity)),
+                   float(travel[-1]))

@@ -84,7 +84,7 @@ def plot_distributions(tables: dict[str, list], path: Path, title: str) -> Path:
     fig, axs = plt.subplots(1, len(tables), figsize=(5 * len(tables), 4), squeeze=False)
     for a, (name, stats) in zip(axs[0], tables.items()):
         data = [s.converged or [np.nan] for s in stats]
-        a.boxplot(data, tick_labels=[f"{s.law}\n(never {s.never})" for s in stats])
+        a.boxplot(data, tick_labels=[f"{s.law}\n({s.settled}/{len(s.times)} settled)" for s in stats])
         for i, d in enumerate(data):
             a.plot(np.full(len(d), i + 1) + np.random.default_rng(0).uniform(-0.08, 0.08, len(d)), d,
                    ".", alpha=0.5)
@@ -99,7 +99,7 @@ def plot_distributions(tables: dict[str, list], path: Path, title: str) -> Path:
 
 
 def plot_lag_sweep(sweep: dict, taus, path: Path, title: str) -> Path:
-    """Mean convergence time and share of never-settled layouts against actuator tau."""
+    """Mean convergence time of settled layouts and share of unsettled ones against actuator tau."""
     order = ("wave", "distributed", "funnel", "blend")
     laws = sorted({k[0] for k in sweep}, key=lambda s: order.index(s) if s in order else 9)
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
@@ -114,7 +114,7 @@ def plot_lag_sweep(sweep: dict, taus, path: Path, title: str) -> Path:
         a.grid(alpha=0.3)
         a.legend()
     ax[0].set_ylabel("mean convergence time of settled layouts [s]")
-    ax[1].set_ylabel("share of layouts that never settle")
+    ax[1].set_ylabel("share of layouts not settled (docs/metrics.md)")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -98,6 +98,10 @@ _SCHEMA = {
     "run.seed": (int, 0, None),
     "run.record_every": (int, 1, lambda v: None if v >= 1 else "must be >= 1"),
     "run.snapshots": (list, [0.0, 10.0, 30.0, 60.0], None),
+    # convergence (docs/metrics.md): every object at its goal and at rest for hold_time s;
+    # speed_bound in length unit / s, default 1 % of the smaller cell side per second
+    "run.hold_time": (float, 5.0, _nonneg),
+    "run.speed_bound": (float, None, _pos),
     "run.settle_note": (str, "", None),
 }
 _SECTIONS = {"surface", "objects", "actuators", "controller", "measurement", "run"}
@@ -214,6 +218,10 @@ def validate(data: dict, source: str = "scenario") -> Scenario:
             raise ScenarioError(f"{source}: surface.exits[{k}] = {e!r} needs I, J and side")
     if o["mu_k"] > o["mu_s"]:
         raise ScenarioError(f"{source}: objects.mu_k = {o['mu_k']} must not exceed objects.mu_s = {o['mu_s']}")
+    r = data["run"]
+    if r["hold_time"] > r["stop_time"]:
+        raise ScenarioError(f"{source}: run.hold_time = {r['hold_time']!r} s must not exceed "
+                            f"run.stop_time = {r['stop_time']!r} s (no run could converge)")
     timing(sc)  # rates must fit one base step
     return sc
 

@@ -22,7 +22,7 @@ from .component import ConfigError
 from .fmu_component import FmuComponent
 from .inprocess import BlockComponent, Camera
 from .master import Connection, CosimConfig, Cosimulation
-from .metrics import Metrics, compute_metrics, inside_cell, near_point
+from .metrics import Metrics, compute_metrics, default_speed_bound, inside_cell, near_point
 from .observers import CsvRecorder, MemoryRecorder, ProgressBar
 from .scenario import Scenario, _exit_side, initial_positions, timing
 
@@ -178,7 +178,11 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
         inside = near_point(cols["x"], cols["y"], (c["xr"], c["yr"]), tol)
     else:
         inside = inside_cell(g, cols["x"], cols["y"], sc["controller.reference"])
-    metrics = compute_metrics(rec.time, inside, cols["delivered"] > 0.5, V[:, 5 * K], V[:, 5 * K + 1])
+    vbound = sc["run.speed_bound"] or default_speed_bound(g.W, g.L)
+    resolved["run"]["speed_bound"] = vbound
+    metrics = compute_metrics(rec.time, inside, cols["delivered"] > 0.5, V[:, 5 * K], V[:, 5 * K + 1],
+                              vx=cols["vx"], vy=cols["vy"], hold_time=sc["run.hold_time"],
+                              speed_bound=vbound)
     return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
                      cols["delivered"] > 0.5, zrec.time if zrec else np.array([]),
                      zrec.values if zrec else np.zeros((0, len(z_names))), wall, mode, status,
