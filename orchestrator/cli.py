@@ -77,19 +77,25 @@ def _scenario(a):
 def cmd_run(a) -> int:
     from .plots import plot_run
 
-    sc = _scenario(a)
+    from .ssp_run import scenario_of
+
+    ssp = _ssp_argument(a)  # an SSP archive runs as its SSD says (docs/hosts.md)
+    sc = scenario_of(ssp) if ssp else _scenario(a)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     paths = None
-    if not a.inprocess:
+    if not a.inprocess and ssp is None:
         paths = system.build_fmus(sc, out / "fmus")
     seed = sc["run.seed"] if a.seed is None else a.seed
     try:
         r = system.run(sc, seed=seed, mode="inprocess" if a.inprocess else "fmu", fmu_paths=paths,
-                       out_dir=out, progress=True)
+                       out_dir=out, progress=True, ssp=ssp)
     except KeyboardInterrupt:
         print(f"interrupted: partial results in {out / 'results.csv'}", file=sys.stderr)
         return 130
+    finally:
+        if ssp is not None:
+            ssp.close()
     summary = r.summary()
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     figs = plot_run(r, sc.grid(), sc["controller.reference"], out, sc["run.snapshots"], sc["length_unit"])
@@ -108,6 +114,20 @@ def _verdict(r) -> str:
         return f"converged in {m.convergence_time_s:.2f} s (at rest from {m.rest_time_s:.2f} s)"
     return (f"not converged within {r.time[-1]:g} s: {m.verdict} (fastest object "
             f"{m.final_max_speed:.3g} {r.scenario['length_unit']}/s, bound {m.speed_bound:.3g})")
+
+
+def _ssp_argument(a):
+    """The opened archive when SCENARIO names a .ssp file, else None."""
+    if not str(a.scenario).endswith(".ssp"):
+        return None
+    from .ssp_run import open_ssp
+
+    for opt, val in (("--set", a.set), ("--controller", a.controller), ("--seed", a.seed),
+                     ("--inprocess", a.inprocess)):
+        if val:
+            raise MorphsurfError(f"{opt} does not apply to an SSP archive ({a.scenario}): its "
+                                 "FMUs carry their parameters; export another with 'morphsurf ssp'")
+    return open_ssp(a.scenario)
 
 
 def _table(sc, stats, title):
@@ -244,7 +264,7 @@ def main(argv=None) -> int:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--set", action="append", metavar="KEY=VALUE")
     b.add_argument("--out", required=True)
-    r = _scenario_parser(sub, "run", "run one scenario")
+    r = _scenario_parser(sub, "run", "run one scenario, or an SSP archive (.ssp) as its SSD says")
     r.add_argument("--inprocess", action="store_true", help="run the cores without FMUs")
     r.add_argument("--out", required=True)
     c = sub.add_parser("compare", help="compare the controllers over random layouts")

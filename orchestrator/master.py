@@ -16,6 +16,7 @@ from .component import Component, ConfigError, Handle
 __all__ = ["Connection", "CosimConfig", "Cosimulation", "split_name"]
 
 METHODS = ("gauss-seidel", "jacobi")
+TRANSFERS = ("every-tick", "common-ticks")
 
 
 def split_name(qualified: str) -> tuple[str, str]:
@@ -75,6 +76,12 @@ class CosimConfig:
         Stepping order within a tick (all components, each once); default: as given.
     method : {"gauss-seidel", "jacobi"}
         Coupling algorithm.
+    transfer : {"every-tick", "common-ticks"}
+        When a connection carries a value (Jacobi only). "every-tick": at every tick, so a
+        component's new outputs reach faster components from the next tick on (as Ecos and
+        FMPy do). "common-ticks": only at ticks that are multiples of the lcm of the two
+        components' decimations, i.e. when both have completed their macro steps (libcosim's
+        fixed-step algorithm); in between, the input holds the last carried value.
     """
 
     base_step: float
@@ -83,6 +90,7 @@ class CosimConfig:
     decimation: dict[str, int] = field(default_factory=dict)
     order: list[str] | None = None
     method: str = "gauss-seidel"
+    transfer: str = "every-tick"
 
     def stop_tick(self) -> int:
         """Number of ticks from start to stop; ConfigError if not an integer."""
@@ -172,6 +180,10 @@ class Cosimulation:
         self.stop_tick = config.stop_tick()
         if config.method not in METHODS:
             raise ConfigError(f"method must be one of {METHODS}, got {config.method!r}")
+        if config.transfer not in TRANSFERS:
+            raise ConfigError(f"transfer must be one of {TRANSFERS}, got {config.transfer!r}")
+        if config.transfer != "every-tick" and config.method != "jacobi":
+            raise ConfigError(f"transfer {config.transfer!r} needs method 'jacobi'")
         for name, d in config.decimation.items():
             self._component(name, "decimation")
             if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 1:
@@ -191,6 +203,7 @@ class Cosimulation:
         self._set_up = False
         self._closed = False
         self._started_observers: list = []
+        self._carried: dict = {}  # transfer -> the value it last carried ("common-ticks")
 
     # -- set-up ----------------------------------------------------------------------------
     def _component(self, name: str, where: str) -> Component:
@@ -326,7 +339,9 @@ class Cosimulation:
         self.setup()
         n = max(0, min(int(n), self.stop_tick - self.tick))
         try:
-            if self.config.method == "jacobi":
+            if self.config.transfer == "common-ticks":
+                self._run_jacobi_common(n)
+            elif self.config.method == "jacobi":
                 self._run_jacobi(n)
             else:
                 self._run_gauss_seidel(n)
@@ -367,6 +382,29 @@ class Cosimulation:
                 for tr, v in zip(e.inbound, vals):
                     comp.set_inputs(tr.in_handle, v)
                 comp.do_step(t, e.h)
+            self.tick = k + 1
+            t_next = cfg.tick_time(k + 1)
+            for f in tick_obs:
+                f(k + 1, t_next)
+
+    def _run_jacobi_common(self, n: int) -> None:
+        entries, stop, cfg = self._entries, self.stop_tick, self.config
+        tick_obs = [o.on_tick for o in self.observers if hasattr(o, "on_tick")]
+        dec = {e.comp.name: e.d for e in entries}
+        carried = self._carried
+        for _ in range(n):
+            k = self.tick
+            t = cfg.tick_time(k)
+            for e in entries:
+                for tr in e.inbound:
+                    if not k % math.lcm(dec[tr.src.name], e.d) or tr not in carried:
+                        carried[tr] = np.array(tr.src.get_outputs(tr.out_handle), dtype=float)
+            for e in entries:
+                if k % e.d or k + e.d > stop:
+                    continue
+                for tr in e.inbound:
+                    e.comp.set_inputs(tr.in_handle, carried[tr])
+                e.comp.do_step(t, e.h)
             self.tick = k + 1
             t_next = cfg.tick_time(k + 1)
             for f in tick_obs:

@@ -1,12 +1,23 @@
 """Export a scenario as an SSP 1.0 archive (SystemStructure.ssd + the three FMUs) for other
-engines (FMPy's SSP runner, Ecos, OMSimulator).
+engines (FMPy's SSP runner, Ecos, libcosim) and for ``morphsurf run system.ssp``.
 
-The FMUs are built with every parameter of the run as its start value (object positions of
-the chosen layout included), and the same values are written as inline parameter bindings,
-so engines that ignore bindings and engines that apply them run the same experiment.
+Every engine must run the same experiment from the archive alone, whatever it does with the
+SSD (see docs/hosts.md):
+
+- the FMUs are built with every parameter of the run as its start value (the layout's object
+  positions included), so an engine that ignores parameter bindings (FMPy) runs the same;
+- the same values are written as inline bindings in one parameter set, named
+  :data:`PARAMETER_SET` in every component, because Ecos applies one set *by name* to all
+  components at initialisation and libcosim applies the first (or the named) set;
+- each component carries its communication step as an ``osp:StepSizeHint`` annotation and the
+  DefaultExperiment the base step as an ``osp:FixedStepAlgorithm``, the annotations from which
+  libcosim and Ecos derive their decimation factors (multi-rate);
+- ``resources/morphsurf.json`` holds the resolved scenario and layout, so ``morphsurf run``
+  can compute the same metrics and plots as for a scenario file.
 """
 from __future__ import annotations
 
+import json
 import tempfile
 import zipfile
 from pathlib import Path
@@ -18,13 +29,20 @@ from .component import ConfigError
 from .scenario import Scenario, initial_positions, timing
 from . import system
 
-__all__ = ["export_ssp"]
+__all__ = ["export_ssp", "PARAMETER_SET", "OSP_ANNOTATION", "SCENARIO_RESOURCE"]
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
     "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
     "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
+    "osp": "http://opensimulationplatform.com/SSP/OSPAnnotations",
 }
+OSP_ANNOTATION = "com.opensimulationplatform"
+"""Annotation type under which libcosim and Ecos read step sizes."""
+PARAMETER_SET = "morphsurf"
+"""Name of the one parameter set every component's binding uses (Ecos: ``--parameterSet``)."""
+SCENARIO_RESOURCE = "resources/morphsurf.json"
+"""Archive member with the resolved scenario, the layout seed and the step plan."""
 for _p, _u in NS.items():
     ET.register_namespace(_p, _u)
 
@@ -51,6 +69,7 @@ def export_ssp(sc: Scenario, out: str | Path, seed: int | None = None) -> Path:
         merged.update({k: v for k, v in p.items() if not k.startswith("obj[")})
     st["params"] = merged
     tm = timing(sc)
+    steps = {"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
     with tempfile.TemporaryDirectory(prefix="msurf_ssp_") as tmp:
         paths = build_all(st, tmp)
         comps, conns, _ = system.assemble(sc, "fmu", paths)
@@ -74,7 +93,7 @@ def export_ssp(sc: Scenario, out: str | Path, seed: int | None = None) -> Path:
                 ET.SubElement(cn, _q("ssc", "Real"))
             pb = ET.SubElement(ET.SubElement(ce, _q("ssd", "ParameterBindings")), _q("ssd", "ParameterBinding"))
             ps = ET.SubElement(ET.SubElement(pb, _q("ssd", "ParameterValues")), _q("ssv", "ParameterSet"),
-                               {"version": "1.0", "name": f"{name}_parameters"})
+                               {"version": "1.0", "name": PARAMETER_SET})
             plist = ET.SubElement(ps, _q("ssv", "Parameters"))
             for k, v in params[name].items():
                 pe = ET.SubElement(plist, _q("ssv", "Parameter"), {"name": k})
@@ -82,17 +101,32 @@ def export_ssp(sc: Scenario, out: str | Path, seed: int | None = None) -> Path:
                     ET.SubElement(pe, _q("ssv", "Integer"), {"value": str(int(v))})
                 else:
                     ET.SubElement(pe, _q("ssv", "Real"), {"value": repr(float(v))})
+            _osp_annotation(ce, "StepSizeHint", {"value": repr(steps[name] * tm.base_step)})
         connections = ET.SubElement(sysel, _q("ssd", "Connections"))
         for c in conns:
             (se, sv), (de, dv) = c.src_parts, c.dst_parts
             ET.SubElement(connections, _q("ssd", "Connection"),
                           {"startElement": se, "startConnector": sv, "endElement": de, "endConnector": dv})
-        ET.SubElement(root, _q("ssd", "DefaultExperiment"),
-                      {"startTime": "0.0", "stopTime": repr(tm.stop_time)})
+        de = ET.SubElement(root, _q("ssd", "DefaultExperiment"),
+                           {"startTime": "0.0", "stopTime": repr(tm.stop_time)})
+        alg = _osp_annotation(de, "Algorithm", {})
+        ET.SubElement(alg, _q("osp", "FixedStepAlgorithm"), {"baseStepSize": repr(tm.base_step)})
+        meta = {"scenario": json.loads(json.dumps(sc.data)), "seed": seed,
+                "x0": [float(v) for v in x0], "y0": [float(v) for v in y0],
+                "base_step": tm.base_step, "stop_time": tm.stop_time, "decimation": steps,
+                "order": [n for n in ("controller", "actuators", "plant")]}
         out.parent.mkdir(parents=True, exist_ok=True)
         with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
             z.writestr("SystemStructure.ssd",
                        ET.tostring(root, encoding="UTF-8", xml_declaration=True))
+            z.writestr(SCENARIO_RESOURCE, json.dumps(meta, indent=1))
             for p in paths.values():
                 z.write(p, f"resources/{p.name}")
     return out
+
+
+def _osp_annotation(parent: ET.Element, tag: str, attrs: dict) -> ET.Element:
+    """Append ``ssd:Annotations/ssc:Annotation[type=OSP]/osp:TAG`` to ``parent``; return the tag."""
+    ann = ET.SubElement(ET.SubElement(parent, _q("ssd", "Annotations")), _q("ssc", "Annotation"),
+                        {"type": OSP_ANNOTATION})
+    return ET.SubElement(ann, _q("osp", tag), attrs)

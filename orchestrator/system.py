@@ -124,22 +124,34 @@ class RunResult:
 
 
 def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: dict | None = None,
-        out_dir: str | Path | None = None, progress: bool = False, record_z: bool = True) -> RunResult:
-    """Run a scenario once; with ``out_dir``, stream ``results.csv`` there as it goes."""
+        out_dir: str | Path | None = None, progress: bool = False, record_z: bool = True,
+        ssp=None, transfer: str = "every-tick") -> RunResult:
+    """Run a scenario once; with ``out_dir``, stream ``results.csv`` there as it goes.
+
+    With ``ssp`` (an :class:`~orchestrator.ssp_run.SspSystem` whose ``meta`` holds ``sc``), the
+    archive's FMUs, connections, parameter set and step sizes are run instead of the scenario's
+    own assembly (mode "ssp"); ``transfer`` is the master's transfer rule (see CosimConfig).
+    """
     seed = sc["run.seed"] if seed is None else seed
     x0, y0 = initial_positions(sc, seed)
     tm = timing(sc)
-    comps, conns, order = assemble(sc, mode, fmu_paths)
-    params = parameters_of(sc, x0, y0)
+    if ssp is None:
+        comps, conns, order = assemble(sc, mode, fmu_paths)
+        params = parameters_of(sc, x0, y0)
+        dec = {"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
+        if "camera" in comps:
+            dec["camera"] = tm.dec_camera
+    else:
+        mode = "ssp"
+        comps = {n: FmuComponent(p, name=n) for n, p in ssp.fmus.items()}
+        conns, params, dec = ssp.connections, ssp.parameters, ssp.decimation(tm.base_step)
+        order = [n for n in ssp.meta.get("order", []) if n in comps] or list(comps)
     for name, p in params.items():
         comps[name].set_parameters(p)
     K = len(x0)
     g = sc.grid()
-    dec = {"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
-    if "camera" in comps:
-        dec["camera"] = tm.dec_camera
     cfg = CosimConfig(base_step=tm.base_step, stop_time=tm.stop_time, decimation=dec, order=order,
-                      method=sc["run.method"])
+                      method=sc["run.method"], transfer=transfer)
     names = [f"plant.obj[{k}].{f}" for f in _FIELDS for k in range(1, K + 1)]
     extra_names = ["plant.max_nonplanarity", "actuators.travel", "actuators.max_error"]
     every = sc["run.record_every"]

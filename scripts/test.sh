@@ -3,5 +3,6 @@
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$here/scripts/setup.sh"
+bash "$here/scripts/install_test_deps.sh"
 cd "$here"
 exec .venv/bin/python -m pytest "$@"

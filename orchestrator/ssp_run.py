@@ -1,0 +1,232 @@
+"""Read an SSP 1.0 archive and run it in our own multi-rate master.
+
+The SSD alone decides what runs: its components (FMUs), connections, the parameter set bound
+to each component and the step sizes of the OSP annotations (the same ones libcosim and Ecos
+read). ``morphsurf run system.ssp`` uses this; for an archive written by ``morphsurf ssp`` the
+bundled ``resources/morphsurf.json`` also gives the scenario, so metrics and plots are the same
+as for a scenario file.
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+from .component import ConfigError
+from .master import Connection
+from .ssp import NS, OSP_ANNOTATION, PARAMETER_SET, SCENARIO_RESOURCE
+
+__all__ = ["SspError", "SspSystem", "open_ssp", "scenario_of"]
+
+
+class SspError(ConfigError):
+    """An SSP archive that cannot be read or run; the message names the archive and the part."""
+
+
+@dataclass
+class SspSystem:
+    """What an SSP archive says, with its FMUs extracted to ``workdir``.
+
+    Attributes
+    ----------
+    path : Path
+        The archive.
+    workdir : Path
+        Folder the archive was extracted into (removed by :meth:`close`).
+    fmus : dict[str, Path]
+        Component name -> extracted FMU file.
+    connections : list[Connection]
+        In SSD order.
+    parameters : dict[str, dict[str, float | int]]
+        Component name -> values of the parameter set chosen at open time.
+    step_size : dict[str, float]
+        Component name -> communication step (s) from its ``osp:StepSizeHint``, if any.
+    base_step : float or None
+        ``osp:FixedStepAlgorithm/@baseStepSize`` of the DefaultExperiment.
+    start_time, stop_time : float or None
+        From the DefaultExperiment.
+    meta : dict or None
+        ``resources/morphsurf.json`` (resolved scenario, seed, layout) when present.
+    """
+
+    path: Path
+    workdir: Path
+    fmus: dict[str, Path]
+    connections: list[Connection]
+    parameters: dict[str, dict]
+    step_size: dict[str, float] = field(default_factory=dict)
+    base_step: float | None = None
+    start_time: float = 0.0
+    stop_time: float | None = None
+    meta: dict | None = None
+
+    def decimation(self, base_step: float | None = None) -> dict[str, int]:
+        """Integer decimation per component: step size / base step (refused if not integral)."""
+        base = base_step or self.base_step or min(self.step_size.values(), default=None)
+        if base is None:
+            raise SspError(f"{self.path}: no base step (DefaultExperiment osp:FixedStepAlgorithm) "
+                           "and no osp:StepSizeHint on any component")
+        out = {}
+        for name in self.fmus:
+            h = self.step_size.get(name, base)
+            d = h / base
+            if round(d) < 1 or abs(d - round(d)) > 1e-6 * d:
+                raise SspError(f"{self.path}: step size {h!r} s of component {name!r} is not an "
+                               f"integer multiple of the base step {base!r} s")
+            out[name] = int(round(d))
+        return out
+
+    def close(self) -> None:
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+    def __enter__(self) -> "SspSystem":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _tag(prefix: str, name: str) -> str:
+    return f"{{{NS[prefix]}}}{name}"
+
+
+def _osp(el: ET.Element, tag: str) -> ET.Element | None:
+    """The first ``osp:TAG`` under ``el``'s ``ssd:Annotations`` of the OSP type, else None."""
+    anns = el.find(_tag("ssd", "Annotations"))
+    if anns is None:
+        return None
+    for ann in anns.findall(_tag("ssc", "Annotation")):
+        if ann.get("type") == OSP_ANNOTATION:
+            hit = ann.find(_tag("osp", tag))
+            if hit is not None:
+                return hit
+    return None
+
+
+def _value(p: ET.Element, where: str):
+    for kind, conv in (("Real", float), ("Integer", int), ("Boolean", lambda s: s in ("true", "1"))):
+        v = p.find(_tag("ssv", kind))
+        if v is not None:
+            try:
+                return conv(v.get("value"))
+            except (TypeError, ValueError):
+                raise SspError(f"{where}: parameter {p.get('name')!r} has no valid {kind} value "
+                               f"({v.get('value')!r})") from None
+    raise SspError(f"{where}: parameter {p.get('name')!r} is not Real, Integer or Boolean")
+
+
+def open_ssp(path, parameter_set: str | None = PARAMETER_SET) -> SspSystem:
+    """Extract and parse an SSP archive.
+
+    Parameters
+    ----------
+    path : path-like
+        A ``.ssp`` file (zip with ``SystemStructure.ssd``).
+    parameter_set : str or None
+        Name of the parameter set to apply to each component; a component without a set of
+        that name gets its first set (libcosim's rule). ``None``: first set everywhere.
+
+    Raises
+    ------
+    SspError
+        Naming the archive and what is missing or malformed.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SspError(f"{path}: no such SSP file")
+    work = Path(tempfile.mkdtemp(prefix="morphsurf_ssp_"))
+    try:
+        try:
+            with zipfile.ZipFile(path) as z:
+                z.extractall(work)
+        except zipfile.BadZipFile:
+            raise SspError(f"{path}: not an SSP archive (not a zip file)") from None
+        ssd = work / "SystemStructure.ssd"
+        if not ssd.is_file():
+            raise SspError(f"{path}: the archive has no SystemStructure.ssd")
+        try:
+            root = ET.parse(ssd).getroot()
+        except ET.ParseError as e:
+            raise SspError(f"{path}: SystemStructure.ssd is not valid XML ({e})") from None
+        system = root.find(_tag("ssd", "System"))
+        if system is None:
+            raise SspError(f"{path}: SystemStructure.ssd has no ssd:System")
+        fmus, params, steps = {}, {}, {}
+        elements = system.find(_tag("ssd", "Elements"))
+        for comp in (elements if elements is not None else []):
+            if comp.tag != _tag("ssd", "Component"):
+                continue
+            name, source = comp.get("name"), comp.get("source")
+            where = f"{path}: component {name!r}"
+            if not name or not source:
+                raise SspError(f"{path}: a component lacks its name or source")
+            fmu = (work / source).resolve()
+            if not fmu.is_file() or work.resolve() not in fmu.parents:
+                raise SspError(f"{where}: source {source!r} is not in the archive")
+            fmus[name] = fmu
+            sets = []
+            for binding in comp.iter(_tag("ssd", "ParameterBinding")):
+                if binding.get("source"):
+                    raise SspError(f"{where}: external parameter files are not supported "
+                                   f"(source={binding.get('source')!r})")
+                for ps in binding.iter(_tag("ssv", "ParameterSet")):
+                    sets.append(ps)
+            chosen = next((s for s in sets if s.get("name") == parameter_set), sets[0] if sets else None)
+            params[name] = ({p.get("name"): _value(p, where)
+                             for p in chosen.iter(_tag("ssv", "Parameter"))} if chosen is not None else {})
+            hint = _osp(comp, "StepSizeHint")
+            if hint is not None:
+                steps[name] = _positive(hint.get("value"), f"{where}: osp:StepSizeHint")
+        if not fmus:
+            raise SspError(f"{path}: SystemStructure.ssd lists no components")
+        conns = []
+        cons = system.find(_tag("ssd", "Connections"))
+        for c in (cons if cons is not None else []):
+            se, sv, de, dv = (c.get(k) for k in ("startElement", "startConnector", "endElement",
+                                                 "endConnector"))
+            for e in (se, de):
+                if e not in fmus:
+                    raise SspError(f"{path}: a connection names component {e!r}, which is not "
+                                   f"in ssd:Elements ({', '.join(fmus)})")
+            conns.append(Connection(f"{se}.{sv}", f"{de}.{dv}"))
+        base, start, stop = None, 0.0, None
+        de = root.find(_tag("ssd", "DefaultExperiment"))
+        if de is not None:
+            start = float(de.get("startTime", 0.0))
+            stop = float(de.get("stopTime")) if de.get("stopTime") is not None else None
+            alg = _osp(de, "Algorithm")
+            fixed = alg.find(_tag("osp", "FixedStepAlgorithm")) if alg is not None else None
+            if fixed is not None:
+                base = _positive(fixed.get("baseStepSize"), f"{path}: osp:FixedStepAlgorithm/@baseStepSize")
+        meta_file = work / SCENARIO_RESOURCE
+        meta = json.loads(meta_file.read_text()) if meta_file.is_file() else None
+        return SspSystem(path, work, fmus, conns, params, steps, base, start, stop, meta)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+
+
+def _positive(text, where: str) -> float:
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise SspError(f"{where} = {text!r} is not a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise SspError(f"{where} = {text!r} must be a positive finite number")
+    return v
+
+
+def scenario_of(ssp: SspSystem):
+    """The scenario bundled by ``morphsurf ssp`` (validated again), with the archive's seed."""
+    from .scenario import validate
+
+    if ssp.meta is None or "scenario" not in ssp.meta:
+        raise SspError(f"{ssp.path}: no {SCENARIO_RESOURCE} in the archive, so no scenario to "
+                       "compute metrics from (archives from 'morphsurf ssp' carry one)")
+    sc = validate(json.loads(json.dumps(ssp.meta["scenario"])), f"{ssp.path}:{SCENARIO_RESOURCE}")
+    return sc.with_overrides([f"run.seed={int(ssp.meta['seed'])}"])
