@@ -47,13 +47,13 @@ def main() -> int:
             ssp = export_ssp(sc, Path(d) / "a.ssp", seed=0)
             c0 = time.process_time()
             r = system.run(sc, seed=0, mode="inprocess", record_z=False)
-            inproc_cpu = time.process_time() - c0
+            inproc_cpu = time.process_time() - c0  # includes the (small) in-process set-up
             inproc = r.wall_time
             steps = round(a.stop * 11)
             print(f"\nS({n},{m})/{k}: {steps} steps; in-process stepping {inproc:.3f} s "
                   f"({1e3 * inproc / steps:.3f} ms/step), CPU {inproc_cpu:.3f} s")
             print(f"{'host':<12}{'wall s':>9}{'ms/step':>9}{'wall/inproc':>13}{'CPU s':>8}"
-                  f"{'CPU/inproc':>12}{'max |dx| m':>12}")
+                  f"{'CPU/inproc':>12}{'process CPU s':>15}{'max |dx| m':>12}")
             ref = None
             for host in HOSTS:
                 try:
@@ -65,9 +65,10 @@ def main() -> int:
                     ref = h
                 dev = np.nanmax(np.abs(h.values - ref.values))
                 print(f"{host:<12}{h.wall_s:>9.3f}{1e3 * h.wall_s / steps:>9.3f}{h.wall_s / inproc:>13.2f}"
-                      f"{h.cpu_s:>8.2f}{h.cpu_s / inproc_cpu:>12.2f}{dev:>12.2g}")
-    print("\nCPU s: the whole child process (interpreter start, FMU load, set-up, exit); wall s: "
-          "the stepping only (the ecos CLI: the whole command).")
+                      f"{h.cpu_s:>8.3f}{h.cpu_s / inproc_cpu:>12.2f}{h.process_cpu_s:>15.2f}{dev:>12.2g}")
+    print("\nwall s, CPU s: the stepping only, every thread (the ecos CLI: the whole command, "
+          "FMU loading included); process CPU s: the whole child process (interpreter start, FMU "
+          "load, set-up, exit).")
     return 0
 
 

@@ -48,8 +48,10 @@ class HostRun:
         Row k: the outputs at tick k; NaN where the host does not expose them (FMPy and
         libcosim give no values before their first step).
     wall_s, cpu_s : float
-        Wall time of the stepping inside the host (set-up excluded) and CPU time of the
-        whole child process (set-up and exit included).
+        Wall and CPU time (every thread) of the stepping inside the host, set-up excluded
+        (the ``ecos`` CLI: the whole command).
+    process_cpu_s : float
+        CPU time of the whole child process: interpreter start, FMU load, set-up and exit.
     """
 
     host: str
@@ -57,6 +59,7 @@ class HostRun:
     values: np.ndarray
     wall_s: float
     cpu_s: float
+    process_cpu_s: float
 
 
 def ecos_launcher() -> Path:
@@ -77,8 +80,15 @@ def _plan(ssp_path):
         return base, n, dec
 
 
-def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick") -> tuple[np.ndarray, float]:
-    """Run ``ssp_path`` in ``host`` in this process; (values per tick, stepping wall time)."""
+def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick"):
+    """Run ``ssp_path`` in ``host`` in this process.
+
+    Returns
+    -------
+    values : ndarray (N + 1, len(names)); wall, cpu : float
+        Wall and CPU time (all threads of this process) of the stepping; for the ``ecos``
+        CLI, those of the whole command.
+    """
     base, n, dec = _plan(ssp_path)
     multi = any(d != 1 for d in dec.values())
     out = np.full((n + 1, len(names)), np.nan)
@@ -97,9 +107,9 @@ def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick") 
                               decimation=dec, method="jacobi", transfer=transfer)
             cosim = Cosimulation(comps, s.connections, cfg, [rec])
             cosim.setup()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             cosim.run()
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         out[:] = rec.values
     elif host == "fmpy":
         from fmpy.ssp.simulation import simulate_ssp
@@ -107,9 +117,9 @@ def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick") 
         if multi:
             raise HostError("fmpy: FMPy's SSP runner has one step size for all components; "
                             f"this archive is multi-rate ({dec})")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = simulate_ssp(str(ssp_path), stop_time=n * base, step_size=base)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         # FMPy's row j holds the outputs after its step j (its time column is the step start)
         for i, name in enumerate(names):
             out[1:, i] = res[name][:n]
@@ -120,12 +130,12 @@ def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick") 
         ids = [name.replace(".", "::", 1) for name in names]
         with EcosSimulation(base, ssp_path=str(ssp_path)) as sim:
             sim.init(parameter_set=PARAMETER_SET)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out[0] = [sim.get_real(i) for i in ids]
             for k in range(1, n + 1):
                 sim.step(1)
                 out[k] = [sim.get_real(i) for i in ids]
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     elif host == "libcosimpy":
         from libcosimpy.CosimExecution import CosimExecution
         from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
@@ -148,12 +158,12 @@ def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick") 
                 idx = ex.slave_index_from_instance_name(comp)
                 vrs = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}
                 reads.append((idx, [i for i, _ in items], [vrs[v] for _, v in items]))
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for k in range(1, n + 1):
                 ex.step(1)  # the first step also initialises
                 for idx, cols, vrs in reads:
                     out[k, cols] = obs.last_real_values(idx, vrs)
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             del obs, ex
     elif host == "ecos":  # the CLI reads the step size hints from the SSD itself
         with tempfile.TemporaryDirectory(prefix="morphsurf_ecos_") as d:
@@ -162,9 +172,11 @@ def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick") 
                    # half a step of slack so that it takes exactly n steps
                    "--stepSize", repr(base), "--stopTime", repr((n + 0.5) * base),
                    "--parameterSet", PARAMETER_SET, "--noParallel", "-l", "warn"]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             p = subprocess.run(cmd, cwd=d, capture_output=True, text=True, stdin=subprocess.DEVNULL)
             wall = time.perf_counter() - t0
+            u = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = u.ru_utime + u.ru_stime  # this child's only child: the ecos command
             if p.returncode != 0:
                 raise HostError(f"ecos: {' '.join(cmd)} exited {p.returncode}: "
                                 f"{(p.stderr or p.stdout).strip().splitlines()[-1:] or ''}")
@@ -175,7 +187,7 @@ def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick") 
             out[:] = _read_ecos_csv(csvs[0], names, n)
     else:
         raise HostError(f"unknown host {host!r}; hosts are {', '.join(HOSTS)}")
-    return out, wall
+    return out, wall, cpu
 
 
 def _read_ecos_csv(path: Path, names: list[str], n: int) -> np.ndarray:
@@ -210,13 +222,14 @@ def run_host(host: str, ssp_path, names: list[str], transfer: str = "every-tick"
             tail = (p.stderr or p.stdout).strip().splitlines()[-3:]
             raise HostError(f"{host}: child exited {p.returncode}: {' | '.join(tail)}")
         data = np.load(out)
-        return HostRun(host, np.arange(n + 1) * base, data["values"], float(data["wall"]), cpu)
+        return HostRun(host, np.arange(n + 1) * base, data["values"], float(data["wall"]),
+                       float(data["cpu"]), cpu)
 
 
 def _main(argv: list[str]) -> int:
     host, ssp_path, out, transfer, *names = argv
-    values, wall = record(host, ssp_path, names, transfer)
-    np.savez(out, values=values, wall=wall)
+    values, wall, cpu = record(host, ssp_path, names, transfer)
+    np.savez(out, values=values, wall=wall, cpu=cpu)
     return 0
 
 
