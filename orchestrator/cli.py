@@ -14,6 +14,7 @@ import numpy as np
 from fmus.build import BuildError, build_all
 from fmus.common.geometry import GeometryError
 from fmus.controller.core import LAWS
+from hardware.vision import cli as vision_cli
 
 from .component import MorphsurfError
 from . import experiments as ex
@@ -290,10 +291,11 @@ def main(argv=None) -> int:
     m.add_argument("--seeds", type=int, default=20)
     m.add_argument("--workers", type=int)
     m.add_argument("--out", default="results/main")
+    vision_cli.add_calibrate_parser(sub)
     a = p.parse_args(argv)
     try:
         return {"build": cmd_build, "run": cmd_run, "compare": cmd_compare, "sweep": cmd_sweep,
-                "ssp": cmd_ssp, "main": cmd_main}[a.cmd](a)
+                "ssp": cmd_ssp, "main": cmd_main, "calibrate": vision_cli.cmd_calibrate}[a.cmd](a)
     except (MorphsurfError, BuildError, GeometryError) as e:
         print(f"morphsurf: error: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,205 @@
+"""Tracker on rendered frames of the prototype T: positions on raised tilted cells, identity
+through a crossing, lost and re-acquired, delivery through the exit, dropped frames, velocity."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hardware.vision import (FlatHomography, Tracker, TrackerConfig, VirtualCamera,
+                             intersect_surface)
+from hardware.vision.assignment import assign
+from conftest import tilted
+
+
+def test_ray_surface_intersection_is_exact(geom):
+    """Points on flat and on non-flat (bilinear) cells, seen from a camera: the intersection of
+    the ray through each point returns the point (reference: the point itself, 1e-9 mm)."""
+    rng = np.random.default_rng(0)
+    Z = rng.uniform(0, 100, (4, 3))                      # arbitrary, non-flat cells
+    cam = np.array([375.0, -100.0, 1060.0])
+    cells = [(2, 2), (1, 2), (3, 2), (2, 1)]
+    for I, J in cells:
+        x = (I - 1 + rng.uniform(0.05, 0.95, 50)) * 250.0
+        y = (J - 1 + rng.uniform(0.05, 0.95, 50)) * 250.0
+        z = geom.surface_height(x, y, Z)
+        p = np.column_stack([x, y, z])
+        got, cell = intersect_surface(geom, cam, p - cam, Z)
+        # a ray may meet a nearer raised cell first; those points are hidden from the camera
+        seen = np.all(cell == (I, J), axis=1)
+        assert seen.mean() > 0.5
+        np.testing.assert_allclose(got[seen], p[seen], atol=1e-9)
+
+
+def _frames(geom, view, heights, pos, **kw):
+    intr, pose = view
+    cam = VirtualCamera(geom, intr, pose, n_objects=len(pos), **kw)
+    cam.set_state(0.0, heights, pos)
+    ok, frame = cam.read()
+    assert ok
+    return cam, frame
+
+
+def test_positions_on_raised_tilted_cells(geom, view):
+    """Disks on every cell of a tilted T raised 20-95 mm: mean error <= 1 mm, max <= 2.5 mm in the
+    floor plane, while the flat homography through the markers is off by > 20 mm (parallax)."""
+    intr, pose = view
+    Z = tilted([-20.0, 0.0, 25.0], [-30.0, 0.0], base=60.0)
+    rng = np.random.default_rng(3)
+    errs, flat = [], []
+    for trial in range(6):
+        pos = np.array([[(I - 1 + rng.uniform(0.2, 0.8)) * 250, (J - 1 + rng.uniform(0.2, 0.8)) * 250]
+                        for I, J in [(1, 2), (2, 2), (3, 2), (2, 1)]])
+        cam, frame = _frames(geom, view, Z, pos, seed=trial, colors=["orange", "green", "blue", "magenta"])
+        tr = Tracker(geom, intr, initial=pos, colors=["orange", "green", "blue", "magenta"])
+        m = tr.update(frame, 0.0, Z)
+        est = np.array([[o.x, o.y] for o in m.objects])
+        assert [o.status for o in m.objects] == ["tracked"] * 4
+        errs.append(np.hypot(*(est - pos).T))
+        H = FlatHomography(frame, geom, intr)
+        hpos = H.map([[d.u, d.v] for d in sorted(m.detections, key=lambda d: ["orange", "green", "blue", "magenta"].index(d.color))])
+        flat.append(np.hypot(*(hpos - pos).T))
+    errs, flat = np.concatenate(errs), np.concatenate(flat)
+    assert errs.mean() <= 1.0 and errs.max() <= 2.5, errs
+    assert flat.mean() > 20.0, flat
+
+
+def test_velocity_timestamp_latency(geom, view):
+    """An object moving at (120, -60) mm/s seen at 7 Hz, filter tuned for slow accelerations
+    (300 mm/s^2): velocity within 5 mm/s after 1.6 s; each measurement carries the frame's time
+    and latency = capture latency + processing."""
+    intr, pose = view
+    Z = tilted([10.0, 0.0, -10.0], [20.0, 0.0])
+    cam = VirtualCamera(geom, intr, pose, latency_s=0.03)
+    tr = Tracker(geom, intr, TrackerConfig(capture_latency_s=0.03, accel_noise=300.0), initial=[[300.0, 440.0]])
+    v = np.array([120.0, -60.0])
+    for k in range(12):
+        t = k / 7.0
+        cam.set_state(t, Z, [[300.0, 440.0] + v * t])
+        ok, frame = cam.read()
+        m = tr.update(frame, t, Z)
+        assert m.t == t and m.latency_s == pytest.approx(0.03 + m.processing_s, abs=1e-12)
+    o = m.by_id(0)
+    assert o.status == "tracked" and np.hypot(o.vx - v[0], o.vy - v[1]) < 5.0, (o.vx, o.vy)
+
+
+def test_identity_kept_through_crossing(geom, view):
+    """Two orange disks cross on the bar (their images merge into one blob at the crossing, which
+    neither track takes): after it each track still follows its own object (within 3 mm)."""
+    intr, pose = view
+    Z = tilted([0.0, 0.0, 0.0], [0.0, 0.0], base=40.0)
+    cam = VirtualCamera(geom, intr, pose, n_objects=2)
+    a0, va = np.array([150.0, 305.0]), np.array([250.0, 120.0])
+    b0, vb = np.array([150.0, 445.0]), np.array([250.0, -20.0])   # paths cross at t = 1
+    tr = Tracker(geom, intr, initial=[a0, b0])
+    merged = 0
+    for k in range(15):
+        t = k * 1 / 7.0
+        pa, pb = a0 + va * t, b0 + vb * t
+        cam.set_state(t, Z, [pa, pb])
+        ok, frame = cam.read()
+        m = tr.update(frame, t, Z)
+        merged += any(d.merged for d in m.detections)
+    assert merged >= 1  # the test does go through a merged blob
+    est = np.array([[o.x, o.y] for o in m.objects])
+    assert np.hypot(*(est[0] - pa)) < 3.0 and np.hypot(*(est[1] - pb)) < 3.0, (est, pa, pb)
+
+
+def test_lost_after_occlusion_and_reacquired(geom, view):
+    """A hand hides the object: "coasting" for lost_after - 1 frames, then "lost"; when the hand
+    goes, the same id is tracked again at the true position (within 2 mm)."""
+    intr, pose = view
+    Z = tilted([0.0, 15.0, 0.0], [0.0, 0.0])
+    cam = VirtualCamera(geom, intr, pose)
+    p = np.array([375.0, 375.0])
+    cfg = TrackerConfig(lost_after=4)
+    tr = Tracker(geom, intr, cfg, initial=[p])
+    cam.set_state(0.0, Z, [p])
+    assert tr.update(cam.read()[1], 0.0, Z).by_id(0).status == "tracked"
+    uv = tr.surface_to_pixels([[p[0], p[1], geom.surface_height(p[0], p[1], Z)]])[0]
+    cam.set_occluders([uv + np.array([[-40, -40], [40, -40], [40, 40], [-40, 40]])])
+    statuses = []
+    for k in range(1, 7):
+        m = tr.update(cam.read()[1], k / 7, Z)
+        statuses.append(m.by_id(0).status)
+    assert statuses == ["coasting"] * 3 + ["lost"] * 3
+    p2 = p + [30.0, -20.0]            # it moved while hidden
+    cam.set_occluders([])
+    cam.set_state(1.0, Z, [p2])
+    o = tr.update(cam.read()[1], 1.0, Z).by_id(0)
+    assert o.status == "tracked" and np.hypot(o.x - p2[0], o.y - p2[1]) < 2.0
+
+
+def test_delivery_through_exit(geom, view):
+    """The object runs west through the exit of the stem C(2,1) and vanishes: delivered through
+    exit 0. An object that vanishes in mid-cell is lost, not delivered."""
+    intr, pose = view
+    Z = tilted([0.0, 40.0, 0.0], [0.0, 0.0], base=30.0)
+    cam = VirtualCamera(geom, intr, pose)
+    tr = Tracker(geom, intr, initial=[[450.0, 125.0]])
+    x, vx = 450.0, -300.0
+    for k in range(14):
+        t = k / 7.0
+        x = 450.0 + vx * t
+        cam.set_state(t, Z, [[x, 125.0]], visible=[x > 250.0])  # gone once through the exit line
+        m = tr.update(cam.read()[1], t, Z)
+    o = m.by_id(0)
+    assert o.status == "delivered" and o.exit_index == 0
+    # vanishing in the middle of the cell
+    tr2 = Tracker(geom, intr, initial=[[375.0, 375.0]])
+    for k in range(10):
+        t = k / 7.0
+        y = 375.0 - 100.0 * t
+        cam.set_state(t, Z, [[375.0, y]], visible=[k < 3])
+        m = tr2.update(cam.read()[1], t, Z)
+    assert m.by_id(0).status == "lost"
+
+
+def test_dropped_frames_reported(geom, view):
+    """Three dropped frames: the camera reads (False, None) and counts them; the tracker reports
+    each as dropped with the estimates unchanged, and the track is not counted as missed."""
+    intr, pose = view
+    Z = tilted([0.0, 0.0, 0.0], [0.0, 0.0])
+    cam = VirtualCamera(geom, intr, pose)
+    tr = Tracker(geom, intr, initial=[[375.0, 300.0]])
+    cam.set_state(0.0, Z, [[375.0, 300.0]])
+    ok, frame = cam.read()
+    first = tr.update(frame, 0.0, Z)
+    cam.drop_next(3)
+    for k in range(3):
+        ok, frame = cam.read()
+        assert not ok and frame is None
+        m = tr.update(frame, (k + 1) / 7, Z)
+        assert m.dropped and m.objects == first.objects and m.by_id(0).missed == 0
+    assert cam.frames_dropped == 3 and cam.frames_read == 1
+    ok, frame = cam.read()
+    assert ok and not tr.update(frame, 4 / 7, Z).dropped
+
+
+def test_capture_interface(geom, view):
+    """The VideoCapture subset: open until released, then read fails; size and time via get."""
+    import cv2
+    intr, pose = view
+    cam = VirtualCamera(geom, intr, pose)
+    cam.set_state(2.5, np.full(10, 50.0), [[375.0, 300.0]])
+    assert cam.isOpened()
+    ok, frame = cam.read()
+    assert ok and frame.shape == (480, 640, 3) and frame.dtype == np.uint8
+    assert cam.get(cv2.CAP_PROP_FRAME_WIDTH) == 640 and cam.get(cv2.CAP_PROP_POS_MSEC) == 2500.0
+    cam.release()
+    assert not cam.isOpened() and cam.read() == (False, None)
+
+
+def test_assignment_matches_brute_force():
+    """The Hungarian method against enumeration of all matchings (random 1..5 x 1..5 costs)."""
+    import itertools
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        n, m = (int(v) for v in rng.integers(1, 6, 2))
+        C = rng.uniform(0, 100, (n, m))
+        r, c = assign(C)
+        k = min(n, m)
+        if n <= m:
+            best = min(sum(C[i, p[i]] for i in range(n)) for p in itertools.permutations(range(m), n))
+        else:
+            best = min(sum(C[p[j], j] for j in range(m)) for p in itertools.permutations(range(n), m))
+        assert len(r) == k and C[r, c].sum() == pytest.approx(best, abs=1e-9)
