@@ -390,16 +390,18 @@ class Tracker:
             x0, y0 = max(2 * x - 4, 0), max(2 * y - 4, 0)
             x1, y1 = min(2 * (x + bw) + 4, w), min(2 * (y + bh) + 4, h)
             hsv = cv2.cvtColor(np.ascontiguousarray(frame[y0:y1, x0:x1]), cv2.COLOR_BGR2HSV)
-            best = None
+            # every colour separately: disks of two colours touching make one saturated blob
             for name, (clo, chi) in cfg.colors.items():
-                mom = cv2.moments(cv2.inRange(hsv, np.array(clo, np.uint8), np.array(chi, np.uint8)), True)
-                if mom["m00"] > 0 and (best is None or mom["m00"] > best[1]["m00"]):
-                    best = (name, mom)
-            if best is None:
-                continue
-            name, mom = best
-            if cfg.min_area_px <= mom["m00"] <= cfg.max_area_px:
-                out.append((name, x0 + mom["m10"] / mom["m00"], y0 + mom["m01"] / mom["m00"], float(mom["m00"])))
+                cm = cv2.inRange(hsv, np.array(clo, np.uint8), np.array(chi, np.uint8))
+                if cv2.countNonZero(cm) < cfg.min_area_px:
+                    continue
+                nc, _, cst, ccent = cv2.connectedComponentsWithStats(cm, connectivity=8, ltype=cv2.CV_32S)
+                for q in range(1, nc):
+                    u, v = x0 + ccent[q, 0], y0 + ccent[q, 1]
+                    # the window overlaps its neighbours: a blob belongs to the candidate it is centred in
+                    inside = 2 * x - 1 <= u <= 2 * (x + bw) and 2 * y - 1 <= v <= 2 * (y + bh)
+                    if inside and cfg.min_area_px <= cst[q, cv2.CC_STAT_AREA] <= cfg.max_area_px:
+                        out.append((name, float(u), float(v), float(cst[q, cv2.CC_STAT_AREA])))
         return out
 
     # --- tracking ------------------------------------------------------------------------------
