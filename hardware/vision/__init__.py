@@ -5,9 +5,10 @@ Public interface (stable; names are loaded on first use, so ``import hardware.vi
 import OpenCV):
 
 Geometry (world frame: x east, y north, z up, mm; the plant's floor coordinates)
-    ``SurfaceGeometry.from_scenario(sc)`` / ``.from_grid(grid, stroke, exits)``: cells, exits and
-    the ArUco markers on the fixed frame (``default_markers``). ``node_heights(h)`` accepts the
-    (n+1, m+1) node array or a vector in actuator (node) order.
+    ``SurfaceGeometry.from_scenario(sc)`` / ``.from_prototype(p)`` / ``.from_grid(grid, stroke,
+    exits)``: cells, exits and the ArUco markers on the fixed frame (``default_markers``).
+    Heights are accepted as the (n+1, m+1) node array or as a vector in ``grid.nodes`` order
+    (row-major Ja then Ia: the FMUs' ``z[Ia,Ja]`` order), mm.
 Camera model
     ``CameraIntrinsics(K, dist, size)``, ``.load(path)`` / ``.save(path)`` (JSON or OpenCV YAML),
     ``.from_fov(w, h, hfov_deg)``; ``CameraPose(rvec, tvec)`` (world -> camera, as solvePnP),

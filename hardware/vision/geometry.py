@@ -133,8 +133,21 @@ class SurfaceGeometry:
     @classmethod
     def from_scenario(cls, sc, **kw) -> "SurfaceGeometry":
         """Geometry of a loaded scenario (``orchestrator.scenario.load``): its grid, stroke
-        and exits, with the default markers unless ``markers=`` is given."""
+        and exits, with the default markers unless ``markers=`` is given (the default marker
+        size and gap are in mm: give them for a scenario in another length unit)."""
         return cls.from_grid(sc.grid(), sc["surface.stroke"], sc["surface.exits"], **kw)
+
+    @classmethod
+    def from_prototype(cls, proto, length_unit: str = "mm", **kw) -> "SurfaceGeometry":
+        """Geometry of the prototype definition (``hardware.prototype.load_prototype()``): its
+        grid in ``length_unit``, stroke and exits, default markers unless ``markers=`` is given
+        (marker sizes and gaps are then in ``length_unit`` too)."""
+        f = proto.grid("mm").W / proto.grid(length_unit).W
+        if "marker_size" not in kw and "markers" not in kw:
+            kw["marker_size"] = 60.0 / f
+        if "marker_gap" not in kw and "markers" not in kw:
+            kw["marker_gap"] = 80.0 / f
+        return cls.from_grid(proto.grid(length_unit), proto.stroke_mm / f, proto.exits, **kw)
 
     @staticmethod
     def default_markers(grid: Grid, size: float = 60.0, gap: float = 80.0) -> tuple:
@@ -159,7 +172,7 @@ class SurfaceGeometry:
         """Node heights as the (n+1, m+1) array indexed [Ia-1, Ja-1].
 
         Accepts that array, or a vector in the order of ``grid.nodes`` (row-major over the
-        present nodes, the actuator order of the protocol spec); absent nodes are set to 0."""
+        present nodes, Ja then Ia: the FMUs' ``z[Ia,Ja]`` order); absent nodes are set to 0."""
         h = np.asarray(heights, dtype=float)
         g = self.grid
         if h.shape == (g.n + 1, g.m + 1):

@@ -423,6 +423,10 @@ class Tracker:
                             cfg.capture_latency_s + time.perf_counter() - t0, objs)
             self._last = m
             return m
+        if frame.shape[1::-1] != tuple(self.intrinsics.size):
+            raise VisionError(f"frame is {frame.shape[1]}x{frame.shape[0]} but the calibration is for "
+                              f"{self.intrinsics.size[0]}x{self.intrinsics.size[1]} "
+                              "(set the capture size, or use CameraIntrinsics.scaled_to)")
         if self.pose is None or (cfg.pose_every and index % cfg.pose_every == 0):
             try:
                 self.locate_camera(frame)

@@ -123,3 +123,30 @@ def test_pose_needs_markers(geom, view):
     cam.set_occluders([np.array([[0, 0], [640, 0], [640, 480], [0, 480]])])
     with pytest.raises(VisionError, match="at least 3 markers, found 0"):
         estimate_pose(cam.read()[1], geom, intr)
+
+
+class _BoardCapture:
+    """A capture device showing the board views in turn, every other read failing."""
+
+    def __init__(self, views):
+        self.views, self.k = views, 0
+
+    def read(self):
+        self.k += 1
+        if self.k % 2:
+            return False, None
+        return True, self.views[(self.k // 2 - 1) % len(self.views)]
+
+
+def test_calibration_from_capture_device(tmp_path):
+    """Views collected from a capture device (failed reads skipped, saved to a folder), then
+    calibrated: fx within 0.5 % of the truth, and the saved views are the ones kept."""
+    from hardware.vision.calibration import images_from_device
+    spec = BoardSpec("chessboard", 10, 7, 25.0)
+    views = _views(spec, 8, seed=7)
+    clock = iter(np.arange(0.0, 1e3, 0.5))
+    kept = images_from_device(_BoardCapture(views), spec, views=6, interval_s=0.4,
+                              save_dir=tmp_path / "v", clock=lambda: next(clock))
+    assert len(kept) == 6 and len(list((tmp_path / "v").glob("*.png"))) == 6
+    got, rep = calibrate(kept, spec)
+    assert got.K[0, 0] == pytest.approx(610.0, rel=5e-3)
