@@ -211,7 +211,60 @@ def detect_markers(frame: np.ndarray, dictionary: int = 0):
     corners, ids, _ = det.detectMarkers(grey)
     if ids is None or len(ids) == 0:
         return np.zeros(0, int), np.zeros((0, 4, 2))
-    return ids.ravel().astype(int), np.array(corners, np.float64).reshape(-1, 4, 2)
+    quads = np.array(corners, np.float64).reshape(-1, 4, 2)
+    return ids.ravel().astype(int), np.array([_refine_by_edges(grey, q) for q in quads])
+
+
+def _refine_by_edges(grey: np.ndarray, quad: np.ndarray, half: float = 2.5, step: float = 0.1,
+                     n_along: int = 16) -> np.ndarray:
+    """Marker corners as intersections of the four outer edges, each a line fitted to the
+    sub-pixel mid-level crossings of intensity profiles across it.
+
+    Corner refinement on the corner itself (cornerSubPix) is biased at an outer corner by a
+    few tenths of a pixel; a straight edge's mid-level crossing is not (rendered markers: 0.06
+    px mean corner error against 0.2 px). Keeps the given corners if an edge has too few
+    clean crossings (a partly hidden marker)."""
+    g = grey.astype(np.float32) if grey.dtype != np.float32 else grey
+    c = quad.mean(0)
+    ts = np.linspace(0.15, 0.85, n_along)
+    ss = np.arange(-half, half + 1e-9, step)
+    lines = []
+    for i in range(4):
+        a, b = quad[i], quad[(i + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        nrm = np.array([d[1], -d[0]])
+        if np.dot(nrm, (a + b) / 2 - c) < 0:
+            nrm = -nrm                                   # outward: from the black border to the white
+        P = a + (b - a) * ts[:, None, None] + nrm * ss[None, :, None]
+        prof = cv2.remap(g, P[..., 0].astype(np.float32), P[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+        pts = []
+        for k in range(n_along):
+            p = prof[k]
+            lo, hi = p[:5].mean(), p[-5:].mean()
+            if hi - lo < 40:
+                continue
+            mid = 0.5 * (lo + hi)
+            j = np.flatnonzero((p[:-1] < mid) & (p[1:] >= mid))
+            if len(j) != 1:
+                continue
+            j = j[0]
+            s = ss[j] + step * (mid - p[j]) / (p[j + 1] - p[j])
+            pts.append(a + (b - a) * ts[k] + nrm * s)
+        if len(pts) < n_along // 2:
+            return quad
+        vx, vy, x0, y0 = cv2.fitLine(np.array(pts, np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
+        lines.append((np.array([x0, y0], float), np.array([vx, vy], float)))
+    out = np.empty((4, 2))
+    for i in range(4):
+        (p1, d1), (p2, d2) = lines[i - 1], lines[i]      # edges ending and starting at corner i
+        try:
+            t = np.linalg.solve(np.column_stack([d1, -d2]), p2 - p1)
+        except np.linalg.LinAlgError:
+            return quad
+        out[i] = p1 + t[0] * d1
+    if np.max(np.linalg.norm(out - quad, axis=1)) > 2.0:
+        return quad                                      # the fit went astray: keep ArUco's
+    return out
 
 
 _DETECTORS: dict = {}

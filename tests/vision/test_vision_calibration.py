@@ -97,8 +97,8 @@ def test_calibrate_command(tmp_path, capsys):
 
 def test_pose_from_markers(geom, view):
     """Camera pose from the 8 markers on the frame, through a distorting lens (barrel, about
-    14 px in the corners), with the cells raised and tilted: centre within 3 mm (of 1.2 m),
-    orientation within 0.1 degree of the truth."""
+    14 px in the corners), with the cells raised and tilted: centre within 1 mm (of 1.06 m),
+    orientation within 0.03 degree of the truth (measured 0.25 mm, 0.011 degree)."""
     pose = view[1]
     intr = CameraIntrinsics(np.array([[560.0, 0, 318.0], [0, 560.0, 244.0], [0, 0, 1]]),
                             np.array([-0.08, 0.02, 0.0, 0.0, 0.0]), (640, 480))
@@ -107,14 +107,14 @@ def test_pose_from_markers(geom, view):
     cam.set_state(0.0, Z, [[375.0, 375.0]])
     got = estimate_pose(cam.read()[1], geom, intr)
     assert got.n_markers == len(geom.markers)
-    assert np.linalg.norm(got.center - pose.center) < 3.0
+    assert np.linalg.norm(got.center - pose.center) < 1.0
     dR = got.R @ pose.R.T
     angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
-    assert angle < 0.1
-    # and the tracker places an object through that lens within 1.5 mm
+    assert angle < 0.03
+    # and the tracker places an object through that lens within 0.75 mm (measured 0.18)
     tr = Tracker(geom, intr, initial=[[375.0, 375.0]])
     o = tr.update(cam.read()[1], 0.0, Z).by_id(0)
-    assert np.hypot(o.x - 375.0, o.y - 375.0) < 1.5
+    assert np.hypot(o.x - 375.0, o.y - 375.0) < 0.75
 
 
 def test_pose_needs_markers(geom, view):

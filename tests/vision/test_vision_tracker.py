@@ -40,8 +40,9 @@ def _frames(geom, view, heights, pos, **kw):
 
 
 def test_positions_on_raised_tilted_cells(geom, view):
-    """Disks on every cell of a tilted T raised 20-95 mm: mean error <= 1 mm, max <= 2.5 mm in the
-    floor plane, while the flat homography through the markers is off by > 20 mm (parallax)."""
+    """Disks on every cell of a tilted T (nodes at 35-90 mm): floor error mean <= 0.5 mm, max
+    <= 1.5 mm (measured 0.18, 0.38), while the flat homography through the markers is off by
+    more than 20 mm on average (parallax)."""
     intr, pose = view
     Z = tilted([-20.0, 0.0, 25.0], [-30.0, 0.0], base=60.0)
     rng = np.random.default_rng(3)
@@ -59,7 +60,7 @@ def test_positions_on_raised_tilted_cells(geom, view):
         hpos = H.map([[d.u, d.v] for d in sorted(m.detections, key=lambda d: ["orange", "green", "blue", "magenta"].index(d.color))])
         flat.append(np.hypot(*(hpos - pos).T))
     errs, flat = np.concatenate(errs), np.concatenate(flat)
-    assert errs.mean() <= 1.0 and errs.max() <= 2.5, errs
+    assert errs.mean() <= 0.5 and errs.max() <= 1.5, errs
     assert flat.mean() > 20.0, flat
 
 
