@@ -19,7 +19,10 @@ Tracker
     dropped frame); ``m.objects`` is a tuple of ``ObjectEstimate(id, color, status, x, y, z,
     vx, vy, t_seen, missed, cell, exit_index)`` with ``status`` in "tracked", "coasting",
     "lost", "searching", "delivered"; ``m.t``, ``m.dropped``, ``m.pose_ok``, ``m.latency_s``,
-    ``m.processing_s``. ``tracker.draw(frame, m)`` for videos; ``tracker.locate_camera(frame)``.
+    ``m.processing_s``; per-object arrays in id order ``m.x, m.y, m.vx, m.vy, m.t_seen``,
+    ``m.lost`` (not detected in this frame) and ``m.delivered``, ``m.latency``; the tracker's own
+    ``tracker.x, tracker.y`` (current estimates). ``tracker.draw(frame, m)`` for videos;
+    ``tracker.locate_camera(frame)``.
 Virtual camera (a ``cv2.VideoCapture`` look-alike)
     ``VirtualCamera(geometry, intrinsics, pose, n_objects=1, colors=None, radius=20, blur_sigma,
     noise_sigma, drop_rate, latency_s, seed)``; ``set_state(t, heights, positions, visible=None)``,

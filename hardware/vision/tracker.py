@@ -182,6 +182,47 @@ class Measurement:
                 return o
         raise KeyError(k)
 
+    # arrays over the objects in id order, for components that copy them into outputs
+    def _arr(self, f) -> np.ndarray:
+        return np.array([f(o) for o in self.objects], dtype=float)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._arr(lambda o: o.x)
+
+    @property
+    def y(self) -> np.ndarray:
+        return self._arr(lambda o: o.y)
+
+    @property
+    def vx(self) -> np.ndarray:
+        return self._arr(lambda o: o.vx)
+
+    @property
+    def vy(self) -> np.ndarray:
+        return self._arr(lambda o: o.vy)
+
+    @property
+    def t_seen(self) -> np.ndarray:
+        return self._arr(lambda o: o.t_seen)
+
+    @property
+    def delivered(self) -> np.ndarray:
+        """Bool per object: left through an exit."""
+        return np.array([o.status == DELIVERED for o in self.objects], bool)
+
+    @property
+    def lost(self) -> np.ndarray:
+        """Bool per object: not detected in this frame (coasting, lost, searching, or the frame
+        was dropped) and not delivered; its position is a prediction or the last fix."""
+        return np.array([o.status != DELIVERED and (self.dropped or o.status != TRACKED)
+                         for o in self.objects], bool)
+
+    @property
+    def latency(self) -> float:
+        """Alias of ``latency_s``."""
+        return self.latency_s
+
 
 @dataclass
 class _Track:
@@ -458,6 +499,16 @@ class Tracker:
         return out
 
     # --- tracking ------------------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        """Current x estimate of every track, id order [mm] (start positions before any frame)."""
+        return np.array([tr.s[0] for tr in self._tracks])
+
+    @property
+    def y(self) -> np.ndarray:
+        """Current y estimate of every track, id order [mm]."""
+        return np.array([tr.s[1] for tr in self._tracks])
+
     @property
     def tracks(self) -> tuple:
         """Current estimates of every track (as in the last measurement)."""

@@ -123,6 +123,7 @@ def test_lost_after_occlusion_and_reacquired(geom, view):
         m = tr.update(cam.read()[1], k / 7, Z)
         statuses.append(m.by_id(0).status)
     assert statuses == ["coasting"] * 3 + ["lost"] * 3
+    assert m.lost.tolist() == [True] and m.delivered.tolist() == [False]
     p2 = p + [30.0, -20.0]            # it moved while hidden
     cam.set_occluders([])
     cam.set_state(1.0, Z, [p2])
@@ -145,6 +146,7 @@ def test_delivery_through_exit(geom, view):
         m = tr.update(cam.read()[1], t, Z)
     o = m.by_id(0)
     assert o.status == "delivered" and o.exit_index == 0
+    assert m.delivered.tolist() == [True] and m.lost.tolist() == [False]
     # vanishing in the middle of the cell
     tr2 = Tracker(geom, intr, initial=[[375.0, 375.0]])
     for k in range(10):
@@ -171,6 +173,8 @@ def test_dropped_frames_reported(geom, view):
         assert not ok and frame is None
         m = tr.update(frame, (k + 1) / 7, Z)
         assert m.dropped and m.objects == first.objects and m.by_id(0).missed == 0
+        assert m.lost.tolist() == [True]        # no fix in this frame, for the consumer
+        assert m.t_seen.tolist() == [0.0]
     assert cam.frames_dropped == 3 and cam.frames_read == 1
     ok, frame = cam.read()
     assert ok and not tr.update(frame, 4 / 7, Z).dropped
