@@ -1,0 +1,46 @@
+"""The tracker on the prototype T's U-turn: the in-process co-simulation of prototype_t (plant
+core, lagging actuators, wave law) replayed through the virtual camera at the vision rate."""
+from __future__ import annotations
+
+import numpy as np
+
+from orchestrator import system
+from orchestrator.scenario import load
+from hardware.vision import SurfaceGeometry, Tracker, VirtualCamera, default_view
+
+
+def test_tracker_follows_the_u_turn_and_sees_the_delivery():
+    """At about 7 Hz (the control instant at or after each 1/7 s), with the actuators' real node
+    heights: position within 1 mm of the plant's at every frame, velocity within 40 mm/s (speeds
+    up to 500 mm/s; the filter lags the acceleration), the same cells in the same order from the
+    west arm C(1,2) to the stem C(2,1), and delivery through the stem's exit reported in the
+    first frame after the plant's."""
+    sc = load("prototype_t").with_overrides({"run.stop_time": 3.0, "run.hold_time": 1.0})
+    r = system.run(sc, mode="inprocess")
+    assert r.delivered[-1, 0]
+    geom = SurfaceGeometry.from_scenario(sc)
+    intr, pose = default_view(geom)
+    cam = VirtualCamera(geom, intr, pose, seed=4)
+    tr = Tracker(geom, intr, initial=np.column_stack([r.x0, r.y0]))
+    np.testing.assert_array_equal(r.time, r.z_time)
+    cells_true, cells_seen, t_plant, t_seen = [], [], None, None
+    for k in range(int(3.0 * 7)):
+        i = int(np.searchsorted(r.time, k / 7 - 1e-9))
+        t, x, y, gone = r.time[i], r.x[i, 0], r.y[i, 0], bool(r.delivered[i, 0])
+        cam.set_state(t, r.z[i], [[x, y]], visible=[not gone])
+        ok, frame = cam.read()
+        o = tr.update(frame, t, r.z[i]).by_id(0)
+        if gone:
+            t_plant = t if t_plant is None else t_plant
+            if o.delivered and t_seen is None:
+                t_seen = t
+            continue
+        assert o.status == "tracked"
+        assert np.hypot(o.x - x, o.y - y) < 1.0, (t, o, x, y)
+        assert np.hypot(o.vx - r.vx[i, 0], o.vy - r.vy[i, 0]) < 40.0, (t, o, r.vx[i, 0], r.vy[i, 0])
+        c_true = tuple(int(v) + 1 for v in geom.grid.locate(x, y))
+        for seq, c in ((cells_true, c_true), (cells_seen, o.cell)):
+            if not seq or seq[-1] != c:
+                seq.append(c)
+    assert cells_true[0] == (1, 2) and cells_true[-1] == (2, 1) and cells_seen == cells_true
+    assert t_plant is not None and t_seen == t_plant
