@@ -13,8 +13,10 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+from .prototype import PROTOTYPE_PATH, Prototype, load_prototype
+
 __all__ = ["SPEC_PATH", "FieldSpec", "MessageSpec", "Spec", "load_spec", "generate_header",
-           "markdown_tables"]
+           "markdown_tables", "prototype_tables"]
 
 SPEC_PATH = Path(__file__).with_name("protocol_spec.toml")
 
@@ -83,22 +85,46 @@ def _corners(cell: tuple[int, int]) -> tuple[tuple[int, int], ...]:
     return ((i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1))  # Z1..Z4, counter-clockwise from SW
 
 
+def _tenths(value_mm: float, what: str) -> int:
+    q = round(value_mm * 10)
+    if abs(q - value_mm * 10) > 1e-6:
+        raise ValueError(f"{what} = {value_mm} mm is not a whole number of 0.1 mm (the wire's unit)")
+    return q
+
+
+def prototype_tables(proto: Prototype) -> dict:
+    """The prototype's layout and limits as the spec's [surface], [actuator] and [safety]
+    tables, in the wire's units (0.1 mm, 0.1 mm/s)."""
+    return {
+        "surface": {"name": proto.name, "n": proto.n, "m": proto.m,
+                    "present_cells": [list(c) for c in proto.cells],
+                    "actuators": [list(a) for a in proto.nodes], "pins": list(proto.pins)},
+        "actuator": {"model": proto.actuator_model, "stroke": _tenths(proto.stroke_mm, "stroke_mm"),
+                     "speed": _tenths(proto.speed_mm_s, "speed_mm_s"), "pulse_min_us": proto.pulse_min_us,
+                     "pulse_max_us": proto.pulse_max_us, "frame_us": proto.frame_us},
+        "safety": {"flat_tolerance": _tenths(proto.flat_tolerance_mm, "flat_tolerance_mm"),
+                   "slew_rate": _tenths(proto.slew_mm_s, "slew_mm_s"),
+                   "safe_height": _tenths(proto.safe_height_mm, "safe_height_mm")},
+    }
+
+
 @lru_cache(maxsize=4)
-def load_spec(path: str | Path = SPEC_PATH) -> Spec:
-    """Read and validate the specification; raises ValueError on an inconsistent file."""
+def load_spec(path: str | Path = SPEC_PATH, prototype: str | Path = PROTOTYPE_PATH) -> Spec:
+    """Read and validate the specification merged with the prototype definition; raises
+    ValueError on an inconsistent file (PrototypeError for the prototype file)."""
     data = Path(path).read_bytes()
     raw = tomllib.loads(data.decode())
+    proto = load_prototype(prototype)
+    if proto.resolution_mm != 0.1:
+        raise ValueError(f"{prototype}: motion.resolution_mm must be 0.1, the wire's unit")
+    for table, entries in prototype_tables(proto).items():
+        clash = set(raw.get(table, {})) & set(entries)
+        if clash:
+            raise ValueError(f"{path}: [{table}] {sorted(clash)} belong to {prototype} (one definition)")
+        raw.setdefault(table, {}).update(entries)
     surf = raw["surface"]
     cells = tuple(tuple(c) for c in surf["present_cells"])
     actuators = tuple(tuple(a) for a in surf["actuators"])
-    nodes = {node for c in cells for node in _corners(c)}
-    if set(actuators) != nodes or len(actuators) != len(nodes):
-        raise ValueError(f"actuators {actuators} are not exactly the present nodes {sorted(nodes)}")
-    if len(surf["pins"]) != len(actuators) or len(set(surf["pins"])) != len(actuators):
-        raise ValueError("need one distinct pin per actuator")
-    for c in cells:
-        if not (1 <= c[0] <= surf["n"] and 1 <= c[1] <= surf["m"]):
-            raise ValueError(f"cell {c} outside the {surf['n']}x{surf['m']} grid")
     corners = tuple(tuple(actuators.index(node) for node in _corners(c)) for c in cells)
     messages = {}
     for m in raw["message"]:

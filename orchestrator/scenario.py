@@ -17,6 +17,7 @@ import numpy as np
 
 from fmus.common.geometry import GeometryError, Grid
 from fmus.controller.core import LAWS
+from hardware.prototype import PrototypeError, fill_scenario
 
 from .component import ConfigError
 
@@ -56,6 +57,7 @@ _SCHEMA = {
     "surface.mask": (list, None, None),
     "surface.exits": (list, [], None),
     "surface.note": (str, "", None),
+    "surface.prototype": (str, None, None),   # a prototype file defining the surface fields
     "objects.count": (int, None, lambda v: None if v >= 1 else "must be >= 1"),
     "objects.layout": (str, "random_cover",
                        lambda v: None if v in ("random_cover", "random", "cell_centres", "explicit")
@@ -158,6 +160,10 @@ def _mask(s: dict):
 def validate(data: dict, source: str = "scenario") -> Scenario:
     """Fill defaults and check every field; ScenarioError names field and value."""
     data = copy.deepcopy(data)
+    try:  # the prototype's fields first, so the checks below see them
+        fill_scenario(data, source)
+    except PrototypeError as e:
+        raise ScenarioError(str(e)) from None
     for key in data:
         if isinstance(data[key], dict) and key not in _SECTIONS:
             raise ScenarioError(f"{source}: unknown section [{key}]")

@@ -8,8 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hardware.prototype import load_prototype
+
 #: the T-shaped prototype: C(1,2), C(2,2), C(3,2) in a row and C(2,1) below the middle
-T_MASK = [[False, True], [True, True], [False, True]]
+#: (mask[I-1][J-1], from the one definition in hardware/prototype.toml)
+T_MASK = load_prototype().mask.tolist()
 
 #: the four reference structures of issue 2 (DESIGN.md §6), by name
 STRUCTURES = {

@@ -121,7 +121,7 @@ def test_non_flat_frame_is_rejected_and_nothing_moves(board, link):
     bad = good.copy()
     bad[7] += 1.5                                # node (2,3): corner of cells C(1,2) and C(2,2)
     expected_cell = P.check_heights(P.mm_to_fixed(bad))[3]
-    assert expected_cell == 0
+    assert SPEC.cells[expected_cell] == (1, 2)      # the first cell (row-major) it breaks
     board.reset_stats()
     with pytest.raises(BoardRejected) as err:
         link.set_heights(bad)

@@ -7,17 +7,19 @@ import subprocess
 import pytest
 
 from hardware import protocol as P
+from hardware.prototype import PROTOTYPE_PATH
 from hardware.spec import SPEC_PATH, generate_header, load_spec
 
 
 def test_actuator_order_is_row_major_over_the_present_nodes_of_the_T():
     s = load_spec()
-    assert s.cells == ((1, 2), (2, 2), (3, 2), (2, 1))
+    # cells row-major (J, then I), as the simulation's Grid numbers them
+    assert s.cells == ((2, 1), (1, 2), (2, 2), (3, 2))
     expected = sorted({(i + di, j + dj) for i, j in s.cells for di in (0, 1) for dj in (0, 1)},
                       key=lambda n: (n[1], n[0]))
     assert list(s.actuators) == expected and len(expected) == 10
     # C(2,1): Z1 = (2,1), Z2 = (3,1), Z3 = (3,2), Z4 = (2,2)
-    assert s.cell_corners[3] == tuple(s.actuators.index(n) for n in [(2, 1), (3, 1), (3, 2), (2, 2)])
+    assert s.cell_corners[0] == tuple(s.actuators.index(n) for n in [(2, 1), (3, 1), (3, 2), (2, 2)])
 
 
 def test_header_in_the_build_is_the_one_the_spec_generates(artifacts):
@@ -55,10 +57,16 @@ def test_dataclasses_pack_to_the_spec_sizes():
 
 
 def test_inconsistent_spec_is_refused(tmp_path):
-    bad = tmp_path / "spec.toml"
-    bad.write_text(SPEC_PATH.read_text().replace("[1, 3], [2, 3], [3, 3], [4, 3]]", "[1, 3], [2, 3], [3, 3], [1, 1]]"))
+    bad = tmp_path / "prototype.toml"
+    bad.write_text(PROTOTYPE_PATH.read_text().replace("[1, 3], [2, 3], [3, 3], [4, 3]]",
+                                                      "[1, 3], [2, 3], [3, 3], [1, 1]]"))
     with pytest.raises(ValueError, match="present nodes"):
-        load_spec(bad)
+        load_spec(SPEC_PATH, bad)
+    # a layout entry written in the protocol spec as well is a second definition: refused
+    twice = tmp_path / "spec.toml"
+    twice.write_text(SPEC_PATH.read_text().replace("watchdog_ms = 500", "watchdog_ms = 500\nslew_rate = 230"))
+    with pytest.raises(ValueError, match="slew_rate.*belong to"):
+        load_spec(twice)
 
 
 def test_readme_tables_are_the_generated_ones():
