@@ -30,6 +30,9 @@ Virtual camera (a ``cv2.VideoCapture`` look-alike)
     ``get(cv2.CAP_PROP_POS_MSEC)`` (state time of the last frame), ``drop_next(n)``,
     ``set_occluders(polygons)``, counters ``frames_read`` and ``frames_dropped``.
     ``default_view(geometry) -> (intrinsics, pose)``: the rig's webcam placement.
+Real camera
+    ``open_capture(device, intrinsics.size)`` -> an open ``cv2.VideoCapture`` at that size, or a
+    one-line VisionError naming the device.
 Calibration
     ``BoardSpec``, ``calibrate(images, spec) -> (CameraIntrinsics, report)``, ``render_board_view``;
     the command ``morphsurf calibrate`` (``hardware/vision/cli.py``).
@@ -48,6 +51,7 @@ _EXPORTS = {
     "ObjectEstimate": "tracker", "Detection": "tracker", "FlatHomography": "tracker",
     "DEFAULT_COLORS": "tracker", "estimate_pose": "tracker", "detect_markers": "tracker",
     "VirtualCamera": "virtual_camera", "COLORS": "virtual_camera", "default_view": "virtual_camera",
+    "open_capture": "capture",
     "BoardSpec": "calibration", "calibrate": "calibration", "render_board_view": "calibration",
 }
 

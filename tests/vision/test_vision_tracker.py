@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hardware.vision import (FlatHomography, Tracker, TrackerConfig, VirtualCamera,
+from hardware.vision import (FlatHomography, Tracker, TrackerConfig, VirtualCamera, VisionError,
                              intersect_surface)
 from hardware.vision.assignment import assign
 from conftest import tilted
@@ -208,3 +208,31 @@ def test_assignment_matches_brute_force():
         else:
             best = min(sum(C[p[j], j] for j in range(m)) for p in itertools.permutations(range(n), m))
         assert len(r) == k and C[r, c].sum() == pytest.approx(best, abs=1e-9)
+
+
+def test_tracker_unchanged_on_a_video_capture(geom, view, tmp_path):
+    """Virtual frames written as an MJPG video and read back through cv2.VideoCapture (the real
+    capture path, JPEG artefacts included): the same tracker places the disk within 1 mm; a
+    capture of the wrong size is refused with a message naming the option."""
+    import cv2
+    from hardware.vision import open_capture
+    intr, pose = view
+    Z = tilted([15.0, 0.0, -15.0], [20.0, 0.0])
+    cam = VirtualCamera(geom, intr, pose)
+    path = str(tmp_path / "v.avi")
+    wr = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 7.0, intr.size)
+    truth = [np.array([200.0 + 30 * k, 380.0 - 10 * k]) for k in range(5)]
+    for p in truth:
+        cam.set_state(0.0, Z, [p])
+        wr.write(cam.read()[1])
+    wr.release()
+    cap = open_capture(path, intr.size)      # reads (and drops) the first frame
+    tr = Tracker(geom, intr, initial=[truth[1]])
+    for k in range(1, 5):
+        ok, frame = cap.read()
+        assert ok
+        o = tr.update(frame, k / 7, Z).by_id(0)
+        assert o.status == "tracked" and np.hypot(o.x - truth[k][0], o.y - truth[k][1]) < 1.0, (k, o)
+    cap.release()
+    with pytest.raises(VisionError, match=r"--camera .*delivers 640x480 frames, the calibration is for 320x240"):
+        open_capture(path, (320, 240))
