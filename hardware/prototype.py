@@ -209,10 +209,7 @@ def load_prototype(path: str | Path = PROTOTYPE_PATH) -> Prototype:
 
 # --- scenarios -------------------------------------------------------------------------------
 def scenario_fields(proto: Prototype, length_unit: str) -> dict[str, object]:
-    """The scenario fields the prototype defines (dotted name -> value in ``length_unit``).
-
-    ``actuators.v_max`` is the firmware's slew rate.
-    """
+    """The scenario fields the prototype defines (dotted name -> value in ``length_unit``)."""
     f = _unit(length_unit)
     rows = proto.mask.T[::-1].tolist()
     return {
@@ -220,7 +217,6 @@ def scenario_fields(proto: Prototype, length_unit: str) -> dict[str, object]:
         "surface.W": proto.W_mm / f, "surface.L": proto.L_mm / f,
         "surface.stroke": proto.stroke_mm / f,
         "surface.mask": rows, "surface.exits": [copy.deepcopy(e) for e in proto.exits],
-        "actuators.v_max": proto.slew_mm_s / f,
     }
 
 

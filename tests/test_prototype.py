@@ -38,7 +38,7 @@ def test_protocol_spec_and_scenario_read_the_same_definition():
     g = sc.grid()
     assert (g.n, g.m, g.W, g.L) == (3, 2, 250.0, 250.0) and np.array_equal(g.mask, p.mask)
     assert g.cells == T_CELLS_ROW_MAJOR and g.nodes == T_NODES_ROW_MAJOR
-    assert sc["surface.stroke"] == 100.0 and sc["actuators.v_max"] == 20.0
+    assert sc["surface.stroke"] == 100.0
     assert sc["surface.exits"] == [{"I": 2, "J": 1, "side": "W", "lo": 0.0, "hi": 1.0}]
     # in metres the same prototype scales, the layout does not change
     raw = tomllib.loads(SCENARIO_DIR.joinpath("prototype_t.toml").read_text())
@@ -46,7 +46,7 @@ def test_protocol_spec_and_scenario_read_the_same_definition():
     raw["objects"].update(x0=[0.06], y0=[0.44], g=9.81)
     raw["actuators"]["z_start"] = 0.05
     m = validate(raw)
-    assert (m["surface.W"], m["surface.stroke"], m["actuators.v_max"]) == (0.25, 0.1, 0.02)
+    assert (m["surface.W"], m["surface.L"], m["surface.stroke"]) == (0.25, 0.25, 0.1)
 
 
 def test_a_scenario_field_that_contradicts_the_prototype_is_refused():
