@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import fcntl
 import os
+import shutil
 import subprocess
 import threading
 from dataclasses import dataclass
 from pathlib import Path
 
-from .spec import generate_header
+from .spec import generate_header, load_spec
 
 __all__ = ["BuildError", "Artifacts", "build", "BUILD_DIR"]
 
@@ -63,7 +64,15 @@ def _build_locked(gen: Path) -> Artifacts:
     if not header.exists() or header.read_text() != text:  # keep mtime when unchanged
         header.write_text(text)
     fw_dir = BUILD_DIR / "firmware"
-    _make(HERE / "firmware", f"OBJDIR={fw_dir}", f"GEN_DIR={gen}")
+    # make does not track compiler flags: objects built with other serial buffer sizes (the
+    # core's HardwareSerial object and the sketch would disagree on its layout) are removed.
+    fw = load_spec()["firmware"]
+    flags = f"-DSERIAL_RX_BUFFER_SIZE={fw['serial_rx_buffer']} -DSERIAL_TX_BUFFER_SIZE={fw['serial_tx_buffer']}"
+    stamp = fw_dir / ".serial_flags"
+    if fw_dir.exists() and (not stamp.exists() or stamp.read_text() != flags):
+        shutil.rmtree(fw_dir)
+    _make(HERE / "firmware", f"OBJDIR={fw_dir}", f"GEN_DIR={gen}", f"SERIAL_FLAGS={flags}")
+    stamp.write_text(flags)
     _make(HERE / "simavr_harness", f"OUT={BUILD_DIR / 'harness'}", f"GEN_DIR={gen}")
     art = Artifacts(header, fw_dir / "morphsurf_fw.elf", fw_dir / "morphsurf_fw.hex",
                     BUILD_DIR / "harness" / "simboard")

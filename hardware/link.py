@@ -1,12 +1,14 @@
 """Serial link to the prototype board (real Uno or ``SimBoard``) on pyserial.
 
 Nothing is opened in the constructor. ``open()`` opens any pyserial URL or device and
-handshakes with PING/PONG (checking the firmware follows the same protocol spec) instead of
-sleeping; every read has a timeout; requests are retried, and the port is reopened on I/O
-errors. ``counters`` records lost, corrupted and stale frames.
+handshakes with PING/PONG (same protocol spec; the board's boot identifier) instead of sleeping;
+every read has a timeout; a request is retried under its own sequence number (the board applies
+it once), BUSY refusals are retried after a pause, and the port is reopened on I/O errors.
+A board that rebooted behind the port raises :class:`BoardReset`. ``counters`` records it all.
 """
 from __future__ import annotations
 
+import math
 import random
 import time
 from dataclasses import dataclass, asdict
@@ -17,10 +19,16 @@ import serial
 
 from . import protocol as P
 
-__all__ = ["LinkError", "LinkTimeout", "HandshakeError", "BoardRejected", "LinkCounters", "SerialLink"]
+__all__ = ["LinkError", "LinkTimeout", "HandshakeError", "BoardRejected", "BoardReset", "InvalidCommand",
+           "LinkCounters", "SerialLink"]
 
 # Rejections that mean "the frame was damaged on the way": worth sending again.
 _TRANSIT = {P.SPEC.reject[r] for r in ("COBS", "OVERFLOW", "LENGTH", "CRC")}
+_BUSY = P.SPEC.reject["BUSY"]
+_BAUD = P.SPEC["protocol"]["baudrate"]
+# Wire time of the longest reply (a STATUS): how long a BUSY board needs to drain its buffer.
+_REPLY_S = len(P.encode(P.Status(0, 0, 0, 0, (0,) * P.N_ACT, (0,) * P.N_ACT, 0, 0, 0,
+                                 (0,) * len(P.SPEC.reject), 0, 0, 0, 0), 0)) * 10 / _BAUD
 
 
 class LinkError(IOError):
@@ -33,6 +41,24 @@ class LinkTimeout(LinkError):
 
 class HandshakeError(LinkError):
     """The board answered PING but follows another protocol or spec."""
+
+
+class InvalidCommand(ValueError):
+    """A command this side refuses to send (NaN or infinite height); nothing was sent."""
+
+
+class BoardReset(LinkError):
+    """The board rebooted since the handshake (its boot identifier changed): its targets are
+    the safe level again and the command in flight may not have been applied.
+
+    ``reply`` is the message that revealed it (already counted); the link has adopted the new
+    boot identifier, so the next request goes through.
+    """
+
+    def __init__(self, old: int, new: int, reply=None):
+        self.old, self.new, self.reply = old, new, reply
+        super().__init__(f"board rebooted behind the port (boot id {old} -> {new}): "
+                         "its targets are the safe level, the last command may be lost")
 
 
 class BoardRejected(LinkError):
@@ -52,9 +78,12 @@ class LinkCounters:
     timeouts: int = 0          # requests whose reply never came (lost frames)
     corrupted: int = 0         # board-to-PC frames that failed framing/CRC checks here
     stale: int = 0             # valid frames that answered no pending request
-    board_rejects: int = 0     # REJECT replies received
+    board_rejects: int = 0     # REJECT replies received (BUSY included)
+    busy: int = 0              # BUSY refusals (the board's reply buffer was full), retried
     retries: int = 0
     reconnects: int = 0
+    bad_nonce: int = 0         # PONGs whose nonce was not the one sent
+    board_resets: int = 0      # boot identifier changes seen (BoardReset raised)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -73,6 +102,11 @@ class SerialLink:
         and its bootloader needs about a second).
     seed : seed of the PING nonces (a fixed seed makes the byte stream, and so a stepped
         simulation, reproducible).
+
+    Flow control: one request at a time; the next is sent only after the reply (or the
+    timeout). A retry repeats the frame byte for byte (same sequence number), which the board
+    acknowledges without applying it again; a BUSY refusal is retried after one reply's wire
+    time. ``boot_id`` is the board's boot identifier from the handshake.
     """
 
     def __init__(self, url: str, baudrate: int = P.SPEC["protocol"]["baudrate"], timeout: float = 0.5,
@@ -90,6 +124,7 @@ class SerialLink:
         self._seq = 0
         self.counters = LinkCounters()
         self.pong: P.Pong | None = None
+        self.boot_id: int | None = None
 
     # ------------------------------------------------------------------ open / close
     @property
@@ -137,6 +172,7 @@ class SerialLink:
 
     def _handshake(self, deadline: float) -> None:
         nonce = self._rng.getrandbits(32)
+        pause = 0.01
         while time.monotonic() < deadline:
             seq = self._send(P.Ping(nonce))
             try:
@@ -149,17 +185,32 @@ class SerialLink:
                         f"firmware spec 0x{reply.spec_hash:08X} with {reply.n_actuators} actuators, "
                         f"this side 0x{P.SPEC.hash:08X} with {P.SPEC.n_actuators}: reflash the board")
                 self.pong = reply
+                old, self.boot_id = self.boot_id, reply.boot_id
+                if old is not None and old != reply.boot_id:
+                    self.counters.board_resets += 1
+                    raise BoardReset(old, reply.boot_id, reply)
                 return
+            if isinstance(reply, P.Pong):
+                # Something answers with another nonce (an echo, a second client, a stale
+                # session): asking again at once would flood the line; back off, doubling.
+                self.counters.bad_nonce += 1
+                time.sleep(min(pause, max(0.0, deadline - time.monotonic())))
+                pause = min(2 * pause, 0.5)
+        if self.counters.bad_nonce:
+            raise HandshakeError(f"{self.url}: {self.counters.bad_nonce} PONGs with a foreign nonce "
+                                 f"within {self.open_timeout} s (another client on the port?)")
         raise LinkError(f"no PONG from {self.url} within {self.open_timeout} s")
 
     # ------------------------------------------------------------------ frames
-    def _send(self, msg) -> int:
+    def _send(self, msg, seq: int | None = None) -> int:
+        """Write ``msg`` under ``seq`` (default: the next sequence number); returns the seq."""
         if self._ser is None:
             raise LinkError("link not open")
-        self._seq = (self._seq + 1) & 0xFF
-        self._ser.write(P.encode(msg, self._seq))
+        if seq is None:
+            self._seq = seq = (self._seq + 1) & 0xFF
+        self._ser.write(P.encode(msg, seq))
         self.counters.frames_sent += 1
-        return self._seq
+        return seq
 
     def _await(self, seq: int, deadline: float):
         """Read (each read times out) until a frame answers ``seq`` or the deadline passes."""
@@ -182,16 +233,23 @@ class SerialLink:
         raise LinkTimeout(f"no reply to seq {seq}")
 
     def request(self, msg, expect: type):
-        """Send ``msg`` and return its reply of type ``expect``, retrying and reconnecting."""
+        """Send ``msg`` and return its reply of type ``expect``, retrying and reconnecting.
+
+        Every attempt sends the same frame (same seq): the board acknowledges a repeat without
+        applying it again, so a command whose reply was lost or late runs once. Raises
+        BoardReset when the reply shows the board rebooted since the handshake.
+        """
         self.counters.requests += 1
         last: Exception | None = None
+        seq = None
         for attempt in range(self.retries + 1):
             if attempt:
                 self.counters.retries += 1
             try:
                 if not self.is_open:
                     self.open()
-                seq = self._send(msg)
+                    seq = None          # a new session: the board has not seen this frame
+                seq = self._send(msg, seq)
                 reply = self._await(seq, time.monotonic() + self.timeout)
             except LinkTimeout as exc:
                 self.counters.timeouts += 1
@@ -206,15 +264,29 @@ class SerialLink:
                 continue
             if isinstance(reply, P.Reject):
                 self.counters.board_rejects += 1
+                if reply.reason == _BUSY:
+                    # The board is still sending an earlier reply: wait until it has drained.
+                    self.counters.busy += 1
+                    last = BoardRejected(reply)
+                    time.sleep(_REPLY_S)
+                    continue
                 if reply.reason in _TRANSIT:
                     last = BoardRejected(reply)
                     continue
                 raise BoardRejected(reply)
             if isinstance(reply, expect):
+                self._check_boot(reply)
                 return reply
             self.counters.stale += 1
             last = LinkError(f"expected {expect.__name__}, got {type(reply).__name__}")
         raise LinkTimeout(f"{type(msg).__name__}: no valid reply after {self.retries + 1} attempts ({last})")
+
+    def _check_boot(self, reply) -> None:
+        boot = getattr(reply, "boot_id", None)
+        if boot is not None and self.boot_id is not None and boot != self.boot_id:
+            old, self.boot_id = self.boot_id, boot
+            self.counters.board_resets += 1
+            raise BoardReset(old, boot, reply)
 
     # ------------------------------------------------------------------ commands
     def ping(self) -> P.Pong:
@@ -229,15 +301,18 @@ class SerialLink:
 
         Raises BoardRejected when a cell would not be flat (the surface does not move).
         """
-        h = P.mm_to_fixed(heights_mm)
+        h = np.asarray(heights_mm, dtype=float)
         if h.shape != (P.N_ACT,):
-            raise ValueError(f"need {P.N_ACT} heights, got shape {h.shape}")
-        return self.request(P.SetHeights(tuple(int(v) for v in h)), P.Status)
+            raise InvalidCommand(f"need {P.N_ACT} heights, got shape {h.shape}")
+        _check_finite(h)
+        return self.request(P.SetHeights(tuple(int(v) for v in P.mm_to_fixed(h))), P.Status)
 
     def level(self, height_mm: float | None = None) -> P.Status:
         """All actuators to one height (default: the spec's safe height)."""
         if height_mm is None:
             height_mm = P.SPEC["safety"]["safe_height"] / 10.0
+        if not math.isfinite(float(height_mm)):
+            raise InvalidCommand(f"LEVEL height {height_mm!r} mm is not a finite number: nothing sent")
         return self.request(P.Level(int(P.mm_to_fixed([height_mm])[0])), P.Status)
 
     def stop(self) -> P.Status:
@@ -246,3 +321,12 @@ class SerialLink:
 
     def status(self) -> P.Status:
         return self.request(P.GetStatus(), P.Status)
+
+
+def _check_finite(h: np.ndarray) -> None:
+    bad = np.flatnonzero(~np.isfinite(h))
+    if bad.size:
+        k = int(bad[0])
+        ia, ja = P.SPEC.actuators[k]
+        raise InvalidCommand(f"height {float(h[k])!r} mm for channel {k} (node ({ia},{ja})) is not a finite "
+                             f"number: nothing sent" + (f" ({bad.size} such channels)" if bad.size > 1 else ""))

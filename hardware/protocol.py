@@ -162,6 +162,7 @@ class Pong(_Message):
     protocol: int
     n_actuators: int
     spec_hash: int
+    boot_id: int
 
 
 @dataclass(frozen=True)
@@ -178,8 +179,10 @@ class Status(_Message):
     clamped_high: int
     frames_ok: int
     rejected: tuple[int, ...]
-    seq_gaps: int
+    frames_lost: int
+    duplicates: int
     watchdog_trips: int
+    boot_id: int
 
     @property
     def target_mm(self) -> np.ndarray:

@@ -159,6 +159,16 @@ class SimBoard:
         """Simulated time in seconds since power-up."""
         return self._t(self._cmd("time"))
 
+    def last_rx_time(self) -> float:
+        """Simulated time (s) at which the last byte from the port entered the UART."""
+        reply = self._cmd("time")
+        return int(reply.split("rx=", 1)[1].split()[0]) * 1e-9
+
+    def reset(self) -> float:
+        """Reset the CPU behind the port (like the reset button: RAM cleared, EEPROM kept);
+        simulated time, the pty and the actuator positions go on. Returns the time."""
+        return self._t(self._cmd("reset"))
+
     def pace(self, speed: float) -> None:
         """``speed`` > 0: free-run at that multiple of real time; 0: back to stepped time."""
         self._cmd(f"pace {speed!r}")

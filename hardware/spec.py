@@ -167,6 +167,8 @@ def generate_header(spec: Spec | None = None) -> str:
         f"#define MS_MAX_ENCODED_TO_BOARD {p['max_encoded_to_board']}",
         f"#define MS_FW_MAJOR {fw['version_major']}",
         f"#define MS_FW_MINOR {fw['version_minor']}",
+        f"#define MS_SERIAL_RX_BUFFER {fw['serial_rx_buffer']}",
+        f"#define MS_SERIAL_TX_BUFFER {fw['serial_tx_buffer']}",
         f"#define MS_N_ACT {s.n_actuators}",
         f"#define MS_N_CELLS {len(s.cells)}",
         f"#define MS_STROKE {act['stroke']}",

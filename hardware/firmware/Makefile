@@ -11,6 +11,10 @@ ARDUINO_LIBS  =
 OBJDIR       ?= $(abspath ../../build/hardware/firmware)
 GEN_DIR      ?= $(abspath ../../build/hardware/gen)
 CPPFLAGS     += -I$(GEN_DIR) -Wall
+# The core's serial ring-buffer sizes come from the spec (via the generated header); the core
+# and the sketch must be built with the same sizes (hardware/build.py rebuilds both on a change).
+SERIAL_FLAGS ?= $(shell sed -n 's/^\#define MS_SERIAL_\([RT]X\)_BUFFER \([0-9]*\)$$/-DSERIAL_\1_BUFFER_SIZE=\2/p' $(GEN_DIR)/protocol_gen.h)
+CPPFLAGS     += $(SERIAL_FLAGS)
 # Debian's gcc-avr 5.4 defines DECIMAL_DIG only for C99; core 1.8.7 needs it in C++.
 CXXFLAGS     += -DDECIMAL_DIG=__DECIMAL_DIG__
 # make's built-in '%: %.cpp' rule would delete the packaged core header 'new'.

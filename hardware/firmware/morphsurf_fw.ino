@@ -2,7 +2,11 @@
 // Drives the ten Firgelli L12-I position inputs with a Timer1 pulse generator, parses the
 // COBS/CRC-16 protocol of hardware/protocol_spec.toml (layout in the generated protocol_gen.h)
 // and enforces the safety rules whatever the PC sends: clamp to the stroke, slew limit,
-// flatness check, and a link watchdog that levels the surface.
+// flatness check, and a link watchdog that levels the surface. The link rules: a repeated
+// frame (same seq and CRC as the last accepted one) is acknowledged, not applied again; a frame
+// whose reply does not fit the transmit buffer is refused with BUSY (never dropped); every boot
+// has its own identifier (an EEPROM counter) in PONG and STATUS.
+#include <avr/eeprom.h>
 #include <util/crc16.h>
 #include <util/atomic.h>
 #include <string.h>
@@ -69,15 +73,26 @@ ISR(TIMER1_COMPA_vect) {
 // ---------------------------------------------------------------- state
 #define Q 256                                    // position fixed point: 0.1 mm / 256
 #define STEP_Q ((int32_t)MS_SLEW_RATE * Q * (int32_t)(MS_FRAME_US / 1000) / 1000)
-#define WD_FRAMES ((uint16_t)(MS_WATCHDOG_MS * 1000UL / MS_FRAME_US))
+// The watchdog counts control ticks since the last valid frame; a frame arrives anywhere in a
+// tick, so after k ticks the silence is in ((k-1), k] ticks. Tripping at WD_FRAMES + 1 ticks
+// keeps the silence >= MS_WATCHDOG_MS (and < MS_WATCHDOG_MS + one tick).
+#define WD_FRAMES ((uint16_t)((MS_WATCHDOG_MS * 1000UL + MS_FRAME_US - 1) / MS_FRAME_US))
+// Encoded sizes of the replies (COBS adds one byte per 254, plus the delimiter).
+#define WIRE_SIZE(payload) (MS_HEADER_SIZE + (payload) + MS_CRC_SIZE + 2)
+static_assert(SERIAL_TX_BUFFER_SIZE == MS_SERIAL_TX_BUFFER && SERIAL_RX_BUFFER_SIZE == MS_SERIAL_RX_BUFFER,
+              "build with the spec's serial buffer sizes (SERIAL_FLAGS in the Makefile)");
+static_assert(MS_SERIAL_TX_BUFFER > WIRE_SIZE(MS_SIZE_STATUS), "the transmit buffer must hold a STATUS reply");
 
 static int32_t pos_q[MS_N_ACT];                  // slew-limited output position
 static int16_t target[MS_N_ACT];                 // clamped command, 0.1 mm
 static uint16_t clamped_low, clamped_high;
-static uint16_t frames_ok, rejected[MS_N_REJECT], seq_gaps, wd_trips;
+static uint16_t frames_ok, rejected[MS_N_REJECT], frames_lost, duplicates, wd_trips;
+static uint16_t boot_id;                         // EEPROM boot counter: differs on every boot
 static uint8_t flags = MS_FLAG_WATCHDOG;         // power-up: safe pose until the first frame
 static uint8_t last_seq, have_seq;
+static uint16_t last_crc;                        // CRC of the last accepted frame (duplicates)
 static uint16_t frames_silent;
+#define BOOT_ID_ADDR ((uint16_t *)0)
 
 // Positions are never negative, so rounding to 0.1 mm is a shift (a 32-bit division costs
 // ~40 us on the AVR, and status replies and pulse updates need ten of them).
@@ -152,8 +167,10 @@ static void send_status(uint8_t seq) {
     s.clamped_high = clamped_high;
     s.frames_ok = frames_ok;
     memcpy(s.rejected, rejected, sizeof(rejected));
-    s.seq_gaps = seq_gaps;
+    s.frames_lost = frames_lost;
+    s.duplicates = duplicates;
     s.watchdog_trips = wd_trips;
+    s.boot_id = boot_id;
     send_frame(MS_MSG_STATUS, seq, &s, sizeof(s));
 }
 
@@ -193,13 +210,45 @@ static uint8_t payload_size(uint8_t type) {
     }
 }
 
-static void accept(uint8_t seq) {
-    frames_ok++;
-    if (have_seq && seq != (uint8_t)(last_seq + 1)) seq_gaps++;
-    last_seq = seq;
-    have_seq = 1;
+static uint16_t frame_crc;                       // CRC of the frame being handled
+
+static void feed_watchdog() {
     frames_silent = 0;
     flags &= (uint8_t)~MS_FLAG_WATCHDOG;
+}
+
+static void accept(uint8_t seq) {
+    frames_ok++;
+    // seq numbers skipped since the last accepted frame: frames lost on the way
+    if (have_seq) frames_lost += (uint8_t)(seq - last_seq - 1);
+    last_seq = seq;
+    last_crc = frame_crc;
+    have_seq = 1;
+    feed_watchdog();
+}
+
+static void send_pong(uint8_t seq, const uint8_t *nonce) {
+    ms_pong_t r;
+    memcpy(&r.nonce, nonce, 4);
+    r.fw_major = MS_FW_MAJOR;
+    r.fw_minor = MS_FW_MINOR;
+    r.protocol = MS_PROTOCOL_VERSION;
+    r.n_actuators = MS_N_ACT;
+    r.spec_hash = MS_SPEC_HASH;
+    r.boot_id = boot_id;
+    send_frame(MS_MSG_PONG, seq, &r, sizeof(r));
+}
+
+// The first cell that would not be flat after clamping, or -1.
+static int8_t first_non_flat(const ms_set_heights_t *m) {
+    int16_t h[MS_N_ACT];
+    for (uint8_t i = 0; i < MS_N_ACT; i++) h[i] = clamp_height(m->height[i]);
+    for (uint8_t c = 0; c < MS_N_CELLS; c++) {
+        const uint8_t *z = MS_CELL_CORNERS[c];
+        int16_t d = h[z[0]] - h[z[1]] + h[z[2]] - h[z[3]];
+        if (d > MS_FLAT_TOL || d < -MS_FLAT_TOL) return (int8_t)c;
+    }
+    return -1;
 }
 
 static void handle_set_heights(uint8_t seq, const ms_set_heights_t *m) {
@@ -210,14 +259,6 @@ static void handle_set_heights(uint8_t seq, const ms_set_heights_t *m) {
         if (v < 0) low |= 1u << i;
         if (v > MS_STROKE) high |= 1u << i;
         h[i] = clamp_height(v);
-    }
-    for (uint8_t c = 0; c < MS_N_CELLS; c++) {
-        const uint8_t *z = MS_CELL_CORNERS[c];
-        int16_t d = h[z[0]] - h[z[1]] + h[z[2]] - h[z[3]];
-        if (d > MS_FLAT_TOL || d < -MS_FLAT_TOL) {
-            reject(MS_REJ_NOT_FLAT, seq, c);
-            return;
-        }
     }
     accept(seq);
     memcpy(target, h, sizeof(target));
@@ -242,19 +283,32 @@ static void handle_chunk() {
     if (want == 0xFF) return reject(MS_REJ_TYPE, seq, 0xFF);
     if (len != want) return reject(MS_REJ_PAYLOAD, seq, 0xFF);
     const uint8_t *p = f + MS_HEADER_SIZE;
+    if (type == MS_MSG_SET_HEIGHTS) {
+        ms_set_heights_t m;
+        memcpy(&m, p, sizeof(m));
+        const int8_t bad = first_non_flat(&m);
+        if (bad >= 0) return reject(MS_REJ_NOT_FLAT, seq, (uint8_t)bad);
+    }
+    // Backpressure: a reply is sent whole or not at all, and the loop must not block on a full
+    // transmit buffer while bytes keep arriving (the receive buffer would overflow and frames
+    // vanish). A frame whose reply does not fit now is refused, unapplied: send it again.
+    const uint8_t reply = type == MS_MSG_PING ? WIRE_SIZE(MS_SIZE_PONG) : WIRE_SIZE(MS_SIZE_STATUS);
+    if (Serial.availableForWrite() < reply) return reject(MS_REJ_BUSY, seq, 0xFF);
+    frame_crc = crc;
+    if (have_seq && seq == last_seq && crc == last_crc) {
+        // The same frame again (a retry whose first reply was lost or late): acknowledge it
+        // with the current state, do not apply it twice.
+        duplicates++;
+        feed_watchdog();
+        if (type == MS_MSG_PING) send_pong(seq, p);
+        else send_status(seq);
+        return;
+    }
     switch (type) {
-        case MS_MSG_PING: {
+        case MS_MSG_PING:
             accept(seq);
-            ms_pong_t r;
-            memcpy(&r.nonce, p, 4);
-            r.fw_major = MS_FW_MAJOR;
-            r.fw_minor = MS_FW_MINOR;
-            r.protocol = MS_PROTOCOL_VERSION;
-            r.n_actuators = MS_N_ACT;
-            r.spec_hash = MS_SPEC_HASH;
-            send_frame(MS_MSG_PONG, seq, &r, sizeof(r));
+            send_pong(seq, p);
             break;
-        }
         case MS_MSG_SET_HEIGHTS: {
             ms_set_heights_t m;
             memcpy(&m, p, sizeof(m));
@@ -305,7 +359,7 @@ static void rx_byte(uint8_t b) {
 // ---------------------------------------------------------------- control tick (every frame)
 static void control_tick() {
     if (frames_silent < 0xFFFF) frames_silent++;
-    if (frames_silent >= WD_FRAMES && !(flags & MS_FLAG_WATCHDOG)) {
+    if (frames_silent > WD_FRAMES && !(flags & MS_FLAG_WATCHDOG)) {
         for (uint8_t i = 0; i < MS_N_ACT; i++) target[i] = MS_SAFE_HEIGHT;
         flags = (flags | MS_FLAG_WATCHDOG) & (uint8_t)~MS_FLAG_STOPPED;
         wd_trips++;
@@ -331,6 +385,10 @@ static void control_tick() {
 // ---------------------------------------------------------------- Arduino entry points
 void setup() {
     TIMSK0 = 0;  // no millis(): Timer0's interrupt would only add jitter
+    // A new identifier on every boot, so the PC can tell a board that reset behind the port
+    // (erased EEPROM reads 0xFFFF: the first boot is 0). update only writes a changed cell.
+    boot_id = eeprom_read_word(BOOT_ID_ADDR) + 1;
+    eeprom_update_word(BOOT_ID_ADDR, boot_id);
     for (uint8_t i = 0; i < MS_N_ACT; i++) {
         pinMode(MS_PINS[i], OUTPUT);
         digitalWrite(MS_PINS[i], LOW);

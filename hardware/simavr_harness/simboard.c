@@ -8,7 +8,10 @@
  * grace period after the last UART byte, so a test paces itself on simulated time.
  *
  * Control: one command per line on stdin, one reply line on stdout:
- *   run MS | time | state | reset_stats | pace SPEED | unplug | quit
+ *   run MS | time | state | reset_stats | pace SPEED | unplug | reset | quit
+ * `time` also gives rx= (the instant the last byte from the pty entered the UART); `reset`
+ * resets the CPU as the reset pin would (RAM and I/O cleared, EEPROM kept), while simulated
+ * time, the pty and the actuator models go on.
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -65,6 +68,12 @@ static int trace;                    /* --trace: every UART byte with its cycle,
 static double pace_speed;            /* 0: stepped */
 static struct timespec pace_wall0;
 static avr_cycle_count_t pace_cyc0;
+/* avr_reset() restarts the cycle counter: simulated time is base_cycles + avr->cycle. */
+static avr_cycle_count_t base_cycles, last_rx_cycle;
+
+static unsigned long long now_ns(avr_cycle_count_t cycle) {
+    return (unsigned long long)((base_cycles + cycle) * 1000ULL / 16ULL);
+}
 
 static void model_advance(channel_t *c) {
     double dt = (double)(avr->cycle - c->updated) / F_CPU_HZ;
@@ -119,6 +128,7 @@ static avr_cycle_count_t feed_timer(avr_t *a, avr_cycle_count_t when, void *para
     if (rx_head == rx_tail) { feeding = 0; return 0; }
     if (xon) {
         avr_raise_irq(uart_in, rxq[rx_head]);
+        last_rx_cycle = base_cycles + avr->cycle;
         if (trace) fprintf(stderr, "rx %llu %02x\n", (unsigned long long)avr->cycle, rxq[rx_head]);
         rx_head = (rx_head + 1) % RXBUF;
         last_activity = avr->cycle;
@@ -188,7 +198,7 @@ static const char *cpu_state(void) {
 }
 
 static void print_state(void) {
-    fprintf(ctl, "ok t=%llu cpu=%s", (unsigned long long)(avr->cycle * 1000ULL / 16ULL), cpu_state());
+    fprintf(ctl, "ok t=%llu cpu=%s", now_ns(avr->cycle), cpu_state());
     const char *names[] = {"w", "pos", "minw", "maxw", "minpos", "maxpos", "n", "fw"};
     for (int f = 0; f < 8; f++) {
         fprintf(ctl, " %s=", names[f]);
@@ -201,6 +211,24 @@ static void print_state(void) {
         }
     }
     fprintf(ctl, "\n");
+}
+
+/* The reset pin: avr_reset() clears RAM, I/O and the cycle timers and restarts the cycle
+ * counter at 0, so move every cycle stamp onto the new count and restart the UART feed. */
+static void board_reset(avr_cycle_count_t *run_until) {
+    for (int k = 0; k < MS_N_ACT; k++) model_advance(&ch[k]);
+    avr_cycle_count_t c = avr->cycle;
+    base_cycles += c;
+    avr_reset(avr);
+    for (int k = 0; k < MS_N_ACT; k++) {
+        ch[k].updated = 0;
+        ch[k].rise = 0;
+        ch[k].level = 0;          /* outputs become inputs: no pulse in progress */
+    }
+    last_activity = last_activity > c ? last_activity - c : 0;
+    if (*run_until > c) *run_until -= c; else *run_until = 0;
+    feeding = 0;
+    start_feeding();
 }
 
 static int uart_busy(void) {
@@ -296,7 +324,7 @@ int main(int argc, char **argv) {
             if (pace_speed > 0) pace_sleep();
         } else if (avr->state == cpu_Crashed || avr->state == cpu_Done) {
             active = 0;
-            if (run_pending) { run_pending = 0; fprintf(ctl, "err cpu=%s t=%llu\n", cpu_state(), (unsigned long long)(avr->cycle * 1000ULL / 16ULL)); }
+            if (run_pending) { run_pending = 0; fprintf(ctl, "err cpu=%s t=%llu\n", cpu_state(), now_ns(avr->cycle)); }
         }
         /* Stepped mode reads new input (commands, pty bytes) only when the simulation is
          * paused, so every input lands at a simulated instant that does not depend on wall
@@ -320,7 +348,10 @@ int main(int argc, char **argv) {
                     run_until = avr->cycle + (avr_cycle_count_t)(arg * 1e-3 * F_CPU_HZ);
                     run_pending = 1;
                 } else if (!strcmp(line, "time")) {
-                    fprintf(ctl, "ok t=%llu\n", (unsigned long long)(avr->cycle * 1000ULL / 16ULL));
+                    fprintf(ctl, "ok t=%llu rx=%llu\n", now_ns(avr->cycle), now_ns(last_rx_cycle - base_cycles));
+                } else if (!strcmp(line, "reset")) {
+                    board_reset(&run_until);
+                    fprintf(ctl, "ok t=%llu\n", now_ns(avr->cycle));
                 } else if (!strcmp(line, "state")) {
                     print_state();
                 } else if (!strcmp(line, "reset_stats")) {
@@ -347,7 +378,7 @@ int main(int argc, char **argv) {
         }
         if (run_pending && avr->cycle >= run_until) {
             run_pending = 0;
-            fprintf(ctl, "ok t=%llu\n", (unsigned long long)(avr->cycle * 1000ULL / 16ULL));
+            fprintf(ctl, "ok t=%llu\n", now_ns(avr->cycle));
         }
     }
     if (linkpath[0]) unlink(linkpath);

@@ -157,8 +157,10 @@ def test_watchdog_levels_the_surface_after_the_link_goes_silent(board, link):
     np.testing.assert_allclose(board.positions(), target, atol=PULSE_STEP_MM)
 
 
-def test_sequence_gaps_are_counted(board, link):
+def test_lost_frames_are_counted_not_gap_events(board, link):
     link.status()
     link._seq = (link._seq + 5) & 0xFF           # as if five frames were lost on the way
     st = link.status()
-    assert st.seq_gaps == 1 and st.frames_ok >= 3
+    link._seq = (link._seq + 250) & 0xFF         # 250 more, the seq wrapping past 255
+    st = link.status()
+    assert st.frames_lost == 255 and st.frames_ok == 4 and st.duplicates == 0

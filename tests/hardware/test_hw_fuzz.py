@@ -73,7 +73,8 @@ def test_thousands_of_corrupted_frames_are_all_rejected_and_nothing_moves(board)
     ok, expected = expected_counts(stream)
     total = sum(expected.values())
     assert ok == 0 and total >= N_FRAMES          # every chunk is bad, none slipped through
-    assert all(expected[r] > 0 for r in SPEC.reject)
+    # every reason of the parser's rules; BUSY (a full reply buffer) is no property of the bytes
+    assert all(expected[r] > 0 for r in SPEC.reject if r != "BUSY") and expected["BUSY"] == 0
 
     replies = P.FrameParser("to_host")
     rejects: list[P.Reject] = []

@@ -121,9 +121,11 @@ def test_damaged_frames_are_counted_and_retried_both_ways(board):
         assert c.timeouts == line.damaged["to_host"]
         assert c.board_rejects <= line.damaged["to_board"] <= c.board_rejects + c.timeouts
         assert c.retries == c.timeouts + c.board_rejects
-        # Accepted frames: handshake, 20 commands, final status, plus the re-sent commands
-        # whose STATUS reply was damaged (commands are absolute, so sending twice is harmless).
+        # Accepted frames: handshake, 20 commands, final status, each applied exactly once. A
+        # command re-sent because its STATUS reply was damaged reaches the board as a repeat
+        # (same seq and CRC): acknowledged, not applied again.
         damaged_rejects = line.damaged["to_board"] - c.board_rejects
-        assert final.frames_ok == 1 + 20 + 1 + c.timeouts - damaged_rejects
+        assert final.frames_ok == 1 + 20 + 1 and final.frames_lost == 0
+        assert final.duplicates == c.timeouts - damaged_rejects > 0
     finally:
         line.close()

@@ -62,8 +62,9 @@ messages = st.one_of(
     st.just(P.Stop()), st.just(P.GetStatus()),
     st.builds(P.Status, u8, u8, u8, st.integers(0, 2**32 - 1), st.tuples(*[st.integers(0, 65535)] * 10),
               st.tuples(*[st.integers(0, 65535)] * 10), st.integers(0, 65535), st.integers(0, 65535),
-              st.integers(0, 65535), st.tuples(*[st.integers(0, 65535)] * 7), st.integers(0, 65535),
-              st.integers(0, 65535)),
+              st.integers(0, 65535), st.tuples(*[st.integers(0, 65535)] * len(P.SPEC.reject)),
+              *[st.integers(0, 65535)] * 4),
+    st.builds(P.Pong, st.integers(0, 2**32 - 1), u8, u8, u8, u8, st.integers(0, 2**32 - 1), st.integers(0, 65535)),
     st.builds(P.Reject, u8, u8, u8, st.integers(0, 65535)),
 )
 

@@ -36,7 +36,8 @@ def _probe(board, link, phase: float, silence: float) -> tuple[float, bool]:
 def test_watchdog_never_trips_before_its_timeout_and_at_most_one_tick_after(board, link):
     """A frame may arrive anywhere in the firmware's 20 ms control tick; whatever the phase,
     0.5 s of silence must not trip it, and 0.5 s + one tick (+ the probe's 1 ms) must.
-    (Measured: 481.7-499.8 ms before the fix, 501.7-519.8 ms after; benchmarks/bench_watchdog_trip.py.)"""
+    (Measured at phases 0, 2, ..., 18 ms: 481.7-499.8 ms before the fix, 501.8-519.8 ms after;
+    benchmarks/bench_watchdog_trip.py.)"""
     late = []
     for phase in (0.0, 0.004, 0.008, 0.012, 0.016, 0.0195):
         silence, tripped = _probe(board, link, phase, WATCHDOG - 0.0003)

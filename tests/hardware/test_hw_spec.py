@@ -53,7 +53,7 @@ def test_c_struct_offsets_equal_the_python_layout(artifacts, tmp_path):
 
 def test_dataclasses_pack_to_the_spec_sizes():
     assert len(P.SetHeights((0,) * 10).pack()) == load_spec().messages["SET_HEIGHTS"].size == 20
-    assert len(P.Status(0, 0, 0, 0, (0,) * 10, (0,) * 10, 0, 0, 0, (0,) * 7, 0, 0).pack()) == 71
+    assert len(P.Status(0, 0, 0, 0, (0,) * 10, (0,) * 10, 0, 0, 0, (0,) * 8, 0, 0, 0, 0).pack()) == 77
 
 
 def test_inconsistent_spec_is_refused(tmp_path):
