@@ -54,7 +54,8 @@ class TrackerConfig:
         (dropped frames do not count: nothing was seen either way).
     accel_noise : float
         Standard deviation of the white acceleration of the constant-velocity Kalman filter
-        [mm/s^2].
+        [mm/s^2]. 1000 follows the prototype's U-turn at 7 Hz within 25 mm/s away from wall
+        impacts and recovers from one in about 4 frames (3000 rings longer after an impact).
     meas_noise : float
         Standard deviation of a position measurement [mm].
     pose_every : int
@@ -75,7 +76,7 @@ class TrackerConfig:
     gate_mm: float = 60.0
     reacquire_mm: float = 250.0
     lost_after: int = 5
-    accel_noise: float = 3000.0
+    accel_noise: float = 1000.0
     meas_noise: float = 0.7
     pose_every: int = 0
     min_markers: int = 3
@@ -570,9 +571,10 @@ class Tracker:
 
     def _correct(self, tr: _Track, d: Detection) -> None:
         Rm = np.eye(2) * self.config.meas_noise ** 2
+        nu = np.array([d.x, d.y]) - tr.s[:2]
         S = tr.P[:2, :2] + Rm
         Kg = tr.P[:, :2] @ np.linalg.inv(S)
-        tr.s = tr.s + Kg @ (np.array([d.x, d.y]) - tr.s[:2])
+        tr.s = tr.s + Kg @ nu
         tr.P = (np.eye(4) - Kg @ np.eye(2, 4)) @ tr.P
         tr.z, tr.cell = d.z, d.cell
 
