@@ -9,8 +9,13 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import shutil
+import subprocess
+import sys
+import sysconfig
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +34,8 @@ KINDS = {
     "actuators": ("actuator_dynamics", "ActuatorBlock", "MorphsurfActuators"),
     "controller": ("controller", "ControllerBlock", "MorphsurfController"),
 }
-_COMMON = ("__init__.py", "geometry.py", "block.py", "slave.py")
+_COMMON = ("__init__.py", "geometry.py", "block.py", "slave.py", "runtime.py")
+_LAYER = "fmi2_layer.c"
 
 
 class BuildError(ValueError):
@@ -117,50 +123,148 @@ def _stage_library(kind: str, dest: Path) -> str:
     return lib
 
 
-def _digest(kind: str, s: dict) -> str:
-    h = hashlib.sha1(repr(sorted(s.items())).encode())
+def _digest(kind: str, s: dict, extra: str = "") -> str:
+    h = hashlib.sha1(repr(sorted(s.items())).encode() + extra.encode())
     sub = KINDS[kind][0]
-    for f in [HERE / "common" / f for f in _COMMON] + [HERE / sub / f for f in ("core.py", "block.py")]:
+    for f in ([HERE / "common" / f for f in _COMMON + (_LAYER,)]
+              + [HERE / sub / f for f in ("core.py", "block.py")]):
         h.update(f.read_bytes())
     return h.hexdigest()[:10]
 
 
-def build_fmu(kind: str, structure: dict, out_dir: str | Path) -> Path:
-    """Build one FMU (``kind`` in :data:`KINDS`) into ``out_dir``; returns its path."""
+def _python_link() -> dict[str, str]:
+    """Include directory, library directory, library name and shared-library path of the
+    running Python (what fmi2_layer.c is compiled and linked against)."""
+    cv = sysconfig.get_config_var
+    inc = sysconfig.get_paths()["include"]
+    libdir = cv("LIBDIR") or ""
+    ver = cv("LDVERSION") or cv("py_version_short")
+    soname = cv("INSTSONAME") or f"libpython{ver}.so"
+    cands = [Path(libdir) / soname, Path(libdir) / f"libpython{ver}.so",
+             Path(cv("LIBPL") or libdir) / f"libpython{ver}.so"]
+    lib = next((p for p in cands if p.exists()), None)
+    if lib is None or not (Path(inc) / "Python.h").exists():
+        raise BuildError(f"the FMI binary needs Python's headers and shared library "
+                         f"(looked for {inc}/Python.h and {cands[0]}): install the "
+                         f"python{ver} development files")
+    return {"include": inc, "libdir": str(lib.parent), "lib": f"python{ver}",
+            "libpython": str(lib.resolve())}
+
+
+def fmi_binary() -> Path:
+    """The project's FMI 2.0 binary (fmi2_layer.c) compiled for the running Python; cached
+    per source and interpreter in ``$XDG_CACHE_HOME/morphsurf`` (or ~/.cache/morphsurf)."""
+    src = HERE / "common" / _LAYER
+    link = _python_link()
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise BuildError("the FMI binary needs a C compiler (cc or gcc on PATH, or $CC)")
+    flags = ["-O2", "-g", "-shared", "-fPIC", "-fvisibility=hidden", "-Wall", "-Wextra",
+             "-Wno-unused-parameter", f"-I{link['include']}"]
+    libs = [f"-L{link['libdir']}", f"-l{link['lib']}", f"-Wl,-rpath,{link['libdir']}", "-ldl",
+            "-lpthread", "-lm"]
+    key = hashlib.sha1(src.read_bytes() + repr((cc, flags, libs, link, sys.version)).encode())
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "morphsurf"
+    out = cache / f"fmi2_layer_{key.hexdigest()[:12]}.so"
+    if out.exists():
+        return out
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(f".{os.getpid()}.tmp")
+    cmd = [*cc.split(), *flags, str(src), "-o", str(tmp), *libs]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise BuildError(f"compiling {src.name} failed ({' '.join(cmd)}):\n{r.stderr.strip()}")
+    os.replace(tmp, out)  # atomic: parallel builds may race, each writes a whole file
+    return out
+
+
+def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
+              step_size: float | None = None, stop_time: float | None = None) -> Path:
+    """Build one FMU (``kind`` in :data:`KINDS`) into ``out_dir``; returns its path.
+
+    ``step_size``/``stop_time`` become the DefaultExperiment (default step: the
+    controller's sample period)."""
     from pythonfmu.builder import FmuBuilder
 
     if kind not in KINDS:
         raise BuildError(f"kind must be one of {sorted(KINDS)}, got {kind!r}")
     s = validate(structure)
+    for label, v in (("step_size", step_size), ("stop_time", stop_time)):
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise BuildError(f"{label} must be finite and > 0, got {v!r}")
+    if step_size is None:
+        step_size = float(s["params"].get("period", 1.0 / 11.0))
+    binary = fmi_binary()
     sub, block_cls, model = KINDS[kind]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="msurf_build_") as tmp:
         tmp = Path(tmp)
         lib = _stage_library(kind, tmp)
-        module = f"msurf_{kind}_{_digest(kind, s)}"
+        module = f"msurf_{kind}_{_digest(kind, s, repr((step_size, stop_time)))}"
+        entry = tmp / f"{module}_entry.py"
+        entry.write_text(
+            f'"""Run-time entry of {model} for S({s["n"]},{s["m"]}), {s["objects"]} objects: '
+            'the FMI binary calls instantiate()."""\n'
+            f"from {lib}.common.runtime import BlockRuntime\n"
+            f"from {lib}.{sub}.block import {block_cls} as BLOCK\n\n"
+            f"STRUCTURE = {s!r}\n\n\n"
+            "def instantiate(guid, instance_name):\n"
+            "    return BlockRuntime(BLOCK, STRUCTURE)\n")
         script = tmp / f"{module}.py"
         script.write_text(
-            f'"""Generated by morphsurf build: {model} for S({s["n"]},{s["m"]}), '
-            f'{s["objects"]} objects."""\n'
+            f'"""Generated by morphsurf build: the model description of {model} (pythonfmu)."""\n'
             f"from {lib}.common.slave import BlockSlave\n"
-            f"from {lib}.{sub}.block import {block_cls}\n\n"
-            "# pythonfmu 0.7 drops a reference to this module's globals on every instantiation\n"
-            "# before the slave exists; these keep them alive until BlockSlave balances it.\n"
-            "_GLOBALS_REFS = [globals()] * 8\n\n\n"
+            f"from {module}_entry import BLOCK, STRUCTURE\n\n\n"
             f"class {model}(BlockSlave):\n"
-            f"    BLOCK = {block_cls}\n"
-            f"    STRUCTURE = {s!r}\n")
+            "    BLOCK = BLOCK\n"
+            "    STRUCTURE = STRUCTURE\n"
+            f"    STEP_SIZE = {float(step_size)!r}\n"
+            f"    STOP_TIME = {None if stop_time is None else float(stop_time)!r}\n")
         dest = out_dir / f"{model}.fmu"
         if dest.exists():
             dest.unlink()
-        FmuBuilder.build_FMU(script, dest=dest, project_files=[tmp / lib],
+        raw = tmp / f"{model}.pythonfmu.fmu"
+        FmuBuilder.build_FMU(script, dest=raw, project_files=[tmp / lib, entry],
                              needsExecutionTool=False)
+        _finish_archive(raw, dest, model, module, binary)
     log.info("built %s", dest)
     return dest
 
 
-def build_all(structure: dict, out_dir: str | Path) -> dict[str, Path]:
-    """Build the plant, actuator and controller FMUs; returns kind -> path."""
+def _finish_archive(raw: Path, dest: Path, model: str, module: str, binary: Path) -> None:
+    """pythonfmu's archive with the project's FMI binary in place of pythonfmu's, without
+    pythonfmu's own sources and Windows binary (unused at run time), and with the settings
+    the binary reads (Python installation, entry module, GUID)."""
+    import xml.etree.ElementTree as ET
+
+    link = _python_link()
+    with zipfile.ZipFile(raw) as zin:
+        guid = ET.fromstring(zin.read("modelDescription.xml")).get("guid")
+        settings = (f"executable={sys.executable}\nlibpython={link['libpython']}\n"
+                    f"module={module}_entry\nguid={guid}\n")
+        tmp = dest.with_suffix(".fmu.tmp")
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zout:
+            for item in zin.infolist():
+                name = item.filename
+                if name.startswith(("binaries/", "resources/pythonfmu/")):
+                    continue
+                zout.writestr(item, zin.read(name))
+            zout.writestr("resources/morphsurf_python.txt", settings)
+            info = zipfile.ZipInfo(f"binaries/linux64/{model}.so", date_time=(2024, 1, 1, 0, 0, 0))
+            info.external_attr = 0o755 << 16  # executable, as hosts that exec-check expect
+            info.compress_type = zipfile.ZIP_DEFLATED
+            zout.writestr(info, binary.read_bytes())
+    os.replace(tmp, dest)
+
+
+def build_all(structure: dict, out_dir: str | Path,
+              step_sizes: dict[str, float] | None = None,
+              stop_time: float | None = None) -> dict[str, Path]:
+    """Build the plant, actuator and controller FMUs; returns kind -> path.
+
+    ``step_sizes`` (kind -> s) and ``stop_time`` go into each DefaultExperiment."""
     validate(structure)
-    return {kind: build_fmu(kind, structure, out_dir) for kind in KINDS}
+    steps = step_sizes or {}
+    return {kind: build_fmu(kind, structure, out_dir, step_size=steps.get(kind), stop_time=stop_time)
+            for kind in KINDS}

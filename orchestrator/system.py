@@ -59,8 +59,12 @@ def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
 
 
 def build_fmus(sc: Scenario, out_dir) -> dict[str, Path]:
-    """Build the scenario's three FMUs into ``out_dir``."""
-    return build_all(structure_of(sc), out_dir)
+    """Build the scenario's three FMUs into ``out_dir`` (each DefaultExperiment carries the
+    scenario's stop time and that component's step)."""
+    tm = timing(sc)
+    steps = {"controller": tm.base_step * tm.dec_controller, "actuators": tm.base_step * tm.dec_plant,
+             "plant": tm.base_step * tm.dec_plant}
+    return build_all(structure_of(sc), out_dir, step_sizes=steps, stop_time=tm.stop_time)
 
 
 def assemble(sc: Scenario, mode: str = "fmu", fmu_paths: dict | None = None):

@@ -66,12 +66,25 @@ class ActuatorBlock(Block):
         self.fault_mode = fm.astype(np.int8)
         self.fault_z = buf[self.group("fault_z")].copy()
         self.fault_time = buf[self.group("fault_time")].copy()
+        for grp, vals, lo in (("fault_z", self.fault_z, -np.inf), ("fault_time", self.fault_time, 0.0)):
+            bad = np.flatnonzero(~(np.isfinite(vals) & (vals >= lo)))
+            if bad.size:  # NaN/inf/negative times would silently never (or always) fire
+                k = self.group(grp).start + int(bad[0])
+                rng = "finite" if lo == -np.inf else "finite and >= 0"
+                raise BlockError(f"parameter {self.vars[k].name} must be {rng}, got {buf[k]!r}")
         self._cmd, self._z, self._v = self.group("cmd"), self.group("z"), self.group("v")
         self._itr, self._ierr = self.index("travel"), self.index("max_error")
         buf[self._z] = self.param(buf, "z_start")
         buf[self._v] = 0.0
         buf[self._itr] = 0.0
         buf[self._ierr] = 0.0
+
+    def initial_dependencies(self) -> dict[int, list[int]]:
+        # initialisation puts every node at z_start (checked against the stroke); the speeds,
+        # travel and error start at 0
+        deps = [self.index("z_start"), self.index("stroke")]
+        return {k: (deps if v.group == "z" else []) for k, v in enumerate(self.vars)
+                if v.causality == "output"}
 
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
         z = buf[self._z]

@@ -58,6 +58,9 @@ class Block:
     #: FMI model name / model identifier of the FMU built from this block
     model_name = "Block"
     description = ""
+    #: largest |value| an input accepts (in its own unit); beyond it a set is refused, since
+    #: values such as 1e308 overflow the model's arithmetic into inf/NaN outputs
+    input_limit = 1e12
 
     def __init__(self, structure: dict):
         self.structure = dict(structure)
@@ -109,13 +112,23 @@ class Block:
         raise NotImplementedError
 
     def check_inputs(self, buf: np.ndarray) -> None:
-        """BlockError naming the first non-finite input."""
+        """BlockError naming the first non-finite input or one beyond :attr:`input_limit`."""
         idx = self.indices("input") if not hasattr(self, "_inputs") else self._inputs
         self._inputs = idx
         vals = buf[idx]
         if not np.all(np.isfinite(vals)):
             k = idx[int(np.flatnonzero(~np.isfinite(vals))[0])]
             raise BlockError(f"input {self.vars[k].name} is not finite ({buf[k]!r})")
+        big = np.abs(vals) > self.input_limit
+        if big.any():
+            k = idx[int(np.flatnonzero(big)[0])]
+            raise BlockError(f"input {self.vars[k].name} = {buf[k]!r} is outside "
+                             f"[-{self.input_limit:g}, {self.input_limit:g}]")
+
+    def initial_dependencies(self) -> dict[int, list[int]] | None:
+        """For the model description: output index -> indices of the parameters and inputs
+        its value after initialisation depends on; None: every output on all of them."""
+        return None
 
     def param(self, buf, name, *, lo=None, hi=None, lo_open=False, integer=False):
         """Parameter value by name, checked against a range (BlockError naming it)."""

@@ -95,6 +95,10 @@ class ControllerBlock(Block):
         buf[self._d2] = 0.0
         buf[self._is] = 0.0
 
+    def initial_dependencies(self) -> dict[int, list[int]]:
+        # commands are 0 until the first sample, taken by the first step
+        return {k: [] for k in self.indices("output")}
+
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
         if not self.sampler.due(t):
             return

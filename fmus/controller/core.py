@@ -250,8 +250,13 @@ def _scaled(p: ControlParams, s: float) -> ControlParams:
 class Sampler:
     """Zero-order hold at a fixed sample period: sample k is due at time k·period.
 
-    ``due(t)`` is True once per sample instant reached by a step starting at t (within a
-    relative tolerance of 1e-9 of the period, against round-off of t)."""
+    ``due(t)`` is True once per sample instant reached by a step starting at t, within
+    ``TOL`` of the period: hosts round time (libcosim's integer nanoseconds make 1/11 s a
+    step of 90909090 ns, 0.9 ns short, so the k-th step starts k·0.9 ns before instant k),
+    and a step that starts just before an instant must take that sample, not the next one."""
+
+    #: tolerance as a fraction of the period: 1e-3 covers 10^5 steps of 1 ns rounding each
+    TOL = 1e-3
 
     def __init__(self, period: float, start: float = 0.0):
         if not np.isfinite(period) or period <= 0:
@@ -261,8 +266,8 @@ class Sampler:
         self.k = 0
 
     def due(self, t: float) -> bool:
-        if t + 1e-9 * self.period >= self.start + self.k * self.period:
+        if t + self.TOL * self.period >= self.start + self.k * self.period:
             # skip to the next instant after t (a step longer than a period samples once)
-            self.k = int(np.floor((t - self.start) / self.period + 1e-9)) + 1
+            self.k = int(np.floor((t - self.start) / self.period + self.TOL)) + 1
             return True
         return False

@@ -108,6 +108,14 @@ class PlantBlock(Block):
         self.Z[self._ia, self._ja] = buf[self._zs]
         self._write(buf)
 
+    def initial_dependencies(self) -> dict[int, list[int]]:
+        # after initialisation the object states come from the parameters alone; the surface
+        # height under each object and the non-planarity also read the input heights
+        params, inputs = list(self.indices("parameter")), list(self.indices("input"))
+        surface = {"np", "max_nonplanarity", "out_z"}
+        return {k: params + (inputs if (v.group or v.name) in surface else [])
+                for k, v in enumerate(self.vars) if v.causality == "output"}
+
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
         self.Z[self._ia, self._ja] = buf[self._zs]
         core.step(self.model, self.state, self.Z, t, h)
