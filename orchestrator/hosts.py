@@ -80,8 +80,12 @@ def _plan(ssp_path):
         return base, n, dec
 
 
-def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick"):
+def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick",
+           base_step: float | None = None):
     """Run ``ssp_path`` in ``host`` in this process.
+
+    ``base_step`` replaces the archive's base step in our master (``morphsurf`` only), e.g.
+    libcosim's integer-nanosecond step, to run both on the same time grid.
 
     Returns
     -------
@@ -91,6 +95,10 @@ def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick"):
     """
     base, n, dec = _plan(ssp_path)
     multi = any(d != 1 for d in dec.values())
+    if base_step is not None:
+        if host != "morphsurf":
+            raise HostError(f"{host}: base_step applies to our master only")
+        base = base_step
     out = np.full((n + 1, len(names)), np.nan)
     if host == "morphsurf":
         from .fmu_component import FmuComponent
@@ -205,14 +213,19 @@ def _read_ecos_csv(path: Path, names: list[str], n: int) -> np.ndarray:
 
 
 def run_host(host: str, ssp_path, names: list[str], transfer: str = "every-tick",
-             timeout: float = 600.0) -> HostRun:
-    """Run one host in a child process; raise HostError with its output if it fails."""
+             base_step: float | None = None, timeout: float = 600.0) -> HostRun:
+    """Run one host in a child process; raise HostError with its output if it fails.
+
+    ``transfer`` and ``base_step`` apply to our master (see :func:`record`).
+    """
     if host not in HOSTS:
         raise HostError(f"unknown host {host!r}; hosts are {', '.join(HOSTS)}")
     base, n, _ = _plan(ssp_path)
+    base = base if base_step is None else base_step
     with tempfile.TemporaryDirectory(prefix="morphsurf_host_") as d:
         out = Path(d) / "out.npz"
-        args = [sys.executable, "-m", "orchestrator.hosts", host, str(ssp_path), str(out), transfer, *names]
+        args = [sys.executable, "-m", "orchestrator.hosts", host, str(ssp_path), str(out), transfer,
+                repr(base_step) if base_step is not None else "-", *names]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         p = subprocess.run(args, capture_output=True, text=True, timeout=timeout, cwd=str(ROOT),
                            stdin=subprocess.DEVNULL)
@@ -227,8 +240,8 @@ def run_host(host: str, ssp_path, names: list[str], transfer: str = "every-tick"
 
 
 def _main(argv: list[str]) -> int:
-    host, ssp_path, out, transfer, *names = argv
-    values, wall, cpu = record(host, ssp_path, names, transfer)
+    host, ssp_path, out, transfer, base, *names = argv
+    values, wall, cpu = record(host, ssp_path, names, transfer, None if base == "-" else float(base))
     np.savez(out, values=values, wall=wall, cpu=cpu)
     return 0
 

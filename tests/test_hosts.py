@@ -109,6 +109,20 @@ def test_multi_rate_hosts_reproduce_our_master_with_their_transfer_rule(multi, h
     assert _diff(theirs, ours[other]) > 1e-3
 
 
+@pytest.mark.parametrize("case, base_ns", [("single", 90909090), ("multi", 45454545)])
+def test_libcosim_matches_our_master_on_its_nanosecond_grid(single, multi, case, base_ns):
+    """libcosim truncates the base step to integer nanoseconds (1/11 s -> 90909090 ns). Our
+    master on that same grid (base step base_ns / 1e9 s, libcosim's conversion) with libcosim's
+    transfer rule agrees with it to 1e-9 m. On that grid k * 90909090 ns falls short of the
+    controller's k-th instant k/11 s; if the controller skipped a sample there (a hold of two
+    periods), the run would leave the exact-grid run by far more than the 1e-6 m allowed."""
+    path, exact = {"single": (single[0], single[1]), "multi": (multi[0], multi[1]["common-ticks"])}[case]
+    ours = run_host("morphsurf", path, NAMES, transfer="common-ticks", base_step=base_ns / 1e9)
+    theirs = run_host("libcosimpy", path, NAMES)
+    assert _diff(theirs, ours) <= 1e-9
+    assert _diff(ours, exact) <= 1e-6
+
+
 def test_fmpy_refuses_a_multi_rate_archive_in_one_line(multi):
     path, _ = multi
     with pytest.raises(HostError, match="one step size for all components"):
