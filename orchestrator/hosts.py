@@ -11,6 +11,7 @@ parent process (:func:`run_host`) reads the file and the child's CPU time.
 """
 from __future__ import annotations
 
+import os
 import resource
 import subprocess
 import sys
@@ -181,7 +182,9 @@ def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick",
                    "--stepSize", repr(base), "--stopTime", repr((n + 0.5) * base),
                    "--parameterSet", PARAMETER_SET, "--noParallel", "-l", "warn"]
             t0, c0 = time.perf_counter(), time.process_time()
-            p = subprocess.run(cmd, cwd=d, capture_output=True, text=True, stdin=subprocess.DEVNULL)
+            # neither a libpython preload nor a Python path: the FMUs must find Python alone
+            env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "PYTHONPATH", "PYTHONHOME")}
+            p = subprocess.run(cmd, cwd=d, capture_output=True, text=True, stdin=subprocess.DEVNULL, env=env)
             wall = time.perf_counter() - t0
             u = resource.getrusage(resource.RUSAGE_CHILDREN)
             cpu = u.ru_utime + u.ru_stime  # this child's only child: the ecos command
