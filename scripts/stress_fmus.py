@@ -3,7 +3,7 @@ few): N consecutive processes, each loading the plant, actuator and controller F
 scenario A, making one failing call of every kind in the conformance table on each, running
 the closed loop for 20 s with those same instances, freeing them and exiting.
 
-    .venv/bin/python scripts/stress_fmus.py [--host fmpy] [--count 1000] [--jobs 2] [--stop 20]
+    .venv/bin/python scripts/stress_fmus.py [--host fmpy|ecospy|libcosimpy] [--count 1000] [--jobs 2] [--stop 20]
 
 A process counts as a crash when it exits with a signal or a non-zero code; as a mismatch
 when a refused call got another status or message, or when its final plant outputs differ
@@ -55,14 +55,51 @@ def child_fmpy(fmu_dir: Path, stop: float, misuse: bool) -> int:
     return 3 if bad else 0
 
 
-HOSTS = {"fmpy": child_fmpy}
+def _child_engine(engine: str):
+    """A child for another importer: the failing calls of the table go to raw instances of the
+    three FMUs (fmpy's loader, in this process), then the engine loads the same FMUs from the
+    SSP archive itself and runs the closed loop for the whole stop time, frees them and exits."""
+
+    def child(fmu_dir: Path, stop: float, misuse: bool) -> int:
+        import numpy as np
+
+        from fmus.conformance import Fmu, misuse_all
+        from orchestrator.hosts import record
+
+        bad = []
+        if misuse:
+            for k, m in (("plant", "MorphsurfPlant"), ("actuators", "MorphsurfActuators"),
+                         ("controller", "MorphsurfController")):
+                f = Fmu(fmu_dir / f"{m}.fmu")
+                inst, b = misuse_all(f, k)
+                bad += [f"{k}.{x}" for x in b]
+                inst.terminate()
+                inst.free()
+                f.close()
+        names = [f"plant.obj[{k}].{c}" for c in "xy" for k in range(1, 21)]
+        values, _, _ = record(engine, fmu_dir / "system.ssp", names)
+        if not np.isfinite(values[-1]).all():
+            bad.append("non-finite final outputs")
+        print("DIGEST", hashlib.sha1(np.ascontiguousarray(values[-1]).tobytes()).hexdigest())
+        for b in bad:
+            print("MISMATCH", b)
+        return 3 if bad else 0
+
+    return child
 
 
-def build(out: Path) -> Path:
+HOSTS = {"fmpy": child_fmpy, "ecospy": _child_engine("ecospy"), "libcosimpy": _child_engine("libcosimpy")}
+
+
+def build(out: Path, stop: float = 20.0) -> Path:
+    """Scenario A's three FMUs, and an SSP archive of them for the engines (stop time ``stop``)."""
     from orchestrator.scenario import load
+    from orchestrator.ssp import export_ssp
     from orchestrator.system import build_fmus
 
-    build_fmus(load("paper_grid_si"), out)
+    sc = load("paper_grid_si")
+    build_fmus(sc, out)
+    export_ssp(sc.with_overrides([f"run.stop_time={stop}", "run.method='jacobi'"]), out / "system.ssp")
     return out
 
 
@@ -119,7 +156,7 @@ def main():
     a = ap.parse_args()
     if a.child:
         sys.exit(HOSTS[a.host](a.child, a.stop, not a.clean))
-    fmu_dir = a.fmus or build(Path(tempfile.mkdtemp(prefix="msurf_stress_")))
+    fmu_dir = a.fmus or build(Path(tempfile.mkdtemp(prefix="msurf_stress_")), a.stop)
     print(f"{a.count} processes on {a.host}, {a.jobs} at a time, FMUs in {fmu_dir}")
     r = stress(fmu_dir, a.host, a.count, a.jobs, a.stop, progress=True)
     print(f"host {a.host}: {r['count']} processes, {r['crashes']} crashes {r['codes'] or ''}, "

@@ -154,3 +154,22 @@ def test_run_of_a_broken_archive_fails_in_one_line(tmp_path, capsys):
     assert err == [f"morphsurf: error: {bad}: not an SSP archive (not a zip file)"]
     assert cli(["run", str(tmp_path / "missing.ssp"), "--out", str(tmp_path / "o")]) == 2
     assert "no such SSP file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("engine", ["ecospy", "libcosimpy"])
+def test_consecutive_processes_in_other_engines_do_not_crash(tmp_path, engine):
+    """3 processes per engine (scripts/stress_fmus.py --host ENGINE runs 1000): each makes a
+    failing call of every kind in the conformance table on the three FMUs, then the engine
+    loads them from the SSP archive, runs 20 s, frees them and exits: exit code 0, and final
+    positions equal to those of a process that made no failing call."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "scripts"))
+    try:
+        import stress_fmus
+    finally:
+        sys.path.pop(0)
+    d = stress_fmus.build(tmp_path, stop=20.0)
+    r = stress_fmus.stress(d, engine, count=3, jobs=2, stop=20.0)
+    assert r["crashes"] == 0 and r["mismatches"] == 0, r
