@@ -23,14 +23,14 @@ from orchestrator import system  # noqa: E402
 from orchestrator.master import CosimConfig, Cosimulation  # noqa: E402
 from orchestrator.scenario import initial_positions, timing, validate  # noqa: E402
 
-SIZES = ((5, 6, 20, 60.0, 1.2), (20, 20, 200, 20.0, 1.3), (100, 100, 1000, 3.0, 1.5))
+SIZES = ((5, 6, 20, 60.0, 1.2), (20, 20, 200, 20.0, 1.3), (100, 100, 1000, 4.0, 1.5))
 
 
 def scenario(n, m, K, T):
     return validate({"name": f"S{n}x{m}", "surface": {"cols": n, "rows": m, "W": 2.0, "L": 2.0, "stroke": 1.0},
                      "objects": {"count": K, "layout": "random"},
                      "controller": {"reference": [max(1, n // 2), 1], "law": "funnel"},
-                     "actuators": {"tau": 0.0}, "run": {"stop_time": T}})
+                     "actuators": {"tau": 0.0}, "run": {"stop_time": T, "hold_time": min(1.0, T / 2)}})
 
 
 def stepping(sc, mode, paths):

@@ -297,6 +297,8 @@ CASES: list[Case] = [
          _raw(lambda i, c: i.dll.fmi2CancelStep(i.c))),
     Case("fmu_state_roundtrip", "get state; 2 steps; set state; 2 steps; (de)serialise; set; 2 steps", OK,
          (), "step", _state_roundtrip),
+    Case("reset", "init; doStep; fmi2Reset; init; doStep (then like a fresh instance)", OK, (), "step",
+         lambda i, c: (max(i.dll.fmi2Reset(i.c), i.init(), i.step(0.0, H)), True)),
     Case("fault_z_nan", "fmi2SetReal(fault_z[.] = NaN)", ERROR, ("fault_z", "nan"), "init",
          lambda i, c: (i.set(c["fault_z"], math.nan), True), ("actuators",)),
     Case("fault_time_nan", "fmi2SetReal(fault_time[.] = NaN)", ERROR, ("fault_time", "nan"), "init",

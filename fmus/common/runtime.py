@@ -39,6 +39,10 @@ class BlockRuntime:
         #: per variable: the largest |value| fmi2SetReal accepts (float64 bytes)
         self.limit = limit.tobytes()
         self._outputs = block.indices("output")
+        o = self._outputs
+        # the blocks declare their outputs last: a slice view checks them without a copy
+        self._out_view = (slice(int(o[0]), int(o[-1]) + 1)
+                          if o.size and np.array_equal(o, np.arange(o[0], o[-1] + 1)) else o)
         # attributes that exist after construction describe the structure, not the state
         self._static = frozenset(block.__dict__)
 
@@ -80,8 +84,8 @@ class BlockRuntime:
         except ValueError as e:
             return str(e)
         self.block.step(self.buf, t, h)
-        out = self.buf[self._outputs]
-        if not np.all(np.isfinite(out)):
+        out = self.buf[self._out_view]
+        if not np.isfinite(out).all():
             k = int(self._outputs[np.flatnonzero(~np.isfinite(out))[0]])
             raise FloatingPointError(f"output {self._names[k]} = {self.buf[k]!r} is not finite")
         return None
