@@ -145,7 +145,7 @@ def cmd_compare(a) -> int:
     out.mkdir(parents=True, exist_ok=True)
     paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
     seeds = list(range(a.first_seed, a.first_seed + a.seeds))
-    stats = ex.compare(sc, seeds, a.mode, paths, workers=a.workers)
+    stats = ex.compare(sc, seeds, a.mode, paths, workers=a.workers, runner=_runner(a, out, "compare"))
     rows, text = _table(sc, stats, f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, mode {a.mode}")
     print(text)
     ex.write_table(rows, out / "compare.csv")
@@ -158,29 +158,52 @@ def cmd_compare(a) -> int:
 
 def cmd_sweep(a) -> int:
     from .plots import plot_lag_sweep
+    from .report import format_sweep, sweep_rows
 
     sc = _scenario(a)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     taus = [float(t) for t in a.taus.split(",")]
     seeds = list(range(a.seeds))
-    sweep = ex.lag_sweep(sc, taus, seeds, a.slew, workers=a.workers, laws=tuple(a.laws.split(",")))
-    rows = []
-    for (law, tau), st in sweep.items():
-        rows.append({"law": law, "tau_s": tau, "slew": a.slew or 0.0, "runs": len(st.times),
-                     "settled": st.settled, "mean_settled_s": st.mean(),
-                     "share_not_settled": st.never / len(st.times), "max_nonplanarity": st.nonplanarity})
+    paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
+    sweep = ex.lag_sweep(sc, taus, seeds, a.slew, a.mode, paths, workers=a.workers,
+                         laws=tuple(a.laws.split(",")), runner=_runner(a, out, "lag_sweep"))
+    slew = a.slew if a.slew is not None else sc["actuators.v_max"]
+    rows = sweep_rows(sweep, slew)
     ex.write_table(rows, out / "lag_sweep.csv")
-    print(f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, slew {a.slew or 'none'}")
-    print("mean s: convergence time over the settled runs only (docs/metrics.md)")
-    print(f"{'law':<12}{'tau s':>7}{'runs':>6}{'settled':>8}{'mean s':>9}{'max nonplanarity':>18}")
-    for r in rows:
-        print(f"{r['law']:<12}{r['tau_s']:>7g}{r['runs']:>6}{r['settled']:>8}{r['mean_settled_s']:>9.1f}"
-              f"{r['max_nonplanarity']:>18.3g}")
+    print(format_sweep(rows, f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, "
+                             f"slew {slew if slew else 'none'}"))
     plot_lag_sweep(sweep, taus, out / "lag_sweep.png",
                    f"{sc.name} ({sc['units']}): convergence against actuator lag")
     print(f"wrote {out / 'lag_sweep.csv'}, {out / 'lag_sweep.png'}")
     return 0
+
+
+def _runner(a, out: Path, experiment: str):
+    """The store runner of compare/sweep: --store (default OUT/store), --cluster, --retries."""
+    from .distributed import Runner
+
+    return Runner(a.store or out / "store", cluster=a.cluster, workers=a.workers, retries=a.retries,
+                  experiment=experiment)
+
+
+def cmd_report(a) -> int:
+    from .report import report
+
+    report(a.store, a.out)
+    return 0
+
+
+def _sweep_args(q) -> None:
+    """Options of the stored, resumable experiments (compare, sweep)."""
+    q.add_argument("--cluster", nargs="?", const="local", metavar="local|tcp://HOST:PORT",
+                   help="run on Dask: 'local' (the default of a bare --cluster) starts a LocalCluster "
+                        "over this machine's cores, tcp://HOST:PORT uses an existing scheduler; "
+                        "without it a process pool")
+    q.add_argument("--store", help="results store directory (default OUT/store); runs already "
+                                   "in it are not run again")
+    q.add_argument("--retries", type=int, help="times a run whose worker process dies is tried "
+                                               "again (default 2; on an existing scheduler, its own)")
 
 
 def cmd_ssp(a) -> int:
@@ -276,6 +299,7 @@ def main(argv=None) -> int:
     c.add_argument("--workers", type=int)
     c.add_argument("--set", action="append", metavar="KEY=VALUE")
     c.add_argument("--out", required=True)
+    _sweep_args(c)
     s = sub.add_parser("sweep", help="convergence against actuator lag for each controller")
     s.add_argument("scenario")
     s.add_argument("--taus", default="0,0.1,0.3,1,3")
@@ -283,8 +307,13 @@ def main(argv=None) -> int:
     s.add_argument("--seeds", type=int, default=10)
     s.add_argument("--slew", type=float)
     s.add_argument("--workers", type=int)
+    s.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu")
     s.add_argument("--set", action="append", metavar="KEY=VALUE")
     s.add_argument("--out", required=True)
+    _sweep_args(s)
+    rp = sub.add_parser("report", help="print the compare/sweep tables and draw their plots from a results store")
+    rp.add_argument("store")
+    rp.add_argument("--out", help="directory for the plots and CSV tables (default STORE/report)")
     x = _scenario_parser(sub, "ssp", "export a scenario as an SSP 1.0 archive for other engines")
     x.add_argument("--out", required=True, help="the .ssp file to write")
     m = sub.add_parser("main", help="the main job: scenario A, three controllers, tables and plots")
@@ -295,7 +324,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     try:
         return {"build": cmd_build, "run": cmd_run, "compare": cmd_compare, "sweep": cmd_sweep,
-                "ssp": cmd_ssp, "main": cmd_main, "calibrate": vision_cli.cmd_calibrate}[a.cmd](a)
+                "ssp": cmd_ssp, "main": cmd_main, "calibrate": vision_cli.cmd_calibrate,
+                "report": cmd_report}[a.cmd](a)
     except (MorphsurfError, BuildError, GeometryError) as e:
         print(f"morphsurf: error: {e}", file=sys.stderr)
         return 2

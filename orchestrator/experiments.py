@@ -93,18 +93,24 @@ def run_many(tasks, workers: int | None = None, label: str = "runs"):
 
 
 def compare(sc: Scenario, seeds, mode: str = "inprocess", fmu_paths=None, laws=LAW_ORDER,
-            workers=None) -> list[Stats]:
-    """Convergence statistics of each law over the layouts of ``seeds``."""
+            workers=None, runner=None) -> list[Stats]:
+    """Convergence statistics of each law over the layouts of ``seeds``.
+
+    ``runner`` (an :class:`orchestrator.distributed.Runner`) runs the tasks into a results store,
+    on a pool or on Dask; its failed runs (None) are left out of the statistics."""
     tasks = [(sc.with_overrides({"controller.law": law}), s, mode, fmu_paths) for law in laws for s in seeds]
-    res = run_many(tasks, workers, f"compare {sc.name}")
+    res = (runner or (lambda t, label: run_many(t, workers, label)))(tasks, f"compare {sc.name}")
     n = len(seeds)
-    return [Stats(law, [r[0] for r in res[i * n:(i + 1) * n]], max(r[1] for r in res[i * n:(i + 1) * n]),
-                  [r[3] for r in res[i * n:(i + 1) * n]])
-            for i, law in enumerate(laws)]
+    out = []
+    for i, law in enumerate(laws):
+        ok = [r for r in res[i * n:(i + 1) * n] if r is not None]
+        out.append(Stats(law, [r[0] for r in ok], max((r[1] for r in ok), default=math.nan),
+                         [r[3] for r in ok]))
+    return out
 
 
 def lag_sweep(sc: Scenario, taus, seeds, slew: float | None = None, mode="inprocess", fmu_paths=None,
-              laws=LAW_ORDER, workers=None):
+              laws=LAW_ORDER, workers=None, runner=None):
     """{(law, tau): Stats} with actuator time constant tau (and optional slew limit)."""
     tasks, keys = [], []
     for law in laws:
@@ -116,10 +122,12 @@ def lag_sweep(sc: Scenario, taus, seeds, slew: float | None = None, mode="inproc
             for s in seeds:
                 tasks.append((s2, s, mode, fmu_paths))
                 keys.append((law, tau))
-    res = run_many(tasks, workers, f"lag sweep {sc.name}")
+    res = (runner or (lambda t, label: run_many(t, workers, label)))(tasks, f"lag sweep {sc.name}")
     out = {}
     for (law, tau), r in zip(keys, res):
         st = out.setdefault((law, tau), Stats(law, []))
+        if r is None:  # a failed run (stored with its error by the runner)
+            continue
         st.times.append(r[0])
         st.entry_times.append(r[3])
         st.nonplanarity = max(st.nonplanarity, r[1])
