@@ -13,6 +13,7 @@ import os
 import sys
 import time
 import traceback
+from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -307,45 +308,50 @@ class Runner:
     # -- process pool -------------------------------------------------------------------------
     def _run_pool(self, todo: list[RunSpec], paths: dict, prog: Progress) -> None:
         n = self.workers or os.cpu_count() or 1
-        pending = iter(todo)
-        suspects: list[RunSpec] = []
-        ex = ProcessPoolExecutor(n)
-        try:
-            futs = {ex.submit(_pool_task, (s, paths[s.key], self.hook)): s for s in islice(pending, 2 * n)}
-            while futs:
-                finished, _ = wait(futs, return_when=FIRST_COMPLETED)
-                rows = []
-                broken = False
-                for f in finished:
-                    s = futs.pop(f)
+        queue = deque(todo)
+        while queue:
+            ex = ProcessPoolExecutor(n)
+            futs: dict = {}
+            broken = False
+
+            def fill(k):
+                nonlocal broken
+                for _ in range(min(k, len(queue))):
+                    s = queue.popleft()
                     try:
-                        rows.append(self._row(s, f.result()))
-                    except BrokenProcessPool:
-                        broken = True
-                        suspects.append(s)
-                self._store(rows, prog)
-                if broken:  # a run killed its process: every run in flight is a suspect
-                    suspects += list(futs.values())
-                    ex.shutdown(wait=True, cancel_futures=True)
-                    for s in suspects:
-                        self._store([self._row(s, self._isolated(s, paths[s.key]))], prog)
-                    suspects = []
-                    ex = ProcessPoolExecutor(n)
-                    futs = {}
-                    for s in islice(pending, 2 * n):
                         futs[ex.submit(_pool_task, (s, paths[s.key], self.hook))] = s
-                    continue
-                for s in islice(pending, len(finished)):
-                    futs[ex.submit(_pool_task, (s, paths[s.key], self.hook))] = s
-        except BaseException:
-            ex.shutdown(wait=False, cancel_futures=True)
-            raise
-        ex.shutdown(wait=True)
+                    except BrokenProcessPool:
+                        queue.appendleft(s)
+                        broken = True
+                        return
+            try:
+                fill(2 * n)
+                while futs and not broken:
+                    finished, _ = wait(futs, return_when=FIRST_COMPLETED)
+                    rows = []
+                    for f in finished:
+                        try:
+                            rows.append(self._row(futs[f], f.result()))
+                            del futs[f]
+                        except BrokenProcessPool:
+                            broken = True
+                    self._store(rows, prog)
+                    if not broken:
+                        fill(len(finished))
+            except BaseException:
+                ex.shutdown(wait=False, cancel_futures=True)
+                raise
+            ex.shutdown(wait=True, cancel_futures=True)
+            if broken:  # a process died: every run in flight is a suspect, rerun alone
+                for s in futs.values():
+                    self._store([self._row(s, self._isolated(s, paths[s.key]))], prog)
 
     def _isolated(self, spec: RunSpec, paths) -> dict:
-        """Run a suspect alone in a fresh process, up to 1 + retries times."""
-        tries = 1 + (self.retries if self.retries is not None else 2)
-        for _ in range(tries):
+        """Run a suspect (in flight when a pool process died) alone in a fresh process, up to
+        ``retries`` more times: which of the runs in flight crashed is not known."""
+        retries = self.retries if self.retries is not None else 2
+        tries = 1 + retries
+        for _ in range(retries):
             with ProcessPoolExecutor(1) as one:
                 try:
                     return one.submit(_pool_task, (spec, paths, self.hook)).result()

@@ -1,0 +1,256 @@
+"""Sweeps (issue 12): run keys and code version, the Parquet/DuckDB store, resume after an
+interruption, a real `dask scheduler` with two `dask worker` processes losing one worker
+mid-sweep, runs that segfault their worker, and `morphsurf report` against the compare table."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from functools import partial
+from pathlib import Path
+
+import pytest
+
+import sweep_hooks
+from orchestrator import experiments as ex
+from orchestrator import system
+from orchestrator.cli import main as cli
+from orchestrator.distributed import Runner, SweepError, make_specs
+from orchestrator.scenario import load
+from orchestrator.store import Store, code_version, run_key
+
+TESTS = Path(__file__).resolve().parent
+BIN = Path(sys.executable).parent
+ROOT = TESTS.parent
+
+#: a 2 x 2 surface, 3 objects, 20 s: a co-simulation of ~0.1 s that converges in ~17 s
+TINY = {"surface.cols": 2, "surface.rows": 2, "objects.count": 3, "controller.reference": [1, 1],
+        "run.stop_time": 20.0}
+METRICS = ("convergence_time_s", "arrival_times_s", "delivered", "objects", "max_nonplanarity",
+           "actuator_travel")
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return load("paper_grid_si").with_overrides(TINY)
+
+
+@pytest.fixture(scope="module")
+def tiny_fmus(tiny, tmp_path_factory):
+    return system.build_fmus(tiny, tmp_path_factory.mktemp("tiny_fmus"))
+
+
+def tasks_of(sc, laws, seeds, mode="fmu", paths=None):
+    return [(sc.with_overrides({"controller.law": law}), s, mode, paths) for law in laws for s in seeds]
+
+
+def raw_counts(store: Store) -> dict:
+    """key -> number of rows holding it, over every Parquet file of the store."""
+    return {r["key"]: r["n"] for r in store.query("SELECT key, count(*) AS n FROM runs GROUP BY key")}
+
+
+# -- keys, code version, store ----------------------------------------------------------------------
+def test_code_version_names_the_commit_or_the_package():
+    v = code_version()
+    git = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if git.returncode == 0:
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no",
+                                "--", "fmus", "orchestrator"], capture_output=True, text=True).stdout
+        assert v.startswith(f"git:{git.stdout.strip()[:12]}")
+        assert ("+dirty." in v) == bool(dirty.strip())
+    else:
+        assert v.startswith("pkg:0.1.0+src.")
+
+
+def test_run_key_depends_on_scenario_seed_mode_and_code(tiny):
+    base = run_key(tiny.data, 1, "fmu", "git:abc")
+    assert base == run_key(json.loads(json.dumps(tiny.data)), 1, "fmu", "git:abc")  # content, not identity
+    others = {run_key(tiny.data, 2, "fmu", "git:abc"), run_key(tiny.data, 1, "inprocess", "git:abc"),
+              run_key(tiny.data, 1, "fmu", "git:abd"),
+              run_key(tiny.with_overrides({"actuators.tau": 0.1}).data, 1, "fmu", "git:abc")}
+    assert base not in others and len(others) == 4
+
+
+def test_store_rows_typed_compacted_and_queryable(tmp_path):
+    st = Store(tmp_path / "s")
+    st.append([{"key": "a", "status": "ok", "seed": 0, "convergence_time_s": None, "controller.law": "wave",
+                "finished_at": "1"}])
+    st.append([{"key": "b", "status": "ok", "seed": 1, "convergence_time_s": 12.5, "controller.law": "funnel",
+                "actuators.tau": 0.3, "finished_at": "2"},
+               {"key": "c", "status": "failed", "seed": 2, "error": "boom", "finished_at": "3"}])
+    st.append([{"key": "c", "status": "ok", "seed": 2, "convergence_time_s": 3.0, "finished_at": "4"}])
+    assert len(st.files()) == 3
+    st.compact()
+    assert len(st.files()) == 1
+    assert raw_counts(st) == {"a": 1, "b": 1, "c": 1}  # the failed row of c was superseded
+    rows = st.query('SELECT key, convergence_time_s, "actuators.tau" FROM runs ORDER BY key')
+    assert rows == [{"key": "a", "convergence_time_s": None, "actuators.tau": None},
+                    {"key": "b", "convergence_time_s": 12.5, "actuators.tau": 0.3},
+                    {"key": "c", "convergence_time_s": 3.0, "actuators.tau": None}]
+    with st:  # a second sweep on the same store is refused while one holds it
+        with pytest.raises(Exception, match="in use by pid"):
+            Store(tmp_path / "s").lock()
+
+
+# -- resume --------------------------------------------------------------------------------------------
+def test_interrupted_sweep_resumes_with_exactly_the_missing_runs(tiny, tmp_path):
+    tasks = tasks_of(tiny, ("wave", "funnel"), range(5), mode="inprocess")  # 10 runs
+    keys = [s.key for s in make_specs(tasks)]
+    stored = []
+
+    def interrupt(rows):  # Ctrl-C arrives once 4 runs are stored
+        stored.extend(r["key"] for r in rows)
+        if len(stored) >= 4:
+            raise KeyboardInterrupt
+
+    first = Runner(tmp_path / "store", workers=2, on_stored=interrupt)
+    with pytest.raises(SweepError, match=r"interrupted: \d+ of 10 runs stored"):
+        first(tasks, "resume test")
+    before = set(Store(tmp_path / "store").keys())
+    assert before == set(stored) and 4 <= len(before) < 10
+    ran = []
+    second = Runner(tmp_path / "store", workers=2, on_stored=lambda rows: ran.extend(r["key"] for r in rows))
+    res = second(tasks, "resume test")
+    assert sorted(ran) == sorted(set(keys) - before)  # exactly the missing runs, once each
+    assert second.stats["stored_before"] == len(before) and second.stats["to_run"] == 10 - len(before)
+    counts = raw_counts(second.store)
+    assert set(counts) == set(keys) and set(counts.values()) == {1}
+    assert all(r is not None for r in res)
+    third = Runner(tmp_path / "store", workers=2)  # and a complete sweep reruns nothing
+    assert third(tasks, "resume test") == res and third.stats["to_run"] == 0
+
+
+# -- a real scheduler and two workers ------------------------------------------------------------------
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS)] + [p for p in [env.get("PYTHONPATH")] if p])
+    env["DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION"] = "1.0"  # one task per worker thread
+    return env
+
+
+@pytest.fixture
+def dask_processes(tmp_path):
+    """`dask scheduler` and two `dask worker` processes on 127.0.0.1 with ephemeral ports, each
+    in its own process group; every group is killed whatever the test does."""
+    from distributed import Client
+
+    sched_file = tmp_path / "scheduler.json"
+    procs = []
+    common = dict(env=_env(), start_new_session=True, stdout=subprocess.DEVNULL,
+                  stderr=open(tmp_path / "dask.log", "w"))
+    try:
+        procs.append(subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                       "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
+                                       str(sched_file)], **common))
+        deadline = time.monotonic() + 60
+        while not sched_file.exists():
+            assert time.monotonic() < deadline, "dask scheduler did not start"
+            time.sleep(0.1)
+        workers = []
+        for i in range(2):
+            workers.append(subprocess.Popen(
+                [str(BIN / "dask"), "worker", "--scheduler-file", str(sched_file), "--host", "127.0.0.1",
+                 "--nthreads", "1", "--nworkers", "1", "--no-dashboard", "--name", f"w{i}",
+                 "--local-directory", str(tmp_path / f"w{i}")], **common))
+            procs.append(workers[-1])
+        address = json.loads(sched_file.read_text())["address"]
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=90)
+        yield address, workers
+    finally:
+        for p in procs:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait()
+
+
+def _worker_group_of(pid: int, workers) -> subprocess.Popen:
+    pgid = os.getpgid(pid)
+    return next(w for w in workers if w.pid == pgid)
+
+
+def test_dask_workers_one_killed_mid_sweep_every_run_stored_once_as_the_pool_gives(
+        tiny, tiny_fmus, dask_processes, tmp_path):
+    address, workers = dask_processes
+    tasks = tasks_of(tiny, ("wave", "funnel"), range(5), "fmu", tiny_fmus)  # 10 runs
+    keys = [s.key for s in make_specs(tasks)]
+    log = tmp_path / "attempts.log"
+    killed = {}
+
+    def kill_one(rows):
+        if killed or sum(1 for _ in open(log)) < 4:
+            return
+        done = {r["key"] for r in Store(tmp_path / "dask_store").rows().values()} | {r["key"] for r in rows}
+        # a worker with a run in flight (started, not stored): its process group goes down
+        for line in open(log):
+            key, pid = line.split()
+            if key not in done:
+                group = _worker_group_of(int(pid), workers)
+                os.killpg(group.pid, signal.SIGKILL)
+                killed.update(pid=int(pid), key=key)
+                return
+
+    runner = Runner(tmp_path / "dask_store", cluster=address, retries=None, on_stored=kill_one,
+                    hook=partial(sweep_hooks.log_and_sleep, str(log), 0.25))
+    runner(tasks, "kill test")
+    assert killed, "no worker was killed mid-sweep"
+    assert runner.retries == 3  # the scheduler's own allowed-failures (Dask's default) is used
+    counts = raw_counts(runner.store)
+    assert set(counts) == set(keys) and set(counts.values()) == {1}  # every run stored, once
+    rows = runner.store.rows()
+    assert {r["status"] for r in rows.values()} == {"ok"}
+    # the run in flight on the killed worker was redone by the other one
+    assert rows[killed["key"]]["worker_pid"] != killed["pid"]
+    # the same keys through the local process pool give the same metrics, bit for bit
+    pool = Runner(tmp_path / "pool_store", workers=2)
+    pool(tasks, "pool reference")
+    ref = pool.store.rows()
+    assert set(ref) == set(rows)
+    for k in keys:
+        for m in METRICS:
+            assert rows[k][m] == ref[k][m], (k, m)  # tolerance 0: same FMUs, same parameters
+
+
+# -- runs that crash their worker ------------------------------------------------------------------------
+@pytest.mark.parametrize("cluster", [None, "local"], ids=["process-pool", "dask-localcluster"])
+def test_run_that_segfaults_its_worker_is_failed_after_retries_and_the_sweep_goes_on(
+        tiny, tmp_path, monkeypatch, cluster):
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
+    tasks = tasks_of(tiny, ("funnel",), range(5), mode="inprocess")
+    log = tmp_path / "attempts.log"
+    runner = Runner(tmp_path / "store", cluster=cluster, workers=2, retries=1,
+                    hook=partial(sweep_hooks.segfault_seed, str(log), 2))
+    res = runner(tasks, "segfault test")
+    rows = {r["seed"]: r for r in runner.store.rows().values()}
+    assert sorted(rows) == [0, 1, 2, 3, 4]
+    assert rows[2]["status"] == "failed" and "worker process died" in rows[2]["error"]
+    assert "2 attempts" in rows[2]["error"]
+    attempts = [ln.split() for ln in open(log)]
+    assert sum(a[1] == "2" for a in attempts) == 2  # 1 + retries
+    assert all(rows[s]["status"] == "ok" for s in (0, 1, 3, 4))
+    assert res[2] is None and all(res[i] is not None for i in (0, 1, 3, 4))
+    assert set(raw_counts(runner.store).values()) == {1}
+
+
+# -- report ---------------------------------------------------------------------------------------------
+def test_report_reproduces_the_compare_table_of_scenario_a(tmp_path, capsys):
+    over = ["--set", "run.stop_time=50.0"]
+    assert cli(["compare", "paper_grid", "--seeds", "2", "--mode", "inprocess", *over,
+                "--workers", "2", "--out", str(tmp_path / "cmp")]) == 0
+    capsys.readouterr()
+    assert cli(["report", str(tmp_path / "cmp" / "store"), "--out", str(tmp_path / "rep")]) == 0
+    out = capsys.readouterr().out
+    # reference: the same table through the store-less process pool
+    sc = load("paper_grid").with_overrides({"run.stop_time": 50.0})
+    stats = ex.compare(sc, [0, 1], "inprocess", workers=2)
+    wave = stats[0].mean()
+    ref = ex.format_table([s.row(wave) for s in stats], "paper_grid [paper units], 2 layouts, mode inprocess")
+    assert ref in out
+    assert "6 runs stored" in out and "0 failed" in out
+    assert (tmp_path / "rep" / "compare.png").stat().st_size > 10000
+    assert (tmp_path / "rep" / "compare.csv").read_text() == (tmp_path / "cmp" / "compare.csv").read_text()
