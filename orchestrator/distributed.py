@@ -298,6 +298,7 @@ class Runner:
 
     def _store(self, rows: list[dict], prog: Progress) -> None:
         self.store.append(rows)
+        self.stats["t_last_stored"] = time.perf_counter()
         failed = sum(r["status"] != "ok" for r in rows)
         self.stats["ran"] += len(rows)
         self.stats["failed"] += failed
@@ -308,6 +309,8 @@ class Runner:
     # -- process pool -------------------------------------------------------------------------
     def _run_pool(self, todo: list[RunSpec], paths: dict, prog: Progress) -> None:
         n = self.workers or os.cpu_count() or 1
+        self.stats["workers"] = n
+        self.stats["t_first_submit"] = time.perf_counter()
         queue = deque(todo)
         while queue:
             ex = ProcessPoolExecutor(n)
@@ -410,6 +413,8 @@ class Runner:
                     refs[pk] = bundle.digest
                 refs[s.key] = refs[pk]
             threads = sum(client.nthreads().values()) or 1
+            self.stats["workers"] = threads
+            self.stats["t_first_submit"] = time.perf_counter()
             pending = iter(todo)
             by_key = {}
 
