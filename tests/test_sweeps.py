@@ -3,6 +3,7 @@ interruption, a real `dask scheduler` with two `dask worker` processes losing on
 mid-sweep, runs that segfault their worker, and `morphsurf report` against the compare table."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -18,6 +19,7 @@ import sweep_hooks
 from orchestrator import experiments as ex
 from orchestrator import system
 from orchestrator.cli import main as cli
+from orchestrator.metrics import Metrics
 from orchestrator.distributed import Runner, SweepError, make_specs
 from orchestrator.scenario import load
 from orchestrator.store import Store, code_version, run_key
@@ -29,8 +31,8 @@ ROOT = TESTS.parent
 #: a 2 x 2 surface, 3 objects, 20 s: a co-simulation of ~0.1 s that converges in ~17 s
 TINY = {"surface.cols": 2, "surface.rows": 2, "objects.count": 3, "controller.reference": [1, 1],
         "run.stop_time": 20.0}
-METRICS = ("convergence_time_s", "arrival_times_s", "delivered", "objects", "max_nonplanarity",
-           "actuator_travel")
+#: every field of the run metrics (docs/metrics.md), as stored
+METRICS = tuple(f.name for f in dataclasses.fields(Metrics))
 
 
 @pytest.fixture(scope="module")
