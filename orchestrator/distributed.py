@@ -6,6 +6,7 @@ already in the store are skipped, so an interrupted sweep resumes where it stopp
 """
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import math
@@ -14,7 +15,7 @@ import sys
 import time
 import traceback
 from collections import deque
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -429,6 +430,12 @@ class Runner:
                     s = by_key.pop(f.key)
                     try:
                         res = f.result()
+                    except (CancelledError, asyncio.CancelledError):
+                        # the scheduler lost the task (a closed connection, a restart): not a
+                        # result of the run, so it is not stored and a rerun does it
+                        raise SweepError(f"--cluster {self.cluster}: the scheduler cancelled run "
+                                         f"{s.key} ({self.stats['ran']} runs stored); rerun to "
+                                         f"do the rest") from None
                     except KilledWorker as e:
                         res = {"status": "failed",
                                "error": f"the worker process died while running it, {self.retries + 1} "
