@@ -236,3 +236,39 @@ def test_tracker_unchanged_on_a_video_capture(geom, view, tmp_path):
     cap.release()
     with pytest.raises(VisionError, match=r"--camera .*delivers 640x480 frames, the calibration is for 320x240"):
         open_capture(path, (320, 240))
+
+
+def test_pose_reestimated_when_the_camera_moves(geom, view):
+    """With pose_every = 3 a camera knocked 40 mm sideways is found again at the next pose
+    frame (centre within 1 mm), and objects are placed right again (within 1 mm)."""
+    from hardware.vision import CameraPose
+    intr, pose = view
+    Z = tilted([0.0, 20.0, 0.0], [15.0, 0.0])
+    cam = VirtualCamera(geom, intr, pose)
+    p = np.array([375.0, 320.0])
+    cam.set_state(0.0, Z, [p])
+    tr = Tracker(geom, intr, TrackerConfig(pose_every=3), initial=[p])
+    tr.update(cam.read()[1], 0.0, Z)
+    moved = CameraPose.look_at(pose.center + [40.0, 0.0, 0.0], (415.0, 250.0, 0.0))
+    cam.set_pose(moved)
+    errs = []
+    for k in range(1, 4):                     # frames 1, 2 on the old pose, frame 3 re-estimates
+        o = tr.update(cam.read()[1], k / 7, Z).by_id(0)
+        errs.append(np.hypot(o.x - p[0], o.y - p[1]))
+    assert np.linalg.norm(tr.pose.center - moved.center) < 1.0
+    assert errs[0] > 5.0 and errs[2] < 1.0, errs     # wrong on the old pose, right on the new
+
+
+def test_draw_marks_each_track(geom, view):
+    """The annotated frame differs from the frame only around the tracked object."""
+    intr, pose = view
+    Z = tilted([0.0, 0.0, 0.0], [0.0, 0.0])
+    cam = VirtualCamera(geom, intr, pose, noise_sigma=0.0)
+    cam.set_state(0.0, Z, [[375.0, 320.0]])
+    frame = cam.read()[1]
+    tr = Tracker(geom, intr, initial=[[375.0, 320.0]])
+    out = tr.draw(frame, tr.update(frame, 0.0, Z))
+    changed = np.argwhere(np.any(out != frame, axis=2))
+    uv = tr.surface_to_pixels([[375.0, 320.0, 50.0]])[0]
+    assert len(changed) > 50
+    assert np.all(np.hypot(changed[:, 1] - uv[0], changed[:, 0] - uv[1]) < 120)
