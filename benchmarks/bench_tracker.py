@@ -77,6 +77,7 @@ def main(argv=None) -> int:
     tracker = Tracker(geom, intr, initial=positions_at(0.0), colors=COLORS)
     render_s, track_s, render_cpu, track_cpu, errs, flat_errs, heights_seen = [], [], [], [], [], [], []
     flat = None
+    flat_heights = []
     pose_s = 0.0
     for k in range(a.frames):
         t = k / a.rate
@@ -104,6 +105,7 @@ def main(argv=None) -> int:
             i = COLORS.index(d.color)
             q = flat.map([[d.u, d.v]])[0]
             flat_errs.append(np.hypot(q[0] - P[i, 0], q[1] - P[i, 1]))
+            flat_heights.append(geom.surface_height(P[i, 0], P[i, 1], Z))
     errs, flat_errs = np.array(errs), np.array(flat_errs)
     hs = np.array(heights_seen)
     tr_ms, rd_ms = 1e3 * np.array(track_s), 1e3 * np.array(render_s)
@@ -120,6 +122,14 @@ def main(argv=None) -> int:
           f"   target mean <= 1, max <= 4: {'PASS' if errs.mean() <= 1 and errs.max() <= 4 else 'FAIL'}")
     print(f"{'flat homography':24}{flat_errs.mean():8.2f}{np.percentile(flat_errs, 95):8.2f}{flat_errs.max():8.2f}"
           f"   ({flat_errs.mean() / errs.mean():.0f}x the tracker's mean)")
+    fh = np.array(flat_heights)
+    print("by the surface's height under the object (the markers lie at 0):")
+    for lo in range(0, 100, 20):
+        a_ = (hs >= lo) & (hs < lo + 20)
+        b_ = (fh >= lo) & (fh < lo + 20)
+        if a_.any() and b_.any():
+            print(f"  {lo:3d}-{lo + 20:<3d} mm: tracker mean {errs[a_].mean():5.2f} max {errs[a_].max():5.2f};  "
+                  f"flat homography mean {flat_errs[b_].mean():5.1f} max {flat_errs[b_].max():5.1f}  ({a_.sum()} fixes)")
     loadavg = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"tracking, CPU time of the thread on one core: {tr_cpu.mean():.2f} ms/frame mean, {np.median(tr_cpu):.2f} "
           f"median, {np.percentile(tr_cpu, 95):.2f} p95 = {fps:.0f} frames/s   target >= 100: {'PASS' if fps >= 100 else 'FAIL'}")
