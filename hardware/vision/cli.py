@@ -16,7 +16,7 @@ def add_calibrate_parser(sub) -> None:
                        description="Calibrate a camera from views of a board: a folder of images "
                                    "(--images) or a capture device (--device). Writes the calibration "
                                    "file (.json or OpenCV .yaml) that the tracker reads.")
-    src = c.add_mutually_exclusive_group(required=True)
+    src = c.add_mutually_exclusive_group()
     src.add_argument("--images", metavar="DIR", help="folder of board images (png, jpg, bmp, tif)")
     src.add_argument("--device", metavar="DEV", help="capture device: index (0) or path/URL")
     c.add_argument("--board", choices=["chessboard", "charuco"], default="chessboard")
@@ -30,7 +30,7 @@ def add_calibrate_parser(sub) -> None:
     c.add_argument("--save-views", metavar="DIR", help="--device: also write the views used here")
     c.add_argument("--min-views", type=int, default=5, help="fewest views with the board found (default 5)")
     c.add_argument("--print-board", metavar="PNG", help="write the board image to print, then exit")
-    c.add_argument("--out", required=True, help="calibration file to write (.json, .yaml or .yml)")
+    c.add_argument("--out", help="calibration file to write (.json, .yaml or .yml)")
 
 
 def cmd_calibrate(a) -> int:
@@ -41,7 +41,11 @@ def cmd_calibrate(a) -> int:
     from .geometry import VisionError
 
     try:
-        if not str(a.out).lower().endswith((".json", ".yaml", ".yml")):
+        if not a.print_board and not (a.images or a.device):
+            raise VisionError("calibrate needs --images DIR or --device DEV (or --print-board PNG)")
+        if not a.print_board and not a.out:
+            raise VisionError("calibrate needs --out FILE (.json, .yaml or .yml)")
+        if a.out and not str(a.out).lower().endswith((".json", ".yaml", ".yml")):
             raise VisionError(f"--out {a.out}: suffix must be .json, .yaml or .yml")
         spec = BoardSpec(a.board, a.cols, a.rows, a.square, a.marker)
         if a.print_board:

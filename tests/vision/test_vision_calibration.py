@@ -89,6 +89,11 @@ def test_calibrate_command(tmp_path, capsys):
     assert main(["calibrate", "--images", str(d), "--out", str(out)]) == 0
     assert CameraIntrinsics.load(out).K[0, 0] == pytest.approx(610.0, rel=5e-3)
     assert re.search(r"board found in [5-7] of 7 views", capsys.readouterr().out)
+    # the board to print is one OpenCV finds, with the inner corners the spec says
+    assert main(["calibrate", "--print-board", str(tmp_path / "b.png")]) == 0
+    from hardware.vision.calibration import find_board
+    found = find_board(cv2.imread(str(tmp_path / "b.png")), spec)
+    assert found is not None and len(found[0]) == 9 * 6
     (tmp_path / "empty").mkdir()
     assert main(["calibrate", "--images", str(tmp_path / "empty"), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
