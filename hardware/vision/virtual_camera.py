@@ -89,12 +89,16 @@ class VirtualCamera:
         as ``CAP_PROP_POS_MSEC`` minus nothing, and by :attr:`latency_s`.
     seed : int
         Seed of the noise and drop generator (deterministic frames).
+    scene : callable, optional
+        Pull model: ``scene() -> (t, heights, positions, visible)`` is called by every
+        ``grab``/``read`` for the state to show (a camera read from its own thread, like a
+        capture device); without it the state is the one last given to :meth:`set_state`.
     """
 
     def __init__(self, geometry: SurfaceGeometry, intrinsics: CameraIntrinsics, pose: CameraPose, *,
                  n_objects: int = 1, colors=None, radius: float = 20.0, lift: float = 0.0,
                  blur_sigma: float = 0.7, noise_sigma: float = 2.0, drop_rate: float = 0.0,
-                 latency_s: float = 0.0, seed: int = 0):
+                 latency_s: float = 0.0, seed: int = 0, scene=None):
         self.geometry = geometry
         self.intrinsics = intrinsics
         self.radius = float(radius)
@@ -107,6 +111,7 @@ class VirtualCamera:
         self.latency_s = float(latency_s)
         self._rng = np.random.default_rng(seed)
         self._seed = int(seed)
+        self.scene = scene
         self._open = True
         self._drop_pending = 0
         self._grabbed: np.ndarray | None = None
@@ -179,6 +184,8 @@ class VirtualCamera:
         """Capture the current state; False if the frame is dropped or the camera released."""
         if not self._open:
             return False
+        if self.scene is not None:
+            self.set_state(*self.scene())
         self.timestamp = self._t
         drop = self._drop_pending > 0 or (self.drop_rate > 0 and self._rng.random() < self.drop_rate)
         if drop:

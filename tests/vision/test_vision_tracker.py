@@ -192,6 +192,15 @@ def test_capture_interface(geom, view):
     assert cam.get(cv2.CAP_PROP_FRAME_WIDTH) == 640 and cam.get(cv2.CAP_PROP_POS_MSEC) == 2500.0
     cam.release()
     assert not cam.isOpened() and cam.read() == (False, None)
+    # pull model: the state comes from a callable at each read
+    state = {"t": 1.0}
+    pulled = VirtualCamera(geom, intr, pose, noise_sigma=0.0,
+                           scene=lambda: (state["t"], np.full(10, 50.0), [[375.0, 300.0]], [True]))
+    a = pulled.read()[1]
+    state["t"] = 3.0
+    b = pulled.read()[1]
+    assert pulled.get(cv2.CAP_PROP_POS_MSEC) == 3000.0 and np.array_equal(a, b)
+    assert np.array_equal(VirtualCamera(geom, intr, pose, noise_sigma=0.0).render(np.full(10, 50.0), [[375.0, 300.0]]), a)
 
 
 def test_assignment_matches_brute_force():
