@@ -249,7 +249,10 @@ def _finish_archive(raw: Path, dest: Path, model: str, module: str, binary: Path
                 name = item.filename
                 if name.startswith(("binaries/", "resources/pythonfmu/")):
                     continue
-                zout.writestr(item, zin.read(name))
+                out = zipfile.ZipInfo(name, date_time=item.date_time)
+                out.external_attr = item.external_attr
+                out.compress_type = zipfile.ZIP_DEFLATED  # pythonfmu stores them uncompressed
+                zout.writestr(out, zin.read(name))
             zout.writestr("resources/morphsurf_python.txt", settings)
             info = zipfile.ZipInfo(f"binaries/linux64/{model}.so", date_time=(2024, 1, 1, 0, 0, 0))
             info.external_attr = 0o755 << 16  # executable, as hosts that exec-check expect

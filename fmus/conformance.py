@@ -210,6 +210,20 @@ def _refused_then_fixed(i, name, bad, good):
     return s, s1 == OK and i.set(name, good) == OK and i.exit() == OK
 
 
+def _model_failure(i, ctx):
+    """Plant with g = 1e300 under heights of 1e11: the step overflows to NaN, the instance
+    enters its error state (further steps refused), fmi2Reset makes it usable again."""
+    s1 = [i.set("g", 1e300), i.exit()]
+    zs = [v for n, v in i.fmu.vr.items() if i.fmu.vars[n].causality == "input"]
+    s1 += [i.set_vr(vr, 1e11 * (k + 1) / len(zs)) for k, vr in enumerate(zs)]
+    s = i.step(0.0, H)
+    mark = i.mark()
+    again = i.step(H, H)
+    refused = again == ERROR and "not allowed in error" in i.since(mark)
+    back = i.dll.fmi2Reset(i.c) == OK and max(i.setup(0.0), i.enter()) == OK
+    return s, max(s1) == OK and refused and back
+
+
 def _state_roundtrip(i, ctx):
     """Get the state after the first step, step twice, restore it, step twice again: the
     outputs repeat bit for bit; a serialised copy restores the same."""
@@ -299,6 +313,8 @@ CASES: list[Case] = [
          (), "step", _state_roundtrip),
     Case("reset", "init; doStep; fmi2Reset; init; doStep (then like a fresh instance)", OK, (), "step",
          lambda i, c: (max(i.dll.fmi2Reset(i.c), i.init(), i.step(0.0, H)), True)),
+    Case("model_failure", "g = 1e300, heights 1e11: doStep overflows; doStep again; fmi2Reset", ERROR,
+         ("obj[1].x = nan", "not finite", "error state"), "init", _model_failure, ("plant",)),
     Case("fault_z_nan", "fmi2SetReal(fault_z[.] = NaN)", ERROR, ("fault_z", "nan"), "init",
          lambda i, c: (i.set(c["fault_z"], math.nan), True), ("actuators",)),
     Case("fault_time_nan", "fmi2SetReal(fault_time[.] = NaN)", ERROR, ("fault_time", "nan"), "init",
@@ -342,7 +358,7 @@ def run_case(case: Case, fmu: Fmu, kind: str) -> dict:
         # state kept: same values as before (where readable), then the same proper continuation
         kept = True
         if before is not None and case.name not in ("rejected_parameter_at_init", "fault_time_negative",
-                                                    "step_after_terminate"):
+                                                    "step_after_terminate", "model_failure"):
             now = a.snapshot()
             kept = now is not None and all(np.array_equal(x, y, equal_nan=True) for x, y in zip(before, now))
         if case.name != "step_after_terminate":
@@ -351,7 +367,7 @@ def run_case(case: Case, fmu: Fmu, kind: str) -> dict:
                     i.setup(0.0), i.enter(), i.exit(), i.step(0.0, H)
                 elif case.prep == "init":
                     if case.name not in ("rejected_parameter_at_init", "fault_time_negative") or i is b:
-                        i.exit()
+                        i.exit()  # (model_failure's reset left it in initialization mode)
                     i.step(0.0, H)
             sa, sb = a.step(H, H), b.step(H, H)
             va, vb = a.snapshot(), b.snapshot()

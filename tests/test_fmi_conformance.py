@@ -111,6 +111,11 @@ def test_model_description_contract(fmu_paths, kind):
         assert iu[x1] and not {int(i) for i in iu[x1].split()} & inputs
         np1 = next(k for k in outs if names[k] == "max_nonplanarity")
         assert inputs <= {int(i) for i in iu[np1].split()}
+        # C(2,1) of the T: its corner nodes (2,1), (3,1), (2,2), (3,2), all present
+        c21 = next(k for k in outs if names[k] == "nonplanarity[2,1]")
+        assert sorted(names[int(i)] for i in iu[c21].split()) == ["z[2,1]", "z[2,2]", "z[3,1]", "z[3,2]"]
+        z1 = next(k for k in outs if names[k] == "obj[1].z")
+        assert iu[z1] is None  # on the cell the object is on: every known
     cs = root.find("CoSimulation")
     assert cs.get("canGetAndSetFMUstate") == cs.get("canSerializeFMUstate") == "true"
     de = root.find("DefaultExperiment")

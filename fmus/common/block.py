@@ -125,9 +125,10 @@ class Block:
             raise BlockError(f"input {self.vars[k].name} = {buf[k]!r} is outside "
                              f"[-{self.input_limit:g}, {self.input_limit:g}]")
 
-    def initial_dependencies(self) -> dict[int, list[int]] | None:
+    def initial_dependencies(self) -> dict[int, list[int] | None] | None:
         """For the model description: output index -> indices of the parameters and inputs
-        its value after initialisation depends on; None: every output on all of them."""
+        its value after initialisation depends on (None for an output, or for the whole
+        result: on all of them)."""
         return None
 
     def param(self, buf, name, *, lo=None, hi=None, lo_open=False, integer=False):

@@ -60,7 +60,7 @@ class BlockRuntime:
         bad = np.flatnonzero(~np.isfinite(work[self._outputs]))
         if bad.size:
             k = int(self._outputs[bad[0]])
-            return None, f"output {self._names[k]} = {work[k]!r} is not finite at initialisation"
+            return None, f"output {self._names[k]} = {float(work[k])!r} is not finite at initialisation"
         return work, None
 
     def preview(self, t0: float):
@@ -87,7 +87,7 @@ class BlockRuntime:
         out = self.buf[self._out_view]
         if not np.isfinite(out).all():
             k = int(self._outputs[np.flatnonzero(~np.isfinite(out))[0]])
-            raise FloatingPointError(f"output {self._names[k]} = {self.buf[k]!r} is not finite")
+            raise FloatingPointError(f"output {self._names[k]} = {float(self.buf[k])!r} is not finite")
         return None
 
     def reset(self):

@@ -133,8 +133,9 @@ class BlockSlave(Fmi2Slave):
             node = SubElement(ms, "InitialUnknowns")
             for k in outs:
                 attrs = {"index": str(k + 1)}
-                if deps is not None:
-                    attrs["dependencies"] = " ".join(str(i + 1) for i in sorted(deps.get(k, ())))
+                d = None if deps is None else deps.get(k)
+                if d is not None:  # without the attribute: depends on every known
+                    attrs["dependencies"] = " ".join(str(i + 1) for i in sorted(d))
                 SubElement(node, "Unknown", attrs)
         return root
 

@@ -108,13 +108,30 @@ class PlantBlock(Block):
         self.Z[self._ia, self._ja] = buf[self._zs]
         self._write(buf)
 
-    def initial_dependencies(self) -> dict[int, list[int]]:
-        # after initialisation the object states come from the parameters alone; the surface
-        # height under each object and the non-planarity also read the input heights
-        params, inputs = list(self.indices("parameter")), list(self.indices("input"))
-        surface = {"np", "max_nonplanarity", "out_z"}
-        return {k: params + (inputs if (v.group or v.name) in surface else [])
-                for k, v in enumerate(self.vars) if v.causality == "output"}
+    def initial_dependencies(self) -> dict[int, list[int] | None]:
+        # object k's initial state comes from its own start values and the scalar parameters;
+        # a cell's non-planarity from its four corner heights; the height under an object
+        # from whichever cell it is on (None: every parameter and input)
+        idx = {v.name: k for k, v in enumerate(self.vars)}
+        scalars = [k for k, v in enumerate(self.vars) if v.causality == "parameter" and v.group is None]
+        node = {(a, b): idx[f"z[{a},{b}]"] for a, b in self.model0.grid.nodes}
+        deps: dict[int, list[int] | None] = {}
+        for k, v in enumerate(self.vars):
+            if v.causality != "output":
+                continue
+            if v.group == "np":
+                I, J = (int(x) for x in v.name[v.name.index("[") + 1:-1].split(","))
+                deps[k] = [node[c] for c in ((I, J), (I + 1, J), (I, J + 1), (I + 1, J + 1)) if c in node]
+            elif v.name.startswith("obj[") and v.group != "out_z":
+                obj = v.name[:v.name.index("]") + 1]
+                deps[k] = scalars + [idx[f"{obj}.{p}"] for p in ("x0", "y0", "vx0", "vy0")]
+            elif v.name == "max_nonplanarity":
+                deps[k] = sorted(node.values())
+            elif v.name == "impacts":
+                deps[k] = []
+            else:
+                deps[k] = None
+        return deps
 
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
         self.Z[self._ia, self._ja] = buf[self._zs]
