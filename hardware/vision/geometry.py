@@ -200,6 +200,17 @@ class SurfaceGeometry:
         table = {mk.id: mk for mk in self.markers}
         return np.concatenate([table[int(i)].corners() for i in ids]).astype(np.float64)
 
+    def exit_near(self, p, reach: float) -> int:
+        """Index of the first exit segment within ``reach`` of floor point p, else -1."""
+        p = np.asarray(p, float)
+        for k, e in enumerate(self.exits):
+            a, b = e.endpoints(self.grid.W, self.grid.L)
+            ab = b - a
+            f = float(np.clip((p - a) @ ab / (ab @ ab), 0.0, 1.0))
+            if np.hypot(*(p - (a + f * ab))) <= reach:
+                return k
+        return -1
+
     def exit_crossed(self, p0, p1) -> int:
         """Index of the exit segment that the floor path p0 -> p1 crosses outward, else -1."""
         p0 = np.asarray(p0, float)

@@ -58,6 +58,11 @@ class TrackerConfig:
         impacts and recovers from one in about 4 frames (3000 rings longer after an impact).
     meas_noise : float
         Standard deviation of a position measurement [mm].
+    exit_reach_mm, exit_misses : float, int
+        A track missed in ``exit_misses`` (2) received frames in a row whose last detection was
+        within ``exit_reach_mm`` (50 mm, 2.5 disk radii) of an exit opening is delivered,
+        besides a track whose path crosses an exit. (An object hidden right next to an exit
+        is therefore taken as delivered.)
     pose_every : int
         Re-estimate the camera pose from the markers every that many frames (0: once, on the
         first frame, and on :meth:`Tracker.locate_camera`).
@@ -78,6 +83,8 @@ class TrackerConfig:
     lost_after: int = 5
     accel_noise: float = 1000.0
     meas_noise: float = 0.7
+    exit_reach_mm: float = 50.0
+    exit_misses: int = 2
     pose_every: int = 0
     min_markers: int = 3
     capture_latency_s: float = 0.0
@@ -87,6 +94,9 @@ class TrackerConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise VisionError(f"tracker {name} must be > 0, got {v!r}")
+        if int(self.exit_misses) < 1 or not self.exit_reach_mm >= 0:
+            raise VisionError(f"tracker exit_misses must be >= 1 and exit_reach_mm >= 0, got "
+                              f"{self.exit_misses!r}, {self.exit_reach_mm!r}")
         if int(self.lost_after) < 1:
             raise VisionError(f"tracker lost_after must be >= 1 frame, got {self.lost_after!r}")
         if int(self.min_markers) < 1:
@@ -238,6 +248,7 @@ class _Track:
     cell: tuple = (0, 0)
     missed: int = 0
     exit_index: int = -1
+    fix: tuple | None = None   # floor position of the last detection
 
 
 def detect_markers(frame: np.ndarray, dictionary: int = 0):
@@ -577,6 +588,7 @@ class Tracker:
         tr.s = tr.s + Kg @ nu
         tr.P = (np.eye(4) - Kg @ np.eye(2, 4)) @ tr.P
         tr.z, tr.cell = d.z, d.cell
+        tr.fix = (d.x, d.y)
 
     def _associate(self, dets: list[Detection], t: float) -> None:
         cfg = self.config
@@ -609,6 +621,11 @@ class Tracker:
                 tr.missed += 1
                 tr.status = COASTING if tr.missed < cfg.lost_after else LOST
                 k = self.geometry.exit_crossed(prev[tr.id], tr.s[:2])
+                if k < 0 and tr.missed >= cfg.exit_misses and tr.fix is not None:
+                    # vanished next to an exit opening: it left, whatever the filtered velocity
+                    # says (at 7 Hz an object bouncing in a corner before leaving has a velocity
+                    # pointing elsewhere, and its predicted path misses the exit it took)
+                    k = self.geometry.exit_near(tr.fix, cfg.exit_reach_mm)
             if k >= 0:
                 tr.status, tr.exit_index = DELIVERED, k
         # 3. lost or not yet seen tracks take back remaining detections near their last position
@@ -628,14 +645,14 @@ class Tracker:
                     tr, d = idle[a], dets[rest[b]]
                     fresh = self._new_track(tr.id, tr.color if tr.color is not None else d.color, (d.x, d.y), t, TRACKED)
                     tr.s, tr.P, tr.t, tr.t_seen, tr.status, tr.missed = fresh.s, fresh.P, t, t, TRACKED, 0
-                    tr.color, tr.z, tr.cell = fresh.color, d.z, d.cell
+                    tr.color, tr.z, tr.cell, tr.fix = fresh.color, d.z, d.cell, (d.x, d.y)
                     free.discard(rest[b])
         # 4. without a fixed set of objects, what is left starts new tracks
         if not self._fixed:
             for j in sorted(free):
                 d = dets[j]
                 tr = self._new_track(len(self._tracks), d.color, (d.x, d.y), t, TRACKED)
-                tr.z, tr.cell = d.z, d.cell
+                tr.z, tr.cell, tr.fix = d.z, d.cell, (d.x, d.y)
                 self._tracks.append(tr)
 
     def _estimate(self, tr: _Track) -> ObjectEstimate:

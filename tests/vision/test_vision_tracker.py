@@ -133,7 +133,10 @@ def test_lost_after_occlusion_and_reacquired(geom, view):
 
 def test_delivery_through_exit(geom, view):
     """The object runs west through the exit of the stem C(2,1) and vanishes: delivered through
-    exit 0. An object that vanishes in mid-cell is lost, not delivered."""
+    exit 0 (its predicted path crosses it). One that bounces in the stem's corner and leaves
+    between two frames: delivered once missed in 2 frames after its last fix 26 mm from the
+    opening (its prediction heads through the south wall). One that vanishes in mid-cell is
+    lost, not delivered."""
     intr, pose = view
     Z = tilted([0.0, 40.0, 0.0], [0.0, 0.0], base=30.0)
     cam = VirtualCamera(geom, intr, pose)
@@ -147,6 +150,15 @@ def test_delivery_through_exit(geom, view):
     o = m.by_id(0)
     assert o.status == "delivered" and o.exit_index == 0
     assert m.delivered.tolist() == [True] and m.lost.tolist() == [False]
+    # bouncing off the stem's south wall in its west corner and leaving west between two frames:
+    # the filtered velocity points south, through a wall, but the track vanished next to the exit
+    tr3 = Tracker(geom, intr, initial=[[300.0, 200.0]])
+    path = [(300.0, 200.0), (292.0, 150.0), (284.0, 100.0), (276.0, 50.0)]
+    for k, (x, y) in enumerate(path + [(240.0, 20.0)] * 3):
+        cam.set_state(k / 7, Z, [[x, y]], visible=[x > 250.0])
+        m = tr3.update(cam.read()[1], k / 7, Z)
+        assert m.by_id(0).status == ("tracked" if k < 4 else "coasting" if k == 4 else "delivered"), (k, m.by_id(0))
+    assert m.by_id(0).exit_index == 0 and geom.exit_crossed((276.0, 50.0), (m.by_id(0).x, m.by_id(0).y)) == -1
     # vanishing in the middle of the cell
     tr2 = Tracker(geom, intr, initial=[[375.0, 375.0]])
     for k in range(10):
