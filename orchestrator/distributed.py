@@ -190,6 +190,10 @@ class Progress:
 
 
 # -- the runner -----------------------------------------------------------------------------------
+#: address schemes of a Dask scheduler
+_SCHEMES = ("tcp://", "tls://", "ws://", "wss://", "inproc://")
+
+
 def _allowed_failures(n=None, dask_scheduler=None):
     if n is not None:
         dask_scheduler.allowed_failures = int(n)
@@ -238,6 +242,10 @@ class Runner:
             self.store = Store(self.store)
         if self.retries is not None and self.retries < 0:
             raise SweepError(f"--retries {self.retries}: must be >= 0")
+        if self.workers is not None and self.workers < 1:
+            raise SweepError(f"--workers {self.workers}: must be >= 1")
+        if self.cluster is not None and self.cluster != "local" and not self.cluster.startswith(_SCHEMES):
+            raise SweepError(f"--cluster {self.cluster!r}: expected 'local' or tcp://HOST:PORT")
         self.version = code_version()
 
     # the interface experiments.compare/lag_sweep use
@@ -380,10 +388,10 @@ class Runner:
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                        host="127.0.0.1", dashboard_address="127.0.0.1:8787")
             client = Client(cluster)
-        elif self.cluster.startswith(("tcp://", "tls://", "ws://", "wss://", "inproc://")):
+        elif self.cluster.startswith(_SCHEMES):
             cluster = None
             try:
-                client = Client(self.cluster, timeout="15s")
+                client = Client(self.cluster)  # waits distributed.comm.timeouts.connect (30 s)
             except (OSError, TimeoutError) as e:
                 raise SweepError(f"--cluster {self.cluster}: no Dask scheduler answered ({e})") from None
         else:

@@ -256,3 +256,18 @@ def test_report_reproduces_the_compare_table_of_scenario_a(tmp_path, capsys):
     assert "6 runs stored" in out and "0 failed" in out
     assert (tmp_path / "rep" / "compare.png").stat().st_size > 10000
     assert (tmp_path / "rep" / "compare.csv").read_text() == (tmp_path / "cmp" / "compare.csv").read_text()
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--cluster", "udp://x:1"], "--cluster 'udp://x:1': expected 'local' or tcp://HOST:PORT"),
+    (["--retries", "-1"], "--retries -1: must be >= 0"),
+    (["--cluster", "tcp://127.0.0.1:9"], "--cluster tcp://127.0.0.1:9: no Dask scheduler answered"),
+])
+def test_bad_sweep_options_are_one_line_errors(tmp_path, capsys, args, fragment):
+    import dask
+
+    with dask.config.set({"distributed.comm.timeouts.connect": "2s"}):  # nothing listens on port 9
+        rc = cli(["compare", "paper_grid_si", "--seeds", "1", "--mode", "inprocess", "--out", str(tmp_path),
+                  *[f"--set={k}={json.dumps(v)}" for k, v in TINY.items()], *args])
+    err = capsys.readouterr().err
+    assert rc == 2 and fragment in err and err.count("\n") == 1 + err.count("compare paper_grid_si:")
