@@ -33,8 +33,8 @@ class LocalhostDask:
     """`dask scheduler` + ``n`` single-thread `dask worker` processes on 127.0.0.1, ephemeral
     ports, each in its own process group (killed on exit)."""
 
-    def __init__(self, n: int, tmp: Path):
-        self.n, self.tmp, self.procs = n, tmp, []
+    def __init__(self, n: int, tmp: Path, saturation: float = 1.0):
+        self.n, self.tmp, self.procs, self.saturation = n, tmp, [], saturation
 
     def __enter__(self) -> str:
         from distributed import Client
@@ -43,7 +43,7 @@ class LocalhostDask:
         f = self.tmp / "scheduler.json"
         log = open(self.tmp / "dask.log", "w")
         kw = dict(start_new_session=True, stdout=subprocess.DEVNULL, stderr=log,
-                  env={**os.environ, "DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION": "1.0"})
+                  env={**os.environ, "DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION": str(self.saturation)})
         try:
             self.procs.append(subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1",
                                                 "--port", "0", "--dashboard-address", "127.0.0.1:0",
@@ -90,11 +90,12 @@ def measure(name, runner, tasks) -> dict:
             "rate": len(rows) / phase, "own_s": own, "over_s": over, "share": over / own}
 
 
-def run_all(sc, paths, n, workers, tmp: Path, tag: str) -> list[dict]:
+def run_all(sc, paths, n, workers, tmp: Path, tag: str, saturation: float) -> list[dict]:
     tasks = [(sc, s, "fmu", paths) for s in range(n)]
     out = [measure(f"pool {tag}", Runner(tmp / f"pool_{tag}", workers=workers), tasks)]
-    out.append(measure(f"LocalCluster {tag}", Runner(tmp / f"lc_{tag}", cluster="local", workers=workers), tasks))
-    with LocalhostDask(workers, tmp / f"dask_{tag}") as address:
+    out.append(measure(f"LocalCluster {tag}", Runner(tmp / f"lc_{tag}", cluster="local", workers=workers,
+                                                     saturation=saturation), tasks))
+    with LocalhostDask(workers, tmp / f"dask_{tag}", saturation) as address:
         out.append(measure(f"scheduler+{workers} workers {tag}", Runner(tmp / f"ext_{tag}", cluster=address), tasks))
     return out
 
@@ -106,6 +107,8 @@ def main() -> None:
     p.add_argument("--long-runs", type=int, default=20, help="runs of about 1 s per backend (0: none)")
     p.add_argument("--long-stop-time", type=float, default=150.0, help="simulated seconds of a long run")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--saturation", type=float, default=1.0,
+                   help="Dask worker-saturation (1.0: one run per worker at a time; 1.1: Dask's default)")
     a = p.parse_args()
     base = load("paper_grid_si").with_overrides({
         "surface.cols": 2, "surface.rows": 2, "objects.count": 3, "controller.reference": [1, 1],
@@ -113,11 +116,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_sweeps_") as d:
         tmp = Path(d)
         paths = system.build_fmus(base, tmp / "fmus")  # one build: law, lag and seed are parameters
-        res = run_all(base.with_overrides({"run.stop_time": a.stop_time}), paths, a.runs, a.workers, tmp, "short")
+        res = run_all(base.with_overrides({"run.stop_time": a.stop_time}), paths, a.runs, a.workers, tmp, "short", a.saturation)
         if a.long_runs:
             res += run_all(base.with_overrides({"run.stop_time": a.long_stop_time}), paths, a.long_runs,
-                           a.workers, tmp, "long")
-    print(f"\n{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end; {a.workers} workers each")
+                           a.workers, tmp, "long", a.saturation)
+    print(f"\n{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end; {a.workers} workers each, "
+          f"Dask worker-saturation {a.saturation}")
     print(f"{'backend':<34}{'runs':>6}{'runs/s':>9}{'own s':>8}{'overhead ms':>13}{'share':>8}"
           f"{'phase s':>9}{'total s':>9}{'rate/pool':>11}")
     pool = {}

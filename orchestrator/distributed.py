@@ -224,6 +224,13 @@ class Runner:
         ``hook(spec)`` called in the worker before each run.
     on_stored : callable, optional
         ``on_stored(rows)`` called after each batch of rows is written.
+    retry_failed : bool
+        Run again the runs stored as failed (the new row replaces the failed one).
+    saturation : float
+        The LocalCluster's ``worker-saturation``: tasks sent ahead to a worker per thread
+        (ceil). 1.0 sends one at a time, so a run that crashes its worker takes no queued run
+        down with it (each such run would lose one of its retries); 1.1 (Dask's default) queues
+        a second one on each worker, which saves the scheduler round trip between runs.
     """
 
     store: Store | str | Path
@@ -235,6 +242,7 @@ class Runner:
     on_stored: object = None
     progress_stream: object = None
     retry_failed: bool = False
+    saturation: float = 1.0
     stats: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -382,7 +390,7 @@ class Runner:
             n = self.workers or os.cpu_count() or 1
             # one task per worker thread at a time: a crashing run then takes no queued
             # innocent run down with it (each would count as one of its retries)
-            with dask.config.set({"distributed.scheduler.worker-saturation": 1.0,
+            with dask.config.set({"distributed.scheduler.worker-saturation": self.saturation,
                                   "distributed.scheduler.allowed-failures": self.retries
                                   if self.retries is not None else 2}):
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
