@@ -692,11 +692,19 @@ EXPORT fmi2Status fmi2GetReal(fmi2Component comp, const fmi2ValueReference vr[],
 {
     Inst *c = as_inst(comp);
     if (!c) return fmi2Error;
-    fmi2Status s = check_refs(c, "fmi2GetReal", vr, nvr, value, 0);
-    if (s != fmi2OK || nvr == 0) return s;
-    if ((s = check_get(c, "fmi2GetReal")) != fmi2OK) return s;
+    if (nvr == 0) return fmi2OK;
+    if (!vr || !value) return check_refs(c, "fmi2GetReal", vr, nvr, value, 0);
+    fmi2Status s = check_get(c, "fmi2GetReal");
+    if (s != fmi2OK) return s;
+    /* one pass: copy while checking; any bad reference takes the slow path for its message */
     const double *b = c->buf;
-    for (size_t i = 0; i < nvr; i++) value[i] = b[vr[i]];
+    const unsigned char *meta = c->meta;
+    const size_t n = c->n;
+    for (size_t i = 0; i < nvr; i++) {
+        size_t k = vr[i];
+        if (k >= n || (meta[k] & 4)) return check_refs(c, "fmi2GetReal", vr, nvr, value, 0);
+        value[i] = b[k];
+    }
     return fmi2OK;
 }
 
@@ -715,11 +723,26 @@ EXPORT fmi2Status fmi2SetReal(fmi2Component comp, const fmi2ValueReference vr[],
 {
     Inst *c = as_inst(comp);
     if (!c) return fmi2Error;
-    fmi2Status s = check_refs(c, "fmi2SetReal", vr, nvr, value, 0);
-    if (s != fmi2OK || nvr == 0) return s;
-    /* all values are checked before any is stored: a refused call changes nothing */
-    for (size_t i = 0; i < nvr; i++)
-        if ((s = check_settable(c, "fmi2SetReal", vr[i], value[i])) != fmi2OK) return s;
+    if (nvr == 0) return fmi2OK;
+    if (!vr || !value) return check_refs(c, "fmi2SetReal", vr, nvr, value, 0);
+    /* all values are checked before any is stored: a refused call changes nothing. The
+     * fast pass only decides; a refusal is explained by the slow checks below. */
+    const unsigned allow = c->state == ST_STEP ? 1u << C_INPUT
+                           : (c->state == ST_INSTANTIATED || c->state == ST_INIT)
+                                 ? (1u << C_INPUT) | (1u << C_PARAMETER) : 0u;
+    const unsigned char *meta = c->meta;
+    const double *limit = c->limit;
+    const size_t n = c->n;
+    int ok = 1;
+    for (size_t i = 0; i < nvr && ok; i++) {
+        size_t k = vr[i];
+        ok = k < n && !(meta[k] & 4) && ((allow >> (meta[k] & 3)) & 1) && fabs(value[i]) <= limit[k];
+    }
+    if (!ok) {
+        fmi2Status s = check_refs(c, "fmi2SetReal", vr, nvr, value, 0);
+        for (size_t i = 0; i < nvr && s == fmi2OK; i++) s = check_settable(c, "fmi2SetReal", vr[i], value[i]);
+        return s == fmi2OK ? refuse(c, "fmi2SetReal: refused") : s;
+    }
     double *b = c->buf;
     for (size_t i = 0; i < nvr; i++) b[vr[i]] = value[i];
     if (c->state == ST_INIT) c->dirty = 1;
