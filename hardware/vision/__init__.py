@@ -25,8 +25,8 @@ Tracker
     ``tracker.locate_camera(frame)``.
 Virtual camera (a ``cv2.VideoCapture`` look-alike)
     ``VirtualCamera(geometry, intrinsics, pose, n_objects=1, colors=None, radius=20, blur_sigma,
-    noise_sigma, drop_rate, latency_s, seed, scene=None)``; ``set_state(t, heights, positions,
-    visible=None)`` or a ``scene() -> (t, heights, positions, visible)`` callable pulled per read;
+    noise_sigma, drop_rate, latency_s, seed, scene=None, shape="disk"|"hemisphere")``;
+    ``set_state(t, heights, positions, visible=None)`` or a ``scene() -> (t, heights, positions, visible)`` callable pulled per read;
     ``read() -> (ok, frame)``, ``grab()``, ``retrieve()``, ``isOpened()``, ``release()``,
     ``get(cv2.CAP_PROP_POS_MSEC)`` (state time of the last frame), ``drop_next(n)``,
     ``set_occluders(polygons)``, counters ``frames_read`` and ``frames_dropped``.

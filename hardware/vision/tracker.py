@@ -38,7 +38,12 @@ class TrackerConfig:
     colors : dict
         Colour name -> (HSV low, HSV high) band, OpenCV scale (H 0-180, S and V 0-255).
     radius : float
-        Disk radius, used to undo the perspective shift of a blob's centroid [mm].
+        Disk (or hemisphere) radius, used to undo the perspective shift of a blob's centroid [mm].
+    shape : str
+        ``"disk"`` (flat on the surface) or ``"hemisphere"`` (dome up on its flat face): what
+        the centroid correction models. A hemisphere's image centroid lies well off the image
+        of its contact point (several mm at the prototype's viewing angles); the position
+        reported is the centre of its flat face.
     lift : float
         Height of the tracked disk above the surface [mm].
     min_area_px, max_area_px : int
@@ -75,6 +80,7 @@ class TrackerConfig:
 
     colors: dict = field(default_factory=lambda: dict(DEFAULT_COLORS))
     radius: float = 20.0
+    shape: str = "disk"
     lift: float = 0.0
     min_area_px: int = 15
     max_area_px: int = 20000
@@ -94,6 +100,8 @@ class TrackerConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise VisionError(f"tracker {name} must be > 0, got {v!r}")
+        if self.shape not in ("disk", "hemisphere"):
+            raise VisionError(f"tracker shape must be 'disk' or 'hemisphere', got {self.shape!r}")
         if int(self.exit_misses) < 1 or not self.exit_reach_mm >= 0:
             raise VisionError(f"tracker exit_misses must be >= 1 and exit_reach_mm >= 0, got "
                               f"{self.exit_misses!r}, {self.exit_reach_mm!r}")
@@ -460,24 +468,48 @@ class Tracker:
         uv = np.array([[b[1], b[2]] for b in blobs])
         Z = self.geometry.node_heights(heights)
         pts, _ = self.pixels_to_surface(uv, Z)
-        # the image centroid of a tilted disk is not the image of its centre: predict the shift
-        # from the disk drawn at the first estimate, and remove it
-        r = cfg.radius
-        shift = np.zeros_like(uv)
+        # the image centroid of a tilted disk (or a dome) is not the image of its centre: predict
+        # the shift from the object drawn at the current estimate, remove it, intersect again
+        # (a disk needs one pass; a hemisphere's shift is larger, three passes converge)
         single = np.zeros(len(uv))
-        for k, p in enumerate(pts):
-            ring = p[:2] + r * self._circle
-            zr = self.geometry.surface_height(ring[:, 0], ring[:, 1], Z) + cfg.lift
-            ring_uv = self.surface_to_pixels(np.column_stack([ring, zr]))
-            c_uv = self.surface_to_pixels(p[None, :])[0]
-            m = cv2.moments(ring_uv.astype(np.float32))
-            if m["m00"] > 0:
-                shift[k] = (m["m10"] / m["m00"] - c_uv[0], m["m01"] / m["m00"] - c_uv[1])
-                single[k] = m["m00"]
-        pts, cells = self.pixels_to_surface(uv - shift, Z)
+        for _ in range(1 if cfg.shape == "disk" else 3):
+            shift = np.zeros_like(uv)
+            for k, p in enumerate(pts):
+                poly = self._outline_uv(p, Z)
+                c_uv = self.surface_to_pixels(p[None, :])[0]
+                m = cv2.moments(poly.astype(np.float32))
+                if m["m00"] > 0:
+                    shift[k] = (m["m10"] / m["m00"] - c_uv[0], m["m01"] / m["m00"] - c_uv[1])
+                    single[k] = m["m00"]
+            pts, cells = self.pixels_to_surface(uv - shift, Z)
         return [Detection(b[0], float(b[1]), float(b[2]), b[3], float(p[0]), float(p[1]), float(p[2]),
                           (int(c[0]), int(c[1])), bool(b[3] > 1.6 * a1))
                 for b, p, c, a1 in zip(blobs, pts, cells, single)]
+
+    def _outline_uv(self, p, Z) -> np.ndarray:
+        """Image outline (k, 2) of the object whose centre is the surface point p."""
+        cfg = self.config
+        r = cfg.radius
+        if cfg.shape == "disk":
+            ring = p[:2] + r * self._circle
+            zr = self.geometry.surface_height(ring[:, 0], ring[:, 1], Z) + cfg.lift
+            return self.surface_to_pixels(np.column_stack([ring, zr]))
+        # hemisphere: the convex hull of its base ring and three rings up to the pole, in the
+        # cell's tangent plane at p
+        d = 1.0
+        sh = self.geometry.surface_height
+        gx = float(sh(p[0] + d, p[1], Z) - sh(p[0] - d, p[1], Z)) / (2 * d)
+        gy = float(sh(p[0], p[1] + d, Z) - sh(p[0], p[1] - d, Z)) / (2 * d)
+        n = np.array([-gx, -gy, 1.0])
+        n /= np.linalg.norm(n)
+        u = np.cross([0.0, 1.0, 0.0], n)
+        u /= np.linalg.norm(u)
+        v = np.cross(n, u)
+        rings = [p + r * n]
+        for el in np.radians([0.0, 30.0, 60.0]):
+            rings.append(p + r * (np.cos(el) * (self._circle[:, :1] * u + self._circle[:, 1:] * v) + np.sin(el) * n))
+        uv = self.surface_to_pixels(np.vstack(rings))
+        return cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2)
 
     def _blobs(self, frame: np.ndarray) -> list:
         """(colour, u, v, area) of each blob: candidates from a half-resolution saturation mask,

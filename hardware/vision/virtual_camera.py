@@ -75,7 +75,10 @@ class VirtualCamera:
     colors : sequence of str, optional
         Colour name (key of :data:`COLORS`) of each object.
     radius : float
-        Disk radius [mm].
+        Disk (or hemisphere) radius [mm].
+    shape : str
+        ``"disk"`` (flat, lying on the surface) or ``"hemisphere"`` (dome up, its flat face on
+        the cell, like the prototype's polycarbonate hemispheres).
     lift : float
         Height of the disk above the surface [mm] (0: a flat marker disk on the cell).
     blur_sigma : float
@@ -98,11 +101,14 @@ class VirtualCamera:
     def __init__(self, geometry: SurfaceGeometry, intrinsics: CameraIntrinsics, pose: CameraPose, *,
                  n_objects: int = 1, colors=None, radius: float = 20.0, lift: float = 0.0,
                  blur_sigma: float = 0.7, noise_sigma: float = 2.0, drop_rate: float = 0.0,
-                 latency_s: float = 0.0, seed: int = 0, scene=None):
+                 latency_s: float = 0.0, seed: int = 0, scene=None, shape: str = "disk"):
         self.geometry = geometry
         self.intrinsics = intrinsics
         self.radius = float(radius)
         self.lift = float(lift)
+        if shape not in ("disk", "hemisphere"):
+            raise VisionError(f"shape must be 'disk' or 'hemisphere', got {shape!r}")
+        self.shape = shape
         self.blur_sigma = float(blur_sigma)
         self.noise_sigma = float(noise_sigma)
         if not 0.0 <= drop_rate <= 1.0:
@@ -280,6 +286,27 @@ class VirtualCamera:
             img[y0:y1, x0:x1] = (roi * (1 - a) + warped[..., None] * a + 0.5).astype(np.uint8)
         return img
 
+    def _dome(self, xy, Z) -> np.ndarray:
+        """Points of a hemisphere standing on the cell under ``xy``: its flat face in the
+        cell's tangent plane there, 10-degree rings up to the pole (a convex body: its image
+        is the convex hull of theirs)."""
+        h = 0.5
+        x, y = float(xy[0]), float(xy[1])
+        sh = self.geometry.surface_height
+        z0 = float(sh(x, y, Z)) + self.lift
+        gx = float(sh(x + h, y, Z) - sh(x - h, y, Z)) / (2 * h)
+        gy = float(sh(x, y + h, Z) - sh(x, y - h, Z)) / (2 * h)
+        n = np.array([-gx, -gy, 1.0]) / np.sqrt(1 + gx * gx + gy * gy)
+        e1 = np.array([1.0, 0.0, gx])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        c = np.array([x, y, z0])
+        pts = [c + self.radius * n]
+        for el in np.radians(np.arange(0, 90, 10)):
+            ring = np.cos(el) * (self._circle[:, :1] * e1 + self._circle[:, 1:] * e2) + np.sin(el) * n
+            pts.append(c + self.radius * ring)
+        return np.vstack([np.atleast_2d(p) for p in pts])
+
     def render(self, heights=None, positions=None, visible=None) -> np.ndarray:
         """One frame of the given state (default: the state set last), distortion, blur and
         noise applied; occluders drawn; never dropped."""
@@ -312,6 +339,12 @@ class VirtualCamera:
         if len(pos):
             r = self.radius
             for k in np.flatnonzero(vis):
+                if self.shape == "hemisphere":
+                    puv, pz = project_points(self._dome(pos[k], Z), self.pose, K)
+                    if np.all(pz > 1.0):
+                        hull = cv2.convexHull(_fix(puv))
+                        cv2.fillConvexPoly(img, hull, COLORS[self.colors[k]], cv2.LINE_AA, _SHIFT)
+                    continue
                 ring = pos[k] + r * self._circle
                 zr = self.geometry.surface_height(ring[:, 0], ring[:, 1], Z) + self.lift
                 puv, pz = project_points(np.column_stack([ring, zr]), self.pose, K)

@@ -80,17 +80,18 @@ def test_calibration_file_errors(tmp_path):
 def test_calibrate_command(tmp_path, capsys):
     """``morphsurf calibrate --images DIR`` writes a file whose fx is within 0.5 % of the truth;
     a folder without images is a one-line error naming the option."""
-    spec = BoardSpec("chessboard", 10, 7, 25.0)
+    spec = BoardSpec("charuco", 10, 7, 25.0, 18.0)   # ChArUco: faster to find than the chessboard
     d = tmp_path / "views"
     d.mkdir()
     for k, im in enumerate(_views(spec, 7, seed=5)):
         cv2.imwrite(str(d / f"v{k}.png"), im)
     out = tmp_path / "cam.yaml"
-    assert main(["calibrate", "--images", str(d), "--out", str(out)]) == 0
+    assert main(["calibrate", "--images", str(d), "--board", "charuco", "--out", str(out)]) == 0
     assert CameraIntrinsics.load(out).K[0, 0] == pytest.approx(610.0, rel=5e-3)
     assert re.search(r"board found in [5-7] of 7 views", capsys.readouterr().out)
     # the board to print is one OpenCV finds, with the inner corners the spec says
     assert main(["calibrate", "--print-board", str(tmp_path / "b.png")]) == 0
+    spec = BoardSpec("chessboard", 10, 7, 25.0)
     from hardware.vision.calibration import find_board
     found = find_board(cv2.imread(str(tmp_path / "b.png")), spec)
     assert found is not None and len(found[0]) == 9 * 6
@@ -147,7 +148,7 @@ def test_calibration_from_capture_device(tmp_path):
     """Views collected from a capture device (failed reads skipped, saved to a folder), then
     calibrated: fx within 0.5 % of the truth, and the saved views are the ones kept."""
     from hardware.vision.calibration import images_from_device
-    spec = BoardSpec("chessboard", 10, 7, 25.0)
+    spec = BoardSpec("charuco", 10, 7, 25.0, 18.0)
     views = _views(spec, 8, seed=7)
     clock = iter(np.arange(0.0, 1e3, 0.5))
     kept = images_from_device(_BoardCapture(views), spec, views=6, interval_s=0.4,

@@ -64,6 +64,29 @@ def test_positions_on_raised_tilted_cells(geom, view):
     assert flat.mean() > 20.0, flat
 
 
+def test_hemispheres_on_raised_tilted_cells(geom, view):
+    """Hemispheres (radius 20 mm, dome up, like the prototype's) on every cell of the tilted T:
+    with the hemisphere model the flat face's centre within 0.5 mm mean, 1 mm max (measured
+    0.17, 0.33); the disk model, which ignores the dome, is off by more (measured 1.0 mean)."""
+    intr, pose = view
+    Z = tilted([-20.0, 0.0, 25.0], [-30.0, 0.0], base=60.0)
+    rng = np.random.default_rng(3)
+    cols = ["orange", "green", "blue", "magenta"]
+    errs = {"hemisphere": [], "disk": []}
+    for trial in range(4):
+        pos = np.array([[(I - 1 + rng.uniform(0.2, 0.8)) * 250, (J - 1 + rng.uniform(0.2, 0.8)) * 250]
+                        for I, J in [(1, 2), (2, 2), (3, 2), (2, 1)]])
+        cam = VirtualCamera(geom, intr, pose, n_objects=4, seed=trial, colors=cols, shape="hemisphere")
+        cam.set_state(0.0, Z, pos)
+        frame = cam.read()[1]
+        for shape in errs:
+            m = Tracker(geom, intr, TrackerConfig(shape=shape), initial=pos, colors=cols).update(frame, 0.0, Z)
+            errs[shape].append(np.hypot(*(np.array([[o.x, o.y] for o in m.objects]) - pos).T))
+    h, d = np.concatenate(errs["hemisphere"]), np.concatenate(errs["disk"])
+    assert h.mean() <= 0.5 and h.max() <= 1.0, h
+    assert d.mean() > 2 * h.mean(), (d.mean(), h.mean())
+
+
 def test_velocity_timestamp_latency(geom, view):
     """An object moving at (120, -60) mm/s seen at 7 Hz, filter tuned for slow accelerations
     (300 mm/s^2): velocity within 5 mm/s after 1.6 s; each measurement carries the frame's time
