@@ -209,7 +209,9 @@ def load_prototype(path: str | Path = PROTOTYPE_PATH) -> Prototype:
 
 # --- scenarios -------------------------------------------------------------------------------
 def scenario_fields(proto: Prototype, length_unit: str) -> dict[str, object]:
-    """The scenario fields the prototype defines (dotted name -> value in ``length_unit``)."""
+    """The scenario fields the prototype defines (dotted name -> value in ``length_unit``):
+    the surface, and the firmware's motion law (slew, control tick, command resolution) that
+    ``actuators.model = "firmware"`` uses."""
     f = _unit(length_unit)
     rows = proto.mask.T[::-1].tolist()
     return {
@@ -217,6 +219,9 @@ def scenario_fields(proto: Prototype, length_unit: str) -> dict[str, object]:
         "surface.W": proto.W_mm / f, "surface.L": proto.L_mm / f,
         "surface.stroke": proto.stroke_mm / f,
         "surface.mask": rows, "surface.exits": [copy.deepcopy(e) for e in proto.exits],
+        "actuators.slew": proto.slew_mm_s / f,
+        "actuators.update_period": proto.update_period_s,
+        "actuators.resolution": proto.resolution_mm / f,
     }
 
 

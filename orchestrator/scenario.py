@@ -74,6 +74,10 @@ _SCHEMA = {
     "actuators.tau": (float, 0.0, _nonneg),
     "actuators.v_max": (float, 0.0, _nonneg),
     "actuators.z_start": (float, 0.0, _nonneg),
+    "actuators.model": (str, "lag", lambda v: None if v in ("lag", "firmware") else "must be 'lag' or 'firmware'"),
+    "actuators.slew": (float, 0.0, _nonneg),          # firmware model: farthest actuator's speed
+    "actuators.update_period": (float, 0.02, _pos),    # firmware model: control tick [s]
+    "actuators.resolution": (float, 0.0, _nonneg),    # firmware model: command resolution
     "controller.law": (str, "wave", lambda v: None if v in LAWS else f"must be one of {sorted(LAWS)}"),
     "controller.reference": (list, None, None),
     "controller.a": (float, 0.5, _unit),

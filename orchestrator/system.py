@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from fmus.actuator_dynamics.block import ActuatorBlock
+from fmus.actuator_dynamics.core import MODELS as ACTUATOR_MODELS
 from fmus.build import build_all
 from fmus.controller.block import ControllerBlock
 from fmus.controller.core import LAWS
@@ -47,7 +48,9 @@ def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
     for k in range(len(x0)):
         plant[f"obj[{k + 1}].x0"] = float(x0[k])
         plant[f"obj[{k + 1}].y0"] = float(y0[k])
-    act = {"tau": a["tau"], "v_max": a["v_max"], "stroke": s["stroke"], "z_start": a["z_start"]}
+    act = {"tau": a["tau"], "v_max": a["v_max"], "stroke": s["stroke"], "z_start": a["z_start"],
+           "model": ACTUATOR_MODELS[a["model"]], "slew": a["slew"], "update_period": a["update_period"],
+           "resolution": a["resolution"]}
     xr, yr = (c["target_point"] if c.get("target_point") else
               ((c["reference"][0] - 0.5) * s["W"], (c["reference"][1] - 0.5) * s["L"]))
     ctrl = {"law": LAWS[c["law"]], "Ir": c["reference"][0], "Jr": c["reference"][1],

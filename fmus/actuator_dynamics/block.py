@@ -11,7 +11,8 @@ __all__ = ["ActuatorBlock"]
 
 
 class ActuatorBlock(Block):
-    """One first-order, slew-limited, clamped actuator per existing node, with faults."""
+    """One actuator per existing node, with faults: a first-order, slew-limited, clamped lag
+    (``model`` 0), or the prototype firmware's coordinated straight-line motion (``model`` 1)."""
 
     model_name = "MorphsurfActuators"
     description = ("Linear actuators at the surface nodes: first-order lag tau, slew limit, "
@@ -27,6 +28,15 @@ class ActuatorBlock(Block):
         self.add("v_max", "parameter", p.get("v_max", d.v_max), "speed", "slew limit (0: none)")
         self.add("stroke", "parameter", p.get("stroke", d.stroke), "length", "stroke l: positions in [0, l]")
         self.add("z_start", "parameter", p.get("z_start", 0.0), "length", "initial height of every node")
+        self.add("model", "parameter", p.get("model", core.MODEL_LAG), None,
+                 "0 lag (tau, v_max per node); 1 firmware (all nodes on a straight line, the "
+                 "farthest at slew, every update_period, commands rounded to resolution)", kind="integer")
+        self.add("slew", "parameter", p.get("slew", 0.0), "speed",
+                 "firmware model: speed of the farthest-moving actuator (0: none)")
+        self.add("update_period", "parameter", p.get("update_period", 0.02), "time",
+                 "firmware model: control tick (positions change at multiples of it)")
+        self.add("resolution", "parameter", p.get("resolution", 0.0), "length",
+                 "firmware model: command resolution, positions in 1/256 of it (0: exact)")
         nodes = g.nodes
         for Ia, Ja in nodes:
             self.add(f"fault_mode[{Ia},{Ja}]", "parameter", 0, None,
@@ -58,6 +68,16 @@ class ActuatorBlock(Block):
         except ValueError as e:
             raise BlockError(str(e)) from None
         self.param(buf, "z_start", lo=0.0, hi=self.params.stroke)
+        self.model = self.param(buf, "model", lo=0, hi=max(core.MODELS.values()), integer=True)
+        self.motion = None
+        if self.model == core.MODEL_FIRMWARE:
+            try:
+                self.motion = core.FirmwareMotion(
+                    slew=self.param(buf, "slew", lo=0.0),
+                    period=self.param(buf, "update_period", lo=0.0, lo_open=True),
+                    resolution=self.param(buf, "resolution", lo=0.0), stroke=self.params.stroke)
+            except ValueError as e:
+                raise BlockError(str(e)) from None
         fm = buf[self.group("fault_mode")]
         bad = np.flatnonzero(~np.isin(fm, (0, 1, 2)))
         if bad.size:
@@ -90,7 +110,10 @@ class ActuatorBlock(Block):
         z = buf[self._z]
         cmd = buf[self._cmd]
         modes = np.where(self.fault_time <= t + 1e-12, self.fault_mode, 0) if self.fault_mode.any() else None
-        znew = core.step(z, cmd, h, self.params, modes, self.fault_z)
+        if self.motion is not None:
+            znew = core.firmware_step(z, cmd, t, h, self.motion, modes, self.fault_z)
+        else:
+            znew = core.step(z, cmd, h, self.params, modes, self.fault_z)
         dz = znew - z
         buf[self._v] = dz / h
         buf[self._itr] += np.abs(dz).sum()
