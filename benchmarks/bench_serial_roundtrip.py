@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     status = P.Status(0, 0, 0, 0, (500,) * 10, (500,) * 10, 0, 0, 1, (0,) * 8, 0, 0, 0, 0)
     floors = {
         "SET_HEIGHTS->STATUS": wire_bytes(P.SetHeights((500,) * 10), status),
-        "PING->PONG": wire_bytes(P.Ping(0x12345678), P.Pong(0x12345678, 0, 1, 1, 10, P.SPEC.hash)),
+        "PING->PONG": wire_bytes(P.Ping(0x12345678), P.Pong(0x12345678, 0, 2, 2, 10, P.SPEC.hash, 1)),
     }
     print(f"simulated board, {BAUD} baud 8N1; floor = bytes on the wire x {BITS_PER_BYTE} bits / baud")
     print(f"{'mode':<22}{'exchange':<22}{'bytes':>6}{'floor ms':>10}{'median ms':>11}{'p95 ms':>9}")
