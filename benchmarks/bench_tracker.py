@@ -7,7 +7,7 @@ surface at the current heights; the error is the floor distance to the true posi
 it, the flat shortcut: one homography from the markers to their plane, applied to the same
 blob centroids. Tracking time (tracker.update alone) and rendering time are printed apart,
 pinned to one core with OpenCV single-threaded.
-Run: .venv/bin/python benchmarks/bench_tracker.py [--frames 600] [--distortion]
+Run: .venv/bin/python benchmarks/bench_tracker.py [--frames 600] [--distortion] [--shape hemisphere]
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ import cv2  # noqa: E402
 from fmus.common.geometry import separable_heights  # noqa: E402
 from orchestrator.scenario import load  # noqa: E402
 from hardware.vision import (CameraIntrinsics, FlatHomography, SurfaceGeometry, Tracker,  # noqa: E402
-                             VirtualCamera, default_view)
+                             TrackerConfig, VirtualCamera, default_view)
 
 COLORS = ["orange", "green", "blue", "magenta"]
 
@@ -59,6 +59,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=600)
     ap.add_argument("--rate", type=float, default=7.0, help="frame rate of the simulated camera [Hz]")
     ap.add_argument("--distortion", action="store_true", help="a barrel lens (k1 = -0.08), known to the tracker")
+    ap.add_argument("--shape", choices=["disk", "hemisphere"], default="disk",
+                    help="objects rendered and modelled as flat disks or as hemispheres (radius 20 mm)")
     ap.add_argument("--noise", type=float, default=2.0, help="sensor noise [grey levels]")
     ap.add_argument("--blur", type=float, default=0.7, help="optical blur [px]")
     a = ap.parse_args(argv)
@@ -73,8 +75,8 @@ def main(argv=None) -> int:
     if a.distortion:
         intr = CameraIntrinsics(intr.K, [-0.08, 0.02, 0, 0, 0], intr.size)
     cam = VirtualCamera(geom, intr, pose, n_objects=4, colors=COLORS, blur_sigma=a.blur,
-                        noise_sigma=a.noise, seed=1)
-    tracker = Tracker(geom, intr, initial=positions_at(0.0), colors=COLORS)
+                        noise_sigma=a.noise, seed=1, shape=a.shape)
+    tracker = Tracker(geom, intr, TrackerConfig(shape=a.shape), initial=positions_at(0.0), colors=COLORS)
     render_s, track_s, render_cpu, track_cpu, errs, flat_errs, heights_seen = [], [], [], [], [], [], []
     flat = None
     flat_heights = []
@@ -112,7 +114,7 @@ def main(argv=None) -> int:
     tr_cpu, rd_cpu = 1e3 * np.array(track_cpu), 1e3 * np.array(render_cpu)
     fps = 1e3 / tr_cpu.mean()
     print("command: .venv/bin/python benchmarks/bench_tracker.py " + " ".join(argv if argv is not None else sys.argv[1:]))
-    print(f"{a.frames} frames 640x480 at {a.rate:g} Hz simulated, 4 disks, surface under them at "
+    print(f"{a.frames} frames 640x480 at {a.rate:g} Hz simulated, 4 {a.shape}s, surface under them at "
           f"{hs.min():.0f}-{hs.max():.0f} mm (mean {hs.mean():.0f}), lens {'k1 = -0.08' if a.distortion else 'ideal'}, "
           f"blur {a.blur} px, noise {a.noise} grey levels; one core, cv2 threads {cv2.getNumThreads()}")
     print(f"camera pose from {tracker.pose.n_markers} markers: reprojection RMS {tracker.pose.rms:.3f} px, "
