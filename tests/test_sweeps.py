@@ -208,6 +208,10 @@ def test_dask_workers_one_killed_mid_sweep_every_run_stored_once_as_the_pool_giv
     assert {r["status"] for r in rows.values()} == {"ok"}
     # the run in flight on the killed worker was redone by the other one
     assert rows[killed["key"]]["worker_pid"] != killed["pid"]
+    # the FMUs reached the workers once each, as the plugin's files (one bundle, no rebuild)
+    shipped = sorted(tmp_path.glob("w*/**/morphsurf-fmus/*/MorphsurfPlant.fmu"))
+    assert len(shipped) == 2 and len({p.parent.name for p in shipped}) == 1
+    assert shipped[0].read_bytes() == Path(tiny_fmus["plant"]).read_bytes()
     # the same keys through the local process pool give the same metrics, bit for bit
     pool = Runner(tmp_path / "pool_store", workers=2)
     pool(tasks, "pool reference")
