@@ -43,7 +43,8 @@ class LocalhostDask:
         f = self.tmp / "scheduler.json"
         log = open(self.tmp / "dask.log", "w")
         kw = dict(start_new_session=True, stdout=subprocess.DEVNULL, stderr=log,
-                  env={**os.environ, "DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION": str(self.saturation)})
+                  env={**os.environ, "DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION": str(self.saturation),
+                       "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"})
         try:
             self.procs.append(subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1",
                                                 "--port", "0", "--dashboard-address", "127.0.0.1:0",

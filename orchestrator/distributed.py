@@ -390,7 +390,10 @@ class Runner:
             n = self.workers or os.cpu_count() or 1
             # one task per worker thread at a time: a crashing run then takes no queued
             # innocent run down with it (each would count as one of its retries)
-            with dask.config.set({"distributed.scheduler.worker-saturation": self.saturation,
+            # no statistical profiler in the workers: its 10 ms sampling thread competes for the
+            # GIL with the run (runs took ~10 % longer with it, docs/sweeps.md)
+            with dask.config.set({"distributed.worker.profile.enabled": False,
+                                  "distributed.scheduler.worker-saturation": self.saturation,
                                   "distributed.scheduler.allowed-failures": self.retries
                                   if self.retries is not None else 2}):
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
