@@ -1,10 +1,7 @@
 """Virtual camera: renders the simulated prototype as a webcam would see it, behind the
-interface of ``cv2.VideoCapture`` (``read``, ``grab``/``retrieve``, ``isOpened``, ``release``,
-``get``), so the tracker runs unchanged on a capture device and on simulated state.
-
-Filled polygons with anti-aliased edges at 1/16 px (no ray tracing), lens distortion by one
-precomputed remap, then blur, noise, occluders and dropped frames.
-"""
+interface of ``cv2.VideoCapture``, so the tracker runs unchanged on a device and on simulated
+state. Filled anti-aliased polygons at 1/16 px (no ray tracing), lens distortion by one remap,
+then blur, noise, occluders and dropped frames."""
 from __future__ import annotations
 
 import numpy as np
@@ -88,8 +85,9 @@ class VirtualCamera:
     drop_rate : float
         Probability that a frame is dropped (``read`` returns ``(False, None)``).
     latency_s : float
-        Capture latency the camera models (exposure to delivery) [s]; reported by ``get``
-        as ``CAP_PROP_POS_MSEC`` minus nothing, and by :attr:`latency_s`.
+        Capture latency this camera stands for (exposure to delivery) [s], kept as
+        :attr:`latency_s` for ``TrackerConfig.capture_latency_s``; a frame shows the state at
+        the time it was set, the delay itself is not simulated.
     seed : int
         Seed of the noise and drop generator (deterministic frames).
     scene : callable, optional
