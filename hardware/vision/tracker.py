@@ -629,6 +629,7 @@ class Tracker:
         for tr in active:
             self._predict(tr, t)
         free = {j for j, d in enumerate(dets) if not d.merged}
+        seen = set()
         # 1. active tracks take detections of their colour near their prediction
         if active and dets:
             C = np.full((len(active), len(dets)), 1e9)
@@ -644,10 +645,11 @@ class Tracker:
                     tr = active[a]
                     self._correct(tr, dets[b])
                     tr.status, tr.missed, tr.t_seen = TRACKED, 0, t
+                    seen.add(tr.id)
                     free.discard(b)
         # 2. tracks not seen: coast, deliver if their path leaves through an exit, or get lost
         for tr in active:
-            if tr.t_seen == t:
+            if tr.id in seen:
                 k = self.geometry.exit_crossed(prev[tr.id], tr.s[:2])
             else:
                 tr.missed += 1
