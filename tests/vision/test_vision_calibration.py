@@ -11,7 +11,7 @@ import pytest
 from hardware.vision import (BoardSpec, CameraIntrinsics, CameraPose, Tracker, VirtualCamera,
                              VisionError, calibrate, estimate_pose, render_board_view)
 from orchestrator.cli import main
-from conftest import tilted
+from vision_scene import tilted
 
 TRUE = CameraIntrinsics(np.array([[610.0, 0, 322.0], [0, 605.0, 236.0], [0, 0, 1]]),
                         np.array([-0.12, 0.05, 0.001, -0.0005, 0.0]), (640, 480))

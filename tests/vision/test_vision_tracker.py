@@ -8,7 +8,7 @@ import pytest
 from hardware.vision import (FlatHomography, Tracker, TrackerConfig, VirtualCamera, VisionError,
                              intersect_surface)
 from hardware.vision.assignment import assign
-from conftest import tilted
+from vision_scene import tilted
 
 
 def test_ray_surface_intersection_is_exact(geom):
