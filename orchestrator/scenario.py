@@ -95,6 +95,13 @@ _SCHEMA = {
     "controller.blend": (float, 0.5, _unit),
     "controller.predict": (float, 0.0, _nonneg),
     "controller.target_tolerance": (float, 0.0, _nonneg),
+    # lag feedback gains, command shaping and the gain design (docs/control.md)
+    "controller.Fx": (float, 0.0, None),
+    "controller.Fy": (float, 0.0, None),
+    "controller.band": (float, 0.0, _nonneg),
+    "controller.shape": (int, 0, lambda v: None if v in (0, 1) else "must be 0 or 1"),
+    "controller.design": (str, "auto", lambda v: None if v in ("auto", "none", "lqr")
+                          else "must be 'auto', 'none' or 'lqr'"),
     "measurement.rate_hz": (float, 0.0, _nonneg),
     "measurement.noise": (float, 0.0, _nonneg),
     "run.stop_time": (float, 300.0, _pos),

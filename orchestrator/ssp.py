@@ -46,7 +46,7 @@ SCENARIO_RESOURCE = "resources/morphsurf.json"
 for _p, _u in NS.items():
     ET.register_namespace(_p, _u)
 
-_INTEGER = {"law", "Ir", "Jr", "exit_side"}
+_INTEGER = {"law", "Ir", "Jr", "exit_side", "shape"}
 
 
 def _q(prefix: str, tag: str) -> str:

@@ -57,7 +57,10 @@ def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
             "exit_side": _exit_side(sc.data), "W": s["W"], "L": s["L"], "stroke": s["stroke"],
             "a": c["a"], "period": 1.0 / c["rate_hz"], "exit_tilt": c["exit_tilt"], "blend": c["blend"],
             "predict": c["predict"],
-            "xr": xr, "yr": yr, **{k: c[k] for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy")}}
+            "xr": xr, "yr": yr, **{k: c[k] for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy", "Fx", "Fy", "band")},
+            "tau": a["tau"], "v_max": a["v_max"], "z_start": a["z_start"], "shape": c["shape"]}
+    from .control_design import designed_gains  # python-control, imported only when designing
+    ctrl.update(designed_gains(sc))
     return {"plant": plant, "actuators": act, "controller": ctrl}
 
 

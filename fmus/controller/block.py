@@ -52,6 +52,18 @@ class ControllerBlock(Block):
                  "look-ahead horizon of the occupancy of distributed/wave/blend (0: the paper's laws)")
         self.add("blend", "parameter", p.get("blend", d.blend), "one",
                  "law 'blend': share of the stroke laid out as the static funnel (rest: wave)")
+        self.add("Fx", "parameter", p.get("Fx", d.Fx), "one",
+                 "single-cell/track laws: feedback of the estimated actual dZ1")
+        self.add("Fy", "parameter", p.get("Fy", d.Fy), "one",
+                 "single-cell/track laws: feedback of the estimated actual dZ2")
+        self.add("band", "parameter", p.get("band", d.band), "length",
+                 "track law: half-width of the target box about (xr, yr), 0 inside it")
+        # the controller's model of its actuators (estimator and command shaping)
+        self.add("tau", "parameter", p.get("tau", 0.0), "time", "actuator time constant (model)")
+        self.add("v_max", "parameter", p.get("v_max", 0.0), "speed", "actuator slew limit (model), 0: none")
+        self.add("z_start", "parameter", p.get("z_start", 0.0), "length", "initial node height (model)")
+        self.add("shape", "parameter", p.get("shape", 0), None,
+                 "1: command shaping keeps cells planar under the slew limit (any law)", kind="integer")
         for name, unit, what in (("x", "length", "measured x position"), ("y", "length", "measured y position"),
                                  ("vx", "speed", "measured x velocity"), ("vy", "speed", "measured y velocity"),
                                  ("delivered", "one", "1 if delivered (ignored by the laws)")):
@@ -79,7 +91,7 @@ class ControllerBlock(Block):
             Ir=self.param(buf, "Ir", integer=True), Jr=self.param(buf, "Jr", integer=True),
             stroke=self.param(buf, "stroke"), a=self.param(buf, "a"),
             **{k: self.param(buf, k) for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy", "xr", "yr",
-                                                 "exit_tilt", "blend", "predict")},
+                                                 "exit_tilt", "blend", "predict", "Fx", "Fy", "band")},
             exit_side=self.param(buf, "exit_side", integer=True))
         try:
             p.validate(self.grid)
@@ -87,6 +99,14 @@ class ControllerBlock(Block):
             raise BlockError(str(e)) from None
         self.params = p
         self.sampler = core.Sampler(self.param(buf, "period", lo=0.0, lo_open=True), t0)
+        self.tau = self.param(buf, "tau", lo=0.0)
+        self.v_max = self.param(buf, "v_max", lo=0.0)
+        self.shape = self.param(buf, "shape", lo=0, hi=1, integer=True) == 1
+        # shaping gap: the largest lead of a command over the actuators for which none reaches
+        # its slew limit (v_max·tau); without lag, half a period of travel (docs/control.md)
+        self.gap = self.v_max * max(self.tau, 0.5 * self.sampler.period)
+        self.z_hat = np.full((g0.n + 1, g0.m + 1), self.param(buf, "z_start", lo=0.0, hi=p.stroke))
+        self._last = None  # (time, command) of the previous sample
         self._in = {k: self.group("in_" + k) for k in ("x", "y", "vx", "vy", "delivered")}
         self._cmd, self._d1, self._d2 = self.group("cmd"), self.group("dz1"), self.group("dz2")
         self._is = self.index("samples")
@@ -103,8 +123,15 @@ class ControllerBlock(Block):
         if not self.sampler.due(t):
             return
         i = self._in
+        if self._last is not None:
+            self.z_hat = core.actuator_model_step(self.z_hat, self._last[1], t - self._last[0],
+                                                  self.tau, self.v_max, self.params.stroke)
         Z, d1, d2 = core.command(self.grid, self.params, buf[i["x"]], buf[i["y"]],
-                                 buf[i["vx"]], buf[i["vy"]], buf[i["delivered"]] < 0.5)
+                                 buf[i["vx"]], buf[i["vy"]], buf[i["delivered"]] < 0.5, self.z_hat)
+        if self.shape and self.v_max > 0:
+            Z = core.shape_command(Z, self.z_hat, self.gap)
+            d1, d2 = Z[:-1, 0] - Z[1:, 0], Z[0, :-1] - Z[0, 1:]
+        self._last = (t, Z)
         buf[self._cmd] = Z[self._ia, self._ja]
         buf[self._d1] = d1
         buf[self._d2] = d2

@@ -14,10 +14,10 @@ import numpy as np
 from ..common.geometry import Grid, separable_heights
 
 __all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave", "blend",
-           "single_cell", "command", "Sampler"]
+           "single_cell", "track", "command", "Sampler", "actuator_model_step", "shape_command"]
 
 #: law name -> integer code used by the FMU parameter ``law``
-LAWS = {"funnel": 0, "distributed": 1, "wave": 2, "single_cell": 3, "blend": 4}
+LAWS = {"funnel": 0, "distributed": 1, "wave": 2, "single_cell": 3, "blend": 4, "track": 5}
 _SIDES = {0: None, 1: "W", 2: "E", 3: "S", 4: "N"}
 
 
@@ -36,9 +36,10 @@ class ControlParams:
     a : float
         Share of the stroke given to x (columns); rows get b = 1 - a.
     Kx, Ky, Mx, My, Dx, Dy : float
-        Single-cell law: dZ1 = -Kx·sat_Mx(x - xr) - Dx·vx (likewise y) [1], [length], [s].
+        Single-cell and track laws: dZ1 = -Kx·sat_Mx(x - xr) - Dx·vx (likewise y) [1],
+        [length], [s].
     xr, yr : float
-        Single-cell reference point [length].
+        Reference point of the single-cell and track laws [length].
     exit_side : int
         0: none; 1..4: W, E, S, N side of the reference cell holds an exit, and the reference
         cell is tilted towards it by ``exit_tilt``·l (the surface is then shifted so that its
@@ -54,6 +55,15 @@ class ControlParams:
         Law 'blend' (beyond the paper): share beta of each side's stroke laid out as the
         static funnel, the rest (1 - beta) as the wave. The funnel part keeps a restoring slope
         on every column and row at all times, which lagging actuators cannot take away.
+    Fx, Fy : float
+        Feedback [1] of the estimated actual height differences (the lagging actuators'
+        state, from :func:`actuator_model_step`) in the laws 'single_cell' and 'track':
+        dZ1 = -Kx·sat_Mx(x - xr) - Dx·vx - Fx·dZ1_hat (y likewise). Law 'track' (beyond the
+        paper, docs/control.md) applies this per column and row; its gains come from a
+        design on the sampled, lagged model (orchestrator/control_design.py).
+    band : float
+        Law 'track': half-width [length] of the target box about (xr, yr) inside which the
+        position error is 0 (only velocities are fed back there); 0 targets the point.
     """
 
     law: str = "wave"
@@ -73,6 +83,9 @@ class ControlParams:
     exit_tilt: float = 0.0
     blend: float = 0.5
     predict: float = 0.0
+    Fx: float = 0.0
+    Fy: float = 0.0
+    band: float = 0.0
 
     def validate(self, grid: Grid) -> None:
         """Raise ValueError naming the parameter that is out of range for ``grid``."""
@@ -95,6 +108,11 @@ class ControlParams:
             raise ValueError(f"predict must be finite and >= 0, got {self.predict!r}")
         if not (0.0 <= self.blend <= 1.0):
             raise ValueError(f"blend must be in [0, 1], got {self.blend!r}")
+        if not (np.isfinite(self.band) and self.band >= 0):
+            raise ValueError(f"band must be finite and >= 0, got {self.band!r}")
+        for name in ("Fx", "Fy"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be finite, got {getattr(self, name)!r}")
         if self.law == "single_cell" and (grid.n, grid.m) != (1, 1):
             raise ValueError(f"law 'single_cell' needs an S(1,1) grid, got S({grid.n},{grid.m})")
 
@@ -182,11 +200,12 @@ def _sat(e, M):
     return np.clip(e, -M, M)
 
 
-def single_cell(p: ControlParams, x, y, vx, vy, active=None) -> np.ndarray:
+def single_cell(p: ControlParams, x, y, vx, vy, active=None, dz_hat=(0.0, 0.0)) -> np.ndarray:
     """Reference-point law on S(1,1): dZ1 = -Kx·sat(e_x) - Dx·vx, dZ2 likewise, each bounded
     by l/2, tips Z1 = l/2 + dZ1/2 + dZ2/2, Z2 = l/2 - dZ1/2 + dZ2/2, Z3 = l/2 - dZ1/2 - dZ2/2,
     Z4 = l/2 + dZ1/2 - dZ2/2 (the paper's Z4 typo corrected). The errors are averaged over
-    the active objects (one object is the paper's case). Returns node heights (2, 2)."""
+    the active objects (one object is the paper's case). ``dz_hat`` is the estimated actual
+    (dZ1, dZ2), fed back with Fx, Fy (0 by default). Returns node heights (2, 2)."""
     act = np.ones(np.shape(x), bool) if active is None else np.asarray(active, bool)
     half = 0.5 * p.stroke
     if not act.any():
@@ -195,8 +214,8 @@ def single_cell(p: ControlParams, x, y, vx, vy, active=None) -> np.ndarray:
     ey = np.mean(np.asarray(y)[act]) - p.yr
     ux = np.mean(np.asarray(vx)[act])
     uy = np.mean(np.asarray(vy)[act])
-    d1 = float(np.clip(-p.Kx * _sat(ex, p.Mx) - p.Dx * ux, -half, half))
-    d2 = float(np.clip(-p.Ky * _sat(ey, p.My) - p.Dy * uy, -half, half))
+    d1 = float(np.clip(-p.Kx * _sat(ex, p.Mx) - p.Dx * ux - p.Fx * dz_hat[0], -half, half))
+    d2 = float(np.clip(-p.Ky * _sat(ey, p.My) - p.Dy * uy - p.Fy * dz_hat[1], -half, half))
     Z = np.empty((2, 2))
     Z[0, 0] = half + d1 / 2 + d2 / 2   # Z1 node (1,1)
     Z[1, 0] = half - d1 / 2 + d2 / 2   # Z2 node (2,1)
@@ -205,12 +224,24 @@ def single_cell(p: ControlParams, x, y, vx, vy, active=None) -> np.ndarray:
     return Z
 
 
-def command(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None):
-    """Node height command (n+1, m+1) and the height differences (dz1, dz2) of law ``p.law``."""
-    if p.law == "single_cell":
+def command(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None, z_hat=None):
+    """Node height command (n+1, m+1) and the height differences (dz1, dz2) of law ``p.law``.
+
+    ``z_hat`` (n+1, m+1) is the estimate of the actual node heights, used by the laws that
+    feed the actuators' state back (single_cell and track with Fx, Fy)."""
+    if p.law in ("single_cell", "track"):
         zero = np.zeros(np.shape(x))
-        Z = single_cell(p, x, y, zero if vx is None else vx, zero if vy is None else vy, active)
-        return Z, np.array([Z[0, 0] - Z[1, 0]]), np.array([Z[0, 0] - Z[0, 1]])
+        vx = zero if vx is None else vx
+        vy = zero if vy is None else vy
+        if z_hat is None:
+            h1 = np.zeros(grid.n)
+            h2 = np.zeros(grid.m)
+        else:
+            h1, h2 = z_hat[:-1, 0] - z_hat[1:, 0], z_hat[0, :-1] - z_hat[0, 1:]
+        if p.law == "single_cell":
+            Z = single_cell(p, x, y, vx, vy, active, (h1[0], h2[0]))
+            return Z, np.array([Z[0, 0] - Z[1, 0]]), np.array([Z[0, 0] - Z[0, 1]])
+        return track(grid, p, x, y, vx, vy, active, h1, h2)
     scale = 1.0 - (p.exit_tilt if p.exit_side else 0.0)
     q = p if scale == 1.0 else _scaled(p, scale)
     if p.law == "funnel":
@@ -240,6 +271,114 @@ def command(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None):
     if side is not None:
         Z = Z - Z[grid.node_mask].min()
     return Z, dz1, dz2
+
+
+def _axis_track(err, vel, idx, count, K, D, F, hat, cap):
+    """One axis of law 'track': per line (column or row) the mean of the per-object
+    state feedback over the objects on it, minus F times its estimated actual difference;
+    lines without objects are levelled (0)."""
+    d = np.zeros(count)
+    if err.size:
+        u = -K * err - D * vel
+        hi = np.full(count, -np.inf)
+        lo = np.full(count, np.inf)
+        np.maximum.at(hi, idx, u)
+        np.minimum.at(lo, idx, u)
+        on = np.isfinite(hi)
+        # midrange: the command closest to the most demanding object's own (minimax)
+        d[on] = 0.5 * (hi[on] + lo[on]) - F * hat[on]
+    return np.clip(d, -cap, cap)
+
+
+def _fit_share(d, share):
+    """Scale a line's differences so that its height profile spans at most ``share``, and
+    return (d, profile shifted to start at its minimum 0): tips then stay in [0, share]."""
+    z = np.concatenate(([0.0], -np.cumsum(d)))
+    span = z.max() - z.min()
+    if span > share > 0:
+        d = d * (share / span)
+        z = z * (share / span)
+    return d, z - z.min()
+
+
+def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None, dz2_hat=None):
+    """Law 'track' (beyond the paper, docs/control.md): steer and brake every object with the
+    slope of its own column (x) and row (y).
+
+    Column I commands dZ1[I] = mean over its objects of (-Kx·sat_Mx(x - xr) - Dx·vx)
+    - Fx·dZ1_hat[I] (rows likewise with Ky, My, Dy, Fy about yr): a state feedback, designed
+    on the sampled lagged model, that also brakes objects running towards the target. Lines
+    without objects are level. The surface stays separable: each difference is bounded by the
+    axis share (a·l for x, b·l for y) and a profile spanning more than its share is scaled
+    down as a whole, then the surface is shifted to its lowest node at 0. With an exit on the
+    reference cell, its column (W/E exit) or row (S/N exit) is tilted towards the exit once
+    every object on that line is inside the reference cell. Returns (Z, dz1, dz2).
+    """
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    act = np.ones(x.shape, bool) if active is None else np.asarray(active, bool)
+    xa, ya = x[act], y[act]
+    ua, va = np.asarray(vx, float)[act], np.asarray(vy, float)[act]
+    ci, cj = grid.locate(xa, ya)
+    h1 = np.zeros(grid.n) if dz1_hat is None else np.asarray(dz1_hat, float)
+    h2 = np.zeros(grid.m) if dz2_hat is None else np.asarray(dz2_hat, float)
+    ax, ay = p.a * p.stroke, (1.0 - p.a) * p.stroke
+    # error to the target box |x - xr| <= band (0 inside it), saturated
+    ex = _sat(xa - np.clip(xa, p.xr - p.band, p.xr + p.band), p.Mx)
+    ey = _sat(ya - np.clip(ya, p.yr - p.band, p.yr + p.band), p.My)
+    dz1 = _axis_track(ex, ua, ci, grid.n, p.Kx, p.Dx, p.Fx, h1, ax)
+    dz2 = _axis_track(ey, va, cj, grid.m, p.Ky, p.Dy, p.Fy, h2, ay)
+    side = _SIDES[int(p.exit_side)]
+    if side is not None:
+        tilt = p.exit_tilt * p.stroke
+        if side in ("W", "E"):
+            on = ci == p.Ir - 1
+            if on.any() and np.all(cj[on] == p.Jr - 1):
+                dz1[p.Ir - 1] = -tilt if side == "W" else tilt
+        else:
+            on = cj == p.Jr - 1
+            if on.any() and np.all(ci[on] == p.Ir - 1):
+                dz2[p.Jr - 1] = -tilt if side == "S" else tilt
+    dz1, zc = _fit_share(dz1, ax)
+    dz2, zr = _fit_share(dz2, ay)
+    return zc[:, None] + zr[None, :], dz1, dz2
+
+
+def actuator_model_step(z, cmd, h: float, tau: float, v_max: float, stroke: float) -> np.ndarray:
+    """The controller's model of its actuators: node heights after ``h`` with ``cmd`` held.
+
+    The same exact solution as the actuator FMU (first-order lag tau, slew limit v_max, 0 for
+    none, clamp to [0, stroke]), restated here because the controller FMU bundles only its
+    own code. Used to estimate the actual heights for lag feedback and command shaping."""
+    z = np.asarray(z, float)
+    target = np.clip(np.asarray(cmd, float), 0.0, stroke)
+    e = target - z
+    if v_max > 0:
+        ae = np.abs(e)
+        t_sat = np.maximum(ae - tau * v_max, 0.0) / v_max
+        rest = ae - np.minimum(t_sat, h) * v_max
+        t_lin = h - np.minimum(t_sat, h)
+        rest = rest * np.exp(-t_lin / tau) if tau > 0 else np.where(t_sat < h, 0.0, rest)
+        znew = target - np.sign(e) * rest
+    elif tau > 0:
+        znew = target - e * np.exp(-h / tau)
+    else:
+        znew = target.copy()
+    return np.clip(znew, 0.0, stroke)
+
+
+def shape_command(Z, z_hat, gap: float) -> np.ndarray:
+    """Command shaping under a slew limit: move from the estimated heights ``z_hat`` towards
+    the law's command ``Z`` along the straight (planar) path, by at most ``gap`` at any node.
+
+    Both ends separable makes every point of the path separable; all nodes then travel in
+    proportion. With gap = v_max·tau no actuator reaches its slew limit, so the lag moves
+    them in proportion and every cell stays planar (docs/control.md)."""
+    d = np.asarray(Z, float) - z_hat
+    m = float(np.max(np.abs(d))) if d.size else 0.0
+    if m <= gap or m == 0.0:
+        return np.array(Z, float)
+    return z_hat + d * (gap / m)
 
 
 def _scaled(p: ControlParams, s: float) -> ControlParams:
