@@ -145,7 +145,8 @@ def cmd_compare(a) -> int:
     out.mkdir(parents=True, exist_ok=True)
     paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
     seeds = list(range(a.first_seed, a.first_seed + a.seeds))
-    stats = ex.compare(sc, seeds, a.mode, paths, workers=a.workers, runner=_runner(a, out, "compare"))
+    stats = ex.compare(sc, seeds, a.mode, paths, workers=a.workers, runner=_runner(a, out, "compare"),
+                       laws=tuple(a.laws.split(",")))
     rows, text = _table(sc, stats, f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, mode {a.mode}")
     print(text)
     ex.write_table(rows, out / "compare.csv")
@@ -297,13 +298,14 @@ def main(argv=None) -> int:
     c.add_argument("--first-seed", type=int, default=0)
     c.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu")
     c.add_argument("--workers", type=int)
+    c.add_argument("--laws", default="wave,distributed,funnel,blend,track")
     c.add_argument("--set", action="append", metavar="KEY=VALUE")
     c.add_argument("--out", required=True)
     _sweep_args(c)
     s = sub.add_parser("sweep", help="convergence against actuator lag for each controller")
     s.add_argument("scenario")
     s.add_argument("--taus", default="0,0.1,0.3,1,3")
-    s.add_argument("--laws", default="wave,distributed,funnel,blend")
+    s.add_argument("--laws", default="wave,distributed,funnel,blend,track")
     s.add_argument("--seeds", type=int, default=10)
     s.add_argument("--slew", type=float)
     s.add_argument("--workers", type=int)
@@ -321,8 +323,12 @@ def main(argv=None) -> int:
     m.add_argument("--workers", type=int)
     m.add_argument("--out", default="results/main")
     vision_cli.add_calibrate_parser(sub)
+    from .stability_map import add_parser as add_stability
+    add_stability(sub)
     a = p.parse_args(argv)
     try:
+        if hasattr(a, "func"):
+            return a.func(a)
         return {"build": cmd_build, "run": cmd_run, "compare": cmd_compare, "sweep": cmd_sweep,
                 "ssp": cmd_ssp, "main": cmd_main, "calibrate": vision_cli.cmd_calibrate,
                 "report": cmd_report}[a.cmd](a)

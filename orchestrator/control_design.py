@@ -216,14 +216,14 @@ def settling_time(t, err, tol: float) -> float | None:
 
 
 # --- scenario-time design ---------------------------------------------------------------------
-#: LQR weights of law 'track' in cell sizes W (error) and W per second (speed); chosen on the
-#: model so that an object braked from a cell's crossing speed stops inside the target cell
-TRACK_WEIGHTS = (0.75, 0.15)
+#: LQR weights of law 'track': error scale in cell sizes W, speed scale in units of sqrt(g·W)
+#: (dimensionless, so one choice serves SI and the paper's units); chosen on scenario A in SI
+TRACK_WEIGHTS = (0.75, 0.0677)
 #: half-width of law 'track''s target box in cell sizes: objects come to rest inside the
 #: reference cell, a quarter cell from its borders, rather than at its centre
 TRACK_BAND = 0.375
-#: LQR weights of the single-cell law in cell sizes (error) and cell sizes per second
-SINGLE_WEIGHTS = (0.05, 0.2)
+#: LQR weights of the single-cell law, in the same units
+SINGLE_WEIGHTS = (0.1, 0.2258)
 
 
 def designed_gains(sc) -> dict:
@@ -238,7 +238,7 @@ def designed_gains(sc) -> dict:
     out = {}
     for axis in ("x", "y"):
         m = model_of(sc, axis)
-        g = lqr_gains(m, wE * m.W, wV * m.W)
+        g = lqr_gains(m, wE * m.W, wV * math.sqrt(m.g * m.W))
         out.update({f"K{axis}": g.K, f"D{axis}": g.D, f"F{axis}": g.F, f"M{axis}": g.M})
     if law == "track":
         s = sc.data["surface"]
