@@ -79,10 +79,15 @@ class AxisModel:
     def discrete(self):
         """Exact zero-order-hold discretisation at T, with the measurement delay as a shift
         register on (e, v). Outputs: measured e, measured v, estimated d (the controller's
-        own actuator model, exact in the linear model; 0 for tau = 0)."""
+        own actuator model, exact in the linear model; for tau = 0 the last command)."""
         ct = _ct()
         Pd = ct.c2d(self.continuous(), self.T, method="zoh")
         A, B = np.asarray(Pd.A), np.asarray(Pd.B)
+        if self.tau == 0:
+            # the controller's estimate of the actual difference is then the command it held
+            # over the last period: a one-sample memory d[k+1] = u[k]
+            A = np.block([[A, np.zeros((2, 1))], [np.zeros((1, 3))]])
+            B = np.vstack([B, [[1.0]]])
         n = A.shape[0]
         nd = self.n_delay
         N = n + 2 * nd
@@ -96,8 +101,7 @@ class AxisModel:
         C = np.zeros((3, N))
         meas = slice(0, 2) if nd == 0 else slice(n + 2 * (nd - 1), n + 2 * nd)
         C[0:2, meas] = np.eye(2)
-        if n == 3:
-            C[2, 2] = 1.0
+        C[2, 2] = 1.0
         return ct.ss(Aa, Ba, C, np.zeros((3, 1)), self.T)
 
 
@@ -161,7 +165,8 @@ def is_stable(model: AxisModel, gains: Gains) -> bool:
 def margins(model: AxisModel, gains: Gains) -> dict:
     """Gain margin (factor), phase margin (deg), stability margin and crossover frequencies
     (rad/s) of the sampled loop, from python-control's ``stability_margins``."""
-    gm, pm, sm, wpc, wgc, wms = _ct().stability_margins(loop_gain(model, gains))
+    # crossings at frequencies below 1e-3 rad/s are the integrator's static gain, not margins
+    gm, pm, sm, wpc, wgc, wms = _ct().stability_margins(loop_gain(model, gains), epsw=1e-3)
     return {"gain_margin": float(gm), "phase_margin_deg": float(pm), "stability_margin": float(sm),
             "w_phase_crossover": float(wpc), "w_gain_crossover": float(wgc)}
 

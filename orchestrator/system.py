@@ -58,7 +58,8 @@ def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
             "a": c["a"], "period": 1.0 / c["rate_hz"], "exit_tilt": c["exit_tilt"], "blend": c["blend"],
             "predict": c["predict"],
             "xr": xr, "yr": yr, **{k: c[k] for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy", "Fx", "Fy", "band")},
-            "tau": a["tau"], "v_max": a["v_max"], "z_start": a["z_start"], "shape": c["shape"]}
+            "tau": a["tau"], "v_max": a["v_max"], "z_start": a["z_start"], "shape": c["shape"],
+            "mu_s": o["mu_s"], "mu_k": o["mu_k"]}
     from .control_design import designed_gains  # python-control, imported only when designing
     ctrl.update(designed_gains(sc))
     return {"plant": plant, "actuators": act, "controller": ctrl}

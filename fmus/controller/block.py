@@ -58,6 +58,8 @@ class ControllerBlock(Block):
                  "single-cell/track laws: feedback of the estimated actual dZ2")
         self.add("band", "parameter", p.get("band", d.band), "length",
                  "track law: half-width of the target box about (xr, yr), 0 inside it")
+        self.add("mu_s", "parameter", p.get("mu_s", 0.0), "one", "track law: static friction compensated")
+        self.add("mu_k", "parameter", p.get("mu_k", 0.0), "one", "track law: kinetic friction compensated")
         # the controller's model of its actuators (estimator and command shaping)
         self.add("tau", "parameter", p.get("tau", 0.0), "time", "actuator time constant (model)")
         self.add("v_max", "parameter", p.get("v_max", 0.0), "speed", "actuator slew limit (model), 0: none")
@@ -91,7 +93,7 @@ class ControllerBlock(Block):
             Ir=self.param(buf, "Ir", integer=True), Jr=self.param(buf, "Jr", integer=True),
             stroke=self.param(buf, "stroke"), a=self.param(buf, "a"),
             **{k: self.param(buf, k) for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy", "xr", "yr",
-                                                 "exit_tilt", "blend", "predict", "Fx", "Fy", "band")},
+                                                 "exit_tilt", "blend", "predict", "Fx", "Fy", "band", "mu_s", "mu_k")},
             exit_side=self.param(buf, "exit_side", integer=True))
         try:
             p.validate(self.grid)

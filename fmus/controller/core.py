@@ -64,6 +64,8 @@ class ControlParams:
     band : float
         Law 'track': half-width [length] of the target box about (xr, yr) inside which the
         position error is 0 (only velocities are fed back there); 0 targets the point.
+    mu_s, mu_k : float
+        Law 'track': Coulomb friction coefficients the law compensates (0: none).
     """
 
     law: str = "wave"
@@ -86,6 +88,8 @@ class ControlParams:
     Fx: float = 0.0
     Fy: float = 0.0
     band: float = 0.0
+    mu_s: float = 0.0
+    mu_k: float = 0.0
 
     def validate(self, grid: Grid) -> None:
         """Raise ValueError naming the parameter that is out of range for ``grid``."""
@@ -108,6 +112,9 @@ class ControlParams:
             raise ValueError(f"predict must be finite and >= 0, got {self.predict!r}")
         if not (0.0 <= self.blend <= 1.0):
             raise ValueError(f"blend must be in [0, 1], got {self.blend!r}")
+        for name in ("mu_s", "mu_k"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)!r}")
         if not (np.isfinite(self.band) and self.band >= 0):
             raise ValueError(f"band must be finite and >= 0, got {self.band!r}")
         for name in ("Fx", "Fy"):
@@ -273,13 +280,22 @@ def command(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None, z
     return Z, dz1, dz2
 
 
-def _axis_track(err, vel, idx, count, K, D, F, hat, cap):
-    """One axis of law 'track': per line (column or row) the mean of the per-object
-    state feedback over the objects on it, minus F times its estimated actual difference;
-    lines without objects are levelled (0)."""
+def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_k=0.0):
+    """One axis of law 'track': per line (column or row) the midrange of the per-object
+    state feedbacks over the objects on it, minus F times its estimated actual difference;
+    lines without objects are level (0). With Coulomb friction (mu_s, mu_k) each object's
+    command adds (1+F)·mu_k·size·sign(v) while it moves (cancelling the kinetic friction) and
+    is at least (1+F)·1.1·mu_s·size towards the target while it rests outside the target box."""
     d = np.zeros(count)
     if err.size:
         u = -K * err - D * vel
+        if mu_s > 0 or mu_k > 0:
+            moving = np.abs(vel) > 1e-6 * size
+            # scaled by 1 + F: the lag feedback leaves a steady difference of u / (1 + F)
+            u = u + np.where(moving, (1.0 + F) * mu_k * size * np.sign(vel), 0.0)
+            stuck = ~moving & (err != 0)
+            floor = (1.0 + F) * 1.1 * mu_s * size
+            u = np.where(stuck, -np.sign(err) * np.maximum(np.abs(u), floor), u)
         hi = np.full(count, -np.inf)
         lo = np.full(count, np.inf)
         np.maximum.at(hi, idx, u)
@@ -326,8 +342,8 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
     # error to the target box |x - xr| <= band (0 inside it), saturated
     ex = _sat(xa - np.clip(xa, p.xr - p.band, p.xr + p.band), p.Mx)
     ey = _sat(ya - np.clip(ya, p.yr - p.band, p.yr + p.band), p.My)
-    dz1 = _axis_track(ex, ua, ci, grid.n, p.Kx, p.Dx, p.Fx, h1, ax)
-    dz2 = _axis_track(ey, va, cj, grid.m, p.Ky, p.Dy, p.Fy, h2, ay)
+    dz1 = _axis_track(ex, ua, ci, grid.n, p.Kx, p.Dx, p.Fx, h1, ax, grid.W, p.mu_s, p.mu_k)
+    dz2 = _axis_track(ey, va, cj, grid.m, p.Ky, p.Dy, p.Fy, h2, ay, grid.L, p.mu_s, p.mu_k)
     side = _SIDES[int(p.exit_side)]
     if side is not None:
         tilt = p.exit_tilt * p.stroke
