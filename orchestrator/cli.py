@@ -298,7 +298,8 @@ def main(argv=None) -> int:
     c.add_argument("--first-seed", type=int, default=0)
     c.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu")
     c.add_argument("--workers", type=int)
-    c.add_argument("--laws", default="wave,distributed,funnel,blend,track")
+    c.add_argument("--laws", default="wave,distributed,funnel",
+                   help="comma-separated laws (all: wave,distributed,funnel,blend,track)")
     c.add_argument("--set", action="append", metavar="KEY=VALUE")
     c.add_argument("--out", required=True)
     _sweep_args(c)
