@@ -7,6 +7,7 @@ does it end in a limit cycle?), over gain scale x tau and control rate x tau.
 from __future__ import annotations
 
 import csv
+import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -63,7 +64,12 @@ def predict_point(sc: Scenario, gains: dict, scale: float, tau: float, rate_hz: 
 
 def scenario_at(sc: Scenario, gains: dict, scale: float, tau: float, rate_hz: float) -> Scenario:
     """The scenario run at one map point: fixed (not redesigned) gains times scale."""
-    over = {"controller.design": "none", "actuators.tau": float(tau), "controller.rate_hz": float(rate_hz)}
+    # the plant holds the actuator heights over each base step: keep that step <= 1/22 s and
+    # <= tau/5, or the simulated lag is coarser than the one the model (and the map) has
+    h = 1.0 / 22.0 if tau == 0 else min(1.0 / 22.0, tau / 5.0)
+    subs = max(sc["run.plant_substeps"], math.ceil(1.0 / (rate_hz * h) - 1e-9))
+    over = {"controller.design": "none", "actuators.tau": float(tau), "controller.rate_hz": float(rate_hz),
+            "run.plant_substeps": subs}
     for ax in ("x", "y"):
         over[f"controller.K{ax}"] = gains[f"K{ax}"] * scale
         over[f"controller.D{ax}"] = gains[f"D{ax}"] * scale

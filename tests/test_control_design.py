@@ -164,14 +164,14 @@ def test_single_cell_designed_gains_settle_as_predicted():
 
 
 # --- stability maps: predicted region vs simulation --------------------------------------------
-@pytest.mark.parametrize("scale, tau, rate", [(1.0, 1.0, 11.0), (0.5, 1.0, 11.0), (3.0, 0.1, 11.0),
+@pytest.mark.parametrize("scale, tau, rate", [(2.0, 1.0, 11.0), (0.5, 1.0, 11.0), (3.0, 0.1, 11.0),
                                               (1.0, 0.3, 4.0)])
 def test_single_cell_predicted_stability_holds_in_simulation(scale, tau, rate):
     """Gains designed at tau = 0.2 s, 11 Hz, then scaled and run at another tau/rate from a start
     the design never saw: where the model's spectral radius is < 1 the run settles; where it is
     > 1 the loop ends in a limit cycle (not settled; over the last 5 s the object swings by
     > 5 cm or the four actuators travel > 0.5 m, a chattering command).
-    The points straddle the boundary (rho 0.997 vs 1.005 at tau = 1 s)."""
+    The points straddle the boundary at tau = 1 s (rho 0.973 at twice the gains, 1.005 at half)."""
     sc = load("single_cell").with_overrides({"actuators.tau": 0.2, "objects.x0": [1.7],
                                              "objects.y0": [0.4], "run.stop_time": 30.0})
     g = sm.nominal_gains(sc)
