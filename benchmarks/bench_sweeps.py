@@ -31,7 +31,7 @@ BIN = Path(sys.executable).parent
 
 class LocalhostDask:
     """`dask scheduler` + ``n`` single-thread `dask worker` processes on 127.0.0.1, ephemeral
-    ports, each in its own process group (killed on exit)."""
+    ports, each in its own process group (killed on exit), in this session."""
 
     def __init__(self, n: int, tmp: Path, saturation: float = 1.0):
         self.n, self.tmp, self.procs, self.saturation = n, tmp, [], saturation
@@ -42,7 +42,9 @@ class LocalhostDask:
         self.tmp.mkdir(parents=True, exist_ok=True)
         f = self.tmp / "scheduler.json"
         log = open(self.tmp / "dask.log", "w")
-        kw = dict(start_new_session=True, stdout=subprocess.DEVNULL, stderr=log,
+        # own process group (for killpg) but this session: with the kernel's autogroup
+        # scheduling a new session would get its own CPU share, unfair to the other backends
+        kw = dict(process_group=0, stdout=subprocess.DEVNULL, stderr=log,
                   env={**os.environ, "DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION": str(self.saturation),
                        "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"})
         try:
@@ -91,13 +93,18 @@ def measure(name, runner, tasks) -> dict:
             "rate": len(rows) / phase, "own_s": own, "over_s": over, "share": over / own}
 
 
-def run_all(sc, paths, n, workers, tmp: Path, tag: str, saturation: float) -> list[dict]:
+def run_all(sc, paths, n, workers, tmp: Path, tag: str, saturation: float, backends) -> list[dict]:
     tasks = [(sc, s, "fmu", paths) for s in range(n)]
-    out = [measure(f"pool {tag}", Runner(tmp / f"pool_{tag}", workers=workers), tasks)]
-    out.append(measure(f"LocalCluster {tag}", Runner(tmp / f"lc_{tag}", cluster="local", workers=workers,
-                                                     saturation=saturation), tasks))
-    with LocalhostDask(workers, tmp / f"dask_{tag}", saturation) as address:
-        out.append(measure(f"scheduler+{workers} workers {tag}", Runner(tmp / f"ext_{tag}", cluster=address), tasks))
+    out = []
+    if "pool" in backends:
+        out.append(measure(f"pool {tag}", Runner(tmp / f"pool_{tag}", workers=workers), tasks))
+    if "local" in backends:
+        out.append(measure(f"LocalCluster {tag}", Runner(tmp / f"lc_{tag}", cluster="local",
+                                                         workers=workers, saturation=saturation), tasks))
+    if "external" in backends:
+        with LocalhostDask(workers, tmp / f"dask_{tag}", saturation) as address:
+            out.append(measure(f"scheduler+{workers} workers {tag}", Runner(tmp / f"ext_{tag}", cluster=address),
+                               tasks))
     return out
 
 
@@ -108,6 +115,7 @@ def main() -> None:
     p.add_argument("--long-runs", type=int, default=20, help="runs of about 1 s per backend (0: none)")
     p.add_argument("--long-stop-time", type=float, default=150.0, help="simulated seconds of a long run")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--backends", default="pool,local,external", help="which backends, pool first")
     p.add_argument("--saturation", type=float, default=1.0,
                    help="Dask worker-saturation (1.0: one run per worker at a time; 1.1: Dask's default)")
     a = p.parse_args()
@@ -117,10 +125,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_sweeps_") as d:
         tmp = Path(d)
         paths = system.build_fmus(base, tmp / "fmus")  # one build: law, lag and seed are parameters
-        res = run_all(base.with_overrides({"run.stop_time": a.stop_time}), paths, a.runs, a.workers, tmp, "short", a.saturation)
+        res = run_all(base.with_overrides({"run.stop_time": a.stop_time}), paths, a.runs, a.workers, tmp, "short", a.saturation,
+                      a.backends.split(","))
         if a.long_runs:
             res += run_all(base.with_overrides({"run.stop_time": a.long_stop_time}), paths, a.long_runs,
-                           a.workers, tmp, "long", a.saturation)
+                           a.workers, tmp, "long", a.saturation, a.backends.split(","))
     print(f"\n{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end; {a.workers} workers each, "
           f"Dask worker-saturation {a.saturation}")
     print(f"{'backend':<34}{'runs':>6}{'runs/s':>9}{'own s':>8}{'overhead ms':>13}{'share':>8}"
