@@ -161,11 +161,15 @@ class Cosimulation:
         Time grid and algorithm.
     observers : iterable
         Objects with any of ``on_start``, ``on_tick``, ``on_end`` (see ``observers.Observer``).
+    pacer : optional
+        Real-time pacing policy (``pacing.RealTimePacer``): ``wait(k)`` before tick k and
+        ``done(k)`` after it (steps and observers). None (default): as fast as possible.
     """
 
     def __init__(self, components: Sequence[Component], connections: Iterable, config: CosimConfig,
-                 observers: Iterable = ()):
+                 observers: Iterable = (), pacer=None):
         self.config = config
+        self.pacer = pacer
         self.components: dict[str, Component] = {}
         for c in components:
             if not isinstance(c, Component):
@@ -353,8 +357,11 @@ class Cosimulation:
     def _run_gauss_seidel(self, n: int) -> None:
         entries, stop, cfg = self._entries, self.stop_tick, self.config
         tick_obs = [o.on_tick for o in self.observers if hasattr(o, "on_tick")]
+        pacer = self.pacer
         for _ in range(n):
             k = self.tick
+            if pacer is not None:
+                pacer.wait(k)
             t = cfg.tick_time(k)
             for e in entries:
                 if k % e.d or k + e.d > stop:
@@ -367,12 +374,17 @@ class Cosimulation:
             t_next = cfg.tick_time(k + 1)
             for f in tick_obs:
                 f(k + 1, t_next)
+            if pacer is not None:
+                pacer.done(k)
 
     def _run_jacobi(self, n: int) -> None:
         entries, stop, cfg = self._entries, self.stop_tick, self.config
         tick_obs = [o.on_tick for o in self.observers if hasattr(o, "on_tick")]
+        pacer = self.pacer
         for _ in range(n):
             k = self.tick
+            if pacer is not None:
+                pacer.wait(k)
             t = cfg.tick_time(k)
             due = [e for e in entries if not k % e.d and k + e.d <= stop]
             # every handle owns its buffer, so values read here survive the steps below
@@ -386,6 +398,8 @@ class Cosimulation:
             t_next = cfg.tick_time(k + 1)
             for f in tick_obs:
                 f(k + 1, t_next)
+            if pacer is not None:
+                pacer.done(k)
 
     def _run_jacobi_common(self, n: int) -> None:
         entries, stop, cfg = self._entries, self.stop_tick, self.config

@@ -1,0 +1,319 @@
+"""Hardware-in-the-loop runs: the controller (FMU or in-process) drives the prototype's actuators
+over the serial link and sees the objects through a camera and a tracker, on the same master.
+
+``run_hil`` writes the same files as ``system.run`` (``results.csv`` streamed, and the caller
+writes ``summary.json`` and plots from the returned ``RunResult``) plus ``camera.avi`` (the
+camera view with the tracked objects drawn) and ``hil_events.json``. A real rig is reached by a
+port path and a capture device; the simulated rig (``hil_rig``) by the same two things.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from fmus.controller.block import ControllerBlock
+from hardware.link import SerialLink
+
+from . import registry
+from .component import ConfigError, MorphsurfError, StepError
+from .hil_camera import BlobTracker
+from .hil_components import HilActuators, HilVision
+from .hil_rig import RigClock, SimulatedRig
+from .inprocess import BlockComponent
+from .master import Connection, CosimConfig, Cosimulation
+from .metrics import compute_metrics, inside_cell
+from .observers import CsvRecorder, MemoryRecorder, Observer, ProgressBar
+from .pacing import RealTimePacer
+from .scenario import Scenario, initial_positions, timing
+from .system import RunResult, parameters_of, structure_of
+
+__all__ = ["HilOptions", "run_hil", "VideoSink"]
+
+_FIELDS = ("x", "y", "vx", "vy", "delivered")
+
+
+@dataclass
+class HilOptions:
+    """How to run a HIL scenario.
+
+    ``simulated``: the simulated rig (else ``port`` and ``camera`` name a real one).
+    ``realtime``: pace the master to the wall clock (always on for a real rig).
+    ``controller``: ``"fmu"`` (the built controller FMU, ``fmu_paths`` needed) or ``"inprocess"``.
+    ``faults``: ``faults(rig)`` is called after the rig starts (schedule resets, cuts, stuck
+    actuators, camera drops or occlusions). ``interpose``: factory of a component put between
+    the controller and the actuators (inputs and outputs ``z_cmd[...]``), for fault tests.
+    ``interrupt_at``: raise KeyboardInterrupt when the master reaches this time (Ctrl-C test).
+    """
+    simulated: bool = True
+    realtime: bool = False
+    port: str | None = None
+    camera: str | int | None = None
+    calibration: str | None = None
+    controller: str = "inprocess"
+    fmu_paths: dict | None = None
+    hold_after: float = 0.4
+    level_after: float = 1.5
+    video: bool = True
+    progress: bool = False
+    faults: Callable | None = None
+    interpose: Callable | None = None
+    interrupt_at: float | None = None
+    link_timeout: float = 0.5
+    link_retries: int = 3
+    open_timeout: float = 5.0
+
+
+class VideoSink:
+    """Writes the camera view with the tracked objects drawn on it (MJPG in .avi, which
+    opencv-python-headless encodes and decodes with its bundled codecs)."""
+
+    def __init__(self, path: Path, fps: float, to_px: Callable | None):
+        self.path, self.fps, self.to_px = Path(path), float(fps), to_px
+        self._w = None
+        self.frames = 0
+
+    def __call__(self, frame: np.ndarray, m) -> None:
+        if self._w is None:
+            h, w = frame.shape[:2]
+            self._w = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"MJPG"), self.fps, (w, h))
+            if not self._w.isOpened():
+                raise ConfigError(f"cannot write video {self.path}")
+        img = frame.copy()
+        if self.to_px is not None:
+            for k in range(len(m.x)):
+                if m.delivered[k]:
+                    continue
+                u, v = self.to_px(m.x[k], m.y[k])
+                colour = (0, 200, 255) if m.lost[k] else (0, 255, 0)
+                cv2.circle(img, (int(u), int(v)), 10, colour, 2)
+                cv2.putText(img, f"{k + 1}{' lost' if m.lost[k] else ''}", (int(u) + 12, int(v) - 8),
+                            cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
+        cv2.putText(img, f"t = {m.t:6.2f} s", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
+        self._w.write(img)
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._w is not None:
+            self._w.release()
+            self._w = None
+
+
+class _Interrupt(Observer):
+    def __init__(self, t: float):
+        self.t = t
+
+    def on_tick(self, k, t):
+        if t >= self.t - 1e-12:
+            raise KeyboardInterrupt
+
+
+# -- component kinds ---------------------------------------------------------------------------
+@registry.register("hil_actuators")
+def _make_actuators(ctx: dict) -> HilActuators:
+    o: HilOptions = ctx["options"]
+    link = SerialLink(ctx["port"], timeout=o.link_timeout, retries=o.link_retries,
+                      open_timeout=o.open_timeout, seed=ctx["seed"])
+    a = HilActuators(link, ctx["grid"], ctx["unit"], "actuators", asynchronous=ctx["realtime"],
+                     wait=ctx["wait"])
+    a.set_parameters({"hold_after": o.hold_after, "level_after": o.level_after})
+    return a
+
+
+@registry.register("hil_vision")
+def _make_vision(ctx: dict) -> HilVision:
+    return HilVision(ctx["capture"], ctx["tracker"], ctx["objects"], ctx["grid"], "vision",
+                     frame_time=ctx.get("frame_time"), on_frame=ctx.get("on_frame"),
+                     grabber=ctx["realtime"])
+
+
+@registry.register("controller_inprocess")
+def _make_controller(ctx: dict):
+    return BlockComponent(ControllerBlock(ctx["structure"]), "controller")
+
+
+@registry.register("controller_fmu")
+def _make_controller_fmu(ctx: dict):
+    from .fmu_component import FmuComponent
+    paths = ctx["options"].fmu_paths
+    if not paths or "controller" not in paths:
+        raise ConfigError("controller 'fmu' needs fmu_paths with the built controller FMU")
+    return FmuComponent(paths["controller"], name="controller")
+
+
+def _names(K: int, grid, simulated_stepped: bool) -> list[str]:
+    n = [f"vision.obj[{k}].{f}" for f in _FIELDS for k in range(1, K + 1)]
+    n += [f"vision.lost[{k}]" for k in range(1, K + 1)] + ["vision.age", "vision.latency"]
+    n += [f"actuators.z[{i},{j}]" for i, j in grid.nodes]
+    n += [f"actuators.{v}" for v in ("mode", "clamped", "rejected", "max_nonplanarity", "travel",
+                                     "watchdog_trips")]
+    if simulated_stepped:
+        n += [f"rig.obj[{k}].{f}" for f in ("x", "y", "delivered") for k in range(1, K + 1)]
+        n += [f"rig.z[{i},{j}]" for i, j in grid.nodes]
+    return n
+
+
+def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None = None,
+            out_dir: str | Path | None = None) -> RunResult:
+    """Run ``sc`` in the loop with the prototype (real or simulated); see :class:`HilOptions`.
+
+    Returns a RunResult whose positions are the tracker's; ``extra`` holds the pacing report
+    (real time), the actuator events, link counters and, on the simulated rig, its log. A lost
+    link, a board reset or another step error ends the run with status "error" (the message in
+    ``extra['error']``); Ctrl-C propagates after the files are written.
+    """
+    o = options or HilOptions()
+    seed = sc["run.seed"] if seed is None else seed
+    x0, y0 = initial_positions(sc, seed)
+    tm = timing(sc)
+    st = structure_of(sc)
+    g = sc.grid()
+    K = len(x0)
+    params = parameters_of(sc, x0, y0)
+    realtime = o.realtime or not o.simulated
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    rig = None
+    sink = None
+    try:
+        if o.simulated:
+            rig = SimulatedRig(st, params["plant"], sc["length_unit"], sc["actuators.z_start"],
+                               realtime=realtime).start()
+            if o.faults is not None:
+                o.faults(rig)
+            port, capture = rig.port, rig.camera
+            tracker = BlobTracker(rig.camera, K, x0, y0, st["exits"])
+            frame_time, wait, to_px = rig.now, rig.wait, rig.camera.to_px
+        else:
+            if o.port is None or o.camera is None:
+                raise ConfigError("a real rig needs --port and --camera")
+            port = o.port
+            capture, tracker, to_px = _real_camera(o, sc, K, x0, y0)
+            frame_time, wait = None, time.sleep
+        if out is not None and o.video:
+            sink = VideoSink(out / "camera.avi", sc["measurement.rate_hz"], to_px)
+        ctx = {"options": o, "port": port, "grid": g, "unit": sc["length_unit"], "seed": seed,
+               "realtime": realtime, "wait": wait, "capture": capture, "tracker": tracker,
+               "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st}
+        comps = {"vision": registry.create("hil_vision", ctx),
+                 "controller": registry.create(f"controller_{o.controller}", ctx)}
+        comps["controller"].set_parameters(params["controller"])
+        order = ["vision", "controller"]
+        conns = [Connection(f"vision.obj[{k}].{f}", f"controller.obj[{k}].{f}")
+                 for f in _FIELDS for k in range(1, K + 1)]
+        src = "controller"
+        dec = {"vision": tm.dec_camera, "controller": tm.dec_controller, "actuators": tm.dec_controller}
+        if o.interpose is not None:
+            comps["filter"] = o.interpose(g)
+            order.append("filter")
+            dec["filter"] = tm.dec_controller
+            conns += [Connection(f"controller.z_cmd[{i},{j}]", f"filter.z_cmd[{i},{j}]") for i, j in g.nodes]
+            src = "filter"
+        comps["actuators"] = registry.create("hil_actuators", ctx)
+        order.append("actuators")
+        conns += [Connection(f"{src}.z_cmd[{i},{j}]", f"actuators.z_cmd[{i},{j}]") for i, j in g.nodes]
+        conns += [Connection("vision.age", "actuators.meas_age")]
+        conns += [Connection(f"actuators.z[{i},{j}]", f"vision.z[{i},{j}]") for i, j in g.nodes]
+        stepped_rig = rig is not None and not realtime
+        if stepped_rig:
+            comps["rig"] = RigClock(rig)
+            order.append("rig")
+        cfg = CosimConfig(base_step=tm.base_step, stop_time=tm.stop_time, decimation=dec, order=order,
+                          method="gauss-seidel")
+        names = _names(K, g, stepped_rig)
+        rec = MemoryRecorder(names, every=tm.dec_controller)
+        observers = [rec]
+        if out is not None:
+            observers.append(CsvRecorder(out / "results.csv", names, every=sc["run.record_every"],
+                                         flush_seconds=0.0 if realtime else 0.2))
+        if o.progress:
+            observers.append(ProgressBar(min_seconds=0.5))
+        if o.interrupt_at is not None:
+            observers.append(_Interrupt(o.interrupt_at))
+        pacer = RealTimePacer(tm.base_step) if realtime else None
+        cosim = Cosimulation([comps[n] for n in order], conns, cfg, observers, pacer=pacer)
+        status, error, interrupted = None, None, None
+        t1 = time.perf_counter()
+        try:
+            cosim.setup()
+            t1 = time.perf_counter()
+            status = cosim.run()
+        except StepError as e:
+            status, error = "error", str(e)
+        except KeyboardInterrupt as e:
+            status, interrupted = "interrupted", e
+        wall = time.perf_counter() - t1
+        status = cosim.status or status
+        act = comps["actuators"]
+        rig_final = None
+        if rig is not None and rig.board is not None:
+            try:
+                rig_final = [round(float(v), 2) for v in rig.board.positions()]
+            except Exception as e:  # a dead harness: say so, keep the rest
+                rig_final = f"unavailable: {e}"
+        result = _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime)
+        result.extra.update({
+            "error": error, "events": act.events, "link": act.link.counters.as_dict(),
+            "pacing": pacer.report.as_dict() if pacer else None,
+            "rig": {"log": rig.log, "final_positions_mm": rig_final,
+                    "frames": rig.camera.frames, "dropped": rig.camera.dropped} if rig else None,
+            "video": str(out / "camera.avi") if sink is not None and sink.frames else None,
+            "hil": {"simulated": o.simulated, "realtime": realtime, "port": o.port if not o.simulated else None,
+                    "camera": o.camera if not o.simulated else "simulated overhead camera",
+                    "hold_after_s": o.hold_after, "level_after_s": o.level_after}})
+        if out is not None:
+            (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
+        if interrupted is not None:
+            result.extra["interrupted"] = True
+            _finish(sink, rig)
+            sink = rig = None
+            if out is not None:
+                (out / "summary.json").write_text(json.dumps(result.summary(), indent=2))
+            raise interrupted
+        return result
+    finally:
+        _finish(sink, rig)
+
+
+def _finish(sink, rig) -> None:
+    if sink is not None:
+        sink.close()
+    if rig is not None:
+        rig.close()
+
+
+def _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime) -> RunResult:
+    V = rec.values
+    cols = {f: V[:, i * K:(i + 1) * K] for i, f in enumerate(_FIELDS)}
+    zc = [rec.variables.index(f"actuators.z[{i},{j}]") for i, j in g.nodes]
+    resolved = json.loads(json.dumps(sc.data))
+    resolved["run"].update(seed=seed, base_step=tm.base_step, stop_time=tm.stop_time,
+                           decimation={"vision": tm.dec_camera, "controller": tm.dec_controller,
+                                       "actuators": tm.dec_controller})
+    inside = inside_cell(g, cols["x"], cols["y"], sc["controller.reference"])
+    delivered = cols["delivered"] > 0.5
+    if len(rec.time):
+        metrics = compute_metrics(rec.time, inside, delivered, rec["actuators.max_nonplanarity"],
+                                  rec["actuators.travel"])
+    else:
+        from .metrics import Metrics
+        metrics = Metrics(None, [None] * K, 0, K, 0.0, 0.0)
+    mode = "hil-realtime" if realtime else "hil-stepped"
+    return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
+                     delivered, rec.time, V[:, zc], wall, mode, status or "error", {})
+
+
+def _real_camera(o: HilOptions, sc, K, x0, y0):
+    """A capture device and hardware.vision's calibrated tracker for a real prototype."""
+    try:
+        from hardware import vision  # noqa: F401  (hil-vision's package)
+    except ImportError:
+        raise ConfigError("--camera needs the hardware.vision tracker, which is not installed in this "
+                          "checkout") from None
+    raise ConfigError("--camera: the hardware.vision tracker is not wired into morphsurf hil yet")
