@@ -131,13 +131,18 @@ class HilActuators(ArrayComponent):
     wait : callable
         ``wait(seconds)`` lets time pass while the surface levels at the end (``time.sleep``
         on a real rig; the simulated rig advances its simulated time).
+    settle_timeout : float
+        Longest wait for the surface to reach the level pose at the end, s.
+    unreachable_wait : float
+        At the end of a run whose link is gone: time given to the board's watchdog to level
+        the surface before the run reports, s.
     """
 
     parameters = {"hold_after": 0.4, "level_after": 1.5}
 
     def __init__(self, link: SerialLink, grid: Grid, unit: str = "mm", name: str = "actuators",
                  asynchronous: bool = False, wait: Callable[[float], None] = time.sleep,
-                 settle_timeout: float = 8.0):
+                 settle_timeout: float = 8.0, unreachable_wait: float = 3.5):
         nodes = grid.nodes
         self.inputs = [f"z_cmd[{i},{j}]" for i, j in nodes] + ["meas_age"]
         self.outputs = ([f"z[{i},{j}]" for i, j in nodes] +
@@ -152,6 +157,7 @@ class HilActuators(ArrayComponent):
         self.asynchronous = asynchronous
         self.wait = wait
         self.settle_timeout = settle_timeout
+        self.unreachable_wait = unreachable_wait
         self.events: list[dict] = []
         self._worker: _LinkWorker | None = None
         self._closed = False
@@ -163,7 +169,8 @@ class HilActuators(ArrayComponent):
 
     def _apply_status(self, st: P.Status) -> None:
         if self._last_time_ms is not None and st.time_ms < self._last_time_ms:
-            raise BoardReset(f"board clock went back from {self._last_time_ms * 20} ms to "
+            old, self._last_time_ms = self._last_time_ms, st.time_ms  # the new board, for the end
+            raise BoardReset(f"board clock went back from {old * 20} ms to "
                              f"{st.time_ms * 20} ms of pulse frames: the board reset")
         self._last_time_ms = st.time_ms
         z = np.empty(self.N)
@@ -320,6 +327,9 @@ class HilActuators(ArrayComponent):
             self.event(self._t + waited, "stopped", heights_mm=[round(float(v), 1) for v in st.output_mm])
         except (LinkError, BoardReset, OSError) as e:
             self.event(self._t, "end_without_link", message=str(e))
+            # the board's watchdog levels the surface (0.5 s without frames, then at most
+            # 2.5 s of travel): give it that time before the run reports its end
+            self.wait(self.unreachable_wait)
         finally:
             self.link.close()
 

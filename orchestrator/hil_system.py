@@ -104,6 +104,20 @@ class VideoSink:
             self._w = None
 
 
+class QuotedCsvRecorder(CsvRecorder):
+    """CsvRecorder whose header quotes names with commas (``actuators.z[2,1]``), so that any
+    CSV reader sees one column per variable."""
+
+    def on_start(self, cosim) -> None:
+        import csv
+        self._read = cosim.reader(self.variables)
+        self._file = open(self.path, "w", newline="", encoding="utf-8")
+        csv.writer(self._file, lineterminator="\n").writerow(["time", *self.variables])
+        self._file.flush()
+        self._last_flush = time.monotonic()
+        self._sample(cosim.time)
+
+
 class _Interrupt(Observer):
     def __init__(self, t: float):
         self.t = t
@@ -188,7 +202,7 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
             if o.faults is not None:
                 o.faults(rig)
             port, capture = rig.port, rig.camera
-            tracker = BlobTracker(rig.camera, K, x0, y0, st["exits"])
+            tracker = BlobTracker(rig.camera, K, x0, y0, st["exits"], clock=rig.now)
             frame_time, wait, to_px = rig.now, rig.wait, rig.camera.to_px
         else:
             if o.port is None or o.camera is None:
@@ -230,7 +244,7 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         rec = MemoryRecorder(names, every=tm.dec_controller)
         observers = [rec]
         if out is not None:
-            observers.append(CsvRecorder(out / "results.csv", names, every=sc["run.record_every"],
+            observers.append(QuotedCsvRecorder(out / "results.csv", names, every=sc["run.record_every"],
                                          flush_seconds=0.0 if realtime else 0.2))
         if o.progress:
             observers.append(ProgressBar(min_seconds=0.5))
