@@ -19,6 +19,8 @@ from fmus.common.geometry import Grid
 
 __all__ = ["SceneState", "OverheadCamera", "BlobTracker", "Measurement"]
 
+_RED_MINUS_GREEN = np.array([[0.0, -1.0, 1.0]])
+
 
 @dataclass
 class SceneState:
@@ -60,10 +62,14 @@ class OverheadCamera:
         Object radius drawn, length unit.
     margin : float
         Border around the surface, length unit.
+
+    fps : float
+        0: ``read`` returns at once (stepped rig). > 0: ``read`` blocks until the next frame
+        instant on the wall clock, like a capture device running at that rate.
     """
 
     def __init__(self, scene: Callable[[], SceneState], grid: Grid, px: float = 0.8,
-                 radius: float = 20.0, margin: float = 40.0, stroke: float = 100.0):
+                 radius: float = 20.0, margin: float = 40.0, stroke: float = 100.0, fps: float = 0.0):
         self.scene, self.grid, self.px = scene, grid, float(px)
         self.radius, self.margin, self.stroke = float(radius), float(margin), float(stroke)
         W, L = grid.size
@@ -74,6 +80,8 @@ class OverheadCamera:
         self.dropped = 0
         self._t = 0.0
         self._open = True
+        self.fps = float(fps)
+        self._next = None
 
     def to_px(self, x, y):
         """Surface point -> pixel (u right = +x, v down = -y)."""
@@ -97,6 +105,14 @@ class OverheadCamera:
 
     def read(self):
         """``(True, frame)`` (BGR uint8), or ``(False, None)`` for a dropped frame."""
+        if self.fps > 0:
+            import time
+            now = time.perf_counter()
+            if self._next is None or self._next < now - 1.0 / self.fps:
+                self._next = now  # first frame, or fell behind: no burst of stale frames
+            if self._next > now:
+                time.sleep(self._next - now)
+            self._next += 1.0 / self.fps
         s = self.scene()
         self._t = s.t
         if any(a <= s.t < b for a, b in self.drop):
@@ -134,7 +150,8 @@ class BlobTracker:
 
     Identity: each blob goes to the nearest not yet assigned object (the previous fix); an
     object without a blob is *lost* and keeps its last position with zero velocity; a lost
-    object whose last fix was within ``exit_reach`` of an exit opening is *delivered*.
+    object whose path from its last fix, extrapolated with its velocity to the frame's time,
+    comes within ``exit_reach`` of an exit opening is *delivered*.
 
     Parameters
     ----------
@@ -187,14 +204,21 @@ class BlobTracker:
         w0 = self.clock()
         blobs = np.zeros((0, 2))
         if frame is not None:
-            b, gch, r = frame[..., 0].astype(np.int16), frame[..., 1].astype(np.int16), frame[..., 2].astype(np.int16)
-            mask = ((r - np.maximum(b, gch)) > 80).astype(np.uint8)
-            n, _, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+            # red where R exceeds G by 80 (grey surface: R = G; one saturating transform)
+            red = cv2.transform(frame, _RED_MINUS_GREEN)
+            _, mask = cv2.threshold(red, 80, 255, cv2.THRESH_BINARY)
+            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
             min_area = 0.3 * np.pi * (self.cam.radius * self.cam.px) ** 2
-            keep = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_area]
-            if keep:
-                c = cents[keep]
+            found = []
+            for c in contours:
+                x, y, w, h = cv2.boundingRect(c)
+                mo = cv2.moments(mask[y:y + h, x:x + w], binaryImage=True)
+                if mo["m00"] >= min_area:  # centroid of the pixels, not of the outline
+                    found.append((x + mo["m10"] / mo["m00"], y + mo["m01"] / mo["m00"]))
+            if found:
+                c = np.array(found)
                 H = self.cam.shape[0]
+                # OpenCV draws with pixel centres at integer coordinates, as to_px maps them
                 blobs = np.column_stack([c[:, 0] / self.cam.px - self.cam.margin,
                                          (H - c[:, 1]) / self.cam.px - self.cam.margin])
         active = np.flatnonzero(~self.delivered)
@@ -216,9 +240,14 @@ class BlobTracker:
                 self.x[k], self.y[k], self.t_fix[k] = nx, ny, t
         for k in active:
             if not seen[k]:
+                # gone near an exit, or on course through one since the last fix: delivered
+                if frame is not None and np.isfinite(self.t_fix[k]):
+                    dt = max(0.0, t - self.t_fix[k])
+                    for f in np.linspace(0.0, 1.0, 6):
+                        if self._near_exit(self.x[k] + f * self.vx[k] * dt, self.y[k] + f * self.vy[k] * dt):
+                            self.delivered[k] = True
+                            break
                 self.vx[k] = self.vy[k] = 0.0
-                if frame is not None and self._near_exit(self.x[k], self.y[k]):
-                    self.delivered[k] = True
         self.lost = ~seen & ~self.delivered
         return Measurement(t, self.x.copy(), self.y.copy(), self.vx.copy(), self.vy.copy(),
                            self.lost.copy(), self.delivered.copy(), self.clock() - w0)

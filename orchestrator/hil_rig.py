@@ -87,7 +87,7 @@ class SimulatedRig:
         self.plant.set_inputs(self._hz, self.z)
         self._read_truth()
         self.camera = OverheadCamera(self.scene, g, self.camera_px, self.radius,
-                                     stroke=100.0 / self.scale)
+                                     stroke=100.0 / self.scale, fps=30.0 if self.realtime else 0.0)
         if self.realtime:
             self._run = True
             self._wall0 = time.perf_counter()
@@ -198,7 +198,7 @@ class SimulatedRig:
             except Exception as e:  # the world stops; the HIL side sees a dead board
                 self.log.append({"t": t, "event": "rig_error", "message": str(e)})
                 return
-            time.sleep(0.005)
+            time.sleep(0.01)
 
     # -- faults ---------------------------------------------------------------------------
     def reset_board(self) -> None:

@@ -71,14 +71,34 @@ class HilOptions:
 
 class VideoSink:
     """Writes the camera view with the tracked objects drawn on it (MJPG in .avi, which
-    opencv-python-headless encodes and decodes with its bundled codecs)."""
+    opencv-python-headless encodes and decodes with its bundled codecs). Encoding runs on a
+    thread of its own so that it never delays a tick; frames are queued, none is dropped."""
 
     def __init__(self, path: Path, fps: float, to_px: Callable | None):
+        import queue
+        import threading
         self.path, self.fps, self.to_px = Path(path), float(fps), to_px
         self._w = None
         self.frames = 0
+        self.error: str | None = None
+        self._q: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="hil-video", daemon=True)
+        self._thread.start()
 
     def __call__(self, frame: np.ndarray, m) -> None:
+        self._q.put((frame, m))
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            try:
+                self._write(*item)
+            except Exception as e:  # the run goes on without its video; the summary says so
+                self.error = f"{type(e).__name__}: {e}"
+
+    def _write(self, frame: np.ndarray, m) -> None:
         if self._w is None:
             h, w = frame.shape[:2]
             self._w = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"MJPG"), self.fps, (w, h))
@@ -99,6 +119,9 @@ class VideoSink:
         self.frames += 1
 
     def close(self) -> None:
+        if self._thread.is_alive():
+            self._q.put(None)
+            self._thread.join()
         if self._w is not None:
             self._w.release()
             self._w = None
@@ -271,6 +294,8 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
                 rig_final = [round(float(v), 2) for v in rig.board.positions()]
             except Exception as e:  # a dead harness: say so, keep the rest
                 rig_final = f"unavailable: {e}"
+        if sink is not None:
+            sink.close()  # all queued frames written before the summary counts them
         result = _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime)
         result.extra.update({
             "error": error, "events": act.events, "link": act.link.counters.as_dict(),
@@ -278,6 +303,7 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
             "rig": {"log": rig.log, "final_positions_mm": rig_final,
                     "frames": rig.camera.frames, "dropped": rig.camera.dropped} if rig else None,
             "video": str(out / "camera.avi") if sink is not None and sink.frames else None,
+            "video_error": sink.error if sink is not None else None,
             "hil": {"simulated": o.simulated, "realtime": realtime, "port": o.port if not o.simulated else None,
                     "camera": o.camera if not o.simulated else "simulated overhead camera",
                     "hold_after_s": o.hold_after, "level_after_s": o.level_after}})
