@@ -326,13 +326,15 @@ def main(argv=None) -> int:
     vision_cli.add_calibrate_parser(sub)
     from .stability_map import add_parser as add_stability
     add_stability(sub)
+    from . import cli_hil
+    cli_hil.add_parser(sub)
     a = p.parse_args(argv)
     try:
         if hasattr(a, "func"):
             return a.func(a)
         return {"build": cmd_build, "run": cmd_run, "compare": cmd_compare, "sweep": cmd_sweep,
                 "ssp": cmd_ssp, "main": cmd_main, "calibrate": vision_cli.cmd_calibrate,
-                "report": cmd_report}[a.cmd](a)
+                "report": cmd_report, "hil": cli_hil.cmd_hil}[a.cmd](a)
     except (MorphsurfError, BuildError, GeometryError) as e:
         print(f"morphsurf: error: {e}", file=sys.stderr)
         return 2

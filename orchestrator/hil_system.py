@@ -49,6 +49,7 @@ class HilOptions:
     actuators, camera drops or occlusions). ``interpose``: factory of a component put between
     the controller and the actuators (inputs and outputs ``z_cmd[...]``), for fault tests.
     ``interrupt_at``: raise KeyboardInterrupt when the master reaches this time (Ctrl-C test).
+    ``observers``: more observers of the master (live progress).
     """
     simulated: bool = True
     realtime: bool = False
@@ -67,6 +68,7 @@ class HilOptions:
     link_timeout: float = 0.5
     link_retries: int = 3
     open_timeout: float = 5.0
+    observers: list = field(default_factory=list)
 
 
 class VideoSink:
@@ -271,6 +273,7 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
                                          flush_seconds=0.0 if realtime else 0.2))
         if o.progress:
             observers.append(ProgressBar(min_seconds=0.5))
+        observers += list(o.observers)
         if o.interrupt_at is not None:
             observers.append(_Interrupt(o.interrupt_at))
         pacer = RealTimePacer(tm.base_step) if realtime else None

@@ -273,3 +273,49 @@ def test_pacer_sleeps_to_integer_deadlines_counts_overruns_and_skips_without_bur
     q = RealTimePacer(1 / 77, clock=c, sleep=c.sleep)
     q.begin(0)
     assert q._deadline(10 ** 7) - q._anchor_t == 10 ** 7 * (1 / 77)
+
+
+def test_overhead_tracker_recovers_rendered_positions_to_a_fraction_of_a_pixel():
+    from fmus.common.geometry import Grid
+    from orchestrator.hil_camera import BlobTracker, OverheadCamera, SceneState
+    g = Grid(3, 2, 250.0, 250.0, np.array([[0, 1], [1, 1], [0, 1]], bool))
+    rng = np.random.default_rng(1)
+    err = []
+    for x, y in rng.uniform(30.0, 220.0, (40, 2)) + 250.0:
+        s = SceneState(0.0, np.array([x]), np.array([y]), np.array([True]), np.full(10, 50.0))
+        cam = OverheadCamera(lambda: s, g)            # 0.8 px/mm: a pixel is 1.25 mm
+        m = BlobTracker(cam, 1, [x + 30.0], [y - 30.0]).update(cam.render(s), 0.1)
+        err.append(np.hypot(m.x[0] - x, m.y[0] - y))
+    assert max(err) <= 0.25 and not m.lost[0]        # anti-aliased disk, centroid of its pixels
+
+
+def test_realtime_rig_run_paces_every_tick_and_levels_at_the_end(tmp_path):
+    # no timing claim here (the machine may be loaded): the real-time path runs, the pacer
+    # counts every tick, the loop fed the board (no watchdog trip) and the end levelled it
+    r = run_hil(_sc(2.0), HilOptions(realtime=True, video=False), out_dir=tmp_path)
+    p = r.extra["pacing"]
+    assert r.status == "completed" and p["ticks"] == 154
+    assert sum(p["lateness_histogram_periods"].values()) == 154
+    assert r.wall_time >= 2.0 - 1e-3                   # paced: never faster than the wall clock
+    assert [e["event"] for e in r.extra["events"]][-2:] == ["level_at_end", "stopped"]
+    assert "watchdog_trip" not in [e["event"] for e in r.extra["events"]]
+    assert np.allclose(r.extra["events"][-1]["heights_mm"], SAFE_MM, atol=0.1)
+
+
+def test_cli_hil_simulated_writes_the_run_files_and_names_bad_options(tmp_path, capsys):
+    from orchestrator.cli import main
+    out = tmp_path / "o"
+    assert main(["hil", "prototype_t", "--simulated", "--inprocess", "--set", "run.stop_time=1.0",
+                 "--out", str(out)]) == 0
+    for f in ("results.csv", "summary.json", "hil_events.json", "positions.png", "camera.avi"):
+        assert (out / f).is_file(), f
+    s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == "hil-stepped" and s["status"] == "completed"
+    assert main(["hil", "prototype_t", "--out", str(out)]) == 2
+    assert main(["hil", "prototype_t", "--simulated", "--port", "/dev/ttyACM0", "--out", str(out)]) == 2
+    assert main(["hil", "prototype_t", "--simulated", "--calibration", str(tmp_path / "none.yml"),
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "give --simulated, or both --port and --camera" in err
+    assert "--simulated takes no --port or --camera" in err
+    assert "--calibration" in err and "no such file" in err
