@@ -1,0 +1,67 @@
+"""prototype_t through the simulated rig (stepped) beside the pure co-simulation (FMUs): when the
+object enters each cell of its U-turn and when it is delivered, in each run.
+
+    .venv/bin/python benchmarks/hil_vs_cosim.py [--stop 6]
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from orchestrator import system
+from orchestrator.hil_system import HilOptions, run_hil
+from orchestrator.observers import MemoryRecorder
+from orchestrator.scenario import load
+
+
+def cells(t, x, y, W, L):
+    out, last = [], None
+    for ti, xi, yi in zip(t, x, y):
+        c = (int(np.floor(xi / W)) + 1, int(np.floor(yi / L)) + 1)
+        if c != last:
+            out.append((c, ti))
+            last = c
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--stop", type=float, default=6.0)
+    a = ap.parse_args()
+    sc = load("prototype_t").with_overrides({"run.stop_time": a.stop})
+    W, L = sc["surface.W"], sc["surface.L"]
+    with tempfile.TemporaryDirectory() as d:
+        paths = system.build_fmus(sc, Path(d) / "fmus")
+        w0 = time.perf_counter()
+        co = system.run(sc, mode="fmu", fmu_paths=paths)
+        w1 = time.perf_counter()
+        hil = run_hil(sc, HilOptions(controller="fmu", fmu_paths=paths), out_dir=Path(d) / "hil")
+        w2 = time.perf_counter()
+        import csv
+        with open(Path(d) / "hil" / "results.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+    col = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    on = col["rig.obj[1].delivered"] < 0.5
+    t_rig_del = col["time"][np.argmax(~on)] if (~on).any() else None
+    t_vis_del = col["time"][np.argmax(col["vision.obj[1].delivered"] > 0.5)]
+    co_on = ~co.delivered[:, 0]
+    print(f"prototype_t, law {sc['controller.law']}, {a.stop:g} s; co-simulation wall {w1 - w0:.1f} s, "
+          f"simulated rig (stepped) wall {w2 - w1:.1f} s")
+    print("co-simulation (plant FMU, actuator FMU: 0.2 s lag, 23 mm/s per node; camera model at 7 Hz):")
+    for c, t in cells(co.time[co_on], co.x[co_on, 0], co.y[co_on, 0], W, L):
+        print(f"  enters C{c} at {t:6.3f} s")
+    print(f"  delivered at {co.time[np.argmax(co.delivered[:, 0])]:.3f} s; arrival (metric) "
+          f"{co.metrics.arrival_times_s[0]:.3f} s")
+    print("simulated rig (firmware in simavr, L12-I model on the pulses, plant core; rendered camera, tracker):")
+    for c, t in cells(col["time"][on], col["rig.obj[1].x"][on], col["rig.obj[1].y"][on], W, L):
+        print(f"  enters C{c} at {t:6.3f} s (plant truth)")
+    print(f"  delivered at {t_rig_del:.3f} s (plant), {t_vis_del:.3f} s (tracker); arrival (metric, "
+          f"tracker) {hil.metrics.arrival_times_s[0]:.3f} s")
+
+
+if __name__ == "__main__":
+    main()
