@@ -17,9 +17,28 @@ import numpy as np
 
 from fmus.common.geometry import Grid
 
-__all__ = ["SceneState", "OverheadCamera", "BlobTracker", "Measurement"]
+__all__ = ["SceneState", "OverheadCamera", "BlobTracker", "Measurement", "near_exit"]
 
 _RED_MINUS_GREEN = np.array([[0.0, -1.0, 1.0]])
+
+
+def near_exit(g: Grid, exits, x: float, y: float, reach: float) -> bool:
+    """True when floor point (x, y) is within ``reach`` of an exit opening (scenario exits
+    ``{I, J, side, lo, hi}``), on either side of the border."""
+    for e in exits:
+        I, J, side = int(e["I"]), int(e["J"]), e["side"]
+        lo, hi = float(e.get("lo", 0.0)), float(e.get("hi", 1.0))
+        if side in ("W", "E"):
+            xb = (I - 1) * g.W if side == "W" else I * g.W
+            y0, y1 = (J - 1 + lo) * g.L, (J - 1 + hi) * g.L
+            if abs(x - xb) <= reach and y0 <= y <= y1:
+                return True
+        else:
+            yb = (J - 1) * g.L if side == "S" else J * g.L
+            x0, x1 = (I - 1 + lo) * g.W, (I - 1 + hi) * g.W
+            if abs(y - yb) <= reach and x0 <= x <= x1:
+                return True
+    return False
 
 
 @dataclass
@@ -45,6 +64,10 @@ class Measurement:
     lost: np.ndarray
     delivered: np.ndarray
     latency: float
+    t_seen: np.ndarray | None = None
+    """Time of each object's last detection (None: this frame's ``t`` for the objects seen)."""
+    raw: object = None
+    """The tracker's own measurement, for drawing."""
 
 
 class OverheadCamera:
@@ -182,21 +205,20 @@ class BlobTracker:
         self.clock = clock or time.perf_counter
 
     def _near_exit(self, x: float, y: float) -> bool:
-        g = self.cam.grid
-        for e in self.exits:
-            I, J, side = int(e["I"]), int(e["J"]), e["side"]
-            lo, hi = float(e.get("lo", 0.0)), float(e.get("hi", 1.0))
-            if side in ("W", "E"):
-                xb = (I - 1) * g.W if side == "W" else I * g.W
-                y0, y1 = (J - 1 + lo) * g.L, (J - 1 + hi) * g.L
-                if abs(x - xb) <= self.reach and y0 <= y <= y1:
-                    return True
-            else:
-                yb = (J - 1) * g.L if side == "S" else J * g.L
-                x0, x1 = (I - 1 + lo) * g.W, (I - 1 + hi) * g.W
-                if abs(y - yb) <= self.reach and x0 <= x <= x1:
-                    return True
-        return False
+        return near_exit(self.cam.grid, self.exits, x, y, self.reach)
+
+    def draw(self, frame: np.ndarray, m: Measurement) -> np.ndarray:
+        """A copy of ``frame`` with each object's estimate drawn (green tracked, orange lost)."""
+        img = frame.copy()
+        for k in range(len(m.x)):
+            if m.delivered[k]:
+                continue
+            u, v = self.cam.to_px(m.x[k], m.y[k])
+            colour = (0, 200, 255) if m.lost[k] else (0, 255, 0)
+            cv2.circle(img, (int(u), int(v)), 10, colour, 2)
+            cv2.putText(img, f"{k + 1}{' lost' if m.lost[k] else ''}", (int(u) + 12, int(v) - 8),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
+        return img
 
     def update(self, frame: np.ndarray | None, t: float, heights=None) -> Measurement:
         """Track one frame captured at ``t`` (None: a dropped frame, everyone lost this time).

@@ -371,10 +371,17 @@ class HilVision(ArrayComponent):
         self._lock = threading.Lock()
         self._run = False
 
+    def _now(self) -> float:
+        """Capture time on the run's clock: the rig's, or this component's own (wall time since
+        set-up, counted from the start time like the paced master's ticks)."""
+        if self.frame_time is not None:
+            return self.frame_time()
+        return self._t0 + (time.perf_counter() - self._wall0)
+
     def _grab(self) -> None:
         while self._run:
             ok, frame = self.cap.read()
-            t = self.frame_time() if self.frame_time else time.perf_counter()
+            t = self._now()
             with self._lock:
                 self._latest = (ok, frame, t)
             if not ok:
@@ -383,6 +390,7 @@ class HilVision(ArrayComponent):
     def initialize(self, start_time, stop_time):
         K = self.K
         tr = self.tracker
+        self._t0, self._wall0 = start_time, time.perf_counter()
         self.y[0:K], self.y[K:2 * K] = tr.x, tr.y
         self._t_fix = np.full(K, start_time)
         self._frames = self._dropped = 0
@@ -410,8 +418,12 @@ class HilVision(ArrayComponent):
         y[0:K], y[K:2 * K], y[2 * K:3 * K], y[3 * K:4 * K] = m.x, m.y, m.vx, m.vy
         y[4 * K:5 * K] = m.delivered
         y[5 * K:6 * K] = m.lost
-        seen = ~m.lost & ~m.delivered & (frame is not None)
-        self._t_fix[seen] = t
+        if m.t_seen is not None:   # the tracker says when it last saw each object
+            fresh = np.isfinite(m.t_seen)
+            self._t_fix[fresh] = np.maximum(self._t_fix[fresh], m.t_seen[fresh] - tf + t)
+        else:
+            seen = ~m.lost & ~m.delivered & (frame is not None)
+            self._t_fix[seen] = t
         on = ~m.delivered
         y[6 * K] = float(t + h - self._t_fix[on].min()) if on.any() else 0.0
         y[6 * K + 1] = m.latency

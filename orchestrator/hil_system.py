@@ -27,7 +27,7 @@ from .hil_components import HilActuators, HilVision
 from .hil_rig import RigClock, SimulatedRig
 from .inprocess import BlockComponent
 from .master import Connection, CosimConfig, Cosimulation
-from .metrics import compute_metrics, inside_cell
+from .metrics import compute_metrics, default_speed_bound, inside_cell
 from .observers import CsvRecorder, MemoryRecorder, Observer, ProgressBar
 from .pacing import RealTimePacer
 from .scenario import Scenario, initial_positions, timing
@@ -50,6 +50,8 @@ class HilOptions:
     the controller and the actuators (inputs and outputs ``z_cmd[...]``), for fault tests.
     ``interrupt_at``: raise KeyboardInterrupt when the master reaches this time (Ctrl-C test).
     ``observers``: more observers of the master (live progress).
+    ``vision``: on the simulated rig, ``"perspective"`` (hardware.vision's webcam view with ArUco
+    markers and its tracker) or ``"overhead"`` (an orthographic view and a colour-blob tracker).
     """
     simulated: bool = True
     realtime: bool = False
@@ -65,6 +67,7 @@ class HilOptions:
     faults: Callable | None = None
     interpose: Callable | None = None
     interrupt_at: float | None = None
+    vision: str = "perspective"
     link_timeout: float = 0.5
     link_retries: int = 3
     open_timeout: float = 5.0
@@ -76,10 +79,10 @@ class VideoSink:
     opencv-python-headless encodes and decodes with its bundled codecs). Encoding runs on a
     thread of its own so that it never delays a tick; frames are queued, none is dropped."""
 
-    def __init__(self, path: Path, fps: float, to_px: Callable | None):
+    def __init__(self, path: Path, fps: float, draw: Callable):
         import queue
         import threading
-        self.path, self.fps, self.to_px = Path(path), float(fps), to_px
+        self.path, self.fps, self.draw = Path(path), float(fps), draw
         self._w = None
         self.frames = 0
         self.error: str | None = None
@@ -106,16 +109,7 @@ class VideoSink:
             self._w = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"MJPG"), self.fps, (w, h))
             if not self._w.isOpened():
                 raise ConfigError(f"cannot write video {self.path}")
-        img = frame.copy()
-        if self.to_px is not None:
-            for k in range(len(m.x)):
-                if m.delivered[k]:
-                    continue
-                u, v = self.to_px(m.x[k], m.y[k])
-                colour = (0, 200, 255) if m.lost[k] else (0, 255, 0)
-                cv2.circle(img, (int(u), int(v)), 10, colour, 2)
-                cv2.putText(img, f"{k + 1}{' lost' if m.lost[k] else ''}", (int(u) + 12, int(v) - 8),
-                            cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
+        img = self.draw(frame, m)
         cv2.putText(img, f"t = {m.t:6.2f} s", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
         self._w.write(img)
         self.frames += 1
@@ -224,19 +218,30 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         if o.simulated:
             rig = SimulatedRig(st, params["plant"], sc["length_unit"], sc["actuators.z_start"],
                                realtime=realtime).start()
+            port = rig.port
+            if o.vision == "perspective":
+                from .hil_vision_adapter import perspective_rig_vision
+                capture, tracker = perspective_rig_vision(rig, sc, x0, y0, seed=seed, realtime=realtime)
+            elif o.vision == "overhead":
+                capture = rig.camera
+                tracker = BlobTracker(rig.camera, K, x0, y0, st["exits"], clock=rig.now)
+            else:
+                raise ConfigError(f"vision must be 'perspective' or 'overhead', got {o.vision!r}")
+            rig.camera = capture  # the one the faults act on
             if o.faults is not None:
                 o.faults(rig)
-            port, capture = rig.port, rig.camera
-            tracker = BlobTracker(rig.camera, K, x0, y0, st["exits"], clock=rig.now)
-            frame_time, wait, to_px = rig.now, rig.wait, rig.camera.to_px
+            frame_time, wait = rig.now, rig.wait
         else:
             if o.port is None or o.camera is None:
                 raise ConfigError("a real rig needs --port and --camera")
+            if o.calibration is None:
+                raise ConfigError("--camera needs --calibration FILE (morphsurf calibrate writes one)")
+            from .hil_vision_adapter import real_vision
             port = o.port
-            capture, tracker, to_px = _real_camera(o, sc, K, x0, y0)
+            capture, tracker = real_vision(sc, o.camera, o.calibration, x0, y0)
             frame_time, wait = None, time.sleep
         if out is not None and o.video:
-            sink = VideoSink(out / "camera.avi", sc["measurement.rate_hz"], to_px)
+            sink = VideoSink(out / "camera.avi", sc["measurement.rate_hz"], tracker.draw)
         ctx = {"options": o, "port": port, "grid": g, "unit": sc["length_unit"], "seed": seed,
                "realtime": realtime, "wait": wait, "capture": capture, "tracker": tracker,
                "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st}
@@ -303,12 +308,13 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         result.extra.update({
             "error": error, "events": act.events, "link": act.link.counters.as_dict(),
             "pacing": pacer.report.as_dict() if pacer else None,
-            "rig": {"log": rig.log, "final_positions_mm": rig_final,
+            "rig": {"log": rig.log, "final_positions_mm": rig_final, "vision": o.vision,
                     "frames": rig.camera.frames, "dropped": rig.camera.dropped} if rig else None,
             "video": str(out / "camera.avi") if sink is not None and sink.frames else None,
             "video_error": sink.error if sink is not None else None,
+            "tracker_processing_s": _stats(getattr(tracker, "processing_s", None)),
             "hil": {"simulated": o.simulated, "realtime": realtime, "port": o.port if not o.simulated else None,
-                    "camera": o.camera if not o.simulated else "simulated overhead camera",
+                    "camera": o.camera if not o.simulated else f"simulated ({o.vision})",
                     "hold_after_s": o.hold_after, "level_after_s": o.level_after}})
         if out is not None:
             (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
@@ -341,22 +347,21 @@ def _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime) -> RunResul
                                        "actuators": tm.dec_controller})
     inside = inside_cell(g, cols["x"], cols["y"], sc["controller.reference"])
     delivered = cols["delivered"] > 0.5
-    if len(rec.time):
-        metrics = compute_metrics(rec.time, inside, delivered, rec["actuators.max_nonplanarity"],
-                                  rec["actuators.travel"])
-    else:
-        from .metrics import Metrics
-        metrics = Metrics(None, [None] * K, 0, K, 0.0, 0.0)
+    vbound = sc["run.speed_bound"] or default_speed_bound(g.W, g.L)
+    resolved["run"]["speed_bound"] = vbound
+    # the tracker's velocities, and non-planarity and travel from the board's reported heights:
+    # no plant output is needed
+    metrics = compute_metrics(rec.time, inside, delivered, rec["actuators.max_nonplanarity"],
+                              rec["actuators.travel"], vx=cols["vx"], vy=cols["vy"],
+                              hold_time=sc["run.hold_time"], speed_bound=vbound)
     mode = "hil-realtime" if realtime else "hil-stepped"
     return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
                      delivered, rec.time, V[:, zc], wall, mode, status or "error", {})
 
 
-def _real_camera(o: HilOptions, sc, K, x0, y0):
-    """A capture device and hardware.vision's calibrated tracker for a real prototype."""
-    try:
-        from hardware import vision  # noqa: F401  (hil-vision's package)
-    except ImportError:
-        raise ConfigError("--camera needs the hardware.vision tracker, which is not installed in this "
-                          "checkout") from None
-    raise ConfigError("--camera: the hardware.vision tracker is not wired into morphsurf hil yet")
+def _stats(v):
+    if not v:
+        return None
+    a = np.asarray(v)
+    return {"frames": int(a.size), "mean": float(a.mean()), "p95": float(np.percentile(a, 95)),
+            "max": float(a.max())}

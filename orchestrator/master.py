@@ -406,8 +406,11 @@ class Cosimulation:
         tick_obs = [o.on_tick for o in self.observers if hasattr(o, "on_tick")]
         dec = {e.comp.name: e.d for e in entries}
         carried = self._carried
+        pacer = self.pacer
         for _ in range(n):
             k = self.tick
+            if pacer is not None:
+                pacer.wait(k)
             t = cfg.tick_time(k)
             for e in entries:
                 for tr in e.inbound:
@@ -423,6 +426,8 @@ class Cosimulation:
             t_next = cfg.tick_time(k + 1)
             for f in tick_obs:
                 f(k + 1, t_next)
+            if pacer is not None:
+                pacer.done(k)
 
     def run(self) -> str:
         """Set up, step to the stop tick, close; return the status ("completed")."""

@@ -27,7 +27,7 @@ def _rows(path):
 
 
 def _sc(stop):
-    return load("prototype_t").with_overrides({"run.stop_time": stop})
+    return load("prototype_t").with_overrides({"run.stop_time": stop, "run.hold_time": 0.5})
 
 
 NODES = load("prototype_t").grid().nodes
@@ -62,6 +62,13 @@ def test_prototype_t_u_turn_through_the_rig_is_deterministic_and_matches_the_cos
     assert d["rig.obj[1].delivered"][-1] == 1.0 and d["vision.obj[1].delivered"][-1] == 1.0
     last = np.flatnonzero(on)[-1]
     assert abs(d["rig.obj[1].x"][last] - 250.0) < 30.0 and 0.0 <= d["rig.obj[1].y"][last] <= 250.0
+    # the tracker in the loop (webcam view of the moving, tilting rig): a frame taken at tick k
+    # shows in the row of tick k + 1, the plant's state at t_k in the row of tick k
+    k = np.arange(0, len(d["time"]) - 1, 11)
+    seen = (d["rig.obj[1].delivered"][k] < 0.5) & (d["vision.lost[1]"][k + 1] < 0.5)
+    err = np.hypot(d["vision.obj[1].x"][k + 1] - d["rig.obj[1].x"][k],
+                   d["vision.obj[1].y"][k + 1] - d["rig.obj[1].y"][k])[seen]
+    assert len(err) >= 15 and err.mean() <= 1.0 and err.max() <= 4.0
     # the firmware keeps every cell flat on the way (its tolerance is 1 mm, measured 0.2 mm)
     assert a.metrics.max_nonplanarity <= 0.2
     # the tracker's delivery comes at most two camera frames after the plant's
@@ -89,7 +96,7 @@ def test_prototype_t_u_turn_through_the_rig_is_deterministic_and_matches_the_cos
         if not ok:
             break
         n += 1
-        assert frame.shape[:2] == (int(2 * 40 * 0.8 + 500 * 0.8), int(2 * 40 * 0.8 + 750 * 0.8))
+        assert frame.shape[:2] == (480, 640)           # the rig's webcam
     assert n == a.extra["rig"]["frames"] and n >= 30
 
 
@@ -119,15 +126,16 @@ def test_occluded_object_holds_then_levels_the_surface(tmp_path):
     r = run_hil(_sc(5.5), HilOptions(faults=faults), out_dir=tmp_path)
     d = _rows(tmp_path / "results.csv")
     t, mode = d["time"], d["actuators.mode"]
-    assert (d["vision.lost[1]"][(t > 0.7)] == 1).all()
+    # the tracker coasts for lost_after = 5 frames, then reports the object lost, on disk
+    # from the row after that frame to the end
+    t_fix = np.floor(0.5 * 7) / 7            # the last frame (7 Hz grid) that saw the object
+    assert (d["vision.lost[1]"][t > t_fix + 5 / 7 + 2 / 77] == 1).all()
+    assert (d["vision.lost[1]"][t < t_fix + 4 / 7] == 0).all()
     t_hold, t_level = t[np.argmax(mode == 1)], t[np.argmax(mode == 2)]
-    # the last frame that saw the object: its outputs show from the next base tick until the
-    # next frame (7 Hz), so it was taken one frame period before the last row with lost = 0
-    t_fix = t[d["vision.lost[1]"] == 0][-1] - 1 / 7
     # the vision's age is what it will be at its next frame; the actuators act on the next
     # control tick (11 Hz): hold 0.4 s and level 1.5 s after the last fix, within those samples
-    assert 0.4 - 1 / 7 < t_hold - t_fix <= 0.4 + 1 / 11 + 1e-9
-    assert 1.5 - 1 / 7 < t_level - t_fix <= 1.5 + 1 / 11 + 1e-9
+    assert 0.4 - 1 / 7 < t_hold - t_fix <= 0.4 + 1 / 11 + 2 / 77
+    assert 1.5 - 1 / 7 < t_level - t_fix <= 1.5 + 1 / 11 + 2 / 77
     Z = np.column_stack([d[n] for n in Z_BOARD])
     # levelled within the slew time (at most 50 mm at 20 mm/s) plus the pulse latency
     assert np.allclose(Z[t >= t_level + 2.6], SAFE_MM, atol=0.1)
@@ -306,7 +314,7 @@ def test_realtime_rig_run_paces_every_tick_and_levels_at_the_end(tmp_path):
 def test_cli_hil_simulated_writes_the_run_files_and_names_bad_options(tmp_path, capsys):
     from orchestrator.cli import main
     out = tmp_path / "o"
-    assert main(["hil", "prototype_t", "--simulated", "--inprocess", "--set", "run.stop_time=1.0",
+    assert main(["hil", "prototype_t", "--simulated", "--inprocess", "--set", "run.stop_time=1.0", "--set", "run.hold_time=0.5",
                  "--out", str(out)]) == 0
     for f in ("results.csv", "summary.json", "hil_events.json", "positions.png", "camera.avi"):
         assert (out / f).is_file(), f
