@@ -20,35 +20,31 @@ import numpy as np
 
 from fmus.common.geometry import Grid, non_planarity
 from hardware import protocol as P
-from hardware.link import BoardRejected, LinkError, SerialLink
+from hardware.link import BoardRejected, BoardReset, LinkError, SerialLink
+from hardware.prototype import MM_PER_UNIT, PrototypeError, load_prototype
 
-from .component import ArrayComponent, ConfigError, MorphsurfError, StepError
+from .component import ArrayComponent, ConfigError, StepError
 
-__all__ = ["UNIT_MM", "node_map", "BoardReset", "HilActuators", "HilVision", "MODES"]
+__all__ = ["UNIT_MM", "node_map", "HilActuators", "HilVision", "MODES"]
 
 log = logging.getLogger("morphsurf.hil")
 
-UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
-"""Millimetres per scenario length unit."""
+UNIT_MM = MM_PER_UNIT
+"""Millimetres per scenario length unit (the prototype definition's table)."""
 
 MODES = {"control": 0, "hold": 1, "level": 2, "stopped": 3}
 
 
-class BoardReset(MorphsurfError, RuntimeError):
-    """The board restarted behind the link (its clock went back): the run stops."""
-
-
 def node_map(grid: Grid) -> np.ndarray:
-    """``perm`` such that ``z_spec = z_scenario[perm]``: the spec's actuator k is scenario node
-    ``perm[k]``. Raises ConfigError naming the nodes when the scenario is not the prototype."""
-    nodes = {nd: i for i, nd in enumerate(grid.nodes)}
-    spec = [tuple(a) for a in P.SPEC.actuators]
-    missing = [a for a in spec if a not in nodes]
-    extra = sorted(set(nodes) - set(spec))
-    if missing or extra:
-        raise ConfigError(f"scenario nodes differ from the prototype's actuators (hardware/protocol_spec.toml): "
-                          f"missing {missing}, extra {extra}")
-    return np.array([nodes[a] for a in spec], dtype=np.intp)
+    """``perm`` such that ``z_channels = z_scenario[perm]``: channel k of the prototype
+    (``hardware/prototype.toml``) is scenario node ``perm[k]``. ConfigError naming the nodes
+    when the scenario's surface is not the prototype's."""
+    proto = load_prototype()
+    try:
+        probe = proto.to_channels(np.arange(len(grid.nodes), dtype=float), "mm", nodes=grid.nodes)
+    except PrototypeError as e:
+        raise ConfigError(f"the scenario's surface is not the prototype's: {e}") from None
+    return probe.astype(np.intp)
 
 
 class _LinkWorker:
@@ -153,6 +149,8 @@ class HilActuators(ArrayComponent):
             raise ConfigError(f"length_unit {unit!r} is not one of {sorted(UNIT_MM)}")
         self.link, self.grid, self.scale = link, grid, UNIT_MM[unit]
         self.perm = node_map(grid)
+        self.proto = load_prototype()
+        self._reset_from_mm = None
         self.N = len(nodes)
         self.asynchronous = asynchronous
         self.wait = wait
@@ -168,11 +166,6 @@ class HilActuators(ArrayComponent):
         log.info("t=%.3f %s %s", t, kind, detail)
 
     def _apply_status(self, st: P.Status) -> None:
-        if self._last_time_ms is not None and st.time_ms < self._last_time_ms:
-            old, self._last_time_ms = self._last_time_ms, st.time_ms  # the new board, for the end
-            raise BoardReset(f"board clock went back from {old * 20} ms to "
-                             f"{st.time_ms * 20} ms of pulse frames: the board reset")
-        self._last_time_ms = st.time_ms
         z = np.empty(self.N)
         z[self.perm] = st.output_mm / self.scale
         prev = self.y[: self.N].copy()
@@ -185,6 +178,8 @@ class HilActuators(ArrayComponent):
         ci, cj = self.grid.cell_index
         self.y[self.N + 3] = max(self.y[self.N + 3], float(non_planarity(Z)[ci, cj].max()))
         self.y[self.N + 4] = self._travel
+        if self._trips is None:   # a new board: its counters start from its own boot
+            self._trips = st.watchdog_trips
         if st.watchdog_trips > self._trips:
             self.event(self._t, "watchdog_trip", trips=st.watchdog_trips)
         self._trips = st.watchdog_trips
@@ -241,7 +236,6 @@ class HilActuators(ArrayComponent):
     # -- component -----------------------------------------------------------------------
     def initialize(self, start_time, stop_time):
         self._t = start_time
-        self._last_time_ms = None
         self._have_z = False
         self._travel = 0.0
         self._trips = 0
@@ -289,9 +283,13 @@ class HilActuators(ArrayComponent):
     def do_step(self, t: float, h: float) -> None:
         try:
             self.step(t, h)
-        except BoardReset as e:
+        except BoardReset as e:  # the link saw a new boot identifier: the board lost our pose
             self.event(t, "board_reset", message=str(e))
-            raise StepError(self.name, t, str(e)) from None
+            # a rebooted firmware pulses its safe level at once, without its slew limit: the
+            # actuators travel from the last pose at their own speed, which the end must wait out
+            self._reset_from_mm = self.y[: self.N] * self.scale
+            self._trips = None
+            raise StepError(self.name, t, f"board reset: {e}") from None
         except LinkError as e:
             self.event(t, "link_lost", message=str(e))
             raise StepError(self.name, t, f"link lost: {e}") from None
@@ -320,6 +318,14 @@ class HilActuators(ArrayComponent):
                 waited += 0.2
                 st = self._request("status")
                 self._apply_status(st)
+            # the actuators follow the pulses within a few pulse frames (the slew is below their
+            # speed); after a reboot they cross the whole distance at their own speed
+            lag = 3 * self.proto.update_period_s
+            if self._reset_from_mm is not None:
+                lag += float(np.abs(self._reset_from_mm - st.target_mm[np.argsort(self.perm)]).max()) \
+                    / self.proto.speed_mm_s
+            self.wait(lag)
+            waited += lag
             st = self._request("stop")
             self._apply_status(st)
             self._mode = "stopped"
@@ -338,7 +344,8 @@ class HilVision(ArrayComponent):
     """A capture device and a tracker as a component.
 
     Inputs ``z[Ia,Ja]`` (current node heights, for trackers that map onto the raised surface).
-    Outputs ``obj[k].x, y, vx, vy, delivered``, ``lost[k]``, ``age`` (s since the oldest fix of an
+    Outputs ``obj[k].x, y, vx, vy, delivered``, ``lost[k]``, ``seen[k]`` (detected in the
+    last frame), ``age`` (s since the oldest fix of an
     object still on the surface; 0 when all are delivered), ``latency`` (s, of the last frame)
     and ``frames``/``dropped`` counts. Lost objects keep their last position, zero velocity.
 
@@ -361,7 +368,8 @@ class HilVision(ArrayComponent):
         fields = ("x", "y", "vx", "vy", "delivered")
         self.inputs = [f"z[{i},{j}]" for i, j in grid.nodes]
         self.outputs = ([f"obj[{k}].{f}" for f in fields for k in range(1, K + 1)] +
-                        [f"lost[{k}]" for k in range(1, K + 1)] + ["age", "latency", "frames", "dropped"])
+                        [f"lost[{k}]" for k in range(1, K + 1)] + [f"seen[{k}]" for k in range(1, K + 1)] +
+                        ["age", "latency", "frames", "dropped"])
         super().__init__(name)
         self.cap, self.tracker, self.K = capture, tracker, K
         self.frame_time = frame_time
@@ -421,13 +429,15 @@ class HilVision(ArrayComponent):
         if m.t_seen is not None:   # the tracker says when it last saw each object
             fresh = np.isfinite(m.t_seen)
             self._t_fix[fresh] = np.maximum(self._t_fix[fresh], m.t_seen[fresh] - tf + t)
+            seen = fresh & (np.abs(m.t_seen - tf) < 1e-9) & (frame is not None) & ~m.delivered
         else:
             seen = ~m.lost & ~m.delivered & (frame is not None)
             self._t_fix[seen] = t
+        y[6 * K:7 * K] = seen
         on = ~m.delivered
-        y[6 * K] = float(t + h - self._t_fix[on].min()) if on.any() else 0.0
-        y[6 * K + 1] = m.latency
-        y[6 * K + 2], y[6 * K + 3] = self._frames, self._dropped
+        y[7 * K] = float(t + h - self._t_fix[on].min()) if on.any() else 0.0
+        y[7 * K + 1] = m.latency
+        y[7 * K + 2], y[7 * K + 3] = self._frames, self._dropped
         if self.on_frame is not None and frame is not None:
             self.on_frame(frame, m)
 

@@ -202,17 +202,15 @@ class SimulatedRig:
 
     # -- faults ---------------------------------------------------------------------------
     def reset_board(self) -> None:
-        """Power-cycle the board: a new harness on the same port path (fresh firmware, its
-        counters at zero, pulsing the safe level). The actuators restart from their mean
-        position (the harness models one common initial position)."""
+        """Reset the board's CPU behind the port (the reset button, a brown-out): the firmware
+        restarts, pulsing its safe level, on the same pty; the actuators stay where they are."""
         with self._lock:
-            t = self.t
-            pos = self.board.positions().mean()
-            self.board.close()
-            self.board = SimBoard(initial_mm=float(pos), speed=1.0 if self.realtime else 0.0,
-                                  link=self.port).start()
-            self._board_t0 = t - self.board.time()
-            self.log.append({"t": t, "event": "board_reset"})
+            before = self.board_time()
+            self.board.reset()
+            # the harness's clock jumps at a reset (simavr's avr_reset keeps its cycle counter,
+            # which the harness adds again): keep the rig's clock where it was
+            self._board_t0 += before - self.board_time()
+            self.log.append({"t": self.t, "event": "board_reset"})
 
     def cut_link(self) -> None:
         """Pull the cable for good: the board keeps running (its watchdog levels the surface)

@@ -181,7 +181,8 @@ def _make_controller_fmu(ctx: dict):
 
 def _names(K: int, grid, simulated_stepped: bool) -> list[str]:
     n = [f"vision.obj[{k}].{f}" for f in _FIELDS for k in range(1, K + 1)]
-    n += [f"vision.lost[{k}]" for k in range(1, K + 1)] + ["vision.age", "vision.latency"]
+    n += [f"vision.lost[{k}]" for k in range(1, K + 1)] + [f"vision.seen[{k}]" for k in range(1, K + 1)]
+    n += ["vision.age", "vision.latency"]
     n += [f"actuators.z[{i},{j}]" for i, j in grid.nodes]
     n += [f"actuators.{v}" for v in ("mode", "clamped", "rejected", "max_nonplanarity", "travel",
                                      "watchdog_trips")]

@@ -65,7 +65,7 @@ def test_prototype_t_u_turn_through_the_rig_is_deterministic_and_matches_the_cos
     # the tracker in the loop (webcam view of the moving, tilting rig): a frame taken at tick k
     # shows in the row of tick k + 1, the plant's state at t_k in the row of tick k
     k = np.arange(0, len(d["time"]) - 1, 11)
-    seen = (d["rig.obj[1].delivered"][k] < 0.5) & (d["vision.lost[1]"][k + 1] < 0.5)
+    seen = (d["rig.obj[1].delivered"][k] < 0.5) & (d["vision.seen[1]"][k + 1] == 1)
     err = np.hypot(d["vision.obj[1].x"][k + 1] - d["rig.obj[1].x"][k],
                    d["vision.obj[1].y"][k + 1] - d["rig.obj[1].y"][k])[seen]
     assert len(err) >= 15 and err.mean() <= 1.0 and err.max() <= 4.0
@@ -183,11 +183,13 @@ def test_board_reset_mid_run_is_detected_and_stops_the_run(tmp_path):
     assert abs(d["time"][-1] - 1.5) <= 8 / 77
     assert "board_reset" in [e["event"] for e in r.extra["rig"]["log"]]
     ev = r.extra["events"]
-    assert [e["event"] for e in ev][-3:] == ["board_reset", "level_at_end", "stopped"]
-    # the rebooted firmware pulses the safe level at once and says so; the actuators, restarted
-    # from their mean position, follow at their own 23 mm/s: within 2 mm when the run reports
+    names = [e["event"] for e in ev]
+    assert names.index("board_reset") < names.index("level_at_end") and names[-1] == "stopped"
+    assert r.extra["link"]["board_resets"] == 1       # the link saw the new boot identifier
+    # the rebooted firmware pulses the safe level at once, without its slew limit, and says so;
+    # the end waits out the actuators' own travel (23 mm/s) from the last pose before the reset
     assert np.allclose(ev[-1]["heights_mm"], SAFE_MM, atol=0.1)
-    assert np.allclose(r.extra["rig"]["final_positions_mm"], SAFE_MM, atol=2.0)
+    assert np.allclose(r.extra["rig"]["final_positions_mm"], SAFE_MM, atol=0.3)
 
 
 class _Bump(ArrayComponent):
