@@ -147,18 +147,20 @@ def perspective_rig_vision(rig, sc, x0, y0, seed: int = 0, realtime: bool = Fals
 
 
 def real_vision(sc, device, calibration: str, x0, y0):
-    """A capture device and the calibrated tracker for a real prototype (markers at the default
-    places of ``SurfaceGeometry``; the pose comes from them on the first frame)."""
-    import cv2
-    from hardware.vision import CameraIntrinsics, SurfaceGeometry, Tracker
+    """A capture device at the calibration's frame size and the calibrated tracker for a real
+    prototype (markers at the default places of ``SurfaceGeometry``; the pose comes from them on
+    the first frame). ConfigError naming the option for a bad file or device."""
+    from hardware.vision import CameraIntrinsics, SurfaceGeometry, Tracker, VisionError
+    from hardware.vision.capture import open_capture
     from .component import ConfigError
     from .hil_components import UNIT_MM
     scale = UNIT_MM[sc["length_unit"]]
-    intr = CameraIntrinsics.load(calibration)
+    try:
+        intr = CameraIntrinsics.load(calibration)
+        cap = open_capture(device, intr.size, "--camera")
+    except VisionError as e:
+        raise ConfigError(f"--calibration {calibration} / --camera {device}: {e}") from None
     geom = SurfaceGeometry.from_grid(_grid_mm(sc), sc["surface.stroke"] * scale, sc["surface.exits"])
-    cap = cv2.VideoCapture(device)
-    if not cap.isOpened():
-        raise ConfigError(f"--camera {device}: cannot open the capture device")
     K = len(x0)
     tr = Tracker(geom, intr, initial=np.column_stack([x0, y0]) * scale, colors=["orange"] * K)
     return cap, VisionTracker(tr, K, scale, x0, y0, sc.grid(), sc["surface.exits"], 2.5 * 20.0 / scale)

@@ -326,7 +326,12 @@ def test_cli_hil_simulated_writes_the_run_files_and_names_bad_options(tmp_path, 
     assert main(["hil", "prototype_t", "--simulated", "--port", "/dev/ttyACM0", "--out", str(out)]) == 2
     assert main(["hil", "prototype_t", "--simulated", "--calibration", str(tmp_path / "none.yml"),
                  "--out", str(out)]) == 2
+    from hardware.vision import CameraIntrinsics
+    cal = CameraIntrinsics.from_fov(640, 480, 60.0).save(tmp_path / "cam.json")
+    assert main(["hil", "prototype_t", "--inprocess", "--port", str(tmp_path / "ttyNONE"), "--camera", "9",
+                 "--calibration", str(cal), "--out", str(out)]) == 2
     err = capsys.readouterr().err
+    assert "--camera 9: cannot open the capture device" in err
     assert "give --simulated, or both --port and --camera" in err
     assert "--simulated takes no --port or --camera" in err
     assert "--calibration" in err and "no such file" in err
