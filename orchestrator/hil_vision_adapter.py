@@ -141,7 +141,8 @@ def perspective_rig_vision(rig, sc, x0, y0, seed: int = 0, realtime: bool = Fals
     colors = ["orange"] * K
     vc = VirtualCamera(geom, intr, pose, n_objects=K, colors=colors, seed=seed)
     cam = RigVirtualCamera(rig.scene, vc, scale, fps=30.0 if realtime else 0.0)
-    tr = Tracker(geom, intr, initial=np.column_stack([x0, y0]) * scale, colors=colors)
+    tr = Tracker(geom, intr, initial=np.column_stack([x0, y0]) * scale, colors=colors,
+                 config=rig_tracker_config())
     return cam, VisionTracker(tr, K, scale, x0, y0, sc.grid(), sc["surface.exits"], 2.5 * 20.0 / scale,
                               clock=rig.now)
 
@@ -162,8 +163,18 @@ def real_vision(sc, device, calibration: str, x0, y0):
         raise ConfigError(f"--calibration {calibration} / --camera {device}: {e}") from None
     geom = SurfaceGeometry.from_grid(_grid_mm(sc), sc["surface.stroke"] * scale, sc["surface.exits"])
     K = len(x0)
-    tr = Tracker(geom, intr, initial=np.column_stack([x0, y0]) * scale, colors=["orange"] * K)
+    tr = Tracker(geom, intr, initial=np.column_stack([x0, y0]) * scale, colors=["orange"] * K,
+                 config=rig_tracker_config())
     return cap, VisionTracker(tr, K, scale, x0, y0, sc.grid(), sc["surface.exits"], 2.5 * 20.0 / scale)
+
+
+def rig_tracker_config():
+    """The tracker's settings for the prototype's dynamics: objects reach 400 mm/s and bounce
+    off the outline, 57 mm between frames at 7 Hz; with the default 60 mm gate the re-detection
+    after a bounce in the stem's corner is refused, the track coasts on into the stem and is
+    declared delivered 0.5 s early (prototype_t on the simulated rig). A 150 mm gate keeps it."""
+    from hardware.vision import TrackerConfig
+    return TrackerConfig(gate_mm=150.0)
 
 
 def _grid_mm(sc):
