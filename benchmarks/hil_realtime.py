@@ -1,7 +1,7 @@
 """The simulated rig in real time: prototype_t at its 11 Hz control and 7 Hz vision, paced to
 the wall clock; prints the deadline overruns with their lateness histogram and the machine load.
 
-    .venv/bin/python benchmarks/hil_realtime.py [--seconds 30] [--fmu]
+    .venv/bin/python benchmarks/hil_realtime.py [--seconds 30] [--fmu] [--nice -10]
 """
 from __future__ import annotations
 
@@ -19,17 +19,25 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--fmu", action="store_true", help="controller FMU (default: in-process block)")
+    ap.add_argument("--nice", type=int, default=0,
+                    help="change this process's niceness first (negative needs root): a HIL loop "
+                         "on a shared machine competes with every other job")
+    ap.add_argument("--vision", choices=["perspective", "overhead"], default="perspective",
+                    help="the rig's camera and tracker (overhead: top-down view, blob tracker)")
     a = ap.parse_args()
+    if a.nice:
+        os.nice(a.nice)
     sc = load("prototype_t").with_overrides({"run.stop_time": a.seconds})
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as d:
         paths = system.build_fmus(sc, Path(d) / "fmus") if a.fmu else None
         r = run_hil(sc, HilOptions(realtime=True, controller="fmu" if a.fmu else "inprocess",
-                                   fmu_paths=paths), out_dir=Path(d) / "run")
+                                   fmu_paths=paths, vision=a.vision), out_dir=Path(d) / "run")
     load1 = os.getloadavg()
     p = r.extra["pacing"]
     print(f"prototype_t on the simulated rig, real time, {a.seconds:g} s: 11 Hz control, 7 Hz vision, "
-          f"base tick {1e3 * p['period_s']:.2f} ms ({'FMU' if a.fmu else 'in-process'} controller)")
+          f"base tick {1e3 * p['period_s']:.2f} ms ({'FMU' if a.fmu else 'in-process'} controller, "
+          f"niceness {os.nice(0)}, vision {a.vision})")
     print(f"load average (1, 5, 15 min) before {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, "
           f"after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f} on {os.cpu_count()} cores")
     print(f"status {r.status}; delivered {r.metrics.delivered}; wall {r.wall_time:.2f} s")

@@ -4,7 +4,7 @@ widths), the plant core fed those actuator positions, and a camera rendering the
 The HIL stack reaches it only through the pty path (``port``) and a capture device
 (``camera``), as it would a real prototype. Stepped mode: the ``RigClock`` component advances
 simavr and the plant to each master tick (simulated time, deterministic). Real-time mode: simavr
-free-runs at real time and a thread steps the plant on the wall clock.
+free-runs at real time and a thread steps the plant on the wall clock every 20 ms.
 """
 from __future__ import annotations
 
@@ -198,7 +198,7 @@ class SimulatedRig:
             except Exception as e:  # the world stops; the HIL side sees a dead board
                 self.log.append({"t": t, "event": "rig_error", "message": str(e)})
                 return
-            time.sleep(0.01)
+            time.sleep(0.02)  # the board updates its pulses every 20 ms pulse frame
 
     # -- faults ---------------------------------------------------------------------------
     def reset_board(self) -> None:

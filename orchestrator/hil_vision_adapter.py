@@ -140,7 +140,10 @@ def perspective_rig_vision(rig, sc, x0, y0, seed: int = 0, realtime: bool = Fals
     K = len(x0)
     colors = ["orange"] * K
     vc = VirtualCamera(geom, intr, pose, n_objects=K, colors=colors, seed=seed)
-    cam = RigVirtualCamera(rig.scene, vc, scale, fps=30.0 if realtime else 0.0)
+    # in real time the camera renders on the grabber thread, in this process: 14 frames a
+    # second (twice the 7 Hz vision rate) instead of a webcam's 30 halves the renderer's share
+    # of the two cores, the newest frame is then at most 71 ms old
+    cam = RigVirtualCamera(rig.scene, vc, scale, fps=14.0 if realtime else 0.0)
     tr = Tracker(geom, intr, initial=np.column_stack([x0, y0]) * scale, colors=colors,
                  config=rig_tracker_config())
     return cam, VisionTracker(tr, K, scale, x0, y0, sc.grid(), sc["surface.exits"], 2.5 * 20.0 / scale,
