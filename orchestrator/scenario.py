@@ -31,6 +31,10 @@ class ScenarioError(ConfigError):
     """A scenario field is missing or invalid; the message names field and value."""
 
 
+#: plant models a scenario can select (plant.model)
+PLANT_MODELS = ("physical", "paper", "mujoco")
+
+
 # field -> (type, default, check) ; check returns an error string or None
 def _pos(v):
     return None if v > 0 else "must be > 0"
@@ -71,6 +75,15 @@ _SCHEMA = {
     "objects.mu_s": (float, 0.0, _nonneg),
     "objects.mu_k": (float, 0.0, _nonneg),
     "objects.h_max": (float, 1e-3, _pos),
+    "objects.radius": (float, 0.0, _nonneg),
+    "objects.shape": (str, "sphere", lambda v: None if v in ("sphere", "box") else "must be 'sphere' or 'box'"),
+    # plant physics (docs/physics.md): "paper" is eq. 14 as published, "physical" the 3-D
+    # point-mass/disk model, "mujoco" the MuJoCo-backed plant
+    "plant.model": (str, "physical", lambda v: None if v in PLANT_MODELS else f"must be one of {list(PLANT_MODELS)}"),
+    "plant.crease": (str, "smooth", lambda v: None if v in ("smooth", "inelastic") else "must be 'smooth' or 'inelastic'"),
+    "plant.surface": (str, "moving", lambda v: None if v in ("moving", "held") else "must be 'moving' or 'held'"),
+    "plant.restitution": (float, 1.0, _unit),
+    "plant.landing_restitution": (float, 0.0, _unit),
     "actuators.tau": (float, 0.0, _nonneg),
     "actuators.v_max": (float, 0.0, _nonneg),
     "actuators.z_start": (float, 0.0, _nonneg),
@@ -117,7 +130,7 @@ _SCHEMA = {
     "run.speed_bound": (float, None, _pos),
     "run.settle_note": (str, "", None),
 }
-_SECTIONS = {"surface", "objects", "actuators", "controller", "measurement", "run"}
+_SECTIONS = {"surface", "objects", "plant", "actuators", "controller", "measurement", "run"}
 
 
 def _get(d: dict, dotted: str):
@@ -233,6 +246,13 @@ def validate(data: dict, source: str = "scenario") -> Scenario:
     for k, e in enumerate(data["surface"]["exits"]):
         if not isinstance(e, dict) or not {"I", "J", "side"} <= set(e):
             raise ScenarioError(f"{source}: surface.exits[{k}] = {e!r} needs I, J and side")
+    r = o["radius"]
+    if r > 0 and 2 * r >= min(grid.W, grid.L):
+        raise ScenarioError(f"{source}: objects.radius = {r!r} must be less than half the cell size "
+                            f"({min(grid.W, grid.L):g})")
+    if data["plant"]["model"] == "paper" and r > 0:
+        raise ScenarioError(f"{source}: objects.radius = {r!r} needs plant.model 'physical' or "
+                            f"'mujoco' (the paper's objects are points)")
     if o["mu_k"] > o["mu_s"]:
         raise ScenarioError(f"{source}: objects.mu_k = {o['mu_k']} must not exceed objects.mu_s = {o['mu_s']}")
     r = data["run"]

@@ -27,7 +27,7 @@ from .metrics import Metrics, compute_metrics, default_speed_bound, inside_cell,
 from .observers import CsvRecorder, MemoryRecorder, ProgressBar
 from .scenario import Scenario, _exit_side, initial_positions, timing
 
-__all__ = ["structure_of", "parameters_of", "build_fmus", "assemble", "RunResult", "run"]
+__all__ = ["structure_of", "parameters_of", "plant_parameters", "plant_block", "build_fmus", "assemble", "RunResult", "run"]
 
 _FIELDS = ("x", "y", "vx", "vy", "delivered")
 
@@ -36,15 +36,19 @@ def structure_of(sc: Scenario) -> dict:
     """The build-time structure of a scenario's FMUs (what FMI cannot resize)."""
     s = sc.data["surface"]
     g = sc.grid()
-    return {"n": g.n, "m": g.m, "mask": g.mask.tolist(), "objects": sc["objects.count"],
-            "exits": [dict(e) for e in s["exits"]], "length_unit": sc["length_unit"]}
+    st = {"n": g.n, "m": g.m, "mask": g.mask.tolist(), "objects": sc["objects.count"],
+          "exits": [dict(e) for e in s["exits"]], "length_unit": sc["length_unit"]}
+    if sc["plant.model"] == "mujoco":  # another plant block, chosen at build time
+        st["plant_engine"] = "mujoco"
+        st["shape"] = sc["objects.shape"]
+    return st
 
 
 def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
     """FMI parameter values of every component for one run."""
     s, o, a, c = (sc.data[k] for k in ("surface", "objects", "actuators", "controller"))
     plant = {"W": s["W"], "L": s["L"], "g": o["g"], "b": o["b"], "mass": o["mass"],
-             "mu_s": o["mu_s"], "mu_k": o["mu_k"], "h_max": o["h_max"]}
+             "mu_s": o["mu_s"], "mu_k": o["mu_k"], "h_max": o["h_max"], **plant_parameters(sc)}
     for k in range(len(x0)):
         plant[f"obj[{k + 1}].x0"] = float(x0[k])
         plant[f"obj[{k + 1}].y0"] = float(y0[k])
@@ -65,6 +69,18 @@ def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
     return {"plant": plant, "actuators": act, "controller": ctrl}
 
 
+def plant_parameters(sc: Scenario) -> dict[str, float]:
+    """The plant-physics FMI parameters of a scenario (docs/physics.md)."""
+    from fmus.surface_plant import core as pcore
+    pl = sc.data["plant"]
+    out = {"restitution": pl["restitution"], "radius": sc["objects.radius"]}
+    if pl["model"] != "mujoco":
+        out.update({"model": pcore.MODELS.index(pl["model"]), "crease": pcore.CREASES.index(pl["crease"]),
+                    "moving_surface": int(pl["surface"] == "moving"),
+                    "landing_restitution": pl["landing_restitution"]})
+    return out
+
+
 def build_fmus(sc: Scenario, out_dir) -> dict[str, Path]:
     """Build the scenario's three FMUs into ``out_dir`` (each DefaultExperiment carries the
     scenario's stop time and that component's step)."""
@@ -72,6 +88,14 @@ def build_fmus(sc: Scenario, out_dir) -> dict[str, Path]:
     steps = {"controller": tm.base_step * tm.dec_controller, "actuators": tm.base_step * tm.dec_plant,
              "plant": tm.base_step * tm.dec_plant}
     return build_all(structure_of(sc), out_dir, step_sizes=steps, stop_time=tm.stop_time)
+
+
+def plant_block(structure: dict):
+    """The plant block a structure asks for: the point-mass plant, or the MuJoCo plant."""
+    if structure.get("plant_engine") == "mujoco":
+        from fmus.surface_plant.mujoco_block import MujocoPlantBlock
+        return MujocoPlantBlock(structure)
+    return PlantBlock(structure)
 
 
 def assemble(sc: Scenario, mode: str = "fmu", fmu_paths: dict | None = None):
@@ -85,7 +109,7 @@ def assemble(sc: Scenario, mode: str = "fmu", fmu_paths: dict | None = None):
     elif mode == "inprocess":
         comps = {"controller": BlockComponent(ControllerBlock(st), "controller"),
                  "actuators": BlockComponent(ActuatorBlock(st), "actuators"),
-                 "plant": BlockComponent(PlantBlock(st), "plant")}
+                 "plant": BlockComponent(plant_block(st), "plant")}
     else:
         raise ConfigError(f"mode must be 'fmu' or 'inprocess', got {mode!r}")
     g = sc.grid()

@@ -113,8 +113,9 @@ def test_plant_fmu_matches_core(fmu_paths, tmp_path):
     y0 = _starts(md, [f"obj[{k + 1}].y0" for k in range(K)])
     s = pcore.initial_state(model, x0, y0)
     for k in range(n_steps):
-        pcore.step(model, s, Zs[k], t[k], hs[k])
-        zsurf = pcore.surface_height(model, Zs[k], s.x, s.y, s.ci, s.cj)
+        # the plant moves its heights linearly from those of the previous step (docs/physics.md)
+        pcore.step(model, s, Zs[k], t[k], hs[k], Zs[max(k - 1, 0)])
+        zsurf = np.where(s.fly, s.z, pcore.surface_height(model, Zs[k], s.x, s.y, s.ci, s.cj))
         ref = np.concatenate([s.x, s.y, s.vx, s.vy, zsurf, (~s.active).astype(float),
                               np.where(s.active, -1.0, s.t_delivered), np.zeros(len(g.cells)),
                               [0.0, s.impacts]])

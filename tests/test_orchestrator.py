@@ -195,7 +195,8 @@ def test_prototype_u_turn_delivers_through_the_exit():
     assert r.metrics.delivered == 1
     # the object visited the bar's east part before the stem (the U-turn), and left west
     k_del = int(np.argmax(r.delivered[:, 0]))
-    assert r.x[k_del, 0] == pytest.approx(250.0, abs=1e-9)      # on the west border of C(2,1)
+    # a disk of radius r leaves when its edge reaches the west border of C(2,1) (x = 250 mm)
+    assert r.x[k_del, 0] == pytest.approx(250.0 + sc["objects.radius"], abs=1e-9)
     assert r.y[k_del, 0] < 250.0
     assert r.x[:k_del, 0].max() > 300.0                            # went east past the stem's west edge
 

@@ -1,8 +1,10 @@
-"""Tier 1, plant core (eq. 14, DESIGN.md §2): rest on a level surface, eq. 14 on a tilted
-cell, energy, step-size independence, an independent Euler cross-check, barriers that cannot
-be tunnelled, exits, Coulomb stiction.
+"""Tier 1, plant core (eq. 14, docs/physics.md): rest on a level surface, eq. 14 on a tilted
+cell, energy, step-size independence, independent Euler cross-checks (of the paper's
+horizontal model and of the 3-D model on a warped cell), barriers that cannot be tunnelled,
+exits, Coulomb stiction (3-D, and the paper's horizontal variant).
 
-Tolerances are stated per test; "exact" means bit-for-bit.
+Tolerances are stated per test; "exact" means bit-for-bit. The closed-form checks of the 3-D
+model (walls, creases, flight, moving surface, disks) are in test_physics.py.
 """
 from __future__ import annotations
 
@@ -69,10 +71,12 @@ def test_viscous_friction_closed_form():
     assert s.x[0] == pytest.approx(10.0 + 3.0 * (1 - np.exp(-1.0)) / 0.5, abs=1e-12)
 
 
-def test_frictionless_cell_with_barriers_conserves_energy():
-    # tilt along x only: an impact reverses vx or vy and leaves ż = gx·vx unchanged in size
-    m = P.PlantModel(Grid(1, 1, 2.0, 1.5), P.PlantParams(b=0.0))
-    Z = separable_heights([0.3], [0.0], 1, 1) + 0.5
+@pytest.mark.parametrize("model, dz2", [("paper", 0.0), ("physical", 0.0), ("physical", 0.25)])
+def test_frictionless_cell_with_barriers_conserves_energy(model, dz2):
+    # tilt along x only: the paper's flip of vx or vy leaves ż = gx·vx unchanged in size; the
+    # 3-D impact conserves energy on a two-axis tilt as well
+    m = P.PlantModel(Grid(1, 1, 2.0, 1.5), P.PlantParams(b=0.0, model=model))
+    Z = separable_heights([0.3], [dz2], 1, 1) + 0.5
     s = P.initial_state(m, [0.3, 1.0, 1.9], [0.2, 0.7, 1.4], [1.3, -0.4, 0.0], [0.9, 2.1, -3.0])
     E0 = P.energy(m, Z, s)
     worst = 0.0
@@ -90,29 +94,32 @@ _Z32 = _Z32 - _Z32.min()
 _X0 = ([0.5, 3.1, 5.5, 1.0], [0.5, 3.3, 1.2, 3.9], [1.0, -2.0, 0.3, 0.0], [0.2, 1.5, -1.0, -3.0])
 
 
-def _run(h, T):
-    m = P.PlantModel(_G32, P.PlantParams(b=0.1))
+def _run(h, T, model="physical"):
+    m = P.PlantModel(_G32, P.PlantParams(b=0.1, model=model))
     s = P.initial_state(m, *_X0)
     for k in range(int(round(T / h))):
         P.step(m, s, _Z32, k * h, h)
     return s
 
 
-def test_event_driven_result_does_not_depend_on_the_step():
-    # 30 s with ~100 cell crossings and ~16 impacts; the closed form is exact between events,
-    # so the final state agrees across h = 0.001 .. 30 to 1e-9 (observed ~5e-12)
-    ref = _run(0.001, 30.0)
+@pytest.mark.parametrize("model", ["paper", "physical"])
+def test_event_driven_result_does_not_depend_on_the_step(model):
+    # 30 s with ~100 cell crossings and ~16 impacts (and flights over the ridges in the 3-D
+    # model); the closed form is exact between events, so the final state agrees across
+    # h = 0.001 .. 30 to 1e-9 (observed ~5e-12)
+    ref = _run(0.001, 30.0, model)
     assert ref.events > 50 and ref.impacts > 5
     for h in (0.01, 0.1, 1.0, 30.0):
-        s = _run(h, 30.0)
+        s = _run(h, 30.0, model)
         np.testing.assert_allclose(_state_vector(s), _state_vector(ref), rtol=0, atol=1e-9)
 
 
-def test_against_independent_semi_implicit_euler():
-    # one object, 5 s, a crossing and an impact; first-order Euler with reflection at walls.
-    # Error at 1e-5 s observed 4.8e-6: bound 2e-5, and it must shrink ~10x from 1e-4 s.
+def test_paper_model_against_independent_semi_implicit_euler():
+    # the paper's horizontal model (crossings keep the horizontal velocity, walls flip one
+    # component): one object, 5 s, a crossing and an impact; first-order Euler with reflection
+    # at walls. Error at 1e-5 s observed 4.8e-6: bound 2e-5, and it must shrink ~10x from 1e-4 s.
     x0, y0, vx0, vy0, T = 0.5, 3.3, 1.0, 1.5, 5.0
-    m = P.PlantModel(_G32, P.PlantParams(b=0.1))
+    m = P.PlantModel(_G32, P.PlantParams(b=0.1, model="paper"))
     s = P.initial_state(m, [x0], [y0], [vx0], [vy0])
     P.step(m, s, _Z32, 0.0, T)
     assert s.events >= 3 and s.impacts >= 1
@@ -168,10 +175,11 @@ def test_no_tunnelling_at_huge_steps(mask):
             assert s.impacts > 0
 
 
-def test_warped_cell_result_does_not_depend_on_the_step():
+@pytest.mark.parametrize("model", ["paper", "physical"])
+def test_warped_cell_result_does_not_depend_on_the_step(model):
     # internal steps of h_max = 1e-3 on a non-flat cell: one call of 1 s equals 1000 calls
     # of 1 ms (to 1e-12; the same internal steps), i.e. no time is lost per call
-    m = P.PlantModel(Grid(1, 1, 10.0, 10.0), P.PlantParams(b=0.0))
+    m = P.PlantModel(Grid(1, 1, 10.0, 10.0), P.PlantParams(b=0.0, model=model))
     Zw = np.array([[0.0, 0.0], [0.0, 1.0]])
     a = P.initial_state(m, [5.0], [5.0], [1.0], [0.0])
     P.step(m, a, Zw, 0.0, 1.0)
@@ -225,12 +233,16 @@ def test_exit_not_on_the_outline_is_refused():
         P.PlantModel(g, P.PlantParams(), (P.Exit(2, 1, "N"),))  # C(2,2) lies north
 
 
+@pytest.mark.parametrize("model", ["physical", "paper"])
 @pytest.mark.parametrize("slope, moves", [(0.29, False), (0.30, False), (0.31, True), (0.6, True)])
-def test_coulomb_stiction(slope, moves):
-    # mu_s = 0.3, mu_k = 0.2: at rest while |grad z| <= mu_s; above, from rest along the
-    # gradient a = g s/(1+s²) - mu_k g/sqrt(1+s²) and x - x0 = a t²/2 (1e-12)
+def test_coulomb_stiction(slope, moves, model):
+    # mu_s = 0.3, mu_k = 0.2: at rest while |grad z| = tan(alpha) <= mu_s; above it slides
+    # down the fall line with g(sin a - mu_k cos a) along the incline, i.e. horizontally
+    # a = g (s - mu_k)/(1 + s²) (2.885 at s = 0.6); the paper model's mu_k·g·cos(a) along the
+    # horizontal velocity gives g s/(1+s²) - mu_k g/sqrt(1+s²) (2.646). x - x0 = a t²/2 (1e-12)
     mu_s, mu_k, gr, t = 0.3, 0.2, 9.81, 0.5
-    m = P.PlantModel(Grid(1, 1, 10.0, 10.0), P.PlantParams(g=gr, b=0.0, mu_s=mu_s, mu_k=mu_k))
+    m = P.PlantModel(Grid(1, 1, 10.0, 10.0),
+                     P.PlantParams(g=gr, b=0.0, mu_s=mu_s, mu_k=mu_k, model=model))
     Z = separable_heights([slope * 10.0], [0.0], 1, 1) + 5.0
     s = P.initial_state(m, [1.0], [5.0])
     for k in range(5):
@@ -238,20 +250,24 @@ def test_coulomb_stiction(slope, moves):
     if not moves:
         assert s.x[0] == 1.0 and s.vx[0] == 0.0
     else:
-        a = gr * slope / (1 + slope ** 2) - mu_k * gr / np.sqrt(1 + slope ** 2)
+        alpha = np.arctan(slope)
+        a = gr * (np.sin(alpha) - mu_k * np.cos(alpha)) * np.cos(alpha)
+        if model == "paper":
+            a = gr * slope / (1 + slope ** 2) - mu_k * gr / np.sqrt(1 + slope ** 2)
         assert s.x[0] - 1.0 == pytest.approx(0.5 * a * t * t, abs=1e-12)
         assert s.vx[0] == pytest.approx(a * t, abs=1e-12)
     assert s.y[0] == 5.0
 
 
 def test_coulomb_friction_stops_a_sliding_object_on_a_level_cell():
-    # v0 = 1, deceleration mu_k g: stops after v0²/(2 mu_k g) and stays (1e-9)
+    # v0 = 1, deceleration mu_k g: stops after v0²/(2 mu_k g) and stays (1e-12; the 3-D model
+    # ends its last internal step at the stop)
     m = P.PlantModel(Grid(1, 1, 10.0, 10.0), P.PlantParams(b=0.0, mu_s=0.3, mu_k=0.2))
     s = P.initial_state(m, [1.0], [5.0], [1.0], [0.0])
     for k in range(20):
         P.step(m, s, np.zeros((2, 2)), k * 0.1, 0.1)
     assert s.vx[0] == 0.0
-    assert s.x[0] - 1.0 == pytest.approx(1.0 / (2 * 0.2 * 9.81), abs=1e-3 * 0.5 + 1e-9)
+    assert s.x[0] - 1.0 == pytest.approx(1.0 / (2 * 0.2 * 9.81), abs=1e-12)
 
 
 def test_bad_positions_and_params():
@@ -266,25 +282,31 @@ def test_bad_positions_and_params():
             P.PlantParams(**kw)
 
 
-def test_warped_cell_against_independent_euler():
-    # bilinear patch (non-planarity 0.7), b = 0.1, 1 s, no wall reached. The plant freezes the
-    # gradient over internal steps of h_max = 1 ms (first order): observed 1.3e-4 against a
-    # 1e-5 s semi-implicit Euler on the bilinear gradient; bound 3e-4.
+@pytest.mark.parametrize("model", ["physical", "paper"])
+def test_warped_cell_against_independent_euler(model):
+    # bilinear patch (non-planarity 0.7), b = 0.1, 1 s, no wall reached. Reference: a 1e-5 s
+    # semi-implicit Euler of the hand-derived equation a = -(g + vᵀHv)·∇f/(1 + |∇f|²) - c·v,
+    # vᵀHv = 2·f_xy·vx·vy (the paper model omits vᵀHv). The 3-D model integrates with RK4
+    # (observed 5e-6, Euler's own error): bound 3e-5; the paper model freezes the gradient over
+    # 1 ms (first order, observed 1.3e-4): bound 3e-4.
     W = L = 4.0
     Zw = np.array([[0.0, 0.3], [0.2, 1.2]])
-    m = P.PlantModel(Grid(1, 1, W, L), P.PlantParams(b=0.1, h_max=1e-3))
+    m = P.PlantModel(Grid(1, 1, W, L), P.PlantParams(b=0.1, h_max=1e-3, model=model))
     s = P.initial_state(m, [1.5], [2.0], [0.5], [0.0])
     P.step(m, s, Zw, 0.0, 1.0)
     z1, z2, z3, z4 = 0.0, 0.2, 1.2, 0.3
+    fxy = (z1 - z2 + z3 - z4) / (W * L) if model == "physical" else 0.0
     x, y, vx, vy, dt = 1.5, 2.0, 0.5, 0.0, 1e-5
     for _ in range(100000):
         u, v = x / W, y / L
         gx = ((z2 - z1) * (1 - v) + (z3 - z4) * v) / W
         gy = ((z4 - z1) * (1 - u) + (z3 - z2) * u) / L
         den = 1.0 + gx * gx + gy * gy
-        vx += dt * (-9.81 * gx / den - 0.1 * vx)
-        vy += dt * (-9.81 * gy / den - 0.1 * vy)
+        geff = 9.81 + 2 * fxy * vx * vy
+        vx += dt * (-geff * gx / den - 0.1 * vx)
+        vy += dt * (-geff * gy / den - 0.1 * vy)
         x += dt * vx
         y += dt * vy
     assert s.events == 0
-    np.testing.assert_allclose(_state_vector(s), [x, y, vx, vy], rtol=0, atol=3e-4)
+    tol = 3e-5 if model == "physical" else 3e-4
+    np.testing.assert_allclose(_state_vector(s), [x, y, vx, vy], rtol=0, atol=tol)

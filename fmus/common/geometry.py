@@ -125,11 +125,34 @@ class Grid:
         cj = np.clip(np.floor(np.asarray(y, float) / self.L).astype(np.intp), 0, self.m - 1)
         return ci, cj
 
-    def inside(self, x, y) -> np.ndarray:
-        """True where a floor point lies on a present cell (closed cells)."""
+    def locate_present(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """0-based cell indices of floor points, preferring a present cell on a cell line.
+
+        A point on the line between a present and an absent cell (or on a corner shared with
+        one) belongs to the present cell; elsewhere this is :meth:`locate`. The plant and the
+        controller both attribute objects with this rule, so their occupancies agree.
+        """
         x = np.asarray(x, float)
         y = np.asarray(y, float)
         ci, cj = self.locate(x, y)
+        bad = ~self.mask[ci, cj]
+        if bad.any():
+            # candidates: the cells whose closure holds the point (floor and ceil - 1 indices)
+            ci2 = np.clip(np.ceil(x / self.W).astype(np.intp) - 1, 0, self.n - 1)
+            cj2 = np.clip(np.ceil(y / self.L).astype(np.intp) - 1, 0, self.m - 1)
+            for a, b in ((ci2, cj), (ci, cj2), (ci2, cj2)):
+                fix = bad & self.mask[a, b]
+                ci = np.where(fix, a, ci)
+                cj = np.where(fix, b, cj)
+                bad &= ~fix
+        return ci, cj
+
+    def inside(self, x, y) -> np.ndarray:
+        """True where a floor point lies on a present cell (closed cells: a point on the edge
+        of a present cell is inside, also where the other side is an absent cell)."""
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        ci, cj = self.locate_present(x, y)
         in_box = (x >= 0) & (x <= self.n * self.W) & (y >= 0) & (y <= self.m * self.L)
         return in_box & self.mask[ci, cj]
 

@@ -131,7 +131,7 @@ def occupied(grid: Grid, x, y, active=None) -> tuple[np.ndarray, np.ndarray]:
     if active is not None:
         act = np.asarray(active, bool)
         x, y = x[act], y[act]
-    ci, cj = grid.locate(x, y)
+    ci, cj = grid.locate_present(x, y)  # the plant's rule for points on cell lines
     cols = np.zeros(grid.n, dtype=bool)
     rows = np.zeros(grid.m, dtype=bool)
     cols[ci] = True

@@ -19,13 +19,19 @@ def plant_structure_model(structure: dict, W: float = 1.0, L: float = 1.0,
     return core.PlantModel(grid, params or core.PlantParams(), exits)
 
 
+def _code(names: tuple, value) -> int:
+    """Integer code of a named choice given by name or already as its code."""
+    return names.index(value) if isinstance(value, str) else int(value)
+
+
 class PlantBlock(Block):
     """Objects on the surface: inputs node heights z[Ia,Ja], outputs object states."""
 
     model_name = "MorphsurfPlant"
-    description = ("Point masses on a morphing surface of flat cells tilted by actuators "
-                   "(bilinear patch where cells are not flat), viscous/Coulomb friction, "
-                   "elastic barriers on the outline, exits.")
+    description = ("Point masses or disks on a morphing surface of flat cells tilted by "
+                   "actuators (bilinear patch where cells are not flat), in 3-D: viscous/Coulomb "
+                   "friction along the sliding velocity, walls and creases with restitution, "
+                   "flight over ridges, a moving surface, collisions, exits; or the paper's model.")
 
     def __init__(self, structure: dict):
         super().__init__(structure)
@@ -45,7 +51,22 @@ class PlantBlock(Block):
         self.add("mu_s", "parameter", p.get("mu_s", d.mu_s), "one", "static Coulomb friction coefficient (0: none)")
         self.add("mu_k", "parameter", p.get("mu_k", d.mu_k), "one", "kinetic Coulomb friction coefficient (0: none)")
         self.add("h_max", "parameter", p.get("h_max", d.h_max), "time",
-                 "largest internal step on non-flat cells or with Coulomb friction")
+                 "largest internal step on warped or moving cells, with Coulomb friction, in flight")
+        self.add("model", "parameter", _code(core.MODELS, p.get("model", d.model)), None,
+                 "plant model: 0 physical (3-D), 1 the paper's eq. 14 (horizontal)", kind="integer")
+        self.add("crease", "parameter", _code(core.CREASES, p.get("crease", d.crease)), None,
+                 "concave creases: 0 smooth (speed kept), 1 inelastic (normal part lost)",
+                 kind="integer")
+        self.add("moving_surface", "parameter", int(p.get("moving_surface", d.moving_surface)), None,
+                 "1: heights move linearly over a step (their rate acts on the objects); 0: held",
+                 kind="integer")
+        self.add("restitution", "parameter", p.get("restitution", d.restitution), "one",
+                 "normal restitution of wall impacts and object collisions (1: elastic)")
+        self.add("landing_restitution", "parameter",
+                 p.get("landing_restitution", d.landing_restitution), "one",
+                 "normal restitution when a flying object lands (0: lands and slides)")
+        self.add("radius", "parameter", p.get("radius", d.radius), "length",
+                 "object radius (0: points); disks collide with walls and each other")
         x0 = structure.get("x0") or [None] * K
         y0 = structure.get("y0") or [None] * K
         if len(x0) != K or len(y0) != K:
@@ -86,11 +107,22 @@ class PlantBlock(Block):
         pos = dict(lo=0.0, lo_open=True)
         W = self.param(buf, "W", **pos)
         L = self.param(buf, "L", **pos)
-        params = core.PlantParams(
-            g=self.param(buf, "g", **pos), b=self.param(buf, "b", lo=0.0),
-            mass=self.param(buf, "mass", **pos), mu_s=self.param(buf, "mu_s", lo=0.0),
-            mu_k=self.param(buf, "mu_k", lo=0.0), h_max=self.param(buf, "h_max", **pos))
-        self.model = plant_structure_model(self.structure, W, L, params)
+        try:
+            params = core.PlantParams(
+                g=self.param(buf, "g", **pos), b=self.param(buf, "b", lo=0.0),
+                mass=self.param(buf, "mass", **pos), mu_s=self.param(buf, "mu_s", lo=0.0),
+                mu_k=self.param(buf, "mu_k", lo=0.0), h_max=self.param(buf, "h_max", **pos),
+                model=core.MODELS[self.param(buf, "model", lo=0, hi=len(core.MODELS) - 1,
+                                             integer=True)],
+                crease=core.CREASES[self.param(buf, "crease", lo=0, hi=len(core.CREASES) - 1,
+                                               integer=True)],
+                moving_surface=bool(self.param(buf, "moving_surface", lo=0, hi=1, integer=True)),
+                restitution=self.param(buf, "restitution", lo=0.0, hi=1.0),
+                landing_restitution=self.param(buf, "landing_restitution", lo=0.0, hi=1.0),
+                radius=self.param(buf, "radius", lo=0.0))
+            self.model = plant_structure_model(self.structure, W, L, params)
+        except ValueError as e:
+            raise BlockError(str(e)) from None
         try:
             self.state = core.initial_state(
                 self.model, buf[self.group("x0")], buf[self.group("y0")],
@@ -106,6 +138,8 @@ class PlantBlock(Block):
         self._imax = self.index("max_nonplanarity")
         self._iimp = self.index("impacts")
         self.Z[self._ia, self._ja] = buf[self._zs]
+        self.Z0 = self.Z.copy()
+        self._moving = params.moving_surface and not params.paper
         self._write(buf)
 
     def initial_dependencies(self) -> dict[int, list[int] | None]:
@@ -134,8 +168,12 @@ class PlantBlock(Block):
         return deps
 
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
+        # the heights given are those at t + h (the actuators stepped first); with a moving
+        # surface the plant interpolates from the heights it had at t
+        if self._moving:
+            self.Z0, self.Z = self.Z, self.Z0
         self.Z[self._ia, self._ja] = buf[self._zs]
-        core.step(self.model, self.state, self.Z, t, h)
+        core.step(self.model, self.state, self.Z, t, h, self.Z0 if self._moving else None)
         self._write(buf)
 
     def _write(self, buf: np.ndarray) -> None:
@@ -144,7 +182,7 @@ class PlantBlock(Block):
         buf[o["y"]] = s.y
         buf[o["vx"]] = s.vx
         buf[o["vy"]] = s.vy
-        buf[o["z"]] = core.surface_height(self.model, self.Z, s.x, s.y, s.ci, s.cj)
+        buf[o["z"]] = np.where(s.fly, s.z, core.surface_height(self.model, self.Z, s.x, s.y, s.ci, s.cj))
         buf[o["delivered"]] = ~s.active
         buf[o["t_delivered"]] = np.where(s.active, -1.0, s.t_delivered)
         npl = non_planarity(self.Z)[self._ci, self._cj]

@@ -1,14 +1,14 @@
-"""Object dynamics on the morphing surface (paper §3.2, DESIGN.md §2): pure numpy core.
+"""Object dynamics on the morphing surface (paper §3.2; docs/physics.md): pure numpy core.
 
-Point masses under a = -g·∇z/(1 + |∇z|²) - (b/m)·v on the bilinear patch of each cell (the
-paper's plane on a flat cell), elastic barriers along the outline of the present cells,
-exit segments, optional Coulomb friction with stiction. Integration is event-driven: on a
-flat cell the motion between cell-line crossings has a closed form, crossing times are found
-by bracketed Newton, so the result is exact (to round-off) at any communication step and no
-object can tunnel through a barrier.
+Point masses (optionally disks of a radius) on the bilinear patch of each cell, in 3-D:
+gravity with the surface's curvature and vertical motion in the normal force, viscous and
+Coulomb friction along the 3-D sliding velocity, walls and creases handled in 3-D with a
+stated restitution, flight over ridges, exits. ``PlantParams(model="paper")`` gives the
+paper's horizontal model. One event loop calls a small function per effect.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,9 +16,14 @@ import numpy as np
 from ..common.geometry import GeometryError, Grid, patch_gradient, patch_height
 
 __all__ = ["PlantParams", "Exit", "PlantModel", "PlantState", "initial_state", "step",
-           "accelerations", "surface_height", "energy"]
+           "accelerations", "surface_height", "energy", "MODELS", "CREASES"]
 
 _SIDES = {"W": (0, -1), "E": (0, +1), "S": (1, -1), "N": (1, +1)}
+#: plant models: "physical" (3-D, this module's default) and "paper" (eq. 14 as published)
+MODELS = ("physical", "paper")
+#: concave-crease laws: "smooth" (limit of a small fillet: speed kept, energy conserved),
+#: "inelastic" (the velocity component normal to the new cell is lost)
+CREASES = ("smooth", "inelastic")
 
 
 @dataclass(frozen=True)
@@ -30,19 +35,40 @@ class PlantParams:
     g : float
         Gravity [length/s²] (9.81 in SI; the paper's runs used 9.81 with lengths in cm).
     b : float
-        Viscous friction coefficient [kg/s] (the paper's b_f); acceleration term (b/m)·v.
+        Viscous friction coefficient [kg/s] (the paper's b_f): force -b·v along the sliding
+        velocity, acceleration term (b/m)·v.
     mass : float
         Object mass [kg].
     mu_s, mu_k : float
         Static and kinetic Coulomb friction coefficients; 0 disables Coulomb friction.
     h_max : float
-        Largest internal step [s] where the closed form is not exact (non-flat cells,
-        Coulomb friction); flat cells with viscous friction use the whole step.
+        Largest internal step [s] where the motion has no closed form (warped or moving
+        cells, Coulomb friction, flight); flat static cells with viscous friction use the
+        whole step.
     flat_tol : float
-        A cell counts as flat when |Z1 - Z2 + Z3 - Z4| <= flat_tol [length].
+        A cell counts as flat when |Z1 - Z2 + Z3 - Z4| <= flat_tol·max(W, L) (relative).
     rest_length : float
-        An object on a wall or in a crease between cells whose next excursion v²/(2|a|)
-        would be shorter than this [length] comes to rest there (ends Zeno bouncing).
+        Relative to min(W, L): an object on a wall or in a crease whose next excursion
+        v²/(2|a|) would be shorter than rest_length·min(W, L) comes to rest there (ends Zeno
+        bouncing); a flight or rebound lower than that is not started.
+    model : str
+        "physical" (default) or "paper": the paper's eq. 14 with Coulomb friction along the
+        horizontal velocity, walls that flip one horizontal component, crossings that keep
+        the horizontal velocity, no curvature term, no flight, heights held over a step.
+    restitution : float
+        Normal restitution of wall impacts and object collisions (1: elastic, the paper's
+        barrier; energy is conserved at 1).
+    landing_restitution : float
+        Normal restitution when a flying object lands (0: it lands and slides).
+    crease : str
+        Concave-crease law, one of :data:`CREASES` (physical model only).
+    radius : float
+        Object radius [length]; 0: points. Disks collide with walls at their radius, with
+        each other (restitution ``restitution``), and leave only through exits they fit.
+    moving_surface : bool
+        Physical model: heights are interpolated linearly within a step from the start and
+        end heights given to :func:`step`, so the surface's vertical velocity and its
+        changes act on the objects. False: the end heights are held over the step.
     """
 
     g: float = 9.81
@@ -51,20 +77,34 @@ class PlantParams:
     mu_s: float = 0.0
     mu_k: float = 0.0
     h_max: float = 1e-3
-    flat_tol: float = 1e-9
-    rest_length: float = 1e-9
+    flat_tol: float = 1e-11
+    rest_length: float = 1e-6
+    model: str = "physical"
+    restitution: float = 1.0
+    landing_restitution: float = 0.0
+    crease: str = "smooth"
+    radius: float = 0.0
+    moving_surface: bool = True
 
     def __post_init__(self):
         for name in ("g", "mass", "h_max"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
-        for name in ("b", "mu_s", "mu_k", "flat_tol", "rest_length"):
+        for name in ("b", "mu_s", "mu_k", "flat_tol", "rest_length", "radius"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        for name in ("restitution", "landing_restitution"):
+            v = getattr(self, name)
+            if not (0.0 <= v <= 1.0):
+                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
         if self.mu_k > self.mu_s:
             raise ValueError(f"mu_k ({self.mu_k}) must not exceed mu_s ({self.mu_s})")
+        if self.model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
+        if self.crease not in CREASES:
+            raise ValueError(f"crease must be one of {CREASES}, got {self.crease!r}")
 
     @property
     def c(self) -> float:
@@ -74,6 +114,10 @@ class PlantParams:
     @property
     def coulomb(self) -> bool:
         return self.mu_s > 0 or self.mu_k > 0
+
+    @property
+    def paper(self) -> bool:
+        return self.model == "paper"
 
 
 @dataclass(frozen=True)
@@ -90,22 +134,34 @@ class Exit:
 
 @dataclass(frozen=True, eq=False)
 class PlantModel:
-    """Structure and parameters of a plant: grid, physics, exits (validated)."""
+    """Structure and parameters of a plant: grid, physics, exits (validated).
+
+    Holds the absolute tolerances (scaled to the cell size) and, per cell, the bounds an
+    object's centre may reach: the cell lines, moved inwards by the radius on the outline.
+    """
 
     grid: Grid
     params: PlantParams = PlantParams()
     exits: tuple[Exit, ...] = ()
     _exit_table: dict = field(init=False, repr=False)
     pad: np.ndarray = field(init=False, repr=False)
+    bounds: tuple = field(init=False, repr=False)
+    flat_tol: float = field(init=False, repr=False)
+    rest_length: float = field(init=False, repr=False)
 
     def __post_init__(self):
         table: dict[tuple[int, int, str], list[tuple[float, float]]] = {}
-        pad = self.grid.padded_mask()
+        g = self.grid
+        pad = g.padded_mask()
         object.__setattr__(self, "pad", pad)
+        r = self.params.radius
+        if r > 0 and 2 * r >= min(g.W, g.L):
+            raise GeometryError(f"radius ({r:g}) must be less than half the cell size "
+                                f"min(W, L) = {min(g.W, g.L):g}")
         for k, e in enumerate(self.exits):
             if e.side not in _SIDES:
                 raise GeometryError(f"exits[{k}].side must be one of W, E, S, N, got {e.side!r}")
-            self.grid.check_cell(e.I, e.J, what=f"exits[{k}] cell")
+            g.check_cell(e.I, e.J, what=f"exits[{k}] cell")
             if not (0.0 <= e.lo < e.hi <= 1.0):
                 raise GeometryError(f"exits[{k}] needs 0 <= lo < hi <= 1, got {e.lo}, {e.hi}")
             axis, d = _SIDES[e.side]
@@ -116,16 +172,31 @@ class PlantModel:
                     f"(C({ni},{nj}) is a present cell)")
             table.setdefault((e.I - 1, e.J - 1, e.side), []).append((e.lo, e.hi))
         object.__setattr__(self, "_exit_table", table)
+        i = np.arange(g.n)[:, None] * np.ones((1, g.m))
+        j = np.ones((g.n, 1)) * np.arange(g.m)[None, :]
+        core = pad[1:-1, 1:-1]
+        lo_x = i * g.W + r * ~pad[:-2, 1:-1]
+        hi_x = (i + 1) * g.W - r * ~pad[2:, 1:-1]
+        lo_y = j * g.L + r * ~pad[1:-1, :-2]
+        hi_y = (j + 1) * g.L - r * ~pad[1:-1, 2:]
+        del core
+        object.__setattr__(self, "bounds", (lo_x, hi_x, lo_y, hi_y))
+        object.__setattr__(self, "flat_tol", self.params.flat_tol * max(g.W, g.L))
+        object.__setattr__(self, "rest_length", self.params.rest_length * min(g.W, g.L))
 
-    def is_exit(self, i: int, j: int, side: str, frac: float) -> bool:
-        """True if the point at fraction ``frac`` of side ``side`` of 0-based cell (i, j) is open."""
-        return any(lo <= frac <= hi for lo, hi in self._exit_table.get((i, j, side), ()))
+    def is_exit(self, i: int, j: int, side: str, frac: float, margin: float = 0.0) -> bool:
+        """True if the point at fraction ``frac`` of side ``side`` of 0-based cell (i, j) is
+        open, with ``margin`` (a fraction of the side) free on both sides of it."""
+        return any(lo <= frac - margin and frac + margin <= hi
+                   for lo, hi in self._exit_table.get((i, j, side), ()))
 
 
 @dataclass
 class PlantState:
     """Object states, arrays of length K. ``ci``/``cj`` are the 0-based cell each object is in
-    (kept explicitly, so an object on a cell line is never ambiguous)."""
+    (kept explicitly, so an object on a cell line is never ambiguous). A flying object
+    (``fly``) has its own height ``z`` and vertical velocity ``vz``; ``zdot`` holds the node
+    rates of the last step (the surface's vertical velocity), None before the first."""
 
     x: np.ndarray
     y: np.ndarray
@@ -135,19 +206,37 @@ class PlantState:
     cj: np.ndarray
     active: np.ndarray
     t_delivered: np.ndarray
+    fly: np.ndarray = None
+    z: np.ndarray = None
+    vz: np.ndarray = None
+    zdot: np.ndarray | None = None
     events: int = 0
     impacts: int = 0
+    flights: int = 0
+    collisions: int = 0
+
+    def __post_init__(self):
+        if self.fly is None:
+            self.fly = np.zeros(self.x.shape, dtype=bool)
+        if self.z is None:
+            self.z = np.zeros(self.x.shape)
+        if self.vz is None:
+            self.vz = np.zeros(self.x.shape)
 
     def copy(self) -> "PlantState":
         return PlantState(*(getattr(self, f).copy() for f in
-                            ("x", "y", "vx", "vy", "ci", "cj", "active", "t_delivered")),
-                          events=self.events, impacts=self.impacts)
+                            ("x", "y", "vx", "vy", "ci", "cj", "active", "t_delivered", "fly",
+                             "z", "vz")),
+                          zdot=None if self.zdot is None else self.zdot.copy(),
+                          events=self.events, impacts=self.impacts, flights=self.flights,
+                          collisions=self.collisions)
 
 
 def initial_state(model: PlantModel, x, y, vx=None, vy=None) -> PlantState:
     """Objects at floor positions (x, y), at rest unless velocities are given.
 
-    Raises GeometryError naming the object when a position is not on a present cell.
+    Raises GeometryError naming the object when a position is not on a present cell. Disks
+    (radius > 0) closer than their radius to the outline are moved inwards to touch it.
     """
     x = np.array(x, dtype=float, ndmin=1)
     y = np.array(y, dtype=float, ndmin=1)
@@ -165,16 +254,12 @@ def initial_state(model: PlantModel, x, y, vx=None, vy=None) -> PlantState:
         k = int(bad[0])
         raise GeometryError(
             f"obj[{k + 1}] at ({x[k]:g}, {y[k]:g}) is not on a present cell of S({g.n},{g.m})")
-    ci, cj = g.locate(x, y)
-    # a point on the line between a present and an absent cell belongs to the present one
-    for k in np.flatnonzero(~g.mask[ci, cj]):
-        for i2 in {ci[k], min(max(int(np.ceil(x[k] / g.W)) - 1, 0), g.n - 1)}:
-            for j2 in {cj[k], min(max(int(np.ceil(y[k] / g.L)) - 1, 0), g.m - 1)}:
-                if g.mask[i2, j2]:
-                    ci[k], cj[k] = i2, j2
+    ci, cj = g.locate_present(x, y)
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    x = np.clip(x, lo_x[ci, cj], hi_x[ci, cj])
+    y = np.clip(y, lo_y[ci, cj], hi_y[ci, cj])
     return PlantState(x, y, vx, vy, ci.astype(np.intp), cj.astype(np.intp),
                       np.ones(x.shape, dtype=bool), np.full(x.shape, np.nan))
-
 
 # --- closed form on one cell ------------------------------------------------------------------
 # Callers run under np.errstate(all="ignore"): infinities from vanishing accelerations are
@@ -273,200 +358,913 @@ def _crossing(p0, v0, a, c, lo_b, hi_b, tau):
 
 
 # --- accelerations ----------------------------------------------------------------------------
+
+
+# --- the surface over one step ----------------------------------------------------------------
+class _Surface:
+    """Node heights over one step: Z(t) = Z0 + Zd·(t - t0) (Zd = 0: held)."""
+
+    __slots__ = ("Z0", "Zd", "t0", "moving", "cell_moving")
+
+    def __init__(self, Z0, Zd, t0):
+        self.Z0, self.Zd, self.t0 = Z0, Zd, t0
+        self.moving = Zd is not None
+        if self.moving:
+            r = Zd != 0.0
+            self.cell_moving = r[:-1, :-1] | r[1:, :-1] | r[1:, 1:] | r[:-1, 1:]
+
+    def corners(self, i, j, t):
+        Z = self.Z0
+        z = [Z[i, j], Z[i + 1, j], Z[i + 1, j + 1], Z[i, j + 1]]
+        if self.moving:
+            d = t - self.t0
+            R = self.Zd
+            z = [z[0] + R[i, j] * d, z[1] + R[i + 1, j] * d, z[2] + R[i + 1, j + 1] * d,
+                 z[3] + R[i, j + 1] * d]
+        return z
+
+    def rates(self, i, j):
+        R = self.Zd
+        return R[i, j], R[i + 1, j], R[i + 1, j + 1], R[i, j + 1]
+
+
+def _uv(model, x, y, i, j):
+    g = model.grid
+    return (x - i * g.W) / g.W, (y - j * g.L) / g.L
+
+
+def _grad(model, surf, x, y, i, j, t):
+    """Floor gradient of the patch under each object at time t, and whether its cell is warped."""
+    g = model.grid
+    z1, z2, z3, z4 = surf.corners(i, j, t)
+    u, v = _uv(model, x, y, i, j)
+    gx, gy = patch_gradient(z1, z2, z3, z4, u, v, g.W, g.L)
+    return gx, gy, np.abs(z1 - z2 + z3 - z4) > model.flat_tol
+
+
+def _rate_at(model, surf, x, y, i, j):
+    """Vertical surface velocity f_t and its floor gradient under each object."""
+    g = model.grid
+    r1, r2, r3, r4 = surf.rates(i, j)
+    u, v = _uv(model, x, y, i, j)
+    gtx, gty = patch_gradient(r1, r2, r3, r4, u, v, g.W, g.L)
+    return patch_height(r1, r2, r3, r4, u, v), gtx, gty
+
+
 def surface_height(model: PlantModel, Z: np.ndarray, x, y, ci, cj) -> np.ndarray:
     """Surface height under floor points in cells (ci, cj), bilinear patch."""
-    g = model.grid
-    u = (x - ci * g.W) / g.W
-    v = (y - cj * g.L) / g.L
+    u, v = _uv(model, x, y, ci, cj)
     return patch_height(Z[ci, cj], Z[ci + 1, cj], Z[ci + 1, cj + 1], Z[ci, cj + 1], u, v)
-
-
-def _gradient(model: PlantModel, Z, x, y, ci, cj):
-    g = model.grid
-    z1, z2, z3, z4 = Z[ci, cj], Z[ci + 1, cj], Z[ci + 1, cj + 1], Z[ci, cj + 1]
-    u = (x - ci * g.W) / g.W
-    v = (y - cj * g.L) / g.L
-    gx, gy = patch_gradient(z1, z2, z3, z4, u, v, g.W, g.L)
-    nonflat = np.abs(z1 - z2 + z3 - z4) > model.params.flat_tol
-    return gx, gy, nonflat
 
 
 def accelerations(model: PlantModel, Z: np.ndarray, state: PlantState):
     """Gravity accelerations (ax, ay) of all objects at their current positions (eq. 14),
-    without friction. Equal to g·cosθ·cos²φ·sinθ and -g·cosθ·cosφ·sinφ on a flat cell."""
-    gx, gy, _ = _gradient(model, Z, state.x, state.y, state.ci, state.cj)
+    without friction, curvature or surface motion: -g·∇z/(1 + |∇z|²), equal to
+    g·cosθ·cos²φ·sinθ and -g·cosθ·cosφ·sinφ on a flat cell."""
+    gx, gy, _ = _grad(model, _Surface(Z, None, 0.0), state.x, state.y, state.ci, state.cj, 0.0)
     den = 1.0 + gx * gx + gy * gy
     return -model.params.g * gx / den, -model.params.g * gy / den
 
 
 def energy(model: PlantModel, Z: np.ndarray, state: PlantState) -> np.ndarray:
-    """Mechanical energy per unit mass of each object: ½|v|² (with ż) + g·z."""
-    gx, gy, _ = _gradient(model, Z, state.x, state.y, state.ci, state.cj)
-    vz = gx * state.vx + gy * state.vy
-    z = surface_height(model, Z, state.x, state.y, state.ci, state.cj)
+    """Mechanical energy per unit mass of each object on a static surface: ½|v|² (with ż) + g·z
+    (a flying object's own height and vertical velocity)."""
+    gx, gy, _ = _grad(model, _Surface(Z, None, 0.0), state.x, state.y, state.ci, state.cj, 0.0)
+    vz = np.where(state.fly, state.vz, gx * state.vx + gy * state.vy)
+    z = np.where(state.fly, state.z, surface_height(model, Z, state.x, state.y, state.ci, state.cj))
     return 0.5 * (state.vx ** 2 + state.vy ** 2 + vz ** 2) + model.params.g * z
+
+
+# --- accelerations while sliding --------------------------------------------------------------
+class _Patch:
+    """The patches under a set of objects over one step: corner heights at the step's start,
+    corner rates (None: static), cell origins; evaluated at any time without re-indexing."""
+
+    __slots__ = ("z", "r", "x0", "y0", "W", "L", "t0")
+
+    def __init__(self, model, surf, i, j, z=None, r=None):
+        g = model.grid
+        self.W, self.L, self.t0 = g.W, g.L, surf.t0
+        self.x0, self.y0 = i * g.W, j * g.L
+        Z = surf.Z0
+        self.z = z if z is not None else (Z[i, j], Z[i + 1, j], Z[i + 1, j + 1], Z[i, j + 1])
+        self.r = r if r is not None else (surf.rates(i, j) if surf.moving else None)
+
+    def take(self, q):
+        out = object.__new__(_Patch)
+        out.W, out.L, out.t0 = self.W, self.L, self.t0
+        out.x0, out.y0 = self.x0[q], self.y0[q]
+        out.z = tuple(c[q] for c in self.z)
+        out.r = None if self.r is None else tuple(c[q] for c in self.r)
+        return out
+
+    def corners(self, T):
+        if self.r is None:
+            return self.z
+        d = T - self.t0
+        return tuple(zc + rc * d for zc, rc in zip(self.z, self.r))
+
+
+def _accel(model, P, x, y, vx, vy, T, hold):
+    """Horizontal acceleration without the viscous term, and the effective gravity.
+
+    Physical model: the normal force carries g_eff = g + vᵀHv + 2∇f_t·v (curvature of the
+    patch, surface motion), so a = -g_eff·∇f/(1 + |∇f|²); Coulomb friction μN along the 3-D
+    sliding velocity (v, ∇f·v). ``hold`` (bit 1: on an x-line, bit 2: on a y-line) puts the
+    object on a line: only the line's slope acts along it (on both: at rest in a corner)."""
+    p = model.params
+    z1, z2, z3, z4 = P.corners(T)
+    u = (x - P.x0) / P.W
+    v = (y - P.y0) / P.L
+    w = z1 - z2 + z3 - z4
+    gx = ((z2 - z1) + w * v) / P.W
+    gy = ((z4 - z1) + w * u) / P.L
+    geff = p.g + (2.0 / (P.W * P.L)) * w * vx * vy
+    if P.r is not None:
+        r1, r2, r3, r4 = P.r
+        wr = r1 - r2 + r3 - r4
+        geff = geff + 2.0 * (((r2 - r1) + wr * v) / P.W * vx + ((r4 - r1) + wr * u) / P.L * vy)
+    if hold is not None:
+        gx = np.where(hold & 1, 0.0, gx)
+        gy = np.where(hold & 2, 0.0, gy)
+    den = 1.0 + gx * gx + gy * gy
+    q = geff / den
+    ax = -q * gx
+    ay = -q * gy
+    if p.coulomb:
+        ax, ay = _coulomb_3d(p, gx, gy, den, geff, vx, vy, ax, ay)
+    return ax, ay, geff
+
+
+def _coulomb_3d(p, sx, sy, den, geff, vx, vy, ax, ay):
+    """Kinetic friction μ_k·N along the 3-D sliding velocity (N = g_eff·cosα per unit mass,
+    horizontal part μ_k·N·v/|v_3D|); from rest stiction holds while the slope <= μ_s."""
+    vz = sx * vx + sy * vy
+    sp = np.sqrt(vx * vx + vy * vy + vz * vz)
+    moving = sp > 0
+    N = geff / np.sqrt(den)
+    f = np.where(moving, p.mu_k * N / np.where(moving, sp, 1.0), 0.0)
+    slope = np.sqrt(sx * sx + sy * sy)
+    stuck = ~moving & (slope <= p.mu_s)
+    start = ~moving & ~stuck
+    # from rest: friction opposes the fall line, horizontal part μ_k·g_eff/(1 + s²)
+    fs = np.where(start, p.mu_k * geff / den / np.where(slope > 0, slope, 1.0), 0.0)
+    ax = np.where(stuck, 0.0, ax - f * vx + fs * sx)
+    ay = np.where(stuck, 0.0, ay - f * vy + fs * sy)
+    return ax, ay
+
+
+def _coulomb_paper(p: PlantParams, gx, gy, ax, ay, vx, vy):
+    """The paper model's Coulomb friction: μ_k·g·cosα along the horizontal velocity."""
+    slope = np.sqrt(gx * gx + gy * gy)
+    cos_a = 1.0 / np.sqrt(1.0 + slope * slope)
+    speed = np.hypot(vx, vy)
+    moving = speed > 0
+    fk = p.mu_k * p.g * cos_a
+    ux = np.where(moving, vx / np.where(moving, speed, 1.0), 0.0)
+    uy = np.where(moving, vy / np.where(moving, speed, 1.0), 0.0)
+    amag = np.hypot(ax, ay)
+    sx = np.where(amag > 0, ax / np.where(amag > 0, amag, 1.0), 0.0)
+    sy = np.where(amag > 0, ay / np.where(amag > 0, amag, 1.0), 0.0)
+    stuck = ~moving & (slope <= p.mu_s)
+    start = ~moving & ~stuck
+    ax = np.where(moving, ax - fk * ux, np.where(start, ax - fk * sx, 0.0))
+    ay = np.where(moving, ay - fk * uy, np.where(start, ay - fk * sy, 0.0))
+    return ax, ay
+
+
+def _stop(vx0, vy0, vx1, vy1):
+    """Coulomb: an object whose velocity turned against its direction of motion has stopped."""
+    rev = (vx0 * vx1 + vy0 * vy1) < 0
+    return np.where(rev, 0.0, vx1), np.where(rev, 0.0, vy1)
+
+
+def _rk4(model, P, x, y, vx, vy, t, dt, hold):
+    """One classical Runge-Kutta step of the sliding motion on fixed cells (vectorised)."""
+    c = model.params.c
+
+    def f(X, Y, VX, VY, T):
+        ax, ay, _ = _accel(model, P, X, Y, VX, VY, T, hold)
+        return ax - c * VX, ay - c * VY
+
+    a1x, a1y = f(x, y, vx, vy, t)
+    h2 = 0.5 * dt
+    v2x, v2y = vx + h2 * a1x, vy + h2 * a1y
+    a2x, a2y = f(x + h2 * vx, y + h2 * vy, v2x, v2y, t + h2)
+    v3x, v3y = vx + h2 * a2x, vy + h2 * a2y
+    a3x, a3y = f(x + h2 * v2x, y + h2 * v2y, v3x, v3y, t + h2)
+    v4x, v4y = vx + dt * a3x, vy + dt * a3y
+    a4x, a4y = f(x + dt * v3x, y + dt * v3y, v4x, v4y, t + dt)
+    s = dt / 6.0
+    xn = x + s * (vx + 2 * v2x + 2 * v3x + v4x)
+    yn = y + s * (vy + 2 * v2y + 2 * v3y + v4y)
+    vxn = vx + s * (a1x + 2 * a2x + 2 * a3x + a4x)
+    vyn = vy + s * (a1y + 2 * a2y + 2 * a3y + a4y)
+    return xn, yn, vxn, vyn
+
+
+def _accel1(p, W, L, z, r, x, y, vx, vy, d, hold):
+    """:func:`_accel` plus the viscous term for one object, on Python floats (a size-1 numpy
+    expression costs ~1 µs an operation; this whole function costs about as much)."""
+    z1, z2, z3, z4 = z
+    if r is not None:
+        z1, z2, z3, z4 = z1 + r[0] * d, z2 + r[1] * d, z3 + r[2] * d, z4 + r[3] * d
+    u, v = x / W, y / L
+    w = z1 - z2 + z3 - z4
+    gx = ((z2 - z1) + w * v) / W
+    gy = ((z4 - z1) + w * u) / L
+    geff = p.g + 2.0 / (W * L) * w * vx * vy
+    if r is not None:
+        wr = r[0] - r[1] + r[2] - r[3]
+        geff += 2.0 * (((r[1] - r[0]) + wr * v) / W * vx + ((r[3] - r[0]) + wr * u) / L * vy)
+    if hold & 1:
+        gx = 0.0
+    if hold & 2:
+        gy = 0.0
+    den = 1.0 + gx * gx + gy * gy
+    q = geff / den
+    ax, ay = -q * gx, -q * gy
+    if p.coulomb:
+        vz = gx * vx + gy * vy
+        sp = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if sp > 0:
+            f = p.mu_k * geff / math.sqrt(den) / sp
+            ax -= f * vx
+            ay -= f * vy
+        else:
+            slope = math.hypot(gx, gy)
+            if slope <= p.mu_s:
+                return 0.0, 0.0
+            fs = p.mu_k * geff / den / slope
+            ax += fs * gx
+            ay += fs * gy
+    c = p.c
+    return ax - c * vx, ay - c * vy
+
+
+def _rk4_1(model, P, q, x, y, vx, vy, t, dt, hold):
+    """:func:`_rk4` for object q of the patch set P, on Python floats (cell-local coordinates)."""
+    p = model.params
+    z = tuple(float(c[q]) for c in P.z)
+    r = None if P.r is None else tuple(float(c[q]) for c in P.r)
+    x0, y0 = float(P.x0[q]), float(P.y0[q])
+    x, y, d = x - x0, y - y0, t - P.t0
+    W, L = P.W, P.L
+    a1x, a1y = _accel1(p, W, L, z, r, x, y, vx, vy, d, hold)
+    h2 = 0.5 * dt
+    v2x, v2y = vx + h2 * a1x, vy + h2 * a1y
+    a2x, a2y = _accel1(p, W, L, z, r, x + h2 * vx, y + h2 * vy, v2x, v2y, d + h2, hold)
+    v3x, v3y = vx + h2 * a2x, vy + h2 * a2y
+    a3x, a3y = _accel1(p, W, L, z, r, x + h2 * v2x, y + h2 * v2y, v3x, v3y, d + h2, hold)
+    v4x, v4y = vx + dt * a3x, vy + dt * a3y
+    a4x, a4y = _accel1(p, W, L, z, r, x + dt * v3x, y + dt * v3y, v4x, v4y, d + dt, hold)
+    s = dt / 6.0
+    return (x0 + x + s * (vx + 2 * v2x + 2 * v3x + v4x), y0 + y + s * (vy + 2 * v2y + 2 * v3y + v4y),
+            vx + s * (a1x + 2 * a2x + 2 * a3x + a4x), vy + s * (a1y + 2 * a2y + 2 * a3y + a4y))
+
+
+_SCALAR = 4  # up to this many objects on rough cells, RK4 runs on Python floats
+
+
+def _rk4_any(model, P, x, y, vx, vy, t, dt, hold):
+    """RK4 over a set of objects: vectorised, or object by object on floats for a few."""
+    n = x.size
+    if n > _SCALAR:
+        return _rk4(model, P, x, y, vx, vy, t, dt, hold)
+    out = np.empty((4, n))
+    for q in range(n):
+        out[:, q] = _rk4_1(model, P, q, float(x[q]), float(y[q]), float(vx[q]), float(vy[q]),
+                           float(t[q]), float(dt[q]), 0 if hold is None else int(hold[q]))
+    return out[0], out[1], out[2], out[3]
+
+
+def _hermite_root(p0, v0, p1, v1, dt, bound):
+    """First s in [0, 1] where the cubic Hermite interpolant of a step reaches ``bound``."""
+    a0, b0 = p0 - bound, p1 - bound  # h00 + h01 = 1: the shift moves both end values
+    c3 = 2 * a0 + dt * v0 - 2 * b0 + dt * v1
+    c2 = -3 * a0 - 2 * dt * v0 + 3 * b0 - dt * v1
+    c1 = dt * v0
+    r = np.roots([c3, c2, c1, a0]) if c3 != 0 else np.roots([c2, c1, a0])
+    # a start on the bound moving inwards is no crossing: only later roots count then
+    lo = 1e-9 if a0 == 0.0 else -1e-12
+    r = r.real[(np.abs(r.imag) <= 1e-9) & (r.real > lo) & (r.real <= 1 + 1e-12)]
+    return float(min(max(r.min(), 0.0), 1.0)) if r.size else 1.0
 
 
 # --- the step ---------------------------------------------------------------------------------
 def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: float,
-         max_events: int = 100000) -> PlantState:
-    """Advance all objects from t0 to t0 + h on the surface with node heights Z (held).
+         Z0: np.ndarray | None = None, max_events: int = 100000) -> PlantState:
+    """Advance all objects from t0 to t0 + h; ``Z`` are the node heights at t0 + h.
 
-    Modifies ``state`` in place and returns it. Heights ``Z`` have shape (n+1, m+1); values of
-    nodes that do not exist are never read.
+    With ``Z0`` (the heights at t0) and ``moving_surface`` the heights move linearly from Z0
+    to Z over the step (physical model); otherwise ``Z`` is held over the whole step. Modifies
+    ``state`` in place and returns it. Heights have shape (n+1, m+1); values of nodes that do
+    not exist are never read.
     """
     if not h > 0:
         raise ValueError(f"step size must be > 0, got {h!r}")
+    p = model.params
+    h = float(h)
     with np.errstate(all="ignore"):
-        _step(model, state, Z, t0, float(h), max_events)
+        if Z0 is not None and p.moving_surface and not p.paper:
+            surf = _Surface(np.asarray(Z0, float), (np.asarray(Z, float) - Z0) / h, t0)
+            _surface_impulse(model, state, surf, t0, h)
+            state.zdot = surf.Zd
+            if not surf.cell_moving.any():
+                surf = _Surface(np.asarray(Z, float), None, t0)
+        else:
+            surf = _Surface(np.asarray(Z, float), None, t0)
+            state.zdot = None
+        K = state.x.size
+        if p.radius > 0 and K > 1:
+            n = max(1, int(np.ceil(h / p.h_max - 1e-9)))
+            for q in range(n):
+                ta, tb = t0 + h * q / n, t0 + h * (q + 1) / n
+                _run(model, state, surf, ta, tb - ta, max_events)
+                _collide(model, state, surf, tb, tb - ta)
+        else:
+            _run(model, state, surf, t0, h, max_events)
     return state
 
 
-def _step(model: PlantModel, state: PlantState, Z, t0: float, h: float, max_events: int):
-    g = model.grid
-    p = model.params
-    c = p.c
-    W, L = g.W, g.L
-    pad = model.pad
+def _run(model, state, surf, t0, h, max_events):
+    """The event loop: each pass advances every live object to its next event or cap."""
     rem = np.where(state.active, h, 0.0)
-    elapsed = np.zeros_like(rem)
+    el = np.zeros_like(rem)
     for _ in range(max_events):
         live = np.flatnonzero(rem > 0.0)
-        K = live.size
-        if K == 0:
+        if live.size == 0:
             return
-        x, y = state.x[live], state.y[live]
-        vx, vy = state.vx[live], state.vy[live]
-        i, j = state.ci[live], state.cj[live]
-        x_lo, y_lo = i * W, j * L
-        gx, gy, nonflat = _gradient(model, Z, x, y, i, j)
-        den = 1.0 + gx * gx + gy * gy
-        ax = -p.g * gx / den
-        ay = -p.g * gy / den
-        tau = rem[live]
-        capped = nonflat
-        if p.coulomb:
-            ax, ay, vx, vy = _coulomb(p, gx, gy, ax, ay, vx, vy)
-            capped = np.ones_like(nonflat)
-        if capped.any():
-            tau = np.where(capped, np.minimum(tau, p.h_max), tau)
-        _rest(model, Z, pad, x, y, i, j, vx, vy, ax, ay)
-        # both axes at once: positions, velocities, accelerations and bounds stacked
-        P0 = np.concatenate((x, y))
-        V0 = np.concatenate((vx, vy))
-        A = np.concatenate((ax, ay))
-        LO = np.concatenate((x_lo, y_lo))
-        HI = LO + np.concatenate((np.full(K, W), np.full(K, L)))
-        TAU = np.concatenate((tau, tau))
-        tc, sd = _crossing(P0, V0, A, c, LO, HI, TAU)
-        tx, ty = tc[:K], tc[K:]
-        te = np.minimum(np.minimum(tx, ty), tau)
-        Pn, Vn = _advance(P0, V0, A, c, np.concatenate((te, te)))
-        Pn = np.minimum(np.maximum(Pn, LO), HI)  # keep inside the cell against round-off
-        if p.coulomb:
-            Vn[:K], Vn[K:] = _coulomb_stop(vx, vy, Vn[:K], Vn[K:])
-        state.x[live], state.y[live] = Pn[:K], Pn[K:]
-        state.vx[live], state.vy[live] = Vn[:K], Vn[K:]
-        elapsed[live] += te
-        rem[live] -= te
-        ev_x = (tx <= te) & (tx <= ty)
-        ev_y = (ty <= te) & ~ev_x
-        # a step capped at h_max (warped cell, Coulomb friction) continues; only an
-        # uncapped step without an event has used up its time
-        rem[live[~(ev_x | ev_y) & ~capped]] = 0.0
-        for ev, sides, axis in ((ev_x, sd[:K], 0), (ev_y, sd[K:], 1)):
-            for q in np.flatnonzero(ev):
-                k = int(live[q])
-                _cross(model, state, pad, k, axis, int(sides[q]), t0 + elapsed[k])
-                if not state.active[k]:
-                    rem[k] = 0.0
+        fly = state.fly[live]
+        if fly.any():
+            for k in live[fly]:
+                _fly(model, state, surf, int(k), t0, el, rem)
+            live = live[~fly]
+            if live.size == 0:
+                continue
+        _slide(model, state, surf, live, t0, el, rem)
     raise RuntimeError(f"more than {max_events} events in one step of {h} s at t = {t0}")
 
 
-def _open(model, i, j, axis, side, x, y) -> bool:
-    g = model.grid
-    if axis == 0:
-        return model.is_exit(i, j, "E" if side > 0 else "W", (y - j * g.L) / g.L)
-    return model.is_exit(i, j, "N" if side > 0 else "S", (x - i * g.W) / g.W)
-
-
-def _cross(model: PlantModel, s: PlantState, pad, k: int, axis: int, side: int, t: float):
-    """Object k reached a cell line: enter the neighbour, leave through an exit, or bounce."""
-    g = model.grid
-    s.events += 1
-    i, j = int(s.ci[k]), int(s.cj[k])
-    if axis == 0:
-        s.x[k] = (i + (side > 0)) * g.W
-        ni, nj = i + side, j
+def _slide(model, s, surf, live, t0, el, rem):
+    """Advance sliding objects to their next event: closed form on flat static cells with
+    viscous friction, otherwise capped Runge-Kutta (physical) or frozen accelerations (paper)."""
+    p = model.params
+    x, y = s.x[live], s.y[live]
+    vx, vy = s.vx[live], s.vy[live]
+    i, j = s.ci[live], s.cj[live]
+    t = t0 + el[live]
+    if p.paper:
+        gx, gy, nonflat = _grad(model, surf, x, y, i, j, t)
+        den = 1.0 + gx * gx + gy * gy
+        ax, ay = -p.g * gx / den, -p.g * gy / den
+        if p.coulomb:
+            ax, ay = _coulomb_paper(p, gx, gy, ax, ay, vx, vy)
+        hold = _rest(model, surf, x, y, i, j, vx, vy, ax, ay, t)
+        if hold.any():
+            ax = np.where(hold & 1, 0.0, ax)
+            ay = np.where(hold & 2, 0.0, ay)
+        capped = nonflat | p.coulomb
+        _closed(model, s, surf, live, x, y, vx, vy, i, j, ax, ay, capped, t0, el, rem)
+        return
+    P = _Patch(model, surf, i, j)
+    ax, ay, geff = _accel(model, P, x, y, vx, vy, t, None)
+    lift = geff <= 0.0  # the surface curves or accelerates away faster than gravity
+    if lift.any():
+        for q in np.flatnonzero(lift):
+            _launch(model, s, surf, int(live[q]), t[q])
+    hold = _rest(model, surf, x, y, i, j, vx, vy, ax, ay, t)
+    if hold.any():
+        ax, ay, _ = _accel(model, P, x, y, vx, vy, t, hold)
     else:
-        s.y[k] = (j + (side > 0)) * g.L
-        ni, nj = i, j + side
-    if pad[ni + 1, nj + 1]:
-        s.ci[k], s.cj[k] = ni, nj
+        hold = None
+    z1, z2, z3, z4 = P.corners(t)
+    rough = np.abs(z1 - z2 + z3 - z4) > model.flat_tol
+    if p.coulomb:
+        rough[:] = True
+    if surf.moving:
+        rough |= surf.cell_moving[i, j]
+    rough &= ~lift
+    closed = ~rough & ~lift
+    if closed.all():
+        _closed(model, s, surf, live, x, y, vx, vy, i, j, ax, ay, np.zeros(live.size, bool),
+                t0, el, rem)
         return
-    if _open(model, i, j, axis, side, s.x[k], s.y[k]):
-        s.active[k] = False
-        s.t_delivered[k] = t
-        return
-    s.impacts += 1
-    vel = s.vx if axis == 0 else s.vy
-    vel[k] = -vel[k]
+    if closed.any():
+        q = np.flatnonzero(closed)
+        _closed(model, s, surf, live[q], x[q], y[q], vx[q], vy[q], i[q], j[q], ax[q], ay[q],
+                np.zeros(q.size, bool), t0, el, rem)
+    if rough.any():
+        q = np.flatnonzero(rough)
+        _rough(model, s, surf, P.take(q), live[q], x[q], y[q], vx[q], vy[q], i[q], j[q],
+               None if hold is None else hold[q], t[q], el, rem, t0)
 
 
-def _rest(model: PlantModel, Z, pad, x, y, i, j, vx, vy, ax, ay):
+def _closed(model, s, surf, live, x, y, vx, vy, i, j, ax, ay, capped, t0, el, rem):
+    """Constant gravity acceleration, viscous decay: exact crossing times (both axes at once)."""
+    p = model.params
+    c = p.c
+    K = live.size
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    tau = rem[live]
+    if capped.any():
+        tau = np.where(capped, np.minimum(tau, p.h_max), tau)
+    P0 = np.concatenate((x, y))
+    V0 = np.concatenate((vx, vy))
+    A = np.concatenate((ax, ay))
+    LO = np.concatenate((lo_x[i, j], lo_y[i, j]))
+    HI = np.concatenate((hi_x[i, j], hi_y[i, j]))
+    TAU = np.concatenate((tau, tau))
+    tc, sd = _crossing(P0, V0, A, c, LO, HI, TAU)
+    tx, ty = tc[:K], tc[K:]
+    te = np.minimum(np.minimum(tx, ty), tau)
+    Pn, Vn = _advance(P0, V0, A, c, np.concatenate((te, te)))
+    Pn = np.minimum(np.maximum(Pn, LO), HI)  # keep inside the cell against round-off
+    if p.coulomb:
+        Vn[:K], Vn[K:] = _stop(vx, vy, Vn[:K], Vn[K:])
+    s.x[live], s.y[live] = Pn[:K], Pn[K:]
+    s.vx[live], s.vy[live] = Vn[:K], Vn[K:]
+    el[live] += te
+    rem[live] -= te
+    ev_x = (tx <= te) & (tx <= ty)
+    ev_y = (ty <= te) & ~ev_x
+    # a capped step continues; only an uncapped step without an event has used up its time
+    rem[live[~(ev_x | ev_y) & ~capped]] = 0.0
+    for ev, sides, axis in ((ev_x, sd[:K], 0), (ev_y, sd[K:], 1)):
+        for q in np.flatnonzero(ev):
+            k = int(live[q])
+            _on_line(model, s, surf, k, axis, int(sides[q]), t0 + el[k])
+            if not s.active[k]:
+                rem[k] = 0.0
+
+
+def _rough(model, s, surf, P, live, x, y, vx, vy, i, j, hold, t, el, rem, t0):
+    """Capped RK4 steps; a step that leaves the cell is cut at the crossing (Hermite root)."""
+    p = model.params
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    if live.size <= _SCALAR:
+        for q in range(live.size):
+            _rough1(model, s, surf, P, q, int(live[q]), 0 if hold is None else int(hold[q]),
+                    float(t[q]), el, rem, t0)
+        return
+    dt = np.minimum(rem[live], p.h_max)
+    xn, yn, vxn, vyn = _rk4_any(model, P, x, y, vx, vy, t, dt, hold)
+    LX, HX, LY, HY = lo_x[i, j], hi_x[i, j], lo_y[i, j], hi_y[i, j]
+    out = (xn < LX) | (xn > HX) | (yn < LY) | (yn > HY)
+    ev_axis = np.full(live.size, -1)
+    ev_side = np.zeros(live.size, dtype=int)
+    if out.any():
+        frac = np.ones(live.size)
+        for q in np.flatnonzero(out):
+            best = (1.0, -1, 0)
+            for axis, p0, v0, p1, v1, lo, hi in ((0, x[q], vx[q], xn[q], vxn[q], LX[q], HX[q]),
+                                                 (1, y[q], vy[q], yn[q], vyn[q], LY[q], HY[q])):
+                for side, bnd in ((-1, lo), (1, hi)):
+                    if (p1 - bnd) * side > 0:
+                        f = _hermite_root(p0, v0, p1, v1, dt[q], bnd)
+                        if f < best[0] or best[1] < 0:
+                            best = (f, axis, side)
+            frac[q], ev_axis[q], ev_side[q] = best
+        q = np.flatnonzero(out)
+        dq = dt[q] * frac[q]
+        xn[q], yn[q], vxn[q], vyn[q] = _rk4_any(model, P.take(q), x[q], y[q], vx[q], vy[q], t[q], dq,
+                                           None if hold is None else hold[q])
+        dt[q] = dq
+    if p.coulomb:
+        vxn, vyn = _stop(vx, vy, vxn, vyn)
+    s.x[live] = np.minimum(np.maximum(xn, LX), HX)
+    s.y[live] = np.minimum(np.maximum(yn, LY), HY)
+    s.vx[live], s.vy[live] = vxn, vyn
+    el[live] += dt
+    rem[live] -= dt
+    rem[live[rem[live] <= 1e-15 * np.maximum(1.0, np.abs(t0))]] = 0.0
+    for q in np.flatnonzero(ev_axis >= 0):
+        k = int(live[q])
+        _on_line(model, s, surf, k, int(ev_axis[q]), int(ev_side[q]), t0 + el[k])
+        if not s.active[k]:
+            rem[k] = 0.0
+
+
+def _rough1(model, s, surf, P, q, k, hold, t, el, rem, t0, max_sub=20):
+    """:func:`_rough` for one object on Python floats: up to ``max_sub`` substeps (one while
+    held on a line, where the hold must be re-decided), stopping at a crossing or at lift-off."""
+    p = model.params
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    i, j = int(s.ci[k]), int(s.cj[k])
+    LX, HX, LY, HY = float(lo_x[i, j]), float(hi_x[i, j]), float(lo_y[i, j]), float(hi_y[i, j])
+    x, y, vx, vy = float(s.x[k]), float(s.y[k]), float(s.vx[k]), float(s.vy[k])
+    r = float(rem[k])
+    e = float(el[k])
+    n = 1 if hold else max_sub
+    ev = None
+    for _ in range(n):
+        if r <= 0.0:
+            break
+        dt = min(r, p.h_max)
+        stop = False
+        if p.coulomb and (vx != 0.0 or vy != 0.0):
+            # friction brings it to rest within this substep: end the substep there
+            zq = tuple(float(c[q]) for c in P.z)
+            rq = None if P.r is None else tuple(float(c[q]) for c in P.r)
+            ax, ay = _accel1(p, P.W, P.L, zq, rq, x - float(P.x0[q]), y - float(P.y0[q]), vx, vy,
+                             t - P.t0, hold)
+            sp = math.hypot(vx, vy)
+            apar = (ax * vx + ay * vy) / sp
+            if apar < 0 and sp < -apar * dt:
+                dt = sp / -apar
+                stop = True
+        xn, yn, vxn, vyn = _rk4_1(model, P, q, x, y, vx, vy, t, dt, hold)
+        if stop:
+            vxn = vyn = 0.0
+        if xn < LX or xn > HX or yn < LY or yn > HY:
+            best = (2.0, -1, 0)
+            for axis, p0, v0, p1, v1, lo, hi in ((0, x, vx, xn, vxn, LX, HX), (1, y, vy, yn, vyn, LY, HY)):
+                for side, bnd in ((-1, lo), (1, hi)):
+                    if (p1 - bnd) * side > 0:
+                        f = _hermite_root(p0, v0, p1, v1, dt, bnd)
+                        if f < best[0]:
+                            best = (f, axis, side)
+            dt = dt * best[0]
+            xn, yn, vxn, vyn = _rk4_1(model, P, q, x, y, vx, vy, t, dt, hold)
+            ev = best[1:]
+        if p.coulomb and vx * vxn + vy * vyn < 0:
+            vxn, vyn = 0.0, 0.0
+        x, y = min(max(xn, LX), HX), min(max(yn, LY), HY)
+        vx, vy = vxn, vyn
+        t += dt
+        e += dt
+        r -= dt
+        if r <= 1e-15 * max(1.0, abs(t0)):
+            r = 0.0
+        if ev is not None:
+            break
+        if p.coulomb and vx == 0.0 and vy == 0.0:
+            break  # stopped: stiction is decided again by the caller
+        if (2.0 / (P.W * P.L)) * (P.z[0][q] - P.z[1][q] + P.z[2][q] - P.z[3][q]) * vx * vy \
+                < -0.5 * p.g:
+            break  # nearing lift-off on a saddle: let the caller check g_eff
+    s.x[k], s.y[k], s.vx[k], s.vy[k] = x, y, vx, vy
+    el[k] = e
+    rem[k] = r
+    if ev is not None:
+        _on_line(model, s, surf, k, ev[0], ev[1], t0 + e)
+        if not s.active[k]:
+            rem[k] = 0.0
+
+
+def _rest(model, surf, x, y, i, j, vx, vy, ax, ay, t):
     """Resting contact, in place: an object on a cell line whose normal acceleration pushes it
     out, with too little normal speed to leave by more than ``rest_length``, stays on the line
-    when the other side is a wall or pushes back (a crease). Prevents zero-time event loops."""
-    g = model.grid
-    on_line = (x == i * g.W) | (x == (i + 1) * g.W) | (y == j * g.L) | (y == (j + 1) * g.L)
+    when the other side is a wall or pushes back (a crease). Prevents zero-time event loops.
+    Returns the lines each object is held on (bit 1: an x-line, bit 2: a y-line)."""
+    hold = np.zeros(x.shape, dtype=np.int8)
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    bx = (lo_x[i, j], hi_x[i, j])
+    by = (lo_y[i, j], hi_y[i, j])
+    rl = model.rest_length
+    # within rest_length of a line counts as on it (integrated positions land a round-off
+    # or an RK4 error away from the line they slide along)
+    on_line = ((np.abs(x - bx[0]) <= rl) | (np.abs(x - bx[1]) <= rl) | (np.abs(y - by[0]) <= rl)
+               | (np.abs(y - by[1]) <= rl))
     if not on_line.any():
-        return
-    rl = model.params.rest_length
-    for axis, pos, vel, acc, size, base in ((0, x, vx, ax, g.W, i), (1, y, vy, ay, g.L, j)):
+        return hold
+    pad = model.pad
+    for axis, pos, vel, acc, b in ((0, x, vx, ax, bx), (1, y, vy, ay, by)):
         for side in (-1, +1):
-            bnd = (base + (side > 0)) * size
-            at = (pos == bnd) & (acc * side > 0) & (vel * vel <= 2.0 * np.abs(acc) * rl)
+            bnd = b[side > 0]
+            at = (np.abs(pos - bnd) <= rl) & (acc * side > 0) & (vel * vel <= 2.0 * np.abs(acc) * rl)
             if not at.any():
                 continue
             k = np.flatnonzero(at)
             ni = i[k] + (side if axis == 0 else 0)
             nj = j[k] + (side if axis == 1 else 0)
             present = pad[ni + 1, nj + 1]
-            hold = np.zeros(k.size, dtype=bool)
+            held = np.zeros(k.size, dtype=bool)
             # wall (not an exit): rest against it
             for q in np.flatnonzero(~present):
-                hold[q] = not _open(model, int(i[k[q]]), int(j[k[q]]), axis, side,
+                held[q] = not _open(model, int(i[k[q]]), int(j[k[q]]), axis, side,
                                     x[k[q]], y[k[q]])
             # neighbour cell pushing back: rest in the crease
             if present.any():
                 kp = k[present]
-                gxn, gyn, _ = _gradient(model, Z, x[kp], y[kp], ni[present], nj[present])
-                hold[np.flatnonzero(present)] = (gxn if axis == 0 else gyn) * side > 0
-            acc[k[hold]] = 0.0
-            vel[k[hold]] = 0.0
+                gxn, gyn, _ = _grad(model, surf, x[kp], y[kp], ni[present], nj[present], t[kp])
+                held[np.flatnonzero(present)] = (gxn if axis == 0 else gyn) * side > 0
+            vel[k[held]] = 0.0
+            pos[k[held]] = bnd[k[held]]
+            hold[k[held]] |= 1 << axis
+    return hold
 
 
-def _coulomb(p: PlantParams, gx, gy, ax, ay, vx, vy):
-    """Add kinetic Coulomb friction (frozen over the internal step) and stiction."""
-    slope = np.sqrt(gx * gx + gy * gy)
-    cos_a = 1.0 / np.sqrt(1.0 + slope * slope)
-    speed = np.hypot(vx, vy)
-    moving = speed > 0
-    fk = p.mu_k * p.g * cos_a
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ux = np.where(moving, vx / speed, 0.0)
-        uy = np.where(moving, vy / speed, 0.0)
-        amag = np.hypot(ax, ay)
-        sx = np.where(amag > 0, ax / amag, 0.0)
-        sy = np.where(amag > 0, ay / amag, 0.0)
-    stuck = ~moving & (slope <= p.mu_s)
-    start = ~moving & ~stuck
-    ax = np.where(moving, ax - fk * ux, np.where(start, ax - fk * sx, 0.0))
-    ay = np.where(moving, ay - fk * uy, np.where(start, ay - fk * sy, 0.0))
-    return ax, ay, vx, vy
+# --- events on a cell line --------------------------------------------------------------------
+def _open(model, i, j, axis, side, x, y) -> bool:
+    g = model.grid
+    r = model.params.radius
+    if axis == 0:
+        return model.is_exit(i, j, "E" if side > 0 else "W", (y - j * g.L) / g.L, r / g.L)
+    return model.is_exit(i, j, "N" if side > 0 else "S", (x - i * g.W) / g.W, r / g.W)
 
 
-def _coulomb_stop(vx0, vy0, vx1, vy1):
-    """An object whose velocity turned against its direction of motion has stopped."""
-    rev = (vx0 * vx1 + vy0 * vy1) < 0
-    return np.where(rev, 0.0, vx1), np.where(rev, 0.0, vy1)
+def _on_line(model, s, surf, k, axis, side, t):
+    """Object k reached a bound of its cell: cross a crease, leave through an exit, or bounce."""
+    s.events += 1
+    i, j = int(s.ci[k]), int(s.cj[k])
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    if axis == 0:
+        s.x[k] = hi_x[i, j] if side > 0 else lo_x[i, j]
+        ni, nj = i + side, j
+    else:
+        s.y[k] = hi_y[i, j] if side > 0 else lo_y[i, j]
+        ni, nj = i, j + side
+    if model.pad[ni + 1, nj + 1]:
+        if not model.params.paper:
+            _crease(model, s, surf, k, axis, side, ni, nj, t)
+        s.ci[k], s.cj[k] = ni, nj
+        return
+    if _open(model, i, j, axis, side, s.x[k], s.y[k]):
+        s.active[k] = False
+        s.t_delivered[k] = t
+        return
+    _wall(model, s, surf, k, axis, t)
+
+
+def _point_grad(model, surf, k, s, i, j, t):
+    a = np.array
+    gx, gy, _ = _grad(model, surf, a([s.x[k]]), a([s.y[k]]), a([i]), a([j]), a([t]))
+    return np.array([gx[0], gy[0]])
+
+
+def _crease(model, s, surf, k, axis, side, ni, nj, t):
+    """3-D crossing of the line between cell A (current) and B = (ni, nj).
+
+    The velocity component along the line is kept. At a ridge (B bends down) an object whose
+    normal speed off B would lift it by more than rest_length flies; otherwise the component
+    across the line turns into B keeping its size ("smooth", a fillet's limit; also for a
+    ridge too flat to fly over) or loses its part normal to B ("inelastic", concave only)."""
+    i, j = int(s.ci[k]), int(s.cj[k])
+    gA = _point_grad(model, surf, k, s, i, j, t)
+    gB = _point_grad(model, surf, k, s, ni, nj, t)
+    v = np.array([s.vx[k], s.vy[k]])
+    convex = side * (gB[axis] - gA[axis]) < 0
+    dz = (gA - gB) @ v  # relative vertical speed over plane B
+    if convex:
+        vn = dz / np.sqrt(1.0 + gB @ gB)  # speed off plane B, > 0
+        if vn * vn > 2.0 * model.params.g * model.rest_length:
+            _launch(model, s, surf, k, t)
+            return
+    elif model.params.crease == "inelastic":
+        v = v + dz * gB / (1.0 + gB @ gB)
+        s.vx[k], s.vy[k] = v
+        return
+    n = np.zeros(2)
+    n[axis] = side
+    tau = np.zeros(2)
+    tau[1 - axis] = 1.0
+    sl = gA[1 - axis]  # the line's slope, shared by both cells
+    alpha = (v @ tau + (gA @ v) * sl) / np.sqrt(1.0 + sl * sl)
+    nuA = n - gA * (gA @ n) / (1.0 + gA @ gA)
+    nuB = n - gB * (gB @ n) / (1.0 + gB @ gB)
+    beta = (v @ n) / np.sqrt(n @ nuA)
+    v = alpha * tau / np.sqrt(1.0 + sl * sl) + beta * nuB / np.sqrt(n @ nuB)
+    s.vx[k], s.vy[k] = v
+
+
+def _wall(model, s, surf, k, axis, t):
+    """Impact on a vertical wall: the in-plane velocity component normal to the wall's line in
+    the surface is reversed and scaled by the restitution (3-D); the paper model and flying
+    objects reverse the horizontal normal component."""
+    s.impacts += 1
+    e = model.params.restitution
+    if model.params.paper or s.fly[k]:
+        vel = s.vx if axis == 0 else s.vy
+        vel[k] = -e * vel[k]
+        return
+    g = _point_grad(model, surf, k, s, int(s.ci[k]), int(s.cj[k]), t)
+    n = np.zeros(2)
+    n[axis] = 1.0
+    i, j = int(s.ci[k]), int(s.cj[k])
+    side = 1.0 if (s.x[k] if axis == 0 else s.y[k]) >= (i + 0.5) * model.grid.W * (axis == 0) + \
+        (j + 0.5) * model.grid.L * (axis == 1) else -1.0
+    if side * (s.vx[k] if axis == 0 else s.vy[k]) <= 0.0:
+        return  # moving away already (a grazing event): nothing to reverse
+    gn = n - g * (g @ n) / (1.0 + g @ g)  # G⁻¹n, G = I + ∇f∇fᵀ the surface metric
+    v = np.array([s.vx[k], s.vy[k]])
+    v = v - (1.0 + e) * (n @ v) / (n @ gn) * gn
+    s.vx[k], s.vy[k] = v
+
+
+# --- flight -----------------------------------------------------------------------------------
+def _launch(model, s, surf, k, t):
+    """Object k leaves the surface with its 3-D velocity (over a ridge, or g_eff <= 0)."""
+    a = np.array
+    i, j = int(s.ci[k]), int(s.cj[k])
+    g = _point_grad(model, surf, k, s, i, j, t)
+    z1, z2, z3, z4 = surf.corners(a([i]), a([j]), a([t]))
+    u, v = _uv(model, s.x[k], s.y[k], i, j)
+    s.z[k] = patch_height(z1, z2, z3, z4, u, v)[0]
+    ft = _rate_at(model, surf, a([s.x[k]]), a([s.y[k]]), a([i]), a([j]))[0][0] if surf.moving else 0.0
+    s.vz[k] = g @ np.array([s.vx[k], s.vy[k]]) + ft
+    s.fly[k] = True
+    s.flights += 1
+
+
+def _fly(model, s, surf, k, t0, el, rem):
+    """Ballistic flight to the next event: landing on the patch (a quadratic in t for a
+    straight horizontal path over a bilinear patch, heights frozen over the capped step),
+    a cell line, or the cap h_max."""
+    p = model.params
+    gr = model.grid
+    i, j = int(s.ci[k]), int(s.cj[k])
+    # over a static cell the landing time is exact; over a moving one the heights are frozen
+    # at the end of a step of at most h_max
+    tau = min(rem[k], p.h_max) if surf.moving and surf.cell_moving[i, j] else rem[k]
+    t = t0 + el[k]
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    x, y, z, vx, vy, vz = s.x[k], s.y[k], s.z[k], s.vx[k], s.vy[k], s.vz[k]
+    a = np.array
+    z1, z2, z3, z4 = (float(c[0]) for c in surf.corners(a([i]), a([j]), a([t + tau])))
+    X0, Y0 = (x - i * gr.W) / gr.W, (y - j * gr.L) / gr.L
+    dX, dY = vx / gr.W, vy / gr.L
+    w = z1 - z2 + z3 - z4
+    F0 = z1 + (z2 - z1) * X0 + (z4 - z1) * Y0 + w * X0 * Y0
+    F1 = (z2 - z1) * dX + (z4 - z1) * dY + w * (X0 * dY + Y0 * dX)
+    F2 = w * dX * dY
+    q0, q1, q2 = z - F0, vz - F1, -0.5 * p.g - F2
+    tol = model.rest_length
+    vtol = np.sqrt(2.0 * p.g * tol)
+    t_land = np.inf
+    if q0 < -tol or (q0 <= tol and q1 < -vtol):
+        t_land = 0.0  # below the surface (it rose) or touching it and moving into it
+    else:
+        roots = np.roots([q2, q1, q0]) if q2 != 0 else (np.array([-q0 / q1]) if q1 != 0 else [])
+        for r in sorted(np.real(rt) for rt in roots if abs(np.imag(rt)) <= 1e-12):
+            if r > 0 and q1 + 2 * q2 * r < 0:  # crossing the surface downwards
+                t_land = r
+                break
+    tx = ((hi_x[i, j] - x) / vx if vx > 0 else (lo_x[i, j] - x) / vx if vx < 0 else np.inf)
+    ty = ((hi_y[i, j] - y) / vy if vy > 0 else (lo_y[i, j] - y) / vy if vy < 0 else np.inf)
+    te = min(t_land, tx, ty, tau)
+    s.x[k] = x + vx * te
+    s.y[k] = y + vy * te
+    s.z[k] = z + vz * te - 0.5 * p.g * te * te
+    s.vz[k] = vz - p.g * te
+    el[k] += te
+    rem[k] -= te
+    if te == t_land:
+        _land(model, s, surf, k, t0 + el[k])
+    elif te == tx or te == ty:
+        axis = 0 if te == tx else 1
+        side = int(np.sign(vx if axis == 0 else vy))
+        _fly_line(model, s, surf, k, axis, side, t0 + el[k])
+    if not s.active[k]:
+        rem[k] = 0.0
+
+
+def _fly_line(model, s, surf, k, axis, side, t):
+    """A flying object reaches a cell line: it flies on over a present neighbour, leaves
+    through an exit, or bounces off the (vertical) wall."""
+    s.events += 1
+    i, j = int(s.ci[k]), int(s.cj[k])
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    if axis == 0:
+        s.x[k] = hi_x[i, j] if side > 0 else lo_x[i, j]
+        ni, nj = i + side, j
+    else:
+        s.y[k] = hi_y[i, j] if side > 0 else lo_y[i, j]
+        ni, nj = i, j + side
+    if model.pad[ni + 1, nj + 1]:
+        s.ci[k], s.cj[k] = ni, nj
+    elif _open(model, i, j, axis, side, s.x[k], s.y[k]):
+        s.active[k] = False
+        s.t_delivered[k] = t
+    else:
+        _wall(model, s, surf, k, axis, t)
+
+
+def _land(model, s, surf, k, t):
+    """Landing: the velocity relative to the surface loses its normal part (restitution
+    ``landing_restitution`` bounces it back; a rebound lower than rest_length is not started);
+    Coulomb friction takes μ_k times the normal impulse from the tangential speed."""
+    p = model.params
+    a = np.array
+    i, j = int(s.ci[k]), int(s.cj[k])
+    g = _point_grad(model, surf, k, s, i, j, t)
+    ft = _rate_at(model, surf, a([s.x[k]]), a([s.y[k]]), a([i]), a([j]))[0][0] if surf.moving else 0.0
+    N = np.array([-g[0], -g[1], 1.0]) / np.sqrt(1.0 + g @ g)
+    w = np.array([s.vx[k], s.vy[k], s.vz[k] - ft])
+    vn = w @ N
+    wt = w - vn * N
+    if p.coulomb and vn < 0:
+        sp = np.sqrt(wt @ wt)
+        if sp > 0:
+            wt *= max(0.0, 1.0 - p.mu_k * (1.0 + p.landing_restitution) * (-vn) / sp)
+    rebound = -p.landing_restitution * min(vn, 0.0)
+    if rebound * rebound > 2.0 * p.g * model.rest_length:
+        w = wt + rebound * N
+        s.vx[k], s.vy[k], s.vz[k] = w[0], w[1], w[2] + ft
+        s.impacts += 1
+        return
+    s.vx[k], s.vy[k] = wt[0], wt[1]
+    s.fly[k] = False
+    s.z[k] = 0.0
+    s.vz[k] = 0.0
+
+
+# --- the surface's motion between steps -------------------------------------------------------
+def _surface_impulse(model, s, surf, t0, h):
+    """A change Δ of the surface's vertical velocity f_t at a step boundary (the heights are
+    linear within a step, so their acceleration acts here): where the surface can carry the
+    object (Δ/h > -g) the normal impulse changes its horizontal velocity by
+    -Δ·∇f/(1 + |∇f|²) and Coulomb friction takes μ_k of it; a faster drop starts a flight."""
+    p = model.params
+    prev = s.zdot if s.zdot is not None else np.zeros_like(surf.Zd)
+    dR = surf.Zd - prev
+    if not np.any(dR) or not s.active.any():
+        return
+    k = np.flatnonzero(s.active & ~s.fly)
+    if k.size == 0:
+        return
+    x, y, i, j = s.x[k], s.y[k], s.ci[k], s.cj[k]
+    u, v = _uv(model, x, y, i, j)
+    d = patch_height(dR[i, j], dR[i + 1, j], dR[i + 1, j + 1], dR[i, j + 1], u, v)
+    gx, gy, _ = _grad(model, surf, x, y, i, j, np.full(k.size, t0))
+    den = 1.0 + gx * gx + gy * gy
+    # contact holds while the surface's mean vertical acceleration over the step, Δ/h,
+    # stays above -g (the object can follow it); below, the object lifts off
+    fly = d <= -p.g * h
+    stay = ~fly & (d != 0)
+    if stay.any():
+        q = k[stay]
+        dvx = -d[stay] * gx[stay] / den[stay]
+        dvy = -d[stay] * gy[stay] / den[stay]
+        vx, vy = s.vx[q] + dvx, s.vy[q] + dvy
+        if p.coulomb:
+            sx, sy = gx[stay], gy[stay]
+            vz = sx * vx + sy * vy
+            sp = np.sqrt(vx * vx + vy * vy + vz * vz)
+            jn = np.abs(d[stay]) / np.sqrt(den[stay])
+            f = np.where(sp > 0, np.maximum(0.0, 1.0 - p.mu_k * jn / np.where(sp > 0, sp, 1.0)), 0.0)
+            vx, vy = vx * f, vy * f
+        s.vx[q], s.vy[q] = vx, vy
+    for q in k[fly]:
+        # the object keeps its vertical velocity (that of the surface before the change)
+        s.vz[q] = gx[k == q][0] * s.vx[q] + gy[k == q][0] * s.vy[q]
+        r1 = prev
+        uu, vv = _uv(model, s.x[q], s.y[q], s.ci[q], s.cj[q])
+        ii, jj = s.ci[q], s.cj[q]
+        s.vz[q] += patch_height(r1[ii, jj], r1[ii + 1, jj], r1[ii + 1, jj + 1], r1[ii, jj + 1], uu, vv)
+        s.z[q] = surface_height(model, surf.Z0, s.x[q:q + 1], s.y[q:q + 1], s.ci[q:q + 1],
+                                s.cj[q:q + 1])[0]
+        s.fly[q] = True
+        s.flights += 1
+
+
+# --- collisions between disks -----------------------------------------------------------------
+def _collide(model, s, surf, t, dt):
+    """Disks closer than 2r and approaching: rewound along their straight paths to contact,
+    exchange momentum along the line of centres (equal masses, restitution), moved on.
+
+    Distances and impulses use the surface metric G = I + ∇f∇fᵀ of the pair's mean gradient,
+    so on a common plane they are the 3-D ones (energy conserved at restitution 1)."""
+    p = model.params
+    r2 = 2.0 * p.radius
+    idx = np.flatnonzero(s.active & ~s.fly)
+    if idx.size < 2:
+        return
+    x, y = s.x[idx], s.y[idx]
+    dx = x[None, :] - x[:, None]
+    dy = y[None, :] - y[:, None]
+    near = (dx * dx + dy * dy) < (r2 * 1.05) ** 2
+    np.fill_diagonal(near, False)
+    if not near.any():
+        return
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    for a_, b_ in zip(*np.nonzero(np.triu(near))):
+        ka, kb = int(idx[a_]), int(idx[b_])
+        d = np.array([s.x[kb] - s.x[ka], s.y[kb] - s.y[ka]])
+        va = np.array([s.vx[ka], s.vy[ka]])
+        vb = np.array([s.vx[kb], s.vy[kb]])
+        g = 0.5 * (_point_grad(model, surf, ka, s, int(s.ci[ka]), int(s.cj[ka]), t)
+                   + _point_grad(model, surf, kb, s, int(s.ci[kb]), int(s.cj[kb]), t))
+        G = np.eye(2) + np.outer(g, g)
+        vr = vb - va
+        dd = d @ G @ d
+        if dd >= r2 * r2 or d @ G @ vr >= 0:
+            continue
+        # rewind both along straight lines to the contact |d - vr·σ|_G = 2r, σ in [0, dt]
+        A, B, C = vr @ G @ vr, d @ G @ vr, dd - r2 * r2
+        disc = B * B - A * C
+        sig = (B + np.sqrt(max(disc, 0.0))) / A if A > 0 else 0.0
+        sig = min(max(sig, 0.0), dt)
+        pa = np.array([s.x[ka], s.y[ka]]) - va * sig
+        pb = np.array([s.x[kb], s.y[kb]]) - vb * sig
+        n = pb - pa
+        J = -(1.0 + p.restitution) / 2.0 * (n @ G @ vr) / (n @ G @ n)
+        va2, vb2 = va - J * n, vb + J * n
+        pa = pa + va2 * sig
+        pb = pb + vb2 * sig
+        for k_, pk, vk in ((ka, pa, va2), (kb, pb, vb2)):
+            i, j = s.ci[k_], s.cj[k_]
+            s.x[k_] = min(max(pk[0], lo_x[i, j]), hi_x[i, j])
+            s.y[k_] = min(max(pk[1], lo_y[i, j]), hi_y[i, j])
+            s.vx[k_], s.vy[k_] = vk
+        s.collisions += 1
