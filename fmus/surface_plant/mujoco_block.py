@@ -1,0 +1,381 @@
+"""The surface plant on MuJoCo: the same variables as :class:`.block.PlantBlock`, with the
+cells as kinematically driven plates (mocap bodies), the objects as spheres or flat-bottomed
+boxes with contact friction, walls as boxes along the outline (docs/physics.md)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..common.block import Block, BlockError
+from ..common.geometry import non_planarity
+from . import core
+from .block import plant_structure_model
+
+__all__ = ["MujocoPlantBlock", "plate_pose", "SHAPES"]
+
+SHAPES = ("sphere", "box")
+
+
+def plate_pose(z1, z2, z3, z4, W, L):
+    """Centre height, floor gradient and orientation (w, x, y, z quaternion) of the plate
+    through four corner heights: the least-squares plane (exact for a flat cell; a warped
+    cell gets its mean gradient and corners off the plate by ±|Z1 - Z2 + Z3 - Z4|/4).
+
+    The plate's local x axis lies along (1, 0, gx) and its normal along (-gx, -gy, 1)."""
+    gx = ((z2 - z1) + (z3 - z4)) / (2.0 * W)
+    gy = ((z4 - z1) + (z3 - z2)) / (2.0 * L)
+    zc = 0.25 * (z1 + z2 + z3 + z4)
+    n = np.array([-gx, -gy, 1.0])
+    n /= np.linalg.norm(n)
+    ex = np.array([1.0, 0.0, gx])
+    ex /= np.linalg.norm(ex)
+    ey = np.cross(n, ex)
+    R = np.column_stack([ex, ey, n])
+    # rotation matrix -> quaternion (R is proper and close to identity for moderate tilts)
+    w = np.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
+    q = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
+                  (R[1, 0] - R[0, 1]) / (4 * w)])
+    return zc, gx, gy, q / np.linalg.norm(q)
+
+
+class MujocoPlantBlock(Block):
+    """Objects on the surface simulated by MuJoCo: inputs z[Ia,Ja], outputs object states."""
+
+    model_name = "MorphsurfPlant"
+    #: a quarter of the natural period of the wall and object-pair contacts [s]
+    TC = 0.005
+    description = ("Objects on a morphing surface simulated by MuJoCo: cells as kinematically "
+                   "driven plates, spheres or flat-bottomed boxes with contact friction and "
+                   "viscous drag, walls on the outline, exits.")
+
+    def __init__(self, structure: dict):
+        super().__init__(structure)
+        self.model0 = plant_structure_model(structure)
+        g = self.model0.grid
+        K = int(structure["objects"])
+        if K < 1:
+            raise BlockError(f"objects must be >= 1, got {K}")
+        self.K = K
+        self.shape = structure.get("shape", "sphere")
+        if self.shape not in SHAPES:
+            raise BlockError(f"shape must be one of {SHAPES}, got {self.shape!r}")
+        d = core.PlantParams()
+        p = structure.get("params", {})
+        self.add("W", "parameter", p.get("W", 1.0), "length", "cell width along x")
+        self.add("L", "parameter", p.get("L", 1.0), "length", "cell length along y")
+        self.add("g", "parameter", p.get("g", d.g), "accel", "gravity")
+        self.add("b", "parameter", p.get("b", d.b), "friction", "viscous drag b (F = -b v, 3-D)")
+        self.add("mass", "parameter", p.get("mass", d.mass), "mass", "object mass")
+        self.add("mu_s", "parameter", p.get("mu_s", d.mu_s), "one",
+                 "static friction coefficient (MuJoCo has one coefficient: mu_k is used)")
+        self.add("mu_k", "parameter", p.get("mu_k", d.mu_k), "one", "contact friction coefficient")
+        self.add("h_max", "parameter", p.get("h_max", d.h_max), "time", "MuJoCo time step (largest)")
+        self.add("restitution", "parameter", p.get("restitution", d.restitution), "one",
+                 "wall restitution (1: elastic; set through the contact damping)")
+        self.add("radius", "parameter", p.get("radius", 0.0), "length",
+                 "object radius (0: 2 % of the smaller cell side, MuJoCo needs a size)")
+        x0 = structure.get("x0") or [None] * K
+        y0 = structure.get("y0") or [None] * K
+        if len(x0) != K or len(y0) != K:
+            raise BlockError(f"x0 and y0 need {K} values (objects), got {len(x0)} and {len(y0)}")
+        cells = g.cells
+        for name, vals, what in (("x0", x0, "initial x position"), ("y0", y0, "initial y position")):
+            for k in range(K):
+                v = vals[k]
+                if v is None:
+                    I, J = cells[k % len(cells)]
+                    v = (I - 0.5) * p.get("W", 1.0) if name == "x0" else (J - 0.5) * p.get("L", 1.0)
+                self.add(f"obj[{k + 1}].{name}", "parameter", v, "length", f"{what} of object {k + 1}",
+                         group=name)
+        for name, what in (("vx0", "initial x velocity"), ("vy0", "initial y velocity")):
+            for k in range(K):
+                self.add(f"obj[{k + 1}].{name}", "parameter", 0.0, "speed", f"{what} of object {k + 1}",
+                         group=name)
+        for Ia, Ja in g.nodes:
+            self.add(f"z[{Ia},{Ja}]", "input", 0.0, "length",
+                     f"height of the actuator tip at node ({Ia},{Ja}); unconnected: 0", group="z")
+        for name, unit, what in (("x", "length", "x position of the centre"),
+                                 ("y", "length", "y position of the centre"),
+                                 ("vx", "speed", "x velocity"), ("vy", "speed", "y velocity"),
+                                 ("z", "length", "height of the object's lowest point"),
+                                 ("delivered", "one", "1 once delivered through an exit, else 0"),
+                                 ("t_delivered", "time", "time of delivery, -1 before")):
+            for k in range(K):
+                self.add(f"obj[{k + 1}].{name}", "output", -1.0 if name == "t_delivered" else 0.0,
+                         unit, f"{what} of object {k + 1}", group="out_" + name)
+        for I, J in g.cells:
+            self.add(f"nonplanarity[{I},{J}]", "output", 0.0, "length",
+                     f"|Z1 - Z2 + Z3 - Z4| of cell C({I},{J}): 0 when flat", group="np")
+        self.add("max_nonplanarity", "output", 0.0, "length", "largest nonplanarity of any cell")
+        self.add("impacts", "output", 0.0, "one", "number of wall contacts begun so far")
+        self._ia, self._ja = g.node_index
+        self._ci, self._cj = g.cell_index
+
+    # --- model ------------------------------------------------------------------------------
+    def _xml(self, W, L, gr, b, mass, mu, r, h, e, stroke, collide):
+        g = self.model.grid
+        t = 0.1 * min(W, L)  # plate thickness
+        wall_h = 4.0 * stroke + 10 * r
+        # walls and object pairs: soft contacts whose damping ratio zeta sets the restitution,
+        # e = exp(-zeta·pi/sqrt(1 - zeta²)) for a linear spring-damper (zeta >= 0.02: stable)
+        # (MuJoCo's direct form solref = (-stiffness, -damping): a_ref = -b·v - k·r)
+        le = np.log(max(e, 1e-6))
+        zeta = -le / np.sqrt(np.pi ** 2 + le * le)
+        w0 = 2.0 * np.pi / (4.0 * self.TC)
+        ref = f"{-float(w0 * w0)!r} {-float(2.0 * zeta * w0)!r}"
+        parts = [f'<mujoco model="morphsurf"><option timestep="{h!r}" gravity="0 0 {-gr!r}" '
+                 f'integrator="implicitfast" cone="elliptic" impratio="10"/>',
+                 '<default><geom solref="0.004 1" solimp="0.95 0.99 0.001"/></default><worldbody>']
+        for (I, J) in g.cells:
+            parts.append(f'<body name="plate{I}_{J}" mocap="true" pos="{(I - 0.5) * W!r} {(J - 0.5) * L!r} 0">'
+                         f'<geom type="box" size="{W / 2!r} {L / 2!r} {t / 2!r}" pos="0 0 {-t / 2!r}" '
+                         f'friction="0 0 0" contype="1" conaffinity="2" solmix="1000"/></body>')
+        for k, (x0, y0, x1, y1) in enumerate(self._wall_segments(W, L)):
+            cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+            hx = max(abs(x1 - x0) / 2, 0.0) + (t / 2 if x0 == x1 else 0.0)
+            hy = max(abs(y1 - y0) / 2, 0.0) + (t / 2 if y0 == y1 else 0.0)
+            # the wall's face lies on the outline: shift it outwards by half its thickness
+            ox, oy = self._wall_out[k]
+            parts.append(f'<geom name="wall{k}" type="box" pos="{cx + ox * t / 2!r} {cy + oy * t / 2!r} '
+                         f'{wall_h / 2 - stroke!r}" size="{hx!r} {hy!r} {wall_h / 2 + stroke!r}" '
+                         f'friction="0 0 0" contype="1" conaffinity="2" solmix="1000" '
+                         f'solref="{ref}"/>')
+        for k in range(self.K):
+            if self.shape == "sphere":
+                geom = f'type="sphere" size="{r!r}"'
+            else:
+                geom = f'type="box" size="{r!r} {r!r} {r / 2!r}"'
+            cond = 3 if mu > 0 else 1
+            parts.append(f'<body name="obj{k}" pos="0 0 {(2 * k + 2) * stroke!r}"><freejoint/>'
+                         f'<geom name="g{k}" {geom} mass="{mass!r}" friction="{mu!r} 0 0" '
+                         f'condim="{cond}" contype="2" conaffinity="1"/></body>')
+        parts.append("</worldbody>")
+        if collide and self.K > 1:
+            # object pairs with their own contact (restitution through the damping ratio)
+            parts.append("<contact>")
+            for a in range(self.K):
+                for c in range(a + 1, self.K):
+                    parts.append(f'<pair geom1="g{a}" geom2="g{c}" condim="1" '
+                                 f'solref="{ref}" solimp="0.95 0.99 0.001"/>')
+            parts.append("</contact>")
+        parts.append("</mujoco>")
+        return "".join(parts)
+
+    def _wall_segments(self, W, L):
+        """Outline segments that are not exits: (x0, y0, x1, y1) with the outward normal."""
+        g = self.model.grid
+        pad = self.model.pad
+        segs, out = [], []
+        for (I, J) in g.cells:
+            i, j = I - 1, J - 1
+            for side, (di, dj) in (("W", (-1, 0)), ("E", (1, 0)), ("S", (0, -1)), ("N", (0, 1))):
+                if pad[i + di + 1, j + dj + 1]:
+                    continue
+                opens = sorted(self.model._exit_table.get((i, j, side), ()))
+                lo = 0.0
+                pieces = []
+                for a, b_ in opens:
+                    if a > lo:
+                        pieces.append((lo, a))
+                    lo = max(lo, b_)
+                if lo < 1.0:
+                    pieces.append((lo, 1.0))
+                for a, b_ in pieces:
+                    if side in ("W", "E"):
+                        x = (i + (side == "E")) * W
+                        segs.append((x, (j + a) * L, x, (j + b_) * L))
+                        out.append((di, 0))
+                    else:
+                        y = (j + (side == "N")) * L
+                        segs.append(((i + a) * W, y, (i + b_) * W, y))
+                        out.append((0, dj))
+        self._wall_out = out
+        return segs
+
+    def initialize(self, buf: np.ndarray, t0: float) -> None:
+        import mujoco  # noqa: PLC0415 (only this plant needs it; a clear error if missing)
+
+        self.mj = mujoco
+        pos = dict(lo=0.0, lo_open=True)
+        W = self.param(buf, "W", **pos)
+        L = self.param(buf, "L", **pos)
+        gr = self.param(buf, "g", **pos)
+        b = self.param(buf, "b", lo=0.0)
+        mass = self.param(buf, "mass", **pos)
+        mu = self.param(buf, "mu_k", lo=0.0)
+        self.param(buf, "mu_s", lo=0.0)
+        h = self.param(buf, "h_max", **pos)
+        e = self.param(buf, "restitution", lo=0.0, hi=1.0)
+        r_given = self.param(buf, "radius", lo=0.0)
+        r = r_given or 0.02 * min(W, L)
+        if 2 * r >= min(W, L):
+            raise BlockError(f"parameter radius must be less than half the cell size, got {r!r}")
+        try:
+            self.model = plant_structure_model(self.structure, W, L, core.PlantParams(g=gr, radius=r))
+        except ValueError as err:
+            raise BlockError(str(err)) from None
+        self.W, self.L, self.r, self.h, self.b = W, L, r, h, b
+        g = self.model.grid
+        self.Z = np.zeros((g.n + 1, g.m + 1))
+        self._zs = self.group("z")
+        self.Z[self._ia, self._ja] = buf[self._zs]
+        stroke = max(1e-3 * min(W, L), float(np.max(np.abs(self.Z))), 0.1 * min(W, L))
+        self.mjm = mujoco.MjModel.from_xml_string(self._xml(W, L, gr, b, mass, mu, r, h, e, stroke, r_given > 0))
+        # viscous drag -b·v on the centre (the paper's b_f): joint damping on the free joint's
+        # translational DOFs (rotation undamped)
+        self.mjm.dof_damping[:] = 0.0
+        for k in range(self.K):
+            self.mjm.dof_damping[6 * k:6 * k + 3] = b
+        self.mjd = mujoco.MjData(self.mjm)
+        self._plate_geoms = [int(self.mjm.body_geomadr[mujoco.mj_name2id(
+            self.mjm, mujoco.mjtObj.mjOBJ_BODY, f"plate{I}_{J}")]) for I, J in self.model.grid.cells]
+        # the plates grow with their tilt: a bounding radius that covers any tilt
+        self.mjm.geom_rbound[self._plate_geoms] = 2.0 * np.hypot(W, L)
+        self._set_plates(self.Z)
+        x0 = buf[self.group("x0")]
+        y0 = buf[self.group("y0")]
+        try:
+            st = core.initial_state(self.model, x0, y0)  # validates and clamps like the point plant
+        except ValueError as err:
+            raise BlockError(str(err)) from None
+        vx0, vy0 = buf[self.group("vx0")], buf[self.group("vy0")]
+        self.active = np.ones(self.K, dtype=bool)
+        self.t_del = np.full(self.K, np.nan)
+        self.lowest = r if self.shape == "sphere" else r / 2
+        for k in range(self.K):
+            i, j = int(st.ci[k]), int(st.cj[k])
+            zc, gx, gy, q = plate_pose(*self._corners(self.Z, i, j), W, L)
+            zs = zc + gx * (st.x[k] - (i + 0.5) * W) + gy * (st.y[k] - (j + 0.5) * L)
+            n = np.array([-gx, -gy, 1.0]) / np.sqrt(1 + gx * gx + gy * gy)
+            c = np.array([st.x[k], st.y[k], zs]) + self.lowest * n
+            self.mjd.qpos[7 * k:7 * k + 3] = c
+            self.mjd.qpos[7 * k + 3:7 * k + 7] = q if self.shape == "box" else (1, 0, 0, 0)
+            self.mjd.qvel[6 * k:6 * k + 3] = (vx0[k], vy0[k], gx * vx0[k] + gy * vy0[k])
+        mujoco.mj_forward(self.mjm, self.mjd)
+        self._wall_ids = {mujoco.mj_name2id(self.mjm, mujoco.mjtObj.mjOBJ_GEOM, f"wall{k}")
+                          for k in range(len(self._wall_out))}
+        self._obj_geom = {int(self.mjm.body_geomadr[mujoco.mj_name2id(self.mjm, mujoco.mjtObj.mjOBJ_BODY,
+                                                                       f"obj{k}")]): k
+                          for k in range(self.K)}
+        self._touch = set()
+        self._exit_pos = {}
+        self.impacts = 0
+        self._out = {k: self.group("out_" + k) for k in
+                     ("x", "y", "vx", "vy", "z", "delivered", "t_delivered")}
+        self._np = self.group("np")
+        self._imax = self.index("max_nonplanarity")
+        self._iimp = self.index("impacts")
+        self.t = t0
+        self._write(buf)
+
+    @staticmethod
+    def _corners(Z, i, j):
+        return Z[i, j], Z[i + 1, j], Z[i + 1, j + 1], Z[i, j + 1]
+
+    def _set_plates(self, Z):
+        """Plate poses from the heights; each plate's top face is resized so that its floor
+        projection covers its cell (exact along x; along y to within L·|gx·gy|/2)."""
+        gs = self.mjm.geom_size
+        for k, (I, J) in enumerate(self.model.grid.cells):
+            zc, gx, gy, q = plate_pose(*self._corners(Z, I - 1, J - 1), self.W, self.L)
+            self.mjd.mocap_pos[k, 2] = zc
+            self.mjd.mocap_quat[k] = q
+            n = np.array([-gx, -gy, 1.0]) / np.sqrt(1.0 + gx * gx + gy * gy)
+            ex = np.array([1.0, 0.0, gx]) / np.sqrt(1.0 + gx * gx)
+            ey = np.cross(n, ex)
+            gid = self._plate_geoms[k]
+            gs[gid, 0] = 0.5 * self.W * np.sqrt(1.0 + gx * gx)
+            gs[gid, 1] = 0.5 * self.L / ey[1]
+
+    def step(self, buf: np.ndarray, t: float, h: float) -> None:
+        mj = self.mj
+        Z1 = self.Z.copy()
+        Z1[self._ia, self._ja] = buf[self._zs]
+        n = max(1, int(np.ceil(h / self.h - 1e-9)))
+        self.mjm.opt.timestep = h / n
+        moving = not np.array_equal(Z1, self.Z)
+        if moving:
+            # the plates follow the heights linearly over the step, one pose per MuJoCo step
+            for s in range(1, n + 1):
+                self._set_plates(self.Z + (Z1 - self.Z) * (s / n))
+                mj.mj_step(self.mjm, self.mjd)
+                self._contacts()
+        else:
+            mj.mj_step(self.mjm, self.mjd, n)
+            self._contacts()
+        self.Z = Z1
+        self.t = t + h
+        self._deliver(t + h)
+        self._write(buf)
+
+    def _contacts(self):
+        d = self.mjd
+        now = set()
+        for c in d.contact[:d.ncon]:
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if g1 in self._wall_ids and g2 in self._obj_geom:
+                now.add((g1, g2))
+            elif g2 in self._wall_ids and g1 in self._obj_geom:
+                now.add((g2, g1))
+        self.impacts += len(now - self._touch)
+        self._touch = now
+
+    def _deliver(self, t):
+        """An object whose centre passes its cell's bound on the outline where an exit is open
+        to its size (the point plant's rule), or that left the surface, is delivered; it is
+        then parked below the surface without contacts."""
+        q = self.mjd.qpos
+        g = self.model.grid
+        lo_x, hi_x, lo_y, hi_y = self.model.bounds
+        for k in np.flatnonzero(self.active):
+            x, y = float(q[7 * k]), float(q[7 * k + 1])
+            gone = not g.inside(np.array([x]), np.array([y]))[0]
+            if not gone:
+                ci, cj = g.locate_present(np.array([x]), np.array([y]))
+                i, j = int(ci[0]), int(cj[0])
+                for axis, pos, lo, hi in ((0, x, lo_x[i, j], hi_x[i, j]), (1, y, lo_y[i, j], hi_y[i, j])):
+                    for side, past in ((-1, pos < lo), (1, pos > hi)):
+                        if past and core._open(self.model, i, j, axis, side, x, y):
+                            gone = True
+            if gone:
+                self.active[k] = False
+                self.t_del[k] = t
+                self._exit_pos[k] = (x, y)
+                for gid, kk in self._obj_geom.items():
+                    if kk == k:
+                        self.mjm.geom_contype[gid] = 0
+                        self.mjm.geom_conaffinity[gid] = 0
+        for k in np.flatnonzero(~self.active):
+            ex, ey = self._exit_pos[k]
+            self.mjd.qpos[7 * k:7 * k + 3] = (ex, ey, -100.0 * max(self.W, self.L))
+            self.mjd.qvel[6 * k:6 * k + 6] = 0.0
+
+    def _write(self, buf: np.ndarray) -> None:
+        o = self._out
+        q, v = self.mjd.qpos, self.mjd.qvel
+        K = self.K
+        x = q[0:7 * K:7].copy()
+        y = q[1:7 * K:7].copy()
+        z = q[2:7 * K:7].copy()
+        # report the contact point (centre minus the lowest-point offset along the normal of
+        # the plate below), the point plant's position
+        ci, cj = self.model.grid.locate_present(x, y)
+        for k in range(K):
+            _, gx, gy, _ = plate_pose(*self._corners(self.Z, int(ci[k]), int(cj[k])), self.W, self.L)
+            nrm = np.sqrt(1.0 + gx * gx + gy * gy)
+            x[k] += self.lowest * gx / nrm
+            y[k] += self.lowest * gy / nrm
+            z[k] -= self.lowest / nrm
+        for k, (ex, ey) in self._exit_pos.items():
+            x[k], y[k] = ex, ey
+        buf[o["x"]] = x
+        buf[o["y"]] = y
+        buf[o["vx"]] = np.where(self.active, v[0:6 * K:6], 0.0)
+        buf[o["vy"]] = np.where(self.active, v[1:6 * K:6], 0.0)
+        buf[o["z"]] = z
+        buf[o["delivered"]] = ~self.active
+        buf[o["t_delivered"]] = np.where(self.active, -1.0, self.t_del)
+        npl = non_planarity(self.Z)[self._ci, self._cj]
+        buf[self._np] = npl
+        buf[self._imax] = npl.max()
+        buf[self._iimp] = self.impacts
+
