@@ -96,6 +96,9 @@ def validate(structure: dict) -> dict:
         from .surface_plant.block import PlantBlock
         for block in (PlantBlock, ActuatorBlock):
             block(s)
+        if s.get("plant_engine") == "mujoco":
+            from .surface_plant.mujoco_block import MujocoPlantBlock
+            MujocoPlantBlock(s)
         if "law" in p and isinstance(p["law"], str) and p["law"] not in ccore.LAWS:
             raise BuildError(f"law must be one of {sorted(ccore.LAWS)}, got {p['law']!r}")
         if s.get("x0") is not None and s.get("y0") is not None:
@@ -118,8 +121,8 @@ def _stage_library(kind: str, dest: Path) -> str:
     (root / "__init__.py").write_text('"""Bundled morphsurf model code."""\n')
     for f in _COMMON:
         shutil.copy2(HERE / "common" / f, root / "common" / f)
-    for f in ("__init__.py", "core.py", "block.py"):
-        shutil.copy2(HERE / sub / f, root / sub / f)
+    for f in sorted((HERE / sub).glob("*.py")):  # every block of the kind (e.g. the MuJoCo plant)
+        shutil.copy2(f, root / sub / f.name)
     return lib
 
 
@@ -127,7 +130,7 @@ def _digest(kind: str, s: dict, extra: str = "") -> str:
     h = hashlib.sha1(repr(sorted(s.items())).encode() + extra.encode())
     sub = KINDS[kind][0]
     for f in ([HERE / "common" / f for f in _COMMON + (_LAYER,)]
-              + [HERE / sub / f for f in ("core.py", "block.py")]):
+              + sorted((HERE / sub).glob("*.py"))):
         h.update(f.read_bytes())
     return h.hexdigest()[:10]
 
@@ -196,6 +199,9 @@ def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
         step_size = float(s["params"].get("period", 1.0 / 11.0))
     binary = fmi_binary()
     sub, block_cls, model = KINDS[kind]
+    block_mod = "block"
+    if kind == "plant" and s.get("plant_engine") == "mujoco":  # the MuJoCo-backed plant
+        block_mod, block_cls = "mujoco_block", "MujocoPlantBlock"
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="msurf_build_") as tmp:
@@ -207,7 +213,7 @@ def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
             f'"""Run-time entry of {model} for S({s["n"]},{s["m"]}), {s["objects"]} objects: '
             'the FMI binary calls instantiate()."""\n'
             f"from {lib}.common.runtime import BlockRuntime\n"
-            f"from {lib}.{sub}.block import {block_cls} as BLOCK\n\n"
+            f"from {lib}.{sub}.{block_mod} import {block_cls} as BLOCK\n\n"
             f"STRUCTURE = {s!r}\n\n\n"
             "def instantiate(guid, instance_name):\n"
             "    return BlockRuntime(BLOCK, STRUCTURE)\n")

@@ -83,13 +83,20 @@ def _tilting(t):
     return _plane(1, 1, 40.0, [10.0 * s], [0.0], base=10.0)
 
 
+_MOCAP = ("MuJoCo's mocap plates move without a velocity: the contact sees the object's "
+          "velocity, not the relative one, and pushes by penetration")
+
 SCENES = [
     Scene("slide, viscous (b = 0.1), two-axis tilt", 1, 1, 40.0, _static(_plane(1, 1, 40.0, [4.0], [2.0])),
           [10.0], [10.0], [0.5], [-0.3], {"b": 0.1}),
     Scene("slide, Coulomb mu = 0.2 (flat-bottomed box)", 1, 1, 40.0, _static(_plane(1, 1, 40.0, [14.0], [0.0])),
           [5.0], [20.0], [0.0], [0.0], {"b": 0.0, "mu_s": 0.2, "mu_k": 0.2}, shape="box"),
-    Scene("crease both ways (valley, A -> B -> A)", 2, 1, 10.0, _static(_valley()),
-          [3.0], [10.0], [3.0], [0.2], {"b": 0.0}),
+    Scene("crease both ways (valley A -> B -> A), inelastic", 2, 1, 10.0, _static(_valley()),
+          [3.0], [10.0], [3.0], [0.2], {"b": 0.0, "crease": "inelastic", "radius": 0.02}),
+    Scene("crease both ways (valley A -> B -> A), smooth", 2, 1, 10.0, _static(_valley()),
+          [3.0], [10.0], [3.0], [0.2], {"b": 0.0}, same=False,
+          why="a sphere in a sharp valley meets plane B with its normal speed and loses it "
+              "(MuJoCo's plate contact is inelastic): the point plant's 'inelastic' crease"),
     Scene("wall bounce on a two-axis tilt (e = 1, r = 0.2)", 1, 1, 10.0,
           _static(_plane(1, 1, 10.0, [-1.5], [1.0])), [5.0], [5.0], [1.5], [0.8],
           {"b": 0.0, "radius": 0.2}),
@@ -99,9 +106,9 @@ SCENES = [
           [2.0], [10.0], [6.0], [0.0], {"b": 0.0}, same=False,
           why="a sphere pivots about the ridge edge before it leaves (a point leaves at once)"),
     Scene("surface rising at 0.5 g under a sliding object", 1, 1, 40.0, _rising,
-          [20.0], [20.0], [0.0], [0.0], {"b": 0.1}, h=0.002),
+          [20.0], [20.0], [0.0], [0.0], {"b": 0.1}, h=0.002, same=False, why=_MOCAP),
     Scene("surface tilting under an object at rest", 1, 1, 40.0, _tilting,
-          [20.0], [20.0], [0.0], [0.0], {"b": 0.1}, h=0.002),
+          [20.0], [20.0], [0.0], [0.0], {"b": 0.1}, h=0.002, same=False, why=_MOCAP),
     Scene("rolling sphere (mu = 0.1) on a tilt of 0.2", 1, 1, 40.0,
           _static(_plane(1, 1, 40.0, [8.0], [0.0])), [5.0], [20.0], [0.0], [0.0],
           {"b": 0.0, "mu_s": 0.1, "mu_k": 0.1}, same=False,

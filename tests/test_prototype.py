@@ -43,7 +43,7 @@ def test_protocol_spec_and_scenario_read_the_same_definition():
     # in metres the same prototype scales, the layout does not change
     raw = tomllib.loads(SCENARIO_DIR.joinpath("prototype_t.toml").read_text())
     raw["length_unit"] = "m"
-    raw["objects"].update(x0=[0.06], y0=[0.44], g=9.81)
+    raw["objects"].update(x0=[0.06], y0=[0.44], g=9.81, radius=0.02)  # every length in m
     raw["actuators"]["z_start"] = 0.05
     m = validate(raw)
     assert (m["surface.W"], m["surface.L"], m["surface.stroke"]) == (0.25, 0.25, 0.1)

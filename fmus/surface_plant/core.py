@@ -644,6 +644,8 @@ def _hermite_root(p0, v0, p1, v1, dt, bound):
     c3 = 2 * a0 + dt * v0 - 2 * b0 + dt * v1
     c2 = -3 * a0 - 2 * dt * v0 + 3 * b0 - dt * v1
     c1 = dt * v0
+    if not math.isfinite(c3 + c2 + c1 + a0):
+        return 1.0  # a diverged state: no crossing to find (the outputs say it is not finite)
     r = np.roots([c3, c2, c1, a0]) if c3 != 0 else np.roots([c2, c1, a0])
     # a start on the bound moving inwards is no crossing: only later roots count then
     lo = 1e-9 if a0 == 0.0 else -1e-12
@@ -691,10 +693,18 @@ def _run(model, state, surf, t0, h, max_events):
     """The event loop: each pass advances every live object to its next event or cap."""
     rem = np.where(state.active, h, 0.0)
     el = np.zeros_like(rem)
-    for _ in range(max_events):
+    for it in range(max_events):
         live = np.flatnonzero(rem > 0.0)
         if live.size == 0:
             return
+        if it % 64 == 63:
+            # a diverged object (overflowing inputs) stops here; its outputs are not finite
+            v = np.abs(state.vx[live]) + np.abs(state.vy[live]) + np.abs(state.vz[live])
+            bad = ~np.isfinite(state.x[live] + state.y[live] + v) | (v > 1e150)
+            if bad.any():
+                state.x[live[bad]] = np.nan
+                rem[live[bad]] = 0.0
+                continue
         fly = state.fly[live]
         if fly.any():
             for k in live[fly]:
@@ -1092,7 +1102,9 @@ def _fly(model, s, surf, k, t0, el, rem):
     tol = model.rest_length
     vtol = np.sqrt(2.0 * p.g * tol)
     t_land = np.inf
-    if q0 < -tol or (q0 <= tol and q1 < -vtol):
+    if not math.isfinite(q0 + q1 + q2):
+        t_land = 0.0  # diverged: land and let the outputs say it is not finite
+    elif q0 < -tol or (q0 <= tol and q1 < -vtol):
         t_land = 0.0  # below the surface (it rose) or touching it and moving into it
     else:
         roots = np.roots([q2, q1, q0]) if q2 != 0 else (np.array([-q0 / q1]) if q1 != 0 else [])

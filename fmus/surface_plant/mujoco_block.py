@@ -3,6 +3,8 @@ cells as kinematically driven plates (mocap bodies), the objects as spheres or f
 boxes with contact friction, walls as boxes along the outline (docs/physics.md)."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..common.block import Block, BlockError
@@ -20,21 +22,22 @@ def plate_pose(z1, z2, z3, z4, W, L):
     through four corner heights: the least-squares plane (exact for a flat cell; a warped
     cell gets its mean gradient and corners off the plate by ±|Z1 - Z2 + Z3 - Z4|/4).
 
-    The plate's local x axis lies along (1, 0, gx) and its normal along (-gx, -gy, 1)."""
+    The plate's local x axis lies along (1, 0, gx) and its normal along (-gx, -gy, 1).
+    Plain floats: called for every plate at every MuJoCo step."""
     gx = ((z2 - z1) + (z3 - z4)) / (2.0 * W)
     gy = ((z4 - z1) + (z3 - z2)) / (2.0 * L)
     zc = 0.25 * (z1 + z2 + z3 + z4)
-    n = np.array([-gx, -gy, 1.0])
-    n /= np.linalg.norm(n)
-    ex = np.array([1.0, 0.0, gx])
-    ex /= np.linalg.norm(ex)
-    ey = np.cross(n, ex)
-    R = np.column_stack([ex, ey, n])
-    # rotation matrix -> quaternion (R is proper and close to identity for moderate tilts)
-    w = np.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
-    q = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
-                  (R[1, 0] - R[0, 1]) / (4 * w)])
-    return zc, gx, gy, q / np.linalg.norm(q)
+    a = 1.0 / math.sqrt(1.0 + gx * gx + gy * gy)
+    nx, ny, nz = -gx * a, -gy * a, a
+    c = 1.0 / math.sqrt(1.0 + gx * gx)
+    ex, ey_, ez = c, 0.0, gx * c
+    # ey = n x ex
+    yx, yy, yz = ny * ez - nz * ey_, nz * ex - nx * ez, nx * ey_ - ny * ex
+    # rotation matrix R with columns ex, ey, n -> quaternion
+    w = 0.5 * math.sqrt(max(0.0, 1.0 + ex + yy + nz))
+    q = (w, (yz - ny) / (4 * w), (nx - ez) / (4 * w), (0.0 - yx) / (4 * w))
+    qn = math.sqrt(sum(v * v for v in q))
+    return zc, gx, gy, tuple(v / qn for v in q)
 
 
 class MujocoPlantBlock(Block):
@@ -279,12 +282,11 @@ class MujocoPlantBlock(Block):
             zc, gx, gy, q = plate_pose(*self._corners(Z, I - 1, J - 1), self.W, self.L)
             self.mjd.mocap_pos[k, 2] = zc
             self.mjd.mocap_quat[k] = q
-            n = np.array([-gx, -gy, 1.0]) / np.sqrt(1.0 + gx * gx + gy * gy)
-            ex = np.array([1.0, 0.0, gx]) / np.sqrt(1.0 + gx * gx)
-            ey = np.cross(n, ex)
             gid = self._plate_geoms[k]
-            gs[gid, 0] = 0.5 * self.W * np.sqrt(1.0 + gx * gx)
-            gs[gid, 1] = 0.5 * self.L / ey[1]
+            sx = math.sqrt(1.0 + gx * gx)
+            gs[gid, 0] = 0.5 * self.W * sx
+            # the plate's y axis n x ex has floor-y component sqrt(1+gx²)/sqrt(1+gx²+gy²)
+            gs[gid, 1] = 0.5 * self.L * math.sqrt(1.0 + gx * gx + gy * gy) / sx
 
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
         mj = self.mj
@@ -309,13 +311,17 @@ class MujocoPlantBlock(Block):
 
     def _contacts(self):
         d = self.mjd
+        if d.ncon == 0:
+            self._touch = set()
+            return
+        g1 = d.contact.geom1[:d.ncon]
+        g2 = d.contact.geom2[:d.ncon]
         now = set()
-        for c in d.contact[:d.ncon]:
-            g1, g2 = int(c.geom1), int(c.geom2)
-            if g1 in self._wall_ids and g2 in self._obj_geom:
-                now.add((g1, g2))
-            elif g2 in self._wall_ids and g1 in self._obj_geom:
-                now.add((g2, g1))
+        for a, b in zip(g1.tolist(), g2.tolist()):
+            if a in self._wall_ids and b in self._obj_geom:
+                now.add((a, b))
+            elif b in self._wall_ids and a in self._obj_geom:
+                now.add((b, a))
         self.impacts += len(now - self._touch)
         self._touch = now
 

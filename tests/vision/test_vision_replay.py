@@ -18,7 +18,11 @@ def test_tracker_follows_the_u_turn_and_sees_the_delivery():
     250 mm/s there; the same cells in the same order, from the west arm C(1,2) on;
     delivery through the stem's exit reported in the first frame after the
     plant's."""
-    sc = load("prototype_t").with_overrides({"run.stop_time": 3.0, "run.hold_time": 1.0})
+    # the tracker is checked on the U-turn of the paper's point-mass model (the 3-D model
+    # with a 20 mm disk delivers when the disk's edge, not its centre, reaches the exit)
+    sc = load("prototype_t").with_overrides({"run.stop_time": 3.0, "run.hold_time": 1.0,
+                                             "plant.model": "paper", "objects.radius": 0.0,
+                                             "plant.restitution": 1.0})
     r = system.run(sc, mode="inprocess")
     assert r.delivered[-1, 0]
     geom = SurfaceGeometry.from_scenario(sc)
