@@ -112,9 +112,11 @@ def validate(structure: dict) -> dict:
     return s
 
 
-def _stage_library(kind: str, dest: Path) -> str:
+def _stage_library(kind: str, dest: Path, variant: str = "") -> str:
     sub = KINDS[kind][0]
-    lib = f"msurf_{kind}_lib"
+    # a variant (the MuJoCo plant) gets a package of its own: a plant FMU loaded and freed
+    # before leaves msurf_plant_lib in sys.modules pointing at its deleted resources
+    lib = f"msurf_{kind}{variant}_lib"
     root = dest / lib
     (root / "common").mkdir(parents=True)
     (root / sub).mkdir()
@@ -206,7 +208,7 @@ def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="msurf_build_") as tmp:
         tmp = Path(tmp)
-        lib = _stage_library(kind, tmp)
+        lib = _stage_library(kind, tmp, "_mujoco" if block_mod == "mujoco_block" else "")
         module = f"msurf_{kind}_{_digest(kind, s, repr((step_size, stop_time)))}"
         entry = tmp / f"{module}_entry.py"
         entry.write_text(
