@@ -75,7 +75,7 @@ def plant_parameters(sc: Scenario) -> dict[str, float]:
     pl = sc.data["plant"]
     out = {"restitution": pl["restitution"], "radius": sc["objects.radius"]}
     if pl["model"] != "mujoco":
-        out.update({"model": pcore.MODELS.index(pl["model"]), "crease": pcore.CREASES.index(pl["crease"]),
+        out.update({"physics": pcore.MODELS.index(pl["model"]), "crease": pcore.CREASES.index(pl["crease"]),
                     "moving_surface": int(pl["surface"] == "moving"),
                     "landing_restitution": pl["landing_restitution"]})
     return out

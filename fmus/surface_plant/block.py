@@ -52,7 +52,9 @@ class PlantBlock(Block):
         self.add("mu_k", "parameter", p.get("mu_k", d.mu_k), "one", "kinetic Coulomb friction coefficient (0: none)")
         self.add("h_max", "parameter", p.get("h_max", d.h_max), "time",
                  "largest internal step on warped or moving cells, with Coulomb friction, in flight")
-        self.add("model", "parameter", _code(core.MODELS, p.get("model", d.model)), None,
+        # named "physics", not "model": the actuator block has a "model" (its motion law) and
+        # a structure's params are shared by the three blocks
+        self.add("physics", "parameter", _code(core.MODELS, p.get("physics", d.model)), None,
                  "plant model: 0 physical (3-D), 1 the paper's eq. 14 (horizontal)", kind="integer")
         self.add("crease", "parameter", _code(core.CREASES, p.get("crease", d.crease)), None,
                  "concave creases: 0 smooth (speed kept), 1 inelastic (normal part lost)",
@@ -112,7 +114,7 @@ class PlantBlock(Block):
                 g=self.param(buf, "g", **pos), b=self.param(buf, "b", lo=0.0),
                 mass=self.param(buf, "mass", **pos), mu_s=self.param(buf, "mu_s", lo=0.0),
                 mu_k=self.param(buf, "mu_k", lo=0.0), h_max=self.param(buf, "h_max", **pos),
-                model=core.MODELS[self.param(buf, "model", lo=0, hi=len(core.MODELS) - 1,
+                model=core.MODELS[self.param(buf, "physics", lo=0, hi=len(core.MODELS) - 1,
                                              integer=True)],
                 crease=core.CREASES[self.param(buf, "crease", lo=0, hi=len(core.CREASES) - 1,
                                                integer=True)],
