@@ -20,6 +20,7 @@ from fmus.controller.core import LAWS
 from hardware.prototype import PrototypeError, fill_scenario
 
 from .component import ConfigError
+from . import guards
 
 __all__ = ["ScenarioError", "Scenario", "load", "SCENARIO_DIR", "find", "apply_overrides",
            "random_layout", "Timing", "timing"]
@@ -101,8 +102,6 @@ _SCHEMA = {
     "controller.My": (float, 1.0, _nonneg),
     "controller.Dx": (float, 0.0, _nonneg),
     "controller.Dy": (float, 0.0, _nonneg),
-    "controller.xr": (float, 0.0, None),
-    "controller.yr": (float, 0.0, None),
     "controller.exit_tilt": (float, 0.0, lambda v: None if 0 <= v < 1 else "must be in [0, 1)"),
     "controller.target_point": (list, None, None),
     "controller.blend": (float, 0.5, _unit),
@@ -131,6 +130,9 @@ _SCHEMA = {
     "run.settle_note": (str, "", None),
 }
 _SECTIONS = {"surface", "objects", "plant", "actuators", "controller", "measurement", "run"}
+# fields that are not in the schema but are easily guessed: say what to use instead
+_HINTS = {f"controller.{k}": " (the single-cell law's target is controller.target_point = [x, y])"
+          for k in ("xr", "yr")}
 
 
 def _get(d: dict, dotted: str):
@@ -184,17 +186,19 @@ def _mask(s: dict):
 def validate(data: dict, source: str = "scenario") -> Scenario:
     """Fill defaults and check every field; ScenarioError names field and value."""
     data = copy.deepcopy(data)
+
+    def fail(msg):
+        raise ScenarioError(f"{source}: {msg}")
+
     try:  # the prototype's fields first, so the checks below see them
         fill_scenario(data, source)
     except PrototypeError as e:
         raise ScenarioError(str(e)) from None
-    for key in data:
-        if isinstance(data[key], dict) and key not in _SECTIONS:
-            raise ScenarioError(f"{source}: unknown section [{key}]")
+    guards.check_top_level(data, _SECTIONS, fail)
     for sec in _SECTIONS:
         for key in data.get(sec, {}):
             if f"{sec}.{key}" not in _SCHEMA:
-                raise ScenarioError(f"{source}: unknown field {sec}.{key}")
+                fail(f"unknown field {sec}.{key}{_HINTS.get(f'{sec}.{key}', '')}")
     for field, (typ, default, check) in _SCHEMA.items():
         v = _get(data, field)
         if v is None:
@@ -219,7 +223,14 @@ def validate(data: dict, source: str = "scenario") -> Scenario:
             msg = check(v)
             if msg:
                 raise ScenarioError(f"{source}: {field} = {v!r} {msg}")
+    guards.check_mask(data["surface"], fail)
+    guards.check_fields(data, fail)
     sc = Scenario(data)
+    try:
+        tm = timing(sc)  # rates must fit one base step, the stop time a whole number of them
+    except ScenarioError as e:
+        fail(str(e))
+    guards.check_cost(data, tm.base_step, tm.dec_controller, fail)
     try:
         grid = sc.grid()
     except GeometryError as e:
@@ -255,11 +266,12 @@ def validate(data: dict, source: str = "scenario") -> Scenario:
                             f"'mujoco' (the paper's objects are points)")
     if o["mu_k"] > o["mu_s"]:
         raise ScenarioError(f"{source}: objects.mu_k = {o['mu_k']} must not exceed objects.mu_s = {o['mu_s']}")
-    r = data["run"]
-    if r["hold_time"] > r["stop_time"]:
-        raise ScenarioError(f"{source}: run.hold_time = {r['hold_time']!r} s must not exceed "
-                            f"run.stop_time = {r['stop_time']!r} s (no run could converge)")
-    timing(sc)  # rates must fit one base step
+    if o["layout"] == "random_cover":
+        need = guards.min_cover(grid.mask.tolist())
+        if o["count"] < need:
+            fail(f"objects.count = {o['count']} cannot put an object in every row and column of "
+                 f"the present cells (needs at least {need}): raise objects.count or use "
+                 "objects.layout = 'random'")
     return sc
 
 
@@ -316,7 +328,11 @@ def apply_overrides(sc: Scenario, assignments) -> Scenario:
             items.append((k.strip(), _parse_value(v.strip())))
     for k, v in items:
         if k not in _SCHEMA:
-            raise ScenarioError(f"--set {k}: unknown field (known: {', '.join(sorted(_SCHEMA))})")
+            import difflib
+            close = difflib.get_close_matches(k, list(_SCHEMA), n=3, cutoff=0.75)
+            hint = _HINTS.get(k) or (f" (did you mean {', '.join(close)}?)" if close else
+                                     " (the fields are listed in docs/scenarios.md)")
+            raise ScenarioError(f"--set {k}: unknown field{hint}")
         _set(data, k, v)
     out = validate(data, f"{sc.path or sc.name} with overrides")
     out.path = sc.path
@@ -328,6 +344,7 @@ def random_layout(grid: Grid, count: int, rng: np.random.Generator, cover: bool,
     """Random positions on present cells (uniform over area); with ``cover`` at least one object
     in every column and every row that has a present cell (rejection sampling)."""
     cells = np.array(grid.cells) - 1
+    all_cols, all_rows = set(cells[:, 0].tolist()), set(cells[:, 1].tolist())
     for _ in range(10000):
         pick = cells[rng.integers(0, len(cells), count)]
         u = rng.uniform(margin, 1 - margin, count)
@@ -336,11 +353,10 @@ def random_layout(grid: Grid, count: int, rng: np.random.Generator, cover: bool,
         y = (pick[:, 1] + v) * grid.L
         if not cover:
             return x, y
-        cols = set(pick[:, 0])
-        rows = set(pick[:, 1])
-        if cols >= set(cells[:, 0]) and rows >= set(cells[:, 1]):
+        if set(pick[:, 0].tolist()) >= all_cols and set(pick[:, 1].tolist()) >= all_rows:
             return x, y
-    raise ScenarioError(f"could not place {count} objects covering every row and column")
+    raise ScenarioError(f"objects.count = {count}: 10000 random layouts missed a row or column of "
+                        "the present cells; raise objects.count or use objects.layout = 'random'")
 
 
 def initial_positions(sc: Scenario, seed: int):
@@ -384,5 +400,14 @@ def timing(sc: Scenario) -> Timing:
     dec_c = int(base_rate / rc)
     dec_m = int(base_rate / rates[1]) if rm > 0 else dec_c
     stop = sc["run.stop_time"]
-    ticks = round(stop / base)
+    q = stop / base
+    ticks = round(q)
+    if ticks < dec_c:
+        raise ScenarioError(f"run.stop_time = {stop!r} s is shorter than one control period "
+                            f"(1 / controller.rate_hz = {1 / float(rc):.6g} s)")
+    if abs(q - ticks) > 1e-9 * max(1.0, q):
+        lo, hi = math.floor(q) * base, math.ceil(q) * base
+        raise ScenarioError(f"run.stop_time = {stop!r} s is not a whole number of base steps "
+                            f"({base:.6g} s, from the rates and run.plant_substeps): use "
+                            f"{lo:.10g} or {hi:.10g}")
     return Timing(base, dec_c, dec_m, 1, ticks * base)
