@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -18,32 +19,27 @@ from hardware.vision import cli as vision_cli
 
 from .component import MorphsurfError
 from . import experiments as ex
-from .scenario import initial_positions, load
+from .cli_support import (Parser, cell_ref, flat_sets, float_at_least, float_list, int_at_least,
+                          read_mask, run_command)
+from .outputs import OutputDir
+from .scenario import SCENARIO_DIR, initial_positions, load
 from . import system
 
 __all__ = ["main"]
 
 
 def _read_mask(path: str):
-    """Mask file: one line per row from north to south, '1'/'#' present, '0'/'.' absent."""
-    rows = []
-    for line in Path(path).read_text().splitlines():
-        line = line.split("#")[0].strip() if not set(line.strip()) <= {"#", ".", " "} else line.strip()
-        if not line:
-            continue
-        cells = line.replace(" ", "").replace(",", "")
-        bad = set(cells) - set("10#.")
-        if bad:
-            raise BuildError(f"--mask {path}: unexpected characters {''.join(sorted(bad))!r}")
-        rows.append([c in "1#" for c in cells])
-    if not rows or len({len(r) for r in rows}) != 1:
-        raise BuildError(f"--mask {path}: rows must be non-empty and of equal length")
-    return np.array(rows[::-1], dtype=bool).T  # [I-1, J-1]
+    """Mask file (see :func:`orchestrator.cli_support.read_mask`)."""
+    return read_mask(path, "--mask")
 
 
 def cmd_build(a) -> int:
     if a.scenario:
-        sc = load(a.scenario).with_overrides(a.set or [])
+        for opt in ("cols", "rows", "objects", "mask", "ref", "stroke", "tau", "W", "L"):
+            if getattr(a, opt) is not None:
+                raise MorphsurfError(f"--{opt} does not apply with a SCENARIO ({a.scenario}); "
+                                     f"use --set for its fields")
+        sc = load(a.scenario).with_overrides(flat_sets(a.set))
         st = system.structure_of(sc)
         params = {}
         for p in system.parameters_of(sc, *initial_positions(sc, a.seed)).values():
@@ -54,14 +50,25 @@ def cmd_build(a) -> int:
             raise BuildError("give a SCENARIO or all of --cols, --rows and --objects")
         st = {"n": a.cols, "m": a.rows, "objects": a.objects, "params": {}}
         if a.mask:
-            st["mask"] = _read_mask(a.mask).tolist()
+            mask = _read_mask(a.mask)
+            if mask.shape != (a.cols, a.rows):
+                raise BuildError(f"--mask {a.mask} has {mask.shape[1]} rows of {mask.shape[0]} cells; "
+                                 f"--cols {a.cols} --rows {a.rows} need {a.rows} rows of {a.cols}")
+            st["mask"] = mask.tolist()
         if a.ref:
-            I, J = (int(v) for v in a.ref.split(","))
+            I, J = a.ref
+            if I > a.cols or J > a.rows:
+                raise BuildError(f"--ref {I},{J} is outside the grid of --cols {a.cols} --rows {a.rows}")
+            if a.mask and not st["mask"][I - 1][J - 1]:
+                raise BuildError(f"--ref {I},{J} is not a present cell of --mask {a.mask}")
             st["params"].update(Ir=I, Jr=J)
         for k in ("stroke", "tau", "W", "L"):
             if getattr(a, k) is not None:
                 st["params"][k] = getattr(a, k)
-    paths = build_all(st, a.out)
+    with OutputDir(a.out) as out:
+        for name in ("MorphsurfPlant.fmu", "MorphsurfActuators.fmu", "MorphsurfController.fmu"):
+            out.file(name)
+        paths = build_all(st, a.out)
     for kind, p in paths.items():
         print(f"{kind:<11} {p}")
     return 0
@@ -69,7 +76,7 @@ def cmd_build(a) -> int:
 
 def _scenario(a):
     sc = load(a.scenario)
-    over = list(a.set or [])
+    over = flat_sets(a.set)
     if getattr(a, "controller", None):
         over.append(f"controller.law='{a.controller}'")
     return sc.with_overrides(over) if over else sc
@@ -82,28 +89,42 @@ def cmd_run(a) -> int:
 
     ssp = _ssp_argument(a)  # an SSP archive runs as its SSD says (docs/hosts.md)
     sc = scenario_of(ssp) if ssp else _scenario(a)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = None
-    if not a.inprocess and ssp is None:
-        paths = system.build_fmus(sc, out / "fmus")
-    seed = sc["run.seed"] if a.seed is None else a.seed
-    try:
-        r = system.run(sc, seed=seed, mode="inprocess" if a.inprocess else "fmu", fmu_paths=paths,
-                       out_dir=out, progress=True, ssp=ssp)
-    except KeyboardInterrupt:
-        print(f"interrupted: partial results in {out / 'results.csv'}", file=sys.stderr)
-        return 130
-    finally:
-        if ssp is not None:
-            ssp.close()
-    summary = r.summary()
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    figs = plot_run(r, sc.grid(), sc["controller.reference"], out, sc["run.snapshots"], sc["length_unit"])
+    t_start = time.perf_counter()
+    with OutputDir(a.out) as od:
+        out = od.path
+        paths = None
+        if not a.inprocess and ssp is None:
+            od.file("fmus")
+            paths = system.build_fmus(sc, out / "fmus")
+        seed = sc["run.seed"] if a.seed is None else a.seed
+        od.file("results.csv")
+        od.file("summary.json")
+        try:
+            r = system.run(sc, seed=seed, mode="inprocess" if a.inprocess else "fmu", fmu_paths=paths,
+                           out_dir=out, progress=True, ssp=ssp)
+        except KeyboardInterrupt as e:
+            if getattr(e, "partial", None) is not None:  # what was done, marked interrupted
+                od.write_json("summary.json", e.partial.summary())
+            raise
+        finally:
+            if ssp is not None:
+                ssp.close()
+        summary = r.summary()
+        od.write_json("summary.json", summary)
+        for f in ("positions.png", "velocities.png", "surface.png"):
+            od.file(f)
+        figs = plot_run(r, sc.grid(), sc["controller.reference"], out, sc["run.snapshots"],
+                        sc["length_unit"])
+    wall = time.perf_counter() - t_start
     print(f"{sc.name} [{sc['units']} units] law={sc['controller.law']} seed={seed} mode={r.mode}: "
-          + _verdict(r)
-          + f"; {r.metrics.delivered} delivered; wall {r.wall_time:.2f} s "
-          f"({summary['real_time_factor']:.0f}x real time)")
+          + _verdict(r) + f"; {r.metrics.delivered} delivered")
+    print(f"simulated {r.simulated_time:g} s in {wall:.2f} s wall time (FMU build, set-up "
+          f"{r.extra.get('setup_time_s', 0):.2f} s, stepping {r.wall_time:.2f} s, plots): "
+          f"{r.simulated_time / wall:.0f}x real time")
+    skipped = [t for t in sc["run.snapshots"] if t > r.simulated_time]
+    if skipped:
+        print(f"surface.png: snapshots after the stop time not drawn: "
+              f"{', '.join(f'{t:g}' for t in skipped)} s (run.snapshots)")
     print(f"wrote {out / 'results.csv'}, {out / 'summary.json'}, " + ", ".join(str(f) for f in figs))
     return 0
 
@@ -141,18 +162,21 @@ def cmd_compare(a) -> int:
     from .plots import plot_distributions
 
     sc = _scenario(a)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
-    seeds = list(range(a.first_seed, a.first_seed + a.seeds))
-    stats = ex.compare(sc, seeds, a.mode, paths, workers=a.workers, runner=_runner(a, out, "compare"),
-                       laws=tuple(a.laws.split(",")))
-    rows, text = _table(sc, stats, f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, mode {a.mode}")
-    print(text)
-    ex.write_table(rows, out / "compare.csv")
-    (out / "compare.json").write_text(json.dumps({"scenario": sc.data, "seeds": seeds, "rows": rows,
-                                                   "times": {s.law: s.times for s in stats}}, indent=2))
-    plot_distributions({f"{sc.name} ({sc['units']})": stats}, out / "compare.png", "convergence time")
+    with OutputDir(a.out) as od:
+        out = od.path
+        if a.mode == "fmu":
+            od.file("fmus")
+        paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
+        seeds = list(range(a.first_seed, a.first_seed + a.seeds))
+        stats = ex.compare(sc, seeds, a.mode, paths, workers=a.workers, runner=_runner(a, out, "compare"),
+                           laws=_laws(a.laws))
+        rows, text = _table(sc, stats, f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, mode {a.mode}")
+        print(text)
+        ex.write_table(rows, od.file("compare.csv"))
+        od.write_json("compare.json", {"scenario": sc.data, "seeds": seeds, "rows": rows,
+                                       "times": {s.law: s.times for s in stats}})
+        plot_distributions({f"{sc.name} ({sc['units']})": stats}, od.file("compare.png"),
+                           f"{sc.name}: convergence time over {len(seeds)} layouts (settled runs)")
     print(f"wrote {out / 'compare.csv'}, {out / 'compare.json'}, {out / 'compare.png'}")
     return 0
 
@@ -162,20 +186,23 @@ def cmd_sweep(a) -> int:
     from .report import format_sweep, sweep_rows
 
     sc = _scenario(a)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    taus = [float(t) for t in a.taus.split(",")]
+    laws = _laws(a.laws)
+    taus = a.taus
     seeds = list(range(a.seeds))
-    paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
-    sweep = ex.lag_sweep(sc, taus, seeds, a.slew, a.mode, paths, workers=a.workers,
-                         laws=tuple(a.laws.split(",")), runner=_runner(a, out, "lag_sweep"))
-    slew = a.slew if a.slew is not None else sc["actuators.v_max"]
-    rows = sweep_rows(sweep, slew)
-    ex.write_table(rows, out / "lag_sweep.csv")
-    print(format_sweep(rows, f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, "
-                             f"slew {slew if slew else 'none'}"))
-    plot_lag_sweep(sweep, taus, out / "lag_sweep.png",
-                   f"{sc.name} ({sc['units']}): convergence against actuator lag")
+    with OutputDir(a.out) as od:
+        out = od.path
+        if a.mode == "fmu":
+            od.file("fmus")
+        paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
+        sweep = ex.lag_sweep(sc, taus, seeds, a.slew, a.mode, paths, workers=a.workers,
+                             laws=laws, runner=_runner(a, out, "lag_sweep"))
+        slew = a.slew if a.slew is not None else sc["actuators.v_max"]
+        rows = sweep_rows(sweep, slew)
+        ex.write_table(rows, od.file("lag_sweep.csv"))
+        print(format_sweep(rows, f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, "
+                                 f"slew {slew if slew else 'none'}"))
+        plot_lag_sweep(sweep, taus, od.file("lag_sweep.png"),
+                       f"{sc.name} ({sc['units']}): convergence against actuator lag")
     print(f"wrote {out / 'lag_sweep.csv'}, {out / 'lag_sweep.png'}")
     return 0
 
@@ -210,134 +237,175 @@ def _sweep_args(q) -> None:
 def cmd_ssp(a) -> int:
     from .ssp import export_ssp
 
+    out = Path(a.out)
+    if out.is_dir() or a.out.endswith(("/", "\\")):
+        raise MorphsurfError(f"--out {a.out} is a folder; give the .ssp file to write "
+                             f"(e.g. {out / 'system.ssp'})")
     sc = _scenario(a)
     seed = sc["run.seed"] if a.seed is None else a.seed
-    path = export_ssp(sc, a.out, seed)
+    if not out.parent.is_dir():
+        raise MorphsurfError(f"--out {a.out}: the folder {out.parent} does not exist")
+    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    try:  # whole or not at all: written beside, then renamed
+        export_ssp(sc, tmp, seed)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    path = out
     print(f"wrote {path}: {sc.name} [{sc['units']} units], layout seed {seed}, law {sc['controller.law']}")
     return 0
 
 
-def cmd_main(a) -> int:
-    """Scenario A co-simulated (FMUs) for the three controllers, plots; then the table over
-    many layouts in the paper's units and in SI."""
-    from .plots import plot_distributions, plot_run
-
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    tables = {}
-    report = {}
-    for name in ("paper_grid", "paper_grid_si"):
-        sc = load(name)
-        paths = system.build_fmus(sc, out / name / "fmus")
-        for law in ex.LAW_ORDER:
-            s2 = sc.with_overrides({"controller.law": law})
-            d = out / name / law
-            r = system.run(s2, seed=0, mode="fmu", fmu_paths=paths, out_dir=d, progress=True)
-            (d / "summary.json").write_text(json.dumps(r.summary(), indent=2))
-            plot_run(r, s2.grid(), s2["controller.reference"], d, s2["run.snapshots"], s2["length_unit"])
-            print(f"{name} [{sc['units']}] {law:<12} layout 0: " + _verdict(r)
-                  + f" (co-simulation wall {r.wall_time:.1f} s, {r.summary()['real_time_factor']:.0f}x real time)")
-        seeds = list(range(a.seeds))
-        stats = ex.compare(sc, seeds, "fmu", paths, workers=a.workers)
-        rows, text = _table(sc, stats, f"\n{name} [{sc['units']} units]: {len(seeds)} random layouts, FMU co-simulation")
-        print(text)
-        ex.write_table(rows, out / f"{name}_table.csv")
-        tables[f"{name} ({sc['units']})"] = stats
-        report[name] = rows
-    plot_distributions(tables, out / "convergence.png", "Scenario A: convergence time over random layouts")
-    paper = {r["law"]: r["mean_settled_s"] for r in report["paper_grid"]}
-    target = {"wave": 70.0, "distributed": 130.0, "funnel": 200.0}
-    print("\npaper units vs the paper's table: " + ", ".join(
-        f"{k} {paper[k]:.0f} s (paper {v:.0f} s, {100 * (paper[k] / v - 1):+.0f} %)" for k, v in target.items()))
-    si = {r["law"]: r["mean_settled_s"] for r in report["paper_grid_si"]}
-    order_si = " < ".join(sorted(si, key=si.get))
-    print(f"SI units: fastest to slowest {order_si}. In SI, gravity is 100x stronger relative to the\n"
-          "cell size than in the paper's run (lengths in cm with g = 9.81 in that unit), so objects\n"
-          "move ~10x faster and the friction b = 0.1 1/s damps them relatively less. A likely reading\n"
-          "(not separately verified): the steep dynamic slopes of wave/distributed throw objects across\n"
-          "the level reference cell and they come back, while the funnel's gentle fixed slopes do not\n"
-          "(DESIGN.md §7 reports the same reversal).")
-    (out / "report.json").write_text(json.dumps(report, indent=2))
-    print(f"wrote {out}/ (per-run results.csv, summary.json, plots; tables; convergence.png)")
-    return 0
+def _laws(text: str) -> tuple:
+    """``--laws wave,funnel`` -> ("wave", "funnel"); an unknown law is a one-line error."""
+    laws = tuple(text.split(","))
+    bad = [law for law in laws if law not in LAWS]
+    if bad:
+        raise MorphsurfError(f"--laws {text}: unknown law {bad[0]!r} (known: {', '.join(sorted(LAWS))})")
+    return laws
 
 
-def _scenario_parser(sub, name: str, help: str):
+def _scenarios() -> str:
+    return ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
+
+
+_SET_HELP = ("override scenario fields, e.g. --set actuators.tau=0.3 run.stop_time=120.0 "
+             "(values in TOML: strings quoted, lists in []); repeatable; fields, units and "
+             "defaults in docs/scenarios.md")
+_OUT_HELP = ("output folder (made if missing; locked while the command runs; the files of an "
+             "earlier command there are replaced)")
+
+
+def _scenario_parser(sub, name: str, help: str, description: str):
     """A sub-command on one scenario run: SCENARIO, --controller, --seed, --set."""
-    q = sub.add_parser(name, help=help)
-    q.add_argument("scenario")
-    q.add_argument("--controller", choices=sorted(LAWS))
-    q.add_argument("--seed", type=int)
-    q.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario field")
+    q = sub.add_parser(name, help=help, description=description)
+    q.add_argument("scenario", metavar="SCENARIO",
+                   help=f"a scenario name ({_scenarios()}) or a .toml file")
+    q.add_argument("--controller", choices=sorted(LAWS), metavar="LAW",
+                   help=f"control law, one of {', '.join(sorted(LAWS))} (default: the scenario's "
+                        "controller.law; wave in scenario A)")
+    q.add_argument("--seed", type=int_at_least(0),
+                   help="layout seed >= 0 for random object positions (default: the scenario's run.seed, 0)")
+    q.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
     return q
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="morphsurf", description=__doc__)
-    sub = p.add_subparsers(dest="cmd", required=True)
-    b = sub.add_parser("build", help="build the plant, actuator and controller FMUs")
-    b.add_argument("scenario", nargs="?")
-    b.add_argument("--cols", type=int)
-    b.add_argument("--rows", type=int)
-    b.add_argument("--objects", type=int)
-    b.add_argument("--mask", help="mask file: rows north to south, 1/# present, 0/. absent")
-    b.add_argument("--ref", help="reference cell I,J (default start value)")
-    b.add_argument("--stroke", type=float)
-    b.add_argument("--tau", type=float)
-    b.add_argument("--W", type=float)
-    b.add_argument("--L", type=float)
-    b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--set", action="append", metavar="KEY=VALUE")
-    b.add_argument("--out", required=True)
-    r = _scenario_parser(sub, "run", "run one scenario, or an SSP archive (.ssp) as its SSD says")
-    r.add_argument("--inprocess", action="store_true", help="run the cores without FMUs")
-    r.add_argument("--out", required=True)
-    c = sub.add_parser("compare", help="compare the controllers over random layouts")
-    c.add_argument("scenario")
-    c.add_argument("--seeds", type=int, default=20)
-    c.add_argument("--first-seed", type=int, default=0)
-    c.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu")
-    c.add_argument("--workers", type=int)
+def _workers(q) -> None:
+    q.add_argument("--workers", type=int_at_least(1),
+                   help=f"worker processes (default: every core, {os.cpu_count()} here)")
+
+
+DESCRIPTION = """\
+Simulate and compare morphing-surface conveyors: a grid of tilting cells moves objects to a
+reference cell. The plant, the actuators and the controller are FMI 2.0 co-simulation FMUs run
+by a multi-rate master (or in-process with --inprocess, bit for bit the same).
+
+Scenarios: {scenarios} (scenarios/*.toml; docs/scenarios.md).
+Control laws: {laws}; the default is the scenario's controller.law, 'wave' in scenario A.
+Times are in s, lengths in the scenario's length unit (m in SI scenarios, cm in the paper's).
+A run converges when every object is in the reference cell at rest for run.hold_time (5 s)
+(docs/metrics.md). Start with: morphsurf main (about a minute) or morphsurf run paper_grid_si.
+"""
+
+
+def build_parser() -> Parser:
+    """The ``morphsurf`` argument parser (sub-commands register here)."""
+    p = Parser(prog="morphsurf", formatter_class=argparse.RawDescriptionHelpFormatter,
+               description=DESCRIPTION.format(scenarios=_scenarios(), laws=", ".join(sorted(LAWS))))
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    b = sub.add_parser("build", help="build the plant, actuator and controller FMUs",
+                       description="Build the three FMUs from a SCENARIO (its structure, with its "
+                                   "parameters as start values) or from --cols/--rows/--objects.")
+    b.add_argument("scenario", nargs="?", metavar="SCENARIO",
+                   help=f"a scenario name ({_scenarios()}) or a .toml file")
+    b.add_argument("--cols", type=int_at_least(1), help="columns of cells (along x), >= 1")
+    b.add_argument("--rows", type=int_at_least(1), help="rows of cells (along y), >= 1")
+    b.add_argument("--objects", type=int_at_least(1), help="number of objects, >= 1")
+    b.add_argument("--mask", metavar="FILE",
+                   help="mask file: one line per row from north to south, 1/0 or #/. for "
+                        "present/absent cells (default: every cell present)")
+    b.add_argument("--ref", type=cell_ref, metavar="I,J",
+                   help="reference cell, column I and row J from 1 (default: the FMU's start value, C(1,1))")
+    b.add_argument("--stroke", type=float_at_least(0, strict=True), help="actuator stroke [length unit]")
+    b.add_argument("--tau", type=float_at_least(0), help="actuator time constant [s]")
+    b.add_argument("--W", type=float_at_least(0, strict=True), help="cell width along x [length unit]")
+    b.add_argument("--L", type=float_at_least(0, strict=True), help="cell length along y [length unit]")
+    b.add_argument("--seed", type=int_at_least(0), default=0,
+                   help="layout seed of the start values (default 0)")
+    b.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
+    b.add_argument("--out", required=True, help="folder for the three .fmu files")
+    r = _scenario_parser(sub, "run", "run one scenario, or an SSP archive (.ssp) as its SSD says",
+                         "Co-simulate one scenario through its FMUs (or --inprocess) and write "
+                         "results.csv (streamed, whole rows), summary.json and plots to --out.")
+    r.add_argument("--inprocess", action="store_true",
+                   help="run the models without FMUs (same numbers, faster start)")
+    r.add_argument("--out", required=True, help=_OUT_HELP)
+    c = sub.add_parser("compare", help="compare the controllers over random layouts",
+                       description="Run the wave, distributed and funnel laws over --seeds random "
+                                   "layouts; prints the table (settled runs counted, means over "
+                                   "them only) and writes compare.csv, compare.json, compare.png.")
+    c.add_argument("scenario", metavar="SCENARIO", help=f"a scenario name ({_scenarios()}) or a .toml file")
+    c.add_argument("--seeds", type=int_at_least(1), default=20, help="number of layouts (default 20)")
+    c.add_argument("--first-seed", type=int_at_least(0), default=0, help="first layout seed (default 0)")
+    c.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu",
+                   help="FMU co-simulation or in-process models (default fmu)")
+    _workers(c)
     c.add_argument("--laws", default="wave,distributed,funnel",
-                   help="comma-separated laws (all: wave,distributed,funnel,blend,track)")
-    c.add_argument("--set", action="append", metavar="KEY=VALUE")
-    c.add_argument("--out", required=True)
+                   help=f"laws, comma-separated, of {', '.join(sorted(LAWS))} (default wave,distributed,funnel)")
+    c.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
+    c.add_argument("--out", required=True, help=_OUT_HELP)
     _sweep_args(c)
-    s = sub.add_parser("sweep", help="convergence against actuator lag for each controller")
-    s.add_argument("scenario")
-    s.add_argument("--taus", default="0,0.1,0.3,1,3")
-    s.add_argument("--laws", default="wave,distributed,funnel,blend,track")
-    s.add_argument("--seeds", type=int, default=10)
-    s.add_argument("--slew", type=float)
-    s.add_argument("--workers", type=int)
-    s.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE")
-    s.add_argument("--out", required=True)
+    s = sub.add_parser("sweep", help="convergence against actuator lag for each controller",
+                       description="Each law over --seeds layouts for each actuator time constant "
+                                   "in --taus; writes lag_sweep.csv and lag_sweep.png.")
+    s.add_argument("scenario", metavar="SCENARIO", help=f"a scenario name ({_scenarios()}) or a .toml file")
+    s.add_argument("--taus", type=float_list(0.0), default=[0.0, 0.1, 0.3, 1.0, 3.0],
+                   help="actuator time constants [s], comma-separated (default 0,0.1,0.3,1,3)")
+    s.add_argument("--laws", default="wave,distributed,funnel,blend,track",
+                   help=f"laws, comma-separated, of {', '.join(sorted(LAWS))} (default "
+                        "wave,distributed,funnel,blend,track)")
+    s.add_argument("--seeds", type=int_at_least(1), default=10, help="number of layouts (default 10)")
+    s.add_argument("--slew", type=float_at_least(0, strict=True),
+                   help="actuator slew limit [length unit/s] (default: the scenario's actuators.v_max; 0 = none)")
+    _workers(s)
+    s.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu",
+                   help="FMU co-simulation or in-process models (default fmu)")
+    s.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
+    s.add_argument("--out", required=True, help=_OUT_HELP)
     _sweep_args(s)
     rp = sub.add_parser("report", help="print the compare/sweep tables and draw their plots from a results store")
     rp.add_argument("store")
     rp.add_argument("--out", help="directory for the plots and CSV tables (default STORE/report)")
-    x = _scenario_parser(sub, "ssp", "export a scenario as an SSP 1.0 archive for other engines")
-    x.add_argument("--out", required=True, help="the .ssp file to write")
-    m = sub.add_parser("main", help="the main job: scenario A, three controllers, tables and plots")
-    m.add_argument("--seeds", type=int, default=20)
-    m.add_argument("--workers", type=int)
-    m.add_argument("--out", default="results/main")
+    x = _scenario_parser(sub, "ssp", "export a scenario as an SSP 1.0 archive for other engines",
+                         "Write the three FMUs, their connections and the run's parameters as an "
+                         "SSP 1.0 archive.")
+    x.add_argument("--out", required=True, metavar="FILE.ssp", help="the .ssp file to write (not a folder)")
+    from . import mainjob
+    mainjob.add_parser(sub, _workers)
     vision_cli.add_calibrate_parser(sub)
     from .stability_map import add_parser as add_stability
     add_stability(sub)
     from . import cli_hil
     cli_hil.add_parser(sub)
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    """Run ``morphsurf`` with ``argv``; returns the exit code (0, 2 for an error, 130/143 when
+    interrupted by SIGINT/SIGTERM)."""
+    from . import cli_hil, mainjob
+
+    p = build_parser()
     try:
-        if hasattr(a, "func"):
-            return a.func(a)
-        return {"build": cmd_build, "run": cmd_run, "compare": cmd_compare, "sweep": cmd_sweep,
-                "ssp": cmd_ssp, "main": cmd_main, "calibrate": vision_cli.cmd_calibrate,
-                "report": cmd_report, "hil": cli_hil.cmd_hil}[a.cmd](a)
-    except (MorphsurfError, BuildError, GeometryError) as e:
-        print(f"morphsurf: error: {e}", file=sys.stderr)
-        return 2
+        a = p.parse_args(argv)
+    except SystemExit as e:  # --help (0) or a one-line usage error (2)
+        return int(e.code or 0)
+    if hasattr(a, "func"):  # sub-commands registered with set_defaults(func=...)
+        return run_command(a.func, a)
+    cmds = {"build": cmd_build, "run": cmd_run, "compare": cmd_compare, "sweep": cmd_sweep,
+            "ssp": cmd_ssp, "main": mainjob.cmd_main, "calibrate": vision_cli.cmd_calibrate,
+            "report": cmd_report, "hil": cli_hil.cmd_hil}
+    return run_command(cmds[a.cmd], a)
 
 
 if __name__ == "__main__":

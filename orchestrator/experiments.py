@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from .scenario import Scenario
-from . import system
+from . import signals, system
 
-__all__ = ["LAW_ORDER", "Stats", "run_many", "compare", "lag_sweep", "write_table"]
+__all__ = ["LAW_ORDER", "Stats", "default_workers", "run_many", "compare", "lag_sweep", "write_table"]
 
 LAW_ORDER = ("wave", "distributed", "funnel")
 
@@ -71,23 +71,50 @@ def _task(args):
     return m.convergence_time_s, m.max_nonplanarity, r.wall_time, m.entry_time_s
 
 
+def default_workers() -> int:
+    """Worker processes when none are asked for: every core of this machine."""
+    return os.cpu_count() or 1
+
+
 def run_many(tasks, workers: int | None = None, label: str = "runs"):
-    """Run (scenario, seed, mode, fmu_paths) tasks in a process pool, with progress on stderr."""
-    workers = workers or min(2, os.cpu_count() or 1)
+    """Run ``(scenario, seed, mode, fmu_paths)`` tasks in a process pool of ``workers``
+    processes (default every core); returns the results in task order (see :func:`_task`).
+
+    Progress goes to stderr on a terminal. On SIGINT/SIGTERM (orchestrator/signals.py) the
+    workers stop their runs between ticks, pending tasks are dropped, and the
+    :class:`~orchestrator.signals.Interrupted` raised here carries the finished results
+    (None for the others) as ``partial``. This is the in-process pool behind ``compare`` and
+    ``lag_sweep``; orchestrator/distributed.py plugs in as their ``runner`` instead.
+    """
+    workers = workers or default_workers()
     out = [None] * len(tasks)
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(workers) as ex:
-        futs = {ex.submit(_task, t): i for i, t in enumerate(tasks)}
+    show = sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS")
+    pool = ProcessPoolExecutor(min(workers, max(1, len(tasks))), initializer=signals.worker_init)
+    try:
+        futs = {pool.submit(_task, t): i for i, t in enumerate(tasks)}
         done = 0
         for f in as_completed(futs):
             out[futs[f]] = f.result()
             done += 1
-            if sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS"):
+            if show:
                 el = time.perf_counter() - t0
                 sys.stderr.write(f"\r{label}: {done}/{len(tasks)}  {el:5.0f} s elapsed, "
                                  f"ETA {el / done * (len(tasks) - done):5.0f} s ")
                 sys.stderr.flush()
-    if sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS"):
+    except BaseException as e:
+        # the workers stop their runs cleanly on SIGTERM (FMUs terminated, folders removed)
+        for p in list((getattr(pool, "_processes", None) or {}).values()):
+            try:
+                p.terminate()
+            except Exception:
+                pass
+        pool.shutdown(wait=True, cancel_futures=True)
+        if isinstance(e, KeyboardInterrupt):
+            e.partial = out
+        raise
+    pool.shutdown()
+    if show:
         sys.stderr.write("\n")
     return out
 

@@ -68,9 +68,9 @@ class CsvRecorder(Observer):
 
     def on_start(self, cosim) -> None:
         self._read = cosim.reader(self.variables)
-        self._file = open(self.path, "w", newline="", encoding="utf-8")
-        self._file.write(",".join(["time", *self.variables]) + "\n")
-        self._file.flush()
+        self._file = open(self.path, "wb", buffering=0)
+        self._size = 0
+        self._write((",".join(["time", *self.variables]) + "\n").encode())
         self._last_flush = time.monotonic()
         self._sample(cosim.time)
 
@@ -80,13 +80,30 @@ class CsvRecorder(Observer):
         if time.monotonic() - self._last_flush >= self.flush_seconds:
             self._flush()
 
+    def _write(self, data: bytes) -> None:
+        """Append whole rows or nothing: a write cut short (a full disk) is truncated back to
+        the last complete row before the error goes on."""
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[self._file.write(view):]
+        except BaseException as e:
+            try:
+                os.ftruncate(self._file.fileno(), self._size)
+            except OSError:
+                pass
+            if isinstance(e, OSError) and e.filename is None:  # say which file
+                raise OSError(e.errno, e.strerror, str(self.path)) from None
+            raise
+        self._size += len(data)
+
     def _flush(self) -> None:
         # whole rows only reach the file, so it stays valid whenever it is read
-        self._file.write("".join(self._pending))
-        self._file.flush()
-        self.rows_written += len(self._pending)
-        self._pending.clear()
+        rows, self._pending = self._pending, []
         self._last_flush = time.monotonic()
+        if rows:
+            self._write("".join(rows).encode())
+        self.rows_written += len(rows)
 
     def on_tick(self, k: int, t: float) -> None:
         if k % self.every == 0:

@@ -20,6 +20,7 @@ from fmus.controller.core import LAWS
 from fmus.surface_plant.block import PlantBlock
 
 from .component import ConfigError
+from . import signals
 from .fmu_component import FmuComponent
 from .inprocess import BlockComponent, Camera
 from .master import Connection, CosimConfig, Cosimulation
@@ -153,9 +154,20 @@ class RunResult:
     def summary(self) -> dict:
         return {"scenario": self.scenario, "mode": self.mode, "status": self.status,
                 "initial_positions": {"x": self.x0.tolist(), "y": self.y0.tolist()},
-                **self.metrics.as_dict(), "wall_time_s": self.wall_time,
-                "real_time_factor": (self.scenario["run"]["stop_time"] / self.wall_time
-                                     if self.wall_time > 0 else None), **self.extra}
+                **self.metrics.as_dict(), "simulated_time_s": self.simulated_time,
+                "wall_time_s": self.wall_time, **self.extra,
+                "real_time_factor": self.real_time_factor}
+
+    @property
+    def simulated_time(self) -> float:
+        """Simulated time reached, s (the stop time unless the run was stopped early)."""
+        return float(self.time[-1]) if len(self.time) else 0.0
+
+    @property
+    def real_time_factor(self) -> float | None:
+        """Simulated time reached over the wall time of set-up and stepping."""
+        w = self.wall_time + self.extra.get("setup_time_s", 0.0)
+        return self.simulated_time / w if w > 0 else None
 
 
 def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: dict | None = None,
@@ -203,14 +215,29 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
         observers.append(CsvRecorder(out_dir / "results.csv", names + extra_names, every=every))
     if progress:
         observers.append(ProgressBar())
+    # a signal stops the run between ticks, never inside an FMU call (orchestrator/signals.py)
+    observers.append(signals.StopObserver())
     cosim = Cosimulation(list(comps.values()), conns, cfg, observers)
-    t0 = time.perf_counter()
-    cosim.setup()  # instantiation and initialisation, timed apart from the stepping
-    t1 = time.perf_counter()
-    try:
-        status = cosim.run()
-    finally:
-        wall = time.perf_counter() - t1
+    t0 = t1 = time.perf_counter()
+    with signals.deferred():
+        try:
+            cosim.setup()  # instantiation and initialisation, timed apart from the stepping
+            t1 = time.perf_counter()
+            status = cosim.run()
+        except KeyboardInterrupt as e:  # the recorders hold every tick done: a partial result
+            e.partial = _result(sc, seed, tm, dec, params, g, rec, zrec, z_names, x0, y0,
+                                time.perf_counter() - t1, mode, "interrupted", t1 - t0) \
+                if len(rec.time) else None
+            raise
+    wall = time.perf_counter() - t1
+    return _result(sc, seed, tm, dec, params, g, rec, zrec, z_names, x0, y0, wall, mode, status,
+                   t1 - t0)
+
+
+def _result(sc, seed, tm, dec, params, g, rec, zrec, z_names, x0, y0, wall, mode, status,
+            setup_time) -> RunResult:
+    """Metrics and trajectories from what the recorders hold (all of a run, or a stopped one's)."""
+    K = len(x0)
     V = rec.values
     cols = {f: V[:, i * K:(i + 1) * K] for i, f in enumerate(_FIELDS)}
     resolved = json.loads(json.dumps(sc.data))
@@ -233,4 +260,4 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
     return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
                      cols["delivered"] > 0.5, zrec.time if zrec else np.array([]),
                      zrec.values if zrec else np.zeros((0, len(z_names))), wall, mode, status,
-                     {"setup_time_s": t1 - t0})
+                     {"setup_time_s": setup_time})

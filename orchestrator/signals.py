@@ -1,0 +1,97 @@
+"""SIGINT and SIGTERM as a clean stop: outside a co-simulation the signal raises
+:class:`Interrupted` at once; inside one (where it could land in an FMU's Python code and turn
+into an FMU error) it only sets a flag that the master's loop checks between ticks.
+
+The CLI installs the handlers; every mode then ends with rc 128 + signal number (130, 143).
+"""
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+
+__all__ = ["Interrupted", "install", "deferred", "requested", "StopObserver", "worker_init",
+           "exit_code"]
+
+_state = {"signum": None, "defer": 0}
+
+
+class Interrupted(KeyboardInterrupt):
+    """The run was stopped by a signal; ``signum`` says which, ``partial`` may hold what was
+    done (set by whoever catches it on the way up)."""
+
+    def __init__(self, signum: int = signal.SIGINT):
+        super().__init__(f"interrupted by {signal.Signals(signum).name}")
+        self.signum = signum
+        self.partial = None
+
+
+def _handler(signum, frame):
+    first = _state["signum"] is None
+    if first:
+        _state["signum"] = signum
+    if _state["defer"] > 0 and first:
+        return  # checked between ticks by StopObserver; FMU code is never interrupted
+    raise Interrupted(signum)
+
+
+def requested() -> int | None:
+    """The signal received since :func:`install` (None if none)."""
+    return _state["signum"]
+
+
+def exit_code(signum: int | None = None) -> int:
+    """128 + signal number: 130 for SIGINT, 143 for SIGTERM."""
+    return 128 + int(signum if signum is not None else _state["signum"] or signal.SIGINT)
+
+
+@contextlib.contextmanager
+def install():
+    """Handle SIGINT and SIGTERM in this (main) thread until the block ends."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    _state["signum"] = None
+    for s in old:
+        signal.signal(s, _handler)
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _worker_handler(signum, frame):
+    if _state["signum"] is None:
+        _state["signum"] = signum
+
+
+def worker_init() -> None:
+    """Process-pool initializer: a worker stops its co-simulation cleanly on SIGTERM or SIGINT
+    (its FMUs terminated and their extracted folders removed) instead of dying in FMU code.
+    A worker only notes the signal: its run stops at the next tick, a run not yet started does
+    not start, and the pool's shutdown ends the idle process."""
+    _state["signum"] = None
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, _worker_handler)
+
+
+@contextlib.contextmanager
+def deferred():
+    """Within the block a first signal only sets the flag (see :class:`StopObserver`)."""
+    _state["defer"] += 1
+    try:
+        if _state["signum"] is not None:
+            raise Interrupted(_state["signum"])
+        yield
+    finally:
+        _state["defer"] -= 1
+
+
+class StopObserver:
+    """Master observer that raises :class:`Interrupted` between ticks once a signal came."""
+
+    def on_tick(self, k: int, t: float) -> None:
+        if _state["signum"] is not None:
+            raise Interrupted(_state["signum"])

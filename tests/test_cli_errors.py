@@ -1,0 +1,226 @@
+"""The CLI's errors (issue 9's list), called in-process: each asserts the exit code, the one
+line on stderr naming the option or field as written, and what is (or is not) on disk."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from orchestrator.cli import main as cli
+from orchestrator.outputs import OutputDir
+
+FAST = ["--inprocess", "--set", "run.stop_time=2.0", "run.snapshots=[0.0]"]
+
+
+def _err(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def _files(d: Path) -> list[str]:
+    return sorted(p.name for p in d.iterdir()) if d.exists() else []
+
+
+@pytest.mark.parametrize("args, line", [
+    (["run", "single_cell", "--seed", "-1"],
+     "morphsurf run: error: argument --seed: '-1' is not an integer >= 0"),
+    (["build", "--cols", "3", "--rows", "1", "--objects", "1", "--ref", "a,b"],
+     "morphsurf build: error: argument --ref: 'a,b' is not I,J (two integers, e.g. 3,1)"),
+    (["build", "--cols", "3", "--rows", "1", "--objects", "1", "--ref", "2"],
+     "morphsurf build: error: argument --ref: '2' is not I,J"),
+    (["build", "--cols", "0", "--rows", "2", "--objects", "1"],
+     "morphsurf build: error: argument --cols: '0' is not an integer >= 1"),
+    (["build", "--cols", "2", "--rows", "-3", "--objects", "1"],
+     "morphsurf build: error: argument --rows: '-3' is not an integer >= 1"),
+    (["compare", "paper_grid", "--seeds", "0"],
+     "morphsurf compare: error: argument --seeds: '0' is not an integer >= 1"),
+    (["sweep", "paper_grid", "--taus", "0,x"],
+     "morphsurf sweep: error: argument --taus: 'x' in '0,x' is not a number"),
+    (["sweep", "paper_grid", "--taus", "0,-1"],
+     "morphsurf sweep: error: argument --taus: '-1' in '0,-1' must be >= 0"),
+    (["compare", "paper_grid", "--workers", "0"],
+     "morphsurf compare: error: argument --workers: '0' is not an integer >= 1"),
+])
+def test_bad_option_is_one_line_and_writes_nothing(tmp_path, capsys, args, line):
+    out = tmp_path / "out"
+    assert cli(args + ["--out", str(out)]) == 2
+    got = _err(capsys)
+    assert got.startswith(line), got
+    assert not out.exists()
+
+
+def test_objects_margin_is_named(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert cli(["run", "paper_grid_si", *FAST, "objects.margin=0.7", "--out", str(out)]) == 2
+    assert "objects.margin = 0.7 must be < 0.5" in _err(capsys)
+    assert not out.exists()
+
+
+def test_set_takes_several_assignments(tmp_path, capsys):
+    """`--set a=1 b=2` (one --set, two fields) applies both."""
+    out = tmp_path / "o"
+    assert cli(["run", "single_cell", "--inprocess", "--set", "run.stop_time=3.0",
+                "controller.Dx=0.25", "--set", "run.snapshots=[0.0]", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["scenario"]["run"]["stop_time"] == pytest.approx(3.0, abs=1e-12)
+    assert s["scenario"]["controller"]["Dx"] == 0.25
+
+
+# --- mask files -------------------------------------------------------------------------------
+def _build_mask(tmp_path, content, cols=3, rows=2):
+    m = tmp_path / "m.mask"
+    if isinstance(content, bytes):
+        m.write_bytes(content)
+    elif content is not None:
+        m.write_text(content)
+    out = tmp_path / "fmus"
+    return cli(["build", "--cols", str(cols), "--rows", str(rows), "--objects", "1", "--mask", str(m),
+                "--out", str(out)]), m, out
+
+
+@pytest.mark.parametrize("content, fragment", [
+    (None, "no such file"),
+    (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\x00\x00", "not a text file"),
+    ("111\n01\n", "rows have different lengths [2, 3]"),
+    ("1#1\n010\n", "line 1: mixes 1/0 with #/."),
+    ("111\n.#.\n", "line 2: mixes 1/0 with #/."),
+    ("11x\n010\n", "line 1: unexpected characters 'x'"),
+    ("# only a comment\n", "no mask rows"),
+    ("1111\n0100\n", "has 2 rows of 4 cells; --cols 3 --rows 2 need 2 rows of 3"),
+])
+def test_bad_mask_file(tmp_path, capsys, content, fragment):
+    rc, m, out = _build_mask(tmp_path, content)
+    assert rc == 2
+    line = _err(capsys)
+    assert line.startswith(f"morphsurf: error: --mask {m}") and fragment in line, line
+    assert not out.exists()
+
+
+def test_mask_notations_and_comments(tmp_path, capsys):
+    """'#'/'.' rows are cells, not comments; a line of words after '#' is a comment."""
+    rc, _, out = _build_mask(tmp_path, "# the T\n###\n.#.\n")
+    assert rc == 0, capsys.readouterr().err
+    from fmpy import read_model_description
+    md = read_model_description(str(out / "MorphsurfActuators.fmu"))
+    nodes = [v.name for v in md.modelVariables if v.causality == "output" and v.name.startswith("z[")]
+    assert len(nodes) == 10     # the T: 4 cells on 10 actuators
+
+
+# --- output folders ---------------------------------------------------------------------------
+def test_out_naming_an_existing_file(tmp_path, capsys):
+    f = tmp_path / "f.txt"
+    f.write_text("keep me")
+    assert cli(["run", "single_cell", *FAST, "--out", str(f)]) == 2
+    assert _err(capsys) == (f"morphsurf: error: --out {f}: exists and is not a folder; give a "
+                            "folder for the results")
+    assert f.read_text() == "keep me"
+
+
+def test_ssp_out_naming_a_folder(tmp_path, capsys):
+    assert cli(["ssp", "paper_grid_si", "--out", str(tmp_path)]) == 2
+    assert _err(capsys) == (f"morphsurf: error: --out {tmp_path} is a folder; give the .ssp file "
+                            f"to write (e.g. {tmp_path / 'system.ssp'})")
+    assert _files(tmp_path) == []
+
+
+def test_second_command_into_a_locked_folder_fails(tmp_path, capsys):
+    out = tmp_path / "o"
+    with OutputDir(out):     # as a first command would hold it
+        assert cli(["run", "single_cell", *FAST, "--out", str(out)]) == 2
+    assert _err(capsys) == (f"morphsurf: error: --out {out}: another morphsurf command (pid "
+                            f"{os.getpid()}) is writing there; wait for it or choose another folder")
+    assert not (out / "results.csv").exists()
+
+
+def test_a_rerun_replaces_the_old_runs_files(tmp_path, capsys):
+    """The second run into a folder removes the first one's files before it writes, so a
+    stopped rerun never leaves an old summary or plot beside its new CSV; other files stay."""
+    out = tmp_path / "o"
+    assert cli(["run", "single_cell", "--inprocess", "--set", "run.stop_time=2.0",
+                "--out", str(out)]) == 0
+    assert {"summary.json", "positions.png", "surface.png"} <= set(_files(out))
+    (out / "notes.txt").write_text("mine")
+    with OutputDir(out) as od:   # a new command takes the folder over
+        assert sorted(od.replaced) == ["positions.png", "results.csv", "summary.json",
+                                       "surface.png", "velocities.png"]
+    assert _files(out) == [".morphsurf-files.json", ".morphsurf.lock", "notes.txt"]
+
+
+def test_read_only_out(tmp_path, capsys):
+    if os.geteuid() == 0:  # root ignores permission bits: use a read-only bind mount if we can
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        if subprocess.run(["mount", "--bind", "-o", "ro", str(ro), str(ro)],
+                          capture_output=True).returncode != 0:
+            pytest.skip("root cannot make a read-only folder here (no bind mount)")
+        try:
+            subprocess.run(["mount", "-o", "remount,ro,bind", str(ro)], check=True, capture_output=True)
+            rc = cli(["run", "single_cell", *FAST, "--out", str(ro / "o")])
+        finally:
+            subprocess.run(["umount", str(ro)], capture_output=True)
+        want = f"morphsurf: error: --out {ro / 'o'}: read-only file system"
+    else:
+        ro = tmp_path / "ro"
+        ro.mkdir(mode=0o555)
+        rc = cli(["run", "single_cell", *FAST, "--out", str(ro / "o")])
+        want = f"morphsurf: error: --out {ro / 'o'}: permission denied"
+    assert rc == 2
+    assert _err(capsys) == want
+    assert not (ro / "o").exists()
+
+
+@pytest.fixture
+def small_tmpfs():
+    """A 96 kB tmpfs (root only); skipped with the reason where it cannot be mounted."""
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("a small tmpfs needs root and mount(8)")
+    d = Path(tempfile.mkdtemp(prefix="msurf_full_"))
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(d)], capture_output=True)
+    if r.returncode != 0:
+        d.rmdir()
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", str(d)], capture_output=True)
+        d.rmdir()
+
+
+def test_full_disk_leaves_whole_rows_and_no_broken_files(small_tmpfs, capsys):
+    """single_cell for 120 s writes ~170 kB of CSV: the 96 kB file system fills mid-run. The
+    CSV must end on a whole row, summary.json and the plots must be absent or whole (never
+    truncated), and no temporary file may be left."""
+    out = small_tmpfs / "o"
+    rc = cli(["run", "single_cell", "--inprocess", "--set", "run.stop_time=120.0", "--out", str(out)])
+    assert rc == 2
+    line = _err(capsys)
+    assert line == (f"morphsurf: error: --out {out}: no space left on device (writing "
+                    "results.csv; files already written are whole)")
+    raw = (out / "results.csv").read_bytes()
+    assert raw.endswith(b"\n")
+    rows = raw.decode().splitlines()
+    width = len(rows[0].split(","))
+    assert len(rows) > 10 and all(len(r.split(",")) == width for r in rows)
+    [float(v) for r in rows[1:] for v in r.split(",")]   # every value parses
+    if (out / "summary.json").exists():
+        json.loads((out / "summary.json").read_text())
+    for png in out.glob("*.png"):
+        assert png.read_bytes()[-8:] == b"IEND\xaeB`\x82"     # a whole PNG ends with IEND
+    assert not [p.name for p in out.iterdir() if ".tmp" in p.name]
+
+
+def test_full_disk_for_the_out_folder_itself(small_tmpfs, capsys):
+    """When not even the folder's lock file fits, the error names --out and nothing is left."""
+    (small_tmpfs / "filler").write_bytes(b"\0" * 96 * 1024)  # fill it up
+    out = small_tmpfs / "o"
+    rc = cli(["run", "single_cell", *FAST, "--out", str(out)])
+    assert rc == 2
+    line = _err(capsys)
+    assert line.startswith(f"morphsurf: error: --out {out}: no space left on device"), line
