@@ -75,8 +75,9 @@ def test_csv_guard_names_record_every(tmp_path, capsys):
 
 
 def test_ragged_mask_refused(tmp_path, capsys):
-    _refused(tmp_path, capsys, ["surface.mask=[[true, true, true], [true]]"],
-             "surface.mask row 2 must list surface.cols = 3 cells, got 1", scenario="prototype_t")
+    row = "[true, true, true, true, true]"
+    _refused(tmp_path, capsys, [f"surface.mask=[{row}, {row}, [true], {row}, {row}, {row}]"],
+             "surface.mask row 3 must list surface.cols = 5 cells, got 1", scenario="paper_grid_si")
 
 
 def test_random_cover_impossible_is_refused_at_once(tmp_path, capsys):
