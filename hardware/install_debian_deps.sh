@@ -28,7 +28,7 @@ if [ "${#missing[@]}" -gt 0 ]; then
         "${missing[@]}" </dev/null
 fi
 
-# make's built-in '%: %.cpp' rule can delete the packaged core header 'new' (see HIL-NOTES);
+# make's built-in '%: %.cpp' rule can delete the packaged core header 'new' (seen on Debian's arduino-mk);
 # restore it from the package when it is gone.
 core=/usr/share/arduino/hardware/arduino/avr/cores/arduino
 if [ ! -f "$core/new" ]; then

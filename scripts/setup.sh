@@ -1,10 +1,16 @@
 #!/usr/bin/env bash
 # One-time (idempotent) set-up: Debian packages the project needs, the .venv and the package.
-# Sourced by scripts/main.sh and scripts/test.sh; safe to run again.
+# Run by scripts/main.sh (as `setup.sh --main`) and scripts/test.sh; safe to run again.
+#   setup.sh          everything the test suite needs: the AVR toolchain and simavr (Debian,
+#                     without recommended packages), the package with its test extras
+#   setup.sh --main   only what the main job needs: the package and its run-time
+#                     dependencies (no Debian packages, no test extras)
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$here"
-if [ -x hardware/install_debian_deps.sh ]; then
+main_only=0
+if [ "${1:-}" = "--main" ]; then main_only=1; fi
+if [ "$main_only" = 0 ] && [ -x hardware/install_debian_deps.sh ]; then
     bash hardware/install_debian_deps.sh
 fi
 py="${PYTHON:-python3.11}"
@@ -12,9 +18,16 @@ command -v "$py" >/dev/null 2>&1 || py=python3
 if [ ! -x .venv/bin/python ]; then
     "$py" -m venv .venv
 fi
-stamp=.venv/.morphsurf-installed
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+full=.venv/.morphsurf-installed          # the package with its test extras
+lean=.venv/.morphsurf-installed-main     # the package alone
+if [ "$main_only" = 1 ]; then
+    if { [ ! -f "$full" ] || [ pyproject.toml -nt "$full" ]; } &&
+       { [ ! -f "$lean" ] || [ pyproject.toml -nt "$lean" ]; }; then
+        .venv/bin/python -m pip install --disable-pip-version-check -q -e .
+        touch "$lean"
+    fi
+elif [ ! -f "$full" ] || [ pyproject.toml -nt "$full" ]; then
     .venv/bin/python -m pip install --disable-pip-version-check -q --upgrade pip
     .venv/bin/python -m pip install --disable-pip-version-check -q -e '.[test]'
-    touch "$stamp"
+    touch "$full"
 fi

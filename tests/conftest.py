@@ -14,7 +14,7 @@ from hardware.prototype import load_prototype
 #: (mask[I-1][J-1], from the one definition in hardware/prototype.toml)
 T_MASK = load_prototype().mask.tolist()
 
-#: the four reference structures of issue 2 (DESIGN.md §6), by name
+#: the four reference structures of issue 2 (docs/scenarios.md), by name
 STRUCTURES = {
     "S56": {"n": 5, "m": 6, "objects": 20,
             "params": {"W": 2.0, "L": 2.0, "stroke": 1.0, "Ir": 3, "Jr": 1, "law": "wave"}},

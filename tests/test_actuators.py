@@ -1,4 +1,4 @@
-"""Tier 1, actuator core (eq. 4, DESIGN.md §4): exact lag, slew limit, stroke clamp, faults.
+"""Tier 1, actuator core (eq. 4, docs/model.md): exact lag, slew limit, stroke clamp, faults.
 
 Tolerances: 1e-9 on the lag's step response at any communication step (the brief's bound;
 the discretisation is exact, so round-off of ~1e-15 per step is all that accumulates),

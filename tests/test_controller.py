@@ -1,4 +1,4 @@
-"""Tier 1, controller core (DESIGN.md §3): hand-computed multicell laws, constraint compliance
+"""Tier 1, controller core (docs/controllers.md): hand-computed multicell laws, constraint compliance
 over random layouts, the sign-corrected single-cell law, the sampler.
 
 Tolerances: 1e-12 on node heights (sums of <= 6 terms of size <= l = 1); hand-computed

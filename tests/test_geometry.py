@@ -1,4 +1,4 @@
-"""Tier 1, geometry core (DESIGN.md §1): separable surfaces, cell angles, bilinear patch, grid.
+"""Tier 1, geometry core (docs/model.md): separable surfaces, cell angles, bilinear patch, grid.
 
 Tolerances: exact where the arithmetic is exact (indexing, counts, ranks), 1e-12 on sums of a
 few O(1) numbers, 1e-15 relative on single elementary-function evaluations.

@@ -118,7 +118,7 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert cli(["run", "paper_grid_si", "--set", "controller.reference=[0,1]", "--out", str(tmp_path)]) == 2
     assert "controller.reference" in capsys.readouterr().err
     assert cli(["build", "--cols", "0", "--rows", "2", "--objects", "1", "--out", str(tmp_path)]) == 2
-    assert "n must be >= 1" in capsys.readouterr().err
+    assert "argument --cols: '0' is not an integer >= 1" in capsys.readouterr().err
 
 
 # --- the paper's experiments ------------------------------------------------------------------
@@ -150,7 +150,8 @@ def test_paper_table_reproduced_in_paper_units(table_paper):
 
 def test_si_units_reverse_the_ordering(table_si):
     """In consistent SI units (gravity 100x stronger) the funnel is fastest and the wave
-    slowest (DESIGN.md §7: about 68 / 86 / 89 s)."""
+    slowest. References: an independent fixed-step Euler implementation gave about 68 / 86 / 89 s
+    (funnel / distributed / wave); this model gives 60.4 / 80.3 / 87.5 s (docs/findings.md)."""
     m = {k: v.mean() for k, v in table_si.items()}
     assert all(v.never == 0 for v in table_si.values())
     assert m["funnel"] < m["distributed"] < m["wave"]
@@ -202,7 +203,7 @@ def test_prototype_u_turn_delivers_through_the_exit():
 
 
 def test_lag_breaks_the_wave_but_not_the_funnel():
-    """DESIGN.md §7: with tau = 0.5 s at 11 Hz the wave does not settle in SI layouts, the
+    """docs/findings.md: with tau = 0.5 s at 11 Hz the wave does not settle in SI layouts, the
     static funnel is immune (3 layouts each, 150 s: the funnel settles in all, the wave in at most one)."""
     sc = load("paper_grid_si").with_overrides({"actuators.tau": 0.5, "run.plant_substeps": 2,
                                                "run.stop_time": 150.0})

@@ -1,4 +1,4 @@
-"""Linear actuators at the grid nodes (eq. 4, DESIGN.md §4): pure numpy core.
+"""Linear actuators at the grid nodes (eq. 4, docs/model.md): pure numpy core.
 
 Per node: first-order lag tau·zd + z = z_cmd with the rate limited to the slew speed, the
 command clamped to the stroke [0, l], and injected faults (stuck at a height, dead =

@@ -1,4 +1,4 @@
-"""Surface geometry S(n, m) with a mask of present cells (DESIGN.md §1).
+"""Surface geometry S(n, m) with a mask of present cells (docs/model.md).
 
 Pure numpy; no FMI imports. Node heights are arrays of shape (n+1, m+1) indexed [Ia-1, Ja-1];
 cells are indexed [I-1, J-1]; object positions are floor coordinates x in [0, nW], y in [0, mL].

@@ -1,4 +1,4 @@
-"""Control laws of the morphing surface (paper §3.3, §5; docs/control.md): pure numpy core.
+"""Control laws of the morphing surface (paper §3.3, §5; docs/controllers.md, docs/control.md): pure numpy core.
 
 Multicell laws allocate the n+m height differences and rebuild node heights with the
 separable update law (reference cell level at 0, tips in [0, l]); the single-cell law is the

@@ -1,0 +1,46 @@
+"""The README's commands run as written: each `morphsurf` line parses with the real parser
+and its scenario and --set fields load (running them all would take minutes; the commands'
+behaviour is tested elsewhere)."""
+from __future__ import annotations
+
+import shlex
+from pathlib import Path
+
+import pytest
+
+from orchestrator.cli import build_parser
+from orchestrator.cli_support import flat_sets
+from orchestrator.scenario import load
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+
+
+def _commands():
+    out = []
+    for line in README.read_text().splitlines():
+        s = line.strip()
+        if s.startswith(".venv/bin/morphsurf "):
+            out.append(shlex.split(s.split("  #")[0], comments=True)[1:])
+    return out
+
+
+def test_readme_has_commands():
+    assert len(_commands()) >= 10
+
+
+@pytest.mark.parametrize("args", _commands(), ids=lambda a: " ".join(a)[:60])
+def test_readme_command_parses_and_its_scenario_loads(args):
+    a = build_parser().parse_args(args)   # SystemExit (a usage error) fails the test
+    scen = getattr(a, "scenario", None)
+    if scen and not scen.endswith(".ssp") and a.cmd != "report":
+        sc = load(scen)
+        over = flat_sets(getattr(a, "set", None))
+        if getattr(a, "controller", None):
+            over.append(f"controller.law='{a.controller}'")
+        sc.with_overrides(over)
+
+
+def test_readme_scripts_exist():
+    text = README.read_text()
+    for script in ("./scripts/main.sh", "./scripts/test.sh"):
+        assert script in text and (README.parent / script).is_file()
