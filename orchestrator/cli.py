@@ -118,9 +118,9 @@ def cmd_run(a) -> int:
     wall = time.perf_counter() - t_start
     print(f"{sc.name} [{sc['units']} units] law={sc['controller.law']} seed={seed} mode={r.mode}: "
           + _verdict(r) + f"; {r.metrics.delivered} delivered")
-    print(f"simulated {r.simulated_time:g} s in {wall:.2f} s wall time (FMU build, set-up "
-          f"{r.extra.get('setup_time_s', 0):.2f} s, stepping {r.wall_time:.2f} s, plots): "
-          f"{r.simulated_time / wall:.0f}x real time")
+    print(f"simulated {r.simulated_time:g} s in {wall:.2f} s of wall time for the whole command "
+          f"({r.simulated_time / wall:.0f}x real time; set-up {r.extra.get('setup_time_s', 0):.2f} s, "
+          f"stepping {r.wall_time:.2f} s, the rest FMU build and plots)")
     skipped = [t for t in sc["run.snapshots"] if t > r.simulated_time]
     if skipped:
         print(f"surface.png: snapshots after the stop time not drawn: "
