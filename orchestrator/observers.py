@@ -101,9 +101,18 @@ class CsvRecorder(Observer):
         # whole rows only reach the file, so it stays valid whenever it is read
         rows, self._pending = self._pending, []
         self._last_flush = time.monotonic()
-        if rows:
-            self._write("".join(rows).encode())
-        self.rows_written += len(rows)
+        # in chunks of whole rows, so a full disk keeps every chunk that fitted
+        chunk, size = [], 0
+        for row in rows:
+            chunk.append(row)
+            size += len(row)
+            if size >= 32768:
+                self._write("".join(chunk).encode())
+                self.rows_written += len(chunk)
+                chunk, size = [], 0
+        if chunk:
+            self._write("".join(chunk).encode())
+            self.rows_written += len(chunk)
 
     def on_tick(self, k: int, t: float) -> None:
         if k % self.every == 0:
