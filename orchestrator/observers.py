@@ -69,7 +69,7 @@ class CsvRecorder(Observer):
     def on_start(self, cosim) -> None:
         self._read = cosim.reader(self.variables)
         self._file = open(self.path, "wb", buffering=0)
-        self._size = 0
+        self._size = 0  # bytes of whole rows on disk
         self._write((",".join(["time", *self.variables]) + "\n").encode())
         self._last_flush = time.monotonic()
         self._sample(cosim.time)
@@ -83,13 +83,17 @@ class CsvRecorder(Observer):
     def _write(self, data: bytes) -> None:
         """Append whole rows or nothing: a write cut short (a full disk) is truncated back to
         the last complete row before the error goes on."""
+        fd = self._file.fileno()
+        if getattr(self, "_size", None) is None:  # a subclass opened the file itself
+            self._file.flush()
+            self._size = os.fstat(fd).st_size
         try:
             view = memoryview(data)
             while view:
-                view = view[self._file.write(view):]
+                view = view[os.write(fd, view):]
         except BaseException as e:
             try:
-                os.ftruncate(self._file.fileno(), self._size)
+                os.ftruncate(fd, self._size)
             except OSError:
                 pass
             if isinstance(e, OSError) and e.filename is None:  # say which file
@@ -125,6 +129,7 @@ class CsvRecorder(Observer):
             finally:
                 self._file.close()
                 self._file = None
+                self._size = None
 
 
 class MemoryRecorder(Observer):
