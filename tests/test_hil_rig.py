@@ -123,7 +123,7 @@ def test_frames_dropped_for_one_second_hold_the_surface_then_control_resumes(tmp
 def test_occluded_object_holds_then_levels_the_surface(tmp_path):
     def faults(rig):
         rig.camera.occlude.append((0.5, 9.0, 0))
-    r = run_hil(_sc(5.5), HilOptions(faults=faults), out_dir=tmp_path)
+    r = run_hil(_sc(424 / 77), HilOptions(faults=faults), out_dir=tmp_path)  # 5.5 s rounded up to the 1/77 s grid, as it always ran
     d = _rows(tmp_path / "results.csv")
     t, mode = d["time"], d["actuators.mode"]
     # the tracker coasts for lost_after = 5 frames, then reports the object lost, on disk
