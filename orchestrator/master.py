@@ -343,33 +343,25 @@ class Cosimulation:
         self.setup()
         n = max(0, min(int(n), self.stop_tick - self.tick))
         try:
-            if self.config.transfer == "common-ticks":
-                self._run_jacobi_common(n)
-            elif self.config.method == "jacobi":
-                self._run_jacobi(n)
-            else:
-                self._run_gauss_seidel(n)
+            self._run(n)
         except BaseException as e:
             self.close(_status_of(e))
             raise
         return n
 
-    def _run_gauss_seidel(self, n: int) -> None:
-        entries, stop, cfg = self._entries, self.stop_tick, self.config
+    def _run(self, n: int) -> None:
+        """The tick loop, shared by every coupling; ``_tick_*`` step the due components."""
+        cfg, pacer = self.config, self.pacer
+        if cfg.transfer == "common-ticks":
+            body = self._tick_jacobi_common
+        else:
+            body = self._tick_jacobi if cfg.method == "jacobi" else self._tick_gauss_seidel
         tick_obs = [o.on_tick for o in self.observers if hasattr(o, "on_tick")]
-        pacer = self.pacer
         for _ in range(n):
             k = self.tick
             if pacer is not None:
                 pacer.wait(k)
-            t = cfg.tick_time(k)
-            for e in entries:
-                if k % e.d or k + e.d > stop:
-                    continue
-                comp = e.comp
-                for tr in e.inbound:
-                    comp.set_inputs(tr.in_handle, tr.src.get_outputs(tr.out_handle))
-                comp.do_step(t, e.h)
+            body(k, cfg.tick_time(k))
             self.tick = k + 1
             t_next = cfg.tick_time(k + 1)
             for f in tick_obs:
@@ -377,57 +369,40 @@ class Cosimulation:
             if pacer is not None:
                 pacer.done(k)
 
-    def _run_jacobi(self, n: int) -> None:
-        entries, stop, cfg = self._entries, self.stop_tick, self.config
-        tick_obs = [o.on_tick for o in self.observers if hasattr(o, "on_tick")]
-        pacer = self.pacer
-        for _ in range(n):
-            k = self.tick
-            if pacer is not None:
-                pacer.wait(k)
-            t = cfg.tick_time(k)
-            due = [e for e in entries if not k % e.d and k + e.d <= stop]
-            # every handle owns its buffer, so values read here survive the steps below
-            values = [[tr.src.get_outputs(tr.out_handle) for tr in e.inbound] for e in due]
-            for e, vals in zip(due, values):
-                comp = e.comp
-                for tr, v in zip(e.inbound, vals):
-                    comp.set_inputs(tr.in_handle, v)
-                comp.do_step(t, e.h)
-            self.tick = k + 1
-            t_next = cfg.tick_time(k + 1)
-            for f in tick_obs:
-                f(k + 1, t_next)
-            if pacer is not None:
-                pacer.done(k)
+    def _tick_gauss_seidel(self, k: int, t: float) -> None:
+        stop = self.stop_tick
+        for e in self._entries:
+            if k % e.d or k + e.d > stop:
+                continue
+            comp = e.comp
+            for tr in e.inbound:
+                comp.set_inputs(tr.in_handle, tr.src.get_outputs(tr.out_handle))
+            comp.do_step(t, e.h)
 
-    def _run_jacobi_common(self, n: int) -> None:
-        entries, stop, cfg = self._entries, self.stop_tick, self.config
-        tick_obs = [o.on_tick for o in self.observers if hasattr(o, "on_tick")]
-        dec = {e.comp.name: e.d for e in entries}
-        carried = self._carried
-        pacer = self.pacer
-        for _ in range(n):
-            k = self.tick
-            if pacer is not None:
-                pacer.wait(k)
-            t = cfg.tick_time(k)
-            for e in entries:
-                for tr in e.inbound:
-                    if not k % math.lcm(dec[tr.src.name], e.d) or tr not in carried:
-                        carried[tr] = np.array(tr.src.get_outputs(tr.out_handle), dtype=float)
-            for e in entries:
-                if k % e.d or k + e.d > stop:
-                    continue
-                for tr in e.inbound:
-                    e.comp.set_inputs(tr.in_handle, carried[tr])
-                e.comp.do_step(t, e.h)
-            self.tick = k + 1
-            t_next = cfg.tick_time(k + 1)
-            for f in tick_obs:
-                f(k + 1, t_next)
-            if pacer is not None:
-                pacer.done(k)
+    def _tick_jacobi(self, k: int, t: float) -> None:
+        stop = self.stop_tick
+        due = [e for e in self._entries if not k % e.d and k + e.d <= stop]
+        # every handle owns its buffer, so values read here survive the steps below
+        values = [[tr.src.get_outputs(tr.out_handle) for tr in e.inbound] for e in due]
+        for e, vals in zip(due, values):
+            comp = e.comp
+            for tr, v in zip(e.inbound, vals):
+                comp.set_inputs(tr.in_handle, v)
+            comp.do_step(t, e.h)
+
+    def _tick_jacobi_common(self, k: int, t: float) -> None:
+        stop, carried = self.stop_tick, self._carried
+        dec = {e.comp.name: e.d for e in self._entries}
+        for e in self._entries:
+            for tr in e.inbound:
+                if not k % math.lcm(dec[tr.src.name], e.d) or tr not in carried:
+                    carried[tr] = np.array(tr.src.get_outputs(tr.out_handle), dtype=float)
+        for e in self._entries:
+            if k % e.d or k + e.d > stop:
+                continue
+            for tr in e.inbound:
+                e.comp.set_inputs(tr.in_handle, carried[tr])
+            e.comp.do_step(t, e.h)
 
     def run(self) -> str:
         """Set up, step to the stop tick, close; return the status ("completed")."""
