@@ -2,11 +2,9 @@
 MuJoCo plant as an FMU: built by `morphsurf build`, validated by fmpy, run in the master."""
 from __future__ import annotations
 
+import mujoco  # noqa: F401  (a dependency: a missing engine fails here, it is not skipped)
 import numpy as np
 import pytest
-
-pytest.importorskip("mujoco", reason="the MuJoCo plant needs the mujoco package (a dependency)")
-
 from fmpy.validation import validate_fmu  # noqa: E402
 
 from orchestrator import crossval as cv  # noqa: E402

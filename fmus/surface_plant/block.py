@@ -69,39 +69,7 @@ class PlantBlock(Block):
                  "normal restitution when a flying object lands (0: lands and slides)")
         self.add("radius", "parameter", p.get("radius", d.radius), "length",
                  "object radius (0: points); disks collide with walls and each other")
-        x0 = structure.get("x0") or [None] * K
-        y0 = structure.get("y0") or [None] * K
-        if len(x0) != K or len(y0) != K:
-            raise BlockError(f"x0 and y0 need {K} values (objects), got {len(x0)} and {len(y0)}")
-        cells = g.cells
-        for name, vals, what in (("x0", x0, "initial x position"), ("y0", y0, "initial y position")):
-            for k in range(K):
-                v = vals[k]
-                if v is None:  # default: the centre of a present cell, cyclically
-                    I, J = cells[k % len(cells)]
-                    v = (I - 0.5) * p.get("W", 1.0) if name == "x0" else (J - 0.5) * p.get("L", 1.0)
-                self.add(f"obj[{k + 1}].{name}", "parameter", v, "length", f"{what} of object {k + 1}",
-                         group=name)
-        for name, what in (("vx0", "initial x velocity"), ("vy0", "initial y velocity")):
-            for k in range(K):
-                self.add(f"obj[{k + 1}].{name}", "parameter", 0.0, "speed", f"{what} of object {k + 1}",
-                         group=name)
-        for Ia, Ja in g.nodes:
-            self.add(f"z[{Ia},{Ja}]", "input", 0.0, "length",
-                     f"height of the actuator tip at node ({Ia},{Ja}); unconnected: 0", group="z")
-        for name, unit, what in (("x", "length", "x position"), ("y", "length", "y position"),
-                                 ("vx", "speed", "x velocity"), ("vy", "speed", "y velocity"),
-                                 ("z", "length", "surface height under the object"),
-                                 ("delivered", "one", "1 once delivered through an exit, else 0"),
-                                 ("t_delivered", "time", "time of delivery, -1 before")):
-            for k in range(K):
-                self.add(f"obj[{k + 1}].{name}", "output", -1.0 if name == "t_delivered" else 0.0,
-                         unit, f"{what} of object {k + 1}", group="out_" + name)
-        for I, J in g.cells:
-            self.add(f"nonplanarity[{I},{J}]", "output", 0.0, "length",
-                     f"|Z1 - Z2 + Z3 - Z4| of cell C({I},{J}): 0 when flat", group="np")
-        self.add("max_nonplanarity", "output", 0.0, "length", "largest nonplanarity of any cell")
-        self.add("impacts", "output", 0.0, "one", "number of barrier impacts so far")
+        declare_objects_and_surface(self, structure, g, K)
         self._ia, self._ja = g.node_index
         self._ci, self._cj = g.cell_index
 
@@ -191,3 +159,47 @@ class PlantBlock(Block):
         buf[self._np] = npl
         buf[self._imax] = npl.max()
         buf[self._iimp] = s.impacts
+
+
+def declare_objects_and_surface(block: Block, structure: dict, g, K: int, centre: str = "",
+                                height: str = "surface height under the object",
+                                impacts: str = "number of barrier impacts so far") -> None:
+    """Declare the variables every plant shares: the objects' initial states (parameters), the
+    node heights (inputs) and the object states and cell non-planarity (outputs).
+
+    ``centre``, ``height`` and ``impacts`` word the descriptions for a plant whose objects have
+    a size (the position is that of the centre, the height that of the lowest point)."""
+    p = structure.get("params", {})
+    x0 = structure.get("x0") or [None] * K
+    y0 = structure.get("y0") or [None] * K
+    if len(x0) != K or len(y0) != K:
+        raise BlockError(f"x0 and y0 need {K} values (objects), got {len(x0)} and {len(y0)}")
+    cells = g.cells
+    for name, vals, what in (("x0", x0, "initial x position"), ("y0", y0, "initial y position")):
+        for k in range(K):
+            v = vals[k]
+            if v is None:  # default: the centre of a present cell, cyclically
+                I, J = cells[k % len(cells)]
+                v = (I - 0.5) * p.get("W", 1.0) if name == "x0" else (J - 0.5) * p.get("L", 1.0)
+            block.add(f"obj[{k + 1}].{name}", "parameter", v, "length", f"{what} of object {k + 1}",
+                      group=name)
+    for name, what in (("vx0", "initial x velocity"), ("vy0", "initial y velocity")):
+        for k in range(K):
+            block.add(f"obj[{k + 1}].{name}", "parameter", 0.0, "speed", f"{what} of object {k + 1}",
+                      group=name)
+    for Ia, Ja in g.nodes:
+        block.add(f"z[{Ia},{Ja}]", "input", 0.0, "length",
+                  f"height of the actuator tip at node ({Ia},{Ja}); unconnected: 0", group="z")
+    for name, unit, what in (("x", "length", "x position" + centre), ("y", "length", "y position" + centre),
+                             ("vx", "speed", "x velocity"), ("vy", "speed", "y velocity"),
+                             ("z", "length", height),
+                             ("delivered", "one", "1 once delivered through an exit, else 0"),
+                             ("t_delivered", "time", "time of delivery, -1 before")):
+        for k in range(K):
+            block.add(f"obj[{k + 1}].{name}", "output", -1.0 if name == "t_delivered" else 0.0,
+                      unit, f"{what} of object {k + 1}", group="out_" + name)
+    for I, J in g.cells:
+        block.add(f"nonplanarity[{I},{J}]", "output", 0.0, "length",
+                  f"|Z1 - Z2 + Z3 - Z4| of cell C({I},{J}): 0 when flat", group="np")
+    block.add("max_nonplanarity", "output", 0.0, "length", "largest nonplanarity of any cell")
+    block.add("impacts", "output", 0.0, "one", impacts)

@@ -10,7 +10,7 @@ import numpy as np
 from ..common.block import Block, BlockError
 from ..common.geometry import non_planarity
 from . import core
-from .block import plant_structure_model
+from .block import declare_objects_and_surface, plant_structure_model
 
 __all__ = ["MujocoPlantBlock", "plate_pose", "SHAPES"]
 
@@ -76,40 +76,9 @@ class MujocoPlantBlock(Block):
                  "wall restitution (1: elastic; set through the contact damping)")
         self.add("radius", "parameter", p.get("radius", 0.0), "length",
                  "object radius (0: 2 % of the smaller cell side, MuJoCo needs a size)")
-        x0 = structure.get("x0") or [None] * K
-        y0 = structure.get("y0") or [None] * K
-        if len(x0) != K or len(y0) != K:
-            raise BlockError(f"x0 and y0 need {K} values (objects), got {len(x0)} and {len(y0)}")
-        cells = g.cells
-        for name, vals, what in (("x0", x0, "initial x position"), ("y0", y0, "initial y position")):
-            for k in range(K):
-                v = vals[k]
-                if v is None:
-                    I, J = cells[k % len(cells)]
-                    v = (I - 0.5) * p.get("W", 1.0) if name == "x0" else (J - 0.5) * p.get("L", 1.0)
-                self.add(f"obj[{k + 1}].{name}", "parameter", v, "length", f"{what} of object {k + 1}",
-                         group=name)
-        for name, what in (("vx0", "initial x velocity"), ("vy0", "initial y velocity")):
-            for k in range(K):
-                self.add(f"obj[{k + 1}].{name}", "parameter", 0.0, "speed", f"{what} of object {k + 1}",
-                         group=name)
-        for Ia, Ja in g.nodes:
-            self.add(f"z[{Ia},{Ja}]", "input", 0.0, "length",
-                     f"height of the actuator tip at node ({Ia},{Ja}); unconnected: 0", group="z")
-        for name, unit, what in (("x", "length", "x position of the centre"),
-                                 ("y", "length", "y position of the centre"),
-                                 ("vx", "speed", "x velocity"), ("vy", "speed", "y velocity"),
-                                 ("z", "length", "height of the object's lowest point"),
-                                 ("delivered", "one", "1 once delivered through an exit, else 0"),
-                                 ("t_delivered", "time", "time of delivery, -1 before")):
-            for k in range(K):
-                self.add(f"obj[{k + 1}].{name}", "output", -1.0 if name == "t_delivered" else 0.0,
-                         unit, f"{what} of object {k + 1}", group="out_" + name)
-        for I, J in g.cells:
-            self.add(f"nonplanarity[{I},{J}]", "output", 0.0, "length",
-                     f"|Z1 - Z2 + Z3 - Z4| of cell C({I},{J}): 0 when flat", group="np")
-        self.add("max_nonplanarity", "output", 0.0, "length", "largest nonplanarity of any cell")
-        self.add("impacts", "output", 0.0, "one", "number of wall contacts begun so far")
+        declare_objects_and_surface(
+            self, structure, g, K, centre=" of the centre", height="height of the object's lowest point",
+            impacts="number of wall contacts begun so far")
         self._ia, self._ja = g.node_index
         self._ci, self._cj = g.cell_index
 
