@@ -974,17 +974,22 @@ def _open(model, i, j, axis, side, x, y) -> bool:
     return model.is_exit(i, j, "N" if side > 0 else "S", (x - i * g.W) / g.W, r / g.W)
 
 
-def _on_line(model, s, surf, k, axis, side, t):
-    """Object k reached a bound of its cell: cross a crease, leave through an exit, or bounce."""
+
+def _reach_line(model, s, k, axis, side):
+    """Put object k exactly on the bound (axis, side) of its cell C(i, j), count the event,
+    and return (i, j) with the neighbour (ni, nj) across that bound."""
     s.events += 1
     i, j = int(s.ci[k]), int(s.cj[k])
     lo_x, hi_x, lo_y, hi_y = model.bounds
     if axis == 0:
         s.x[k] = hi_x[i, j] if side > 0 else lo_x[i, j]
-        ni, nj = i + side, j
-    else:
-        s.y[k] = hi_y[i, j] if side > 0 else lo_y[i, j]
-        ni, nj = i, j + side
+        return i, j, i + side, j
+    s.y[k] = hi_y[i, j] if side > 0 else lo_y[i, j]
+    return i, j, i, j + side
+
+def _on_line(model, s, surf, k, axis, side, t):
+    """Object k reached a bound of its cell: cross a crease, leave through an exit, or bounce."""
+    i, j, ni, nj = _reach_line(model, s, k, axis, side)
     if model.pad[ni + 1, nj + 1]:
         if not model.params.paper:
             _crease(model, s, surf, k, axis, side, ni, nj, t)
@@ -1134,15 +1139,7 @@ def _fly(model, s, surf, k, t0, el, rem):
 def _fly_line(model, s, surf, k, axis, side, t):
     """A flying object reaches a cell line: it flies on over a present neighbour, leaves
     through an exit, or bounces off the (vertical) wall."""
-    s.events += 1
-    i, j = int(s.ci[k]), int(s.cj[k])
-    lo_x, hi_x, lo_y, hi_y = model.bounds
-    if axis == 0:
-        s.x[k] = hi_x[i, j] if side > 0 else lo_x[i, j]
-        ni, nj = i + side, j
-    else:
-        s.y[k] = hi_y[i, j] if side > 0 else lo_y[i, j]
-        ni, nj = i, j + side
+    i, j, ni, nj = _reach_line(model, s, k, axis, side)
     if model.pad[ni + 1, nj + 1]:
         s.ci[k], s.cj[k] = ni, nj
     elif _open(model, i, j, axis, side, s.x[k], s.y[k]):
