@@ -131,7 +131,7 @@ class ControllerBlock(Block):
         Z, d1, d2 = core.command(self.grid, self.params, buf[i["x"]], buf[i["y"]],
                                  buf[i["vx"]], buf[i["vy"]], buf[i["delivered"]] < 0.5, self.z_hat)
         if self.shape and self.v_max > 0:
-            Z = core.shape_command(Z, self.z_hat, self.gap)
+            Z = core.shape_command(Z, self.z_hat, self.gap, self.params.stroke, self.grid.node_mask)
             d1, d2 = Z[:-1, 0] - Z[1:, 0], Z[0, :-1] - Z[0, 1:]
         self._last = (t, Z)
         buf[self._cmd] = Z[self._ia, self._ja]

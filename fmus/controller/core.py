@@ -280,12 +280,22 @@ def command(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None, z
     return Z, dz1, dz2
 
 
-def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_k=0.0):
+#: law 'track': an object resting against Coulomb friction, or creeping towards its target
+#: slower than this many cell sizes per second, gets at least the break-away slope towards it
+#: (a camera's velocity estimate is never exactly 0, so "at rest" needs a threshold)
+CREEP = 0.2
+
+
+def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_k=0.0, push=None):
     """One axis of law 'track': per line (column or row) the midrange of the per-object
     state feedbacks over the objects on it, minus F times its estimated actual difference;
     lines without objects are level (0). With Coulomb friction (mu_s, mu_k) each object's
     command adds (1+F)·mu_k·size·sign(v) while it moves (cancelling the kinetic friction) and
-    is at least (1+F)·1.1·mu_s·size towards the target while it rests outside the target box."""
+    is at least (1+F)·1.1·mu_s·size towards the target while it rests outside the target box
+    or creeps towards it slower than ``CREEP``·size per second. ``push`` (per object, default
+    none) marks objects that are pushed towards their target with the whole share and not
+    braked (an object heading for an exit): their command is (1+F)·cap, which the lag
+    feedback -F·d_hat turns into a difference of cap."""
     d = np.zeros(count)
     if err.size:
         u = -K * err - D * vel
@@ -293,9 +303,11 @@ def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_
             moving = np.abs(vel) > 1e-6 * size
             # scaled by 1 + F: the lag feedback leaves a steady difference of u / (1 + F)
             u = u + np.where(moving, (1.0 + F) * mu_k * size * np.sign(vel), 0.0)
-            stuck = ~moving & (err != 0)
+            stuck = (err != 0) & (-np.sign(err) * vel < CREEP * size)
             floor = (1.0 + F) * 1.1 * mu_s * size
             u = np.where(stuck, -np.sign(err) * np.maximum(np.abs(u), floor), u)
+        if push is not None:
+            u = np.where(push & (err != 0), -np.sign(err) * (1.0 + F) * cap, u)
         hi = np.full(count, -np.inf)
         lo = np.full(count, np.inf)
         np.maximum.at(hi, idx, u)
@@ -304,6 +316,49 @@ def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_
         # midrange: the command closest to the most demanding object's own (minimax)
         d[on] = 0.5 * (hi[on] + lo[on]) - F * hat[on]
     return np.clip(d, -cap, cap)
+
+
+#: law 'track' with an exit: the exit's line (the reference column for a W/E exit) leans
+#: towards the exit by this share of the stroke while objects on it are still off the exit's
+#: row, so it already brakes arrivals and points at the exit when they drop in
+EXIT_LEAN = 0.25
+
+
+def _exit_targets(grid: Grid, p: ControlParams, ci, cj):
+    """Law 'track' with an exit on the reference cell: per object, the target interval on
+    each axis and which axes push rather than brake (docs/control.md).
+
+    The exit is the target. For a W or E exit (S, N: swap the axes):
+
+    - objects on the exit's row aim, along x, past the exit and are pushed at the whole
+      share, not braked; along y they are braked into the reference box, which keeps them in
+      front of the opening;
+    - objects off that row aim, along x, at the half of the reference box next to the exit
+      (braked, so that they drop into the row where the push out begins), and along y are
+      pushed towards the row without braking (friction and the row itself brake them).
+
+    Returns (x_lo, x_hi, y_lo, y_hi, push_x, push_y)."""
+    k = ci.shape[0]
+    side = _SIDES[int(p.exit_side)]
+    x_lo, x_hi = np.full(k, p.xr - p.band), np.full(k, p.xr + p.band)
+    y_lo, y_hi = np.full(k, p.yr - p.band), np.full(k, p.yr + p.band)
+    px, py = np.zeros(k, bool), np.zeros(k, bool)
+    if side is None:
+        return x_lo, x_hi, y_lo, y_hi, px, py
+    if side in ("W", "E"):
+        on, lo, hi, c, size, sgn = cj == p.Jr - 1, x_lo, x_hi, p.xr, grid.W, -1.0 if side == "W" else 1.0
+        p_out, p_in = px, py
+    else:
+        on, lo, hi, c, size, sgn = ci == p.Ir - 1, y_lo, y_hi, p.yr, grid.L, -1.0 if side == "S" else 1.0
+        p_out, p_in = py, px
+    lo[on] = hi[on] = c + sgn * 2.0 * size          # a point past the exit line
+    p_out[on] = True
+    if sgn < 0:
+        hi[~on] = c
+    else:
+        lo[~on] = c
+    p_in[~on] = True
+    return x_lo, x_hi, y_lo, y_hi, px, py
 
 
 def _fit_share(d, share):
@@ -327,8 +382,10 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
     without objects are level. The surface stays separable: each difference is bounded by the
     axis share (a·l for x, b·l for y) and a profile spanning more than its share is scaled
     down as a whole, then the surface is shifted to its lowest node at 0. With an exit on the
-    reference cell, its column (W/E exit) or row (S/N exit) is tilted towards the exit once
-    every object on that line is inside the reference cell. Returns (Z, dz1, dz2).
+    reference cell the exit is the target (:func:`_exit_targets`): objects are steered through
+    the reference cell and pushed out, braked only along the exit's opening; the exit's line
+    leans towards it by ``EXIT_LEAN``·l, and takes its whole share once every object on it is
+    on the exit's row (column). ``exit_tilt`` is not used by this law. Returns (Z, dz1, dz2).
     """
     x = np.asarray(x, float)
     y = np.asarray(y, float)
@@ -339,22 +396,25 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
     h1 = np.zeros(grid.n) if dz1_hat is None else np.asarray(dz1_hat, float)
     h2 = np.zeros(grid.m) if dz2_hat is None else np.asarray(dz2_hat, float)
     ax, ay = p.a * p.stroke, (1.0 - p.a) * p.stroke
-    # error to the target box |x - xr| <= band (0 inside it), saturated
-    ex = _sat(xa - np.clip(xa, p.xr - p.band, p.xr + p.band), p.Mx)
-    ey = _sat(ya - np.clip(ya, p.yr - p.band, p.yr + p.band), p.My)
-    dz1 = _axis_track(ex, ua, ci, grid.n, p.Kx, p.Dx, p.Fx, h1, ax, grid.W, p.mu_s, p.mu_k)
-    dz2 = _axis_track(ey, va, cj, grid.m, p.Ky, p.Dy, p.Fy, h2, ay, grid.L, p.mu_s, p.mu_k)
+    # error to the target box (0 inside it), saturated
+    x_lo, x_hi, y_lo, y_hi, px, py = _exit_targets(grid, p, ci, cj)
+    ex = _sat(xa - np.clip(xa, x_lo, x_hi), p.Mx)
+    ey = _sat(ya - np.clip(ya, y_lo, y_hi), p.My)
+    dz1 = _axis_track(ex, ua, ci, grid.n, p.Kx, p.Dx, p.Fx, h1, ax, grid.W, p.mu_s, p.mu_k, px)
+    dz2 = _axis_track(ey, va, cj, grid.m, p.Ky, p.Dy, p.Fy, h2, ay, grid.L, p.mu_s, p.mu_k, py)
     side = _SIDES[int(p.exit_side)]
     if side is not None:
-        tilt = p.exit_tilt * p.stroke
+        # the exit's line: the whole share towards the exit once every object on it is on
+        # the exit's row (column), else the lean EXIT_LEAN·l towards it
         if side in ("W", "E"):
-            on = ci == p.Ir - 1
-            if on.any() and np.all(cj[on] == p.Jr - 1):
-                dz1[p.Ir - 1] = -tilt if side == "W" else tilt
+            d, i, on, share = dz1, p.Ir - 1, ci == p.Ir - 1, ax
+            ready = on.any() and np.all(cj[on] == p.Jr - 1)
+            sgn = -1.0 if side == "W" else 1.0
         else:
-            on = cj == p.Jr - 1
-            if on.any() and np.all(ci[on] == p.Ir - 1):
-                dz2[p.Jr - 1] = -tilt if side == "S" else tilt
+            d, i, on, share = dz2, p.Jr - 1, cj == p.Jr - 1, ay
+            ready = on.any() and np.all(ci[on] == p.Ir - 1)
+            sgn = -1.0 if side == "S" else 1.0
+        d[i] = sgn * (share if ready else min(EXIT_LEAN * p.stroke, share))
     dz1, zc = _fit_share(dz1, ax)
     dz2, zr = _fit_share(dz2, ay)
     return zc[:, None] + zr[None, :], dz1, dz2
@@ -383,14 +443,27 @@ def actuator_model_step(z, cmd, h: float, tau: float, v_max: float, stroke: floa
     return np.clip(znew, 0.0, stroke)
 
 
-def shape_command(Z, z_hat, gap: float) -> np.ndarray:
+def shape_command(Z, z_hat, gap: float, stroke: float | None = None, nodes=None) -> np.ndarray:
     """Command shaping under a slew limit: move from the estimated heights ``z_hat`` towards
     the law's command ``Z`` along the straight (planar) path, by at most ``gap`` at any node.
 
     Both ends separable makes every point of the path separable; all nodes then travel in
     proportion. With gap = v_max·tau no actuator reaches its slew limit, so the lag moves
-    them in proportion and every cell stays planar (docs/control.md)."""
-    d = np.asarray(Z, float) - z_hat
+    them in proportion and every cell stays planar (docs/control.md).
+
+    With ``stroke``, the command is first shifted by the constant c that makes the largest
+    move the smallest: only height differences tilt the cells, so a common level costs slew
+    and buys nothing. c = -(max(Z - z_hat) + min(Z - z_hat))/2, limited so that every tip of
+    ``nodes`` (a boolean mask of the present nodes; default all) stays in [0, stroke]."""
+    Z = np.asarray(Z, float)
+    z_hat = np.asarray(z_hat, float)
+    if stroke is not None and Z.size:
+        on = np.ones(Z.shape, bool) if nodes is None else np.asarray(nodes, bool)
+        d = (Z - z_hat)[on]
+        c = -0.5 * (float(d.max()) + float(d.min()))
+        lo, hi = -float(Z[on].min()), float(stroke) - float(Z[on].max())
+        Z = Z + (min(max(c, lo), hi) if lo <= hi else 0.0)
+    d = Z - z_hat
     m = float(np.max(np.abs(d))) if d.size else 0.0
     if m <= gap or m == 0.0:
         return np.array(Z, float)

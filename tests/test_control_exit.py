@@ -1,0 +1,117 @@
+"""Law 'track' with an exit (docs/control.md): the exit is the target, by hand on a small grid,
+and on prototype_t against the paper's wave through the simulated rig and in co-simulation."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fmus.common.geometry import Grid
+from fmus.controller import core
+from fmus.controller.core import ControlParams
+from orchestrator import system
+from orchestrator.hil_system import HilOptions, run_hil
+from orchestrator.scenario import load
+
+# the T: three cells in the north row, the stem C(2,1) below the middle, exit on its W side
+T_MASK = np.array([[False, True], [True, True], [False, True]])
+T_GRID = Grid(3, 2, 250.0, 250.0, T_MASK)
+T_PARAMS = ControlParams(law="track", Ir=2, Jr=1, stroke=100.0, a=0.5, Kx=0.2, Ky=0.2, Mx=300.0,
+                         My=300.0, Dx=0.3, Dy=0.3, Fx=1.5, Fy=1.5, xr=375.0, yr=125.0, band=90.0,
+                         exit_side=1)
+PERIOD = 1.0 / 11.0  # prototype_t's control period: delivery times are multiples of it
+
+
+def _track(x, y, vx, vy, hat=None):
+    Z, d1, d2 = core.command(T_GRID, T_PARAMS, np.array(x, float), np.array(y, float),
+                             np.array(vx, float), np.array(vy, float), None, hat)
+    return Z, d1, d2
+
+
+def test_track_steers_through_the_reference_cell_to_the_exit_by_hand():
+    flat = np.full((4, 3), 50.0)
+    # in the stem, moving east away from the exit: no braking along x, the exit column takes the
+    # whole x share (a·l = 50) towards the W exit; y is braked into the box [35, 215]:
+    # -Ky·0 - Dy·vy - Fy·0 = -0.3·(-100) = 30 (north, against the southward motion)
+    Z, d1, d2 = _track([300.0], [150.0], [200.0], [-100.0], flat)
+    assert d1[1] == pytest.approx(-50.0, abs=1e-12)
+    assert d2[0] == pytest.approx(30.0, abs=1e-12)
+    assert d1[0] == 0.0 and d1[2] == 0.0 and d2[1] == 0.0      # empty lines level
+    # in the middle cell C(2,2), off the exit's row: the exit column leans towards the exit by
+    # EXIT_LEAN·l = 25 whatever the object does; the north row pushes it south with the whole
+    # y share, unbraked, although it already runs south at 300
+    Z, d1, d2 = _track([400.0], [300.0], [0.0], [-300.0], flat)
+    assert d1[1] == pytest.approx(-core.EXIT_LEAN * 100.0, abs=1e-12)
+    assert d2[1] == pytest.approx(-50.0, abs=1e-12)
+    assert d2[0] == 0.0
+    # in the west cell C(1,2): x aims at the half of the box next to the exit, [285, 375]:
+    # e = 60 - 285 = -225, u = -0.2·(-225) - 0.3·0 = 45 (east), minus Fx·0
+    Z, d1, d2 = _track([60.0], [440.0], [0.0], [0.0], flat)
+    assert d1[0] == pytest.approx(45.0, abs=1e-12)
+    # the surface stays separable: every cell planar, tips within the stroke
+    for I in range(3):
+        for J in range(2):
+            if T_MASK[I, J]:
+                c = Z[I:I + 2, J:J + 2]
+                assert abs(c[0, 0] - c[1, 0] - c[0, 1] + c[1, 1]) < 1e-12
+    assert Z[T_GRID.node_mask].min() >= -1e-12 and Z[T_GRID.node_mask].max() <= 100.0 + 1e-12
+
+
+def test_track_without_an_exit_keeps_its_box_on_both_axes():
+    p = ControlParams(law="track", Ir=2, Jr=1, stroke=100.0, Kx=0.2, Ky=0.2, Mx=300.0, My=300.0,
+                      Dx=0.3, Dy=0.3, xr=375.0, yr=125.0, band=90.0)
+    g = Grid(3, 2, 250.0, 250.0)
+    # e_x = 60 - 285 = -225 -> 45; e_y = 440 - 215 = 225 -> -45; braking 0 at rest
+    _, d1, d2 = core.command(g, p, np.array([60.0]), np.array([440.0]), np.array([0.0]),
+                             np.array([0.0]), None, np.full((4, 3), 50.0))
+    assert d1[0] == pytest.approx(45.0, abs=1e-12) and d2[1] == pytest.approx(-45.0, abs=1e-12)
+
+
+def test_shaping_shifts_the_common_level_to_halve_the_largest_move():
+    # only differences tilt cells: a command 40 above the estimate everywhere but one node
+    # (10 above) is shifted down by (40 + 10)/2 = 25, so the largest move is 15, not 40
+    z_hat = np.full((2, 2), 30.0)
+    Z = z_hat + np.array([[40.0, 40.0], [40.0, 10.0]])
+    out = core.shape_command(Z, z_hat, gap=100.0, stroke=100.0)
+    assert np.abs(out - z_hat).max() == pytest.approx(15.0, abs=1e-12)
+    assert np.allclose(out - Z, -25.0, atol=1e-12)
+    # the shift never takes a tip out of [0, stroke]: here at most 10 down is allowed
+    Z2 = np.array([[10.0, 60.0], [60.0, 60.0]])
+    out2 = core.shape_command(Z2, np.full((2, 2), 0.0), gap=100.0, stroke=100.0)
+    assert out2.min() == pytest.approx(0.0, abs=1e-12)
+    assert np.allclose(out2 - Z2, -10.0, atol=1e-12)
+
+
+def _delivered_at(r):
+    assert r.metrics.delivered == 1, "the object was not delivered"
+    return r.metrics.rest_time_s
+
+
+@pytest.fixture(scope="module")
+def t_fmus(tmp_path_factory):
+    return system.build_fmus(load("prototype_t"), tmp_path_factory.mktemp("fmus_t"))
+
+
+def test_prototype_t_track_delivers_before_the_wave_through_the_simulated_rig(tmp_path, t_fmus):
+    # `morphsurf hil prototype_t --simulated --controller LAW`, stepped, default settings:
+    # track must deliver at least one control period (1/11 s) before the wave
+    times = {}
+    for law in ("wave", "track"):
+        sc = load("prototype_t").with_overrides({"controller.law": law, "run.stop_time": 4.0,
+                                                 "run.hold_time": 0.5})
+        r = run_hil(sc, HilOptions(controller="fmu", fmu_paths=t_fmus, video=False),
+                    out_dir=tmp_path / law)
+        assert r.status == "completed"
+        times[law] = _delivered_at(r)
+    assert times["track"] <= times["wave"] - PERIOD + 1e-9, times
+
+
+def test_prototype_t_track_delivers_before_the_wave_with_shaping_in_cosimulation():
+    # `morphsurf run prototype_t --controller LAW --set controller.shape=1`: at least one
+    # control period earlier. (Without shaping the wave delivers one period sooner; see
+    # docs/control.md.)
+    times = {}
+    for law in ("wave", "track"):
+        sc = load("prototype_t").with_overrides({"controller.law": law, "controller.shape": 1,
+                                                 "run.stop_time": 4.0, "run.hold_time": 0.5})
+        times[law] = _delivered_at(system.run(sc, mode="inprocess"))
+    assert times["track"] <= times["wave"] - PERIOD + 1e-9, times
