@@ -194,8 +194,10 @@ def cmd_sweep(a) -> int:
         if a.mode == "fmu":
             od.file("fmus")
         paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
+        # --slew brings shaping (and the look-ahead) unless --set names them (docs/control.md)
+        keep = {kv.split("=", 1)[0].strip() for kv in flat_sets(a.set)}
         sweep = ex.lag_sweep(sc, taus, seeds, a.slew, a.mode, paths, workers=a.workers,
-                             laws=laws, runner=_runner(a, out, "lag_sweep"))
+                             laws=laws, runner=_runner(a, out, "lag_sweep"), keep=keep)
         slew = a.slew if a.slew is not None else sc["actuators.v_max"]
         rows = sweep_rows(sweep, slew)
         ex.write_table(rows, od.file("lag_sweep.csv"))
@@ -366,7 +368,9 @@ def build_parser() -> Parser:
                         "wave,distributed,funnel,blend,track)")
     s.add_argument("--seeds", type=int_at_least(1), default=10, help="number of layouts (default 10)")
     s.add_argument("--slew", type=float_at_least(0, strict=True),
-                   help="actuator slew limit [length unit/s] (default: the scenario's actuators.v_max; 0 = none)")
+                   help="actuator slew limit [length unit/s] (default: the scenario's actuators.v_max; 0 = none); "
+                        "brings controller.shape=1 and, for wave/distributed/blend, controller.predict=0.5 "
+                        "unless --set gives them (docs/control.md)")
     _workers(s)
     s.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu",
                    help="FMU co-simulation or in-process models (default fmu)")

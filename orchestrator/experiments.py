@@ -19,7 +19,7 @@ import numpy as np
 from .scenario import Scenario
 from . import signals, system
 
-__all__ = ["LAW_ORDER", "Stats", "default_workers", "run_many", "compare", "lag_sweep", "write_table"]
+__all__ = ["LAW_ORDER", "Stats", "default_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table"]
 
 LAW_ORDER = ("wave", "distributed", "funnel")
 
@@ -136,15 +136,39 @@ def compare(sc: Scenario, seeds, mode: str = "inprocess", fmu_paths=None, laws=L
     return out
 
 
+#: look-ahead horizon [s] given under a slew limit to the occupancy laws that need it to settle
+#: once shaping slows their actuators (docs/control.md)
+SLEW_PREDICT = {"wave": 0.5, "distributed": 0.5, "blend": 0.5}
+
+
+def slew_defaults(law: str, keep=()) -> dict:
+    """Overrides that a slew limit brings by default (docs/control.md): command shaping
+    (``controller.shape = 1``) for every law and the look-ahead ``controller.predict`` of
+    :data:`SLEW_PREDICT` for wave, distributed and blend. Fields named in ``keep`` (those the
+    user set) are left alone."""
+    over = {}
+    if "controller.shape" not in keep:
+        over["controller.shape"] = 1
+    if law in SLEW_PREDICT and "controller.predict" not in keep:
+        over["controller.predict"] = SLEW_PREDICT[law]
+    return over
+
+
 def lag_sweep(sc: Scenario, taus, seeds, slew: float | None = None, mode="inprocess", fmu_paths=None,
-              laws=LAW_ORDER, workers=None, runner=None):
-    """{(law, tau): Stats} with actuator time constant tau (and optional slew limit)."""
+              laws=LAW_ORDER, workers=None, runner=None, keep=None):
+    """{(law, tau): Stats} with actuator time constant tau (and optional slew limit).
+
+    With ``slew`` > 0 each law also gets :func:`slew_defaults` (shaping, and the look-ahead
+    where the law needs it), except the fields in ``keep`` (the user's own settings); pass
+    ``keep=None`` to add none of them."""
     tasks, keys = [], []
     for law in laws:
         for tau in taus:
             over = {"controller.law": law, "actuators.tau": float(tau)}
             if slew is not None:
                 over["actuators.v_max"] = float(slew)
+                if slew > 0 and keep is not None:
+                    over.update(slew_defaults(law, keep))
             s2 = sc.with_overrides(over)
             for s in seeds:
                 tasks.append((s2, s, mode, fmu_paths))
