@@ -249,3 +249,102 @@ def designed_gains(sc) -> dict:
         s = sc.data["surface"]
         out["band"] = TRACK_BAND * min(s["W"], s["L"])
     return out
+
+
+# --- a lower bound on the convergence time under the stroke limit ------------------------------
+def bang_bang_time(D: float, A: float, b: float, v_end: float = 0.0) -> float:
+    """Least time for x'' = u - b·x', |u| <= A, to carry an object from rest over a distance
+    ``D`` >= 0 and arrive with speed at most ``v_end`` (time-optimal bang-bang, one switch).
+
+    Accelerating for t1 from rest gives v1 = c·(1 - e^(-b·t1)) with c = A/b, over
+    c·t1 - v1/b; braking with -A from v1 to v_end takes t2 = ln((v1 + c)/(v_end + c))/b over
+    (v1 - v_end)/b - c·t2. So D = c·(t1 - t2) - v_end/b, increasing in t1, solved here by
+    bisection; the time is t1 + t2. Without friction (b = 0): D = A·t1² - v_end²/(2A), the
+    symmetric 2·sqrt(D/A) for v_end = 0 (docs/control.md)."""
+    if D <= 0:
+        return 0.0
+    if A <= 0:
+        return math.inf
+    if b <= 0:
+        t1 = math.sqrt((D + v_end ** 2 / (2 * A)) / A)
+        if A * t1 <= v_end:                 # reaches D before it is even that fast
+            return math.sqrt(2 * D / A)
+        return t1 + (A * t1 - v_end) / A
+    c = A / b
+
+    def parts(t1):
+        v1 = c * (1 - math.exp(-b * t1))
+        if v1 <= v_end:                     # no braking needed yet
+            return c * t1 - v1 / b, t1
+        t2 = math.log((v1 + c) / (v_end + c)) / b
+        return c * (t1 - t2) - v_end / b, t1 + t2
+
+    # accelerating only, up to speed v_end: covers D without braking?
+    if v_end < c:
+        t_acc = -math.log(1 - v_end / c) / b
+        if parts(t_acc)[0] >= D:
+            lo, hi = 0.0, t_acc
+            for _ in range(200):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if c * mid - c * (1 - math.exp(-b * mid)) / b < D else (lo, mid)
+            return hi
+    lo, hi = 0.0, 1.0
+    while parts(hi)[0] < D:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if parts(mid)[0] < D else (lo, mid)
+    return parts(hi)[1]
+
+
+def axis_accel(g: float, slope: float) -> float:
+    """Largest in-plane acceleration g·s/(1+s²) at slopes up to ``slope`` (< 1; increasing there)."""
+    s = min(slope, 1.0)
+    return g * s / (1 + s * s)
+
+
+def stroke_bound(sc, seeds, allocation: str = "fixed") -> list[float]:
+    """Per layout (seed), a lower bound on the convergence time: the worst object's time to
+    reach the reference cell from rest and be there at the speed bound, each axis time-optimal
+    (:func:`bang_bang_time`) at the largest slope the stroke allows that axis.
+
+    ``allocation`` 'fixed': x gets a·l and y gets (1-a)·l (the shares every law here uses),
+    so an object needs max(T_x, T_y). 'whole': either axis may have the whole stroke l (any
+    allocation, any law: a height difference never exceeds l), still max(T_x, T_y): a bound
+    for every law. Lag, sampling and the interaction of objects on one line only add time."""
+    from .scenario import initial_positions
+    s, o, c = (sc.data[k] for k in ("surface", "objects", "controller"))
+    from .metrics import default_speed_bound
+    vb = sc.data["run"].get("speed_bound") or default_speed_bound(s["W"], s["L"])
+    if allocation == "fixed":
+        ux, uy = c["a"] * s["stroke"], (1 - c["a"]) * s["stroke"]
+    elif allocation == "whole":
+        ux = uy = s["stroke"]
+    else:
+        raise ValueError(f"allocation must be 'fixed' or 'whole', got {allocation!r}")
+    Ax, Ay = axis_accel(o["g"], ux / s["W"]), axis_accel(o["g"], uy / s["L"])
+    b = o["b"] / o["mass"]
+    I, J = c["reference"]
+    x_lo, x_hi = (I - 1) * s["W"], I * s["W"]
+    y_lo, y_hi = (J - 1) * s["L"], J * s["L"]
+    out = []
+    for seed in seeds:
+        x, y = initial_positions(sc, seed)
+        dx = np.maximum(x_lo - x, 0) + np.maximum(x - x_hi, 0)
+        dy = np.maximum(y_lo - y, 0) + np.maximum(y - y_hi, 0)
+        worst = max(max(bang_bang_time(float(a), Ax, b, vb), bang_bang_time(float(d), Ay, b, vb))
+                    for a, d in zip(dx, dy))
+        out.append(worst)
+    return out
+
+
+if __name__ == "__main__":  # python -m orchestrator.control_design SCENARIO [SEEDS]
+    import sys
+
+    from .scenario import load
+    sc = load(sys.argv[1])
+    n = int(sys.argv[2]) if len(sys.argv) > 2 else 20
+    for how in ("fixed", "whole"):
+        t = np.array(stroke_bound(sc, range(n), how))
+        print(f"{sc.name} {how:>5} stroke share: lower bound per layout mean {t.mean():.1f} s, "
+              f"min {t.min():.1f}, max {t.max():.1f} ({n} layouts)")
