@@ -214,7 +214,7 @@ def _runner(a, out: Path, experiment: str):
     from .distributed import Runner
 
     return Runner(a.store or out / "store", cluster=a.cluster, workers=a.workers, retries=a.retries,
-                  experiment=experiment)
+                  experiment=experiment, retry_failed=a.retry_failed)
 
 
 def cmd_report(a) -> int:
@@ -234,6 +234,8 @@ def _sweep_args(q) -> None:
                                    "in it are not run again")
     q.add_argument("--retries", type=int, help="times a run whose worker process dies is tried "
                                                "again (default 2; on an existing scheduler, its own)")
+    q.add_argument("--retry-failed", action="store_true",
+                   help="run again the runs the store holds as failed (the new row replaces the failed one)")
 
 
 def cmd_ssp(a) -> int:

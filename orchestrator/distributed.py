@@ -11,7 +11,11 @@ import hashlib
 import json
 import math
 import os
+import pickle
+import signal
+import subprocess
 import sys
+import threading
 import time
 import traceback
 from collections import deque
@@ -19,17 +23,17 @@ from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecu
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from itertools import islice
 from pathlib import Path
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
+from . import signals
 from .component import MorphsurfError
 from .scenario import Scenario, timing
 from .store import Store, code_version, flatten, run_key
 
-__all__ = ["SweepError", "RunSpec", "make_specs", "execute_run", "FmuBundle", "ShipFmus", "Runner",
-           "Progress"]
+__all__ = ["SweepError", "RunSpec", "make_specs", "execute_run", "execute_in_run_process", "execute_runs",
+           "FmuBundle", "ShipFmus", "Runner", "Progress"]
 
 
 class SweepError(MorphsurfError):
@@ -104,12 +108,15 @@ class ShipFmus(WorkerPlugin):
 
     idempotent = True
 
-    def __init__(self, bundle: FmuBundle):
+    def __init__(self, bundle: FmuBundle, run_processes: bool = True):
         self.bundle = bundle
+        self.run_processes = run_processes
         self.name = f"morphsurf-fmus-{bundle.digest}"
 
     def setup(self, worker):
         _BUNDLES[self.bundle.digest] = self.bundle.write(Path(worker.local_directory) / "morphsurf-fmus")
+        if self.run_processes:  # one per worker thread, started now rather than by the first runs
+            start_run_processes(worker.state.nthreads)
 
 
 def _worker_name() -> str:
@@ -129,7 +136,7 @@ def execute_run(spec: RunSpec, fmus, hook=None) -> dict:
     """
     from . import system
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     out = {"worker": _worker_name(), "worker_pid": os.getpid(), "worker_code_version": code_version()}
     try:
         if hook is not None:
@@ -149,11 +156,140 @@ def execute_run(spec: RunSpec, fmus, hook=None) -> dict:
         where = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
         out.update(status="failed", error=f"{type(e).__name__}: {e}".splitlines()[0] + where)
     out["task_time_s"] = time.perf_counter() - t0
+    out["task_cpu_s"] = time.thread_time() - c0  # CPU of this thread: the run without waiting
     return out
 
 
 def _pool_task(args):
     return execute_run(*args)
+
+
+# -- the run process of a Dask worker -------------------------------------------------------------
+# A Dask worker runs a task in a thread beside its event loop; our run is pure Python (the
+# master, the FMUs' Python code), so it and the event loop would share one GIL. Each worker
+# thread therefore keeps one persistent child process that executes the runs: the worker thread
+# only waits on a pipe (the GIL released), and a run that segfaults kills only that child, not
+# the worker with its queued runs (docs/sweeps.md, Performance and Fault tolerance).
+_FRAME = 8  # bytes of the little-endian length before each pickled message
+
+
+def _send(f, obj) -> None:
+    b = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    f.write(len(b).to_bytes(_FRAME, "little") + b)
+    f.flush()
+
+
+def _receive(f):
+    """The next message, or raise EOFError when the other end is gone."""
+    head = f.read(_FRAME)
+    if len(head) < _FRAME:
+        raise EOFError
+    n = int.from_bytes(head, "little")
+    body = f.read(n)
+    if len(body) < n:
+        raise EOFError
+    return pickle.loads(body)
+
+
+def _run_process_main() -> None:
+    """Entry point of a run process: ``(spec, fmus, hook)`` messages on stdin, results on stdout,
+    until stdin closes (its worker ended)."""
+    # Ctrl-C on a terminal reaches the whole process group: the sweep's own process handles
+    # it; here it would only turn a run that is fine into a crash
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    results = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)  # anything a run prints goes to stderr, never into the result stream
+    requests = sys.stdin.buffer
+    while True:
+        try:
+            msg = _receive(requests)
+        except EOFError:
+            return
+        except Exception as e:  # e.g. a hook the run process cannot import
+            _send(results, {"status": "failed", "error": f"run process: cannot read the run: "
+                                                         f"{type(e).__name__}: {e}".splitlines()[0]})
+            continue
+        _send(results, execute_run(*msg))
+
+
+class RunProcess:
+    """One persistent child process that executes runs for the calling thread."""
+
+    def __init__(self):
+        env = dict(os.environ)
+        # the child imports what this process imports (the package, the hooks of the tests)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", "from orchestrator.distributed import _run_process_main as m; m()"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, close_fds=True)
+
+    def run(self, spec: RunSpec, fmus, hook) -> dict:
+        """The run's result; raises ``ChildProcessError`` (naming the signal) if the process died."""
+        try:
+            _send(self.proc.stdin, (spec, fmus, hook))
+            return _receive(self.proc.stdout)
+        except (EOFError, BrokenPipeError, OSError):
+            rc = self.proc.wait()
+            how = f"killed by {signal.Signals(-rc).name}" if rc < 0 else f"exit code {rc}"
+            raise ChildProcessError(how) from None
+
+
+#: idle run processes of this worker process (a task takes one, and gives it back after)
+_IDLE: list[RunProcess] = []
+_IDLE_LOCK = threading.Lock()
+
+
+def start_run_processes(n: int) -> None:
+    """Start run processes until ``n`` are idle (a worker starts them with its FMUs, so that
+    the first runs do not wait for a Python start-up)."""
+    with _IDLE_LOCK:
+        while len(_IDLE) < n:
+            _IDLE.append(RunProcess())
+
+
+def execute_in_run_process(spec: RunSpec, fmus, hook=None, retries: int = 2) -> dict:
+    """Run one spec in a persistent run process of this worker (started if none is idle,
+    replaced after a crash); a run whose process dies is tried ``retries`` more times, then
+    returned as failed.
+
+    ``fmus`` is as for :func:`execute_run`; a bundle digest is resolved here, in the worker
+    that the FMUs were shipped to.
+    """
+    where = _worker_name()
+    if isinstance(fmus, str):
+        if fmus not in _BUNDLES:
+            return {"status": "failed", "error": f"FMU bundle {fmus} was not shipped to worker {where}",
+                    "worker": where}
+        fmus = _BUNDLES[fmus]
+    how = ""
+    for attempt in range(1 + retries):
+        with _IDLE_LOCK:
+            rp = _IDLE.pop() if _IDLE else None
+        rp = rp or RunProcess()
+        try:
+            out = rp.run(spec, fmus, hook)
+        except ChildProcessError as e:
+            how = str(e)  # this process is gone; the next attempt starts a fresh one
+            continue
+        with _IDLE_LOCK:
+            _IDLE.append(rp)
+        out.update(worker=where, attempts=attempt + 1)
+        return out
+    return {"status": "failed", "worker": where, "attempts": 1 + retries,
+            "error": f"the run's process died while running it ({how}), {1 + retries} attempts "
+                     f"(a crash such as a segfault); on {where}"}
+
+
+def execute_runs(items, hook=None, retries: int = 2, run_process: bool = True) -> list[dict]:
+    """The Dask task: several ``(spec, fmus)`` runs one after the other, their results in order.
+
+    A task of several runs costs the scheduler, the client and the worker's event loop the
+    same as a task of one; the runner sizes them to about a second (``Runner.task_seconds``).
+    With ``run_process`` each run goes to :func:`execute_in_run_process`.
+    """
+    if run_process:
+        return [execute_in_run_process(s, f, hook, retries) for s, f in items]
+    return [execute_run(s, f, hook) for s, f in items]
 
 
 # -- progress -------------------------------------------------------------------------------------
@@ -228,9 +364,22 @@ class Runner:
         Run again the runs stored as failed (the new row replaces the failed one).
     saturation : float
         The LocalCluster's ``worker-saturation``: tasks sent ahead to a worker per thread
-        (ceil). 1.0 sends one at a time, so a run that crashes its worker takes no queued run
-        down with it (each such run would lose one of its retries); 1.1 (Dask's default) queues
-        a second one on each worker, which saves the scheduler round trip between runs.
+        (ceil). 1.1 (Dask's default) queues a second run on each single-threaded worker, which
+        saves the scheduler round trip between runs; 1.0 sends one at a time.
+    run_process : bool
+        Dask only: each worker thread executes the runs in one persistent child process (see
+        :func:`execute_in_run_process`) rather than in the worker's own thread. A segfaulting
+        run then kills only that child, and the run does not share the worker's GIL.
+    task_seconds : float
+        Dask only: the runs' own time one task should take. The first tasks hold one run each;
+        later ones as many as fit in ``task_seconds`` by the mean run time so far (at most 64,
+        and at most a quarter of what remains per worker thread, so the end stays balanced).
+        Scheduler, client and worker cost the same per task whatever it holds. Without
+        ``run_process`` a task holds one run: a segfault would take every run of the task down.
+    flush_seconds : float
+        Finished runs are written to the store as one Parquet file at most this often (and at
+        the end, or when the sweep is interrupted): a file per run costs the sweep's process
+        ~10 ms, a real share of short runs. 0 writes each batch as it comes.
     """
 
     store: Store | str | Path
@@ -242,7 +391,10 @@ class Runner:
     on_stored: object = None
     progress_stream: object = None
     retry_failed: bool = False
-    saturation: float = 1.0
+    saturation: float = 1.1
+    run_process: bool = True
+    task_seconds: float = 1.0
+    flush_seconds: float = 1.0
     stats: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -288,14 +440,21 @@ class Runner:
                          f"{self.store.path}, {len(todo)} to run (code {self.version})\n")
             if todo:
                 prog = Progress(label, len(todo), stream)
+                self._buffer, self._flushed = [], time.perf_counter()
                 try:
-                    if self.cluster:
-                        self._run_dask(todo, paths, prog)
-                    else:
-                        self._run_pool(todo, paths, prog)
+                    try:
+                        if self.cluster:
+                            self._run_dask(todo, paths, prog)
+                        else:
+                            self._run_pool(todo, paths, prog)
+                    finally:  # what finished is stored, also when interrupted
+                        self._store([], prog, flush=True)
                 except KeyboardInterrupt:
-                    raise SweepError(f"interrupted: {self.stats['ran']} of {len(todo)} runs stored in "
-                                     f"{self.store.path}; rerun the same command to do the rest") from None
+                    total = len({s.key for s in specs})
+                    stored = self.stats["stored_before"] + self.stats["ran"]
+                    raise SweepError(f"interrupted: {stored} of {total} runs stored in "
+                                     f"{self.store.path}; rerun the same command to do the other "
+                                     f"{total - stored}") from None
                 finally:
                     prog.close()
                 self.store.compact()
@@ -313,8 +472,16 @@ class Runner:
         row["finished_at"] = datetime.now(timezone.utc).isoformat(timespec="microseconds")
         return row
 
-    def _store(self, rows: list[dict], prog: Progress) -> None:
+    def _store(self, rows: list[dict], prog: Progress, flush: bool = False) -> None:
+        """Buffer ``rows``; write the buffer as one file once ``flush_seconds`` have passed
+        since the last write (or when ``flush``)."""
+        self._buffer.extend(rows)
+        now = time.perf_counter()
+        if not self._buffer or not (flush or now - self._flushed >= self.flush_seconds):
+            return
+        rows, self._buffer = self._buffer, []
         self.store.append(rows)
+        self._flushed = now
         self.stats["t_last_stored"] = time.perf_counter()
         failed = sum(r["status"] != "ok" for r in rows)
         self.stats["ran"] += len(rows)
@@ -330,7 +497,9 @@ class Runner:
         self.stats["t_first_submit"] = time.perf_counter()
         queue = deque(todo)
         while queue:
-            ex = ProcessPoolExecutor(n)
+            # a Ctrl-C reaches the pool processes too: they stop their run between ticks
+            # (orchestrator/signals.py) instead of failing it inside FMU code
+            ex = ProcessPoolExecutor(n, initializer=signals.worker_init)
             futs: dict = {}
             broken = False
 
@@ -372,7 +541,7 @@ class Runner:
         retries = self.retries if self.retries is not None else 2
         tries = 1 + retries
         for _ in range(retries):
-            with ProcessPoolExecutor(1) as one:
+            with ProcessPoolExecutor(1, initializer=signals.worker_init) as one:
                 try:
                     return one.submit(_pool_task, (spec, paths, self.hook)).result()
                 except BrokenProcessPool:
@@ -388,8 +557,6 @@ class Runner:
         stream = self.progress_stream or sys.stderr
         if self.cluster == "local":
             n = self.workers or os.cpu_count() or 1
-            # one task per worker thread at a time: a crashing run then takes no queued
-            # innocent run down with it (each would count as one of its retries)
             # no statistical profiler in the workers: its 10 ms sampling thread competes for the
             # GIL with the run (runs took ~10 % longer with it, docs/sweeps.md)
             with dask.config.set({"distributed.worker.profile.enabled": False,
@@ -429,44 +596,60 @@ class Runner:
                 pk = tuple(sorted((k, str(v)) for k, v in p.items()))
                 if pk not in refs:
                     bundle = FmuBundle.from_paths(p)
-                    client.register_plugin(ShipFmus(bundle))
+                    client.register_plugin(ShipFmus(bundle, self.run_process))
                     refs[pk] = bundle.digest
                 refs[s.key] = refs[pk]
             threads = sum(client.nthreads().values()) or 1
             self.stats["workers"] = threads
             self.stats["t_first_submit"] = time.perf_counter()
-            pending = iter(todo)
-            by_key = {}
+            pending = deque(todo)
+            by_key: dict = {}
+            own = [0.0, 0]  # sum and count of the runs' own time so far
 
-            def submit(s):
-                by_key[f"morphsurf-run-{s.key}"] = s
-                return client.submit(execute_run, s, refs[s.key], self.hook, key=f"morphsurf-run-{s.key}")
+            def chunk_size() -> int:
+                if not self.run_process or not own[1]:
+                    return 1
+                size = int(self.task_seconds / max(own[0] / own[1], 1e-3))
+                return max(1, min(size, 64, math.ceil(len(pending) / (4 * threads))))
 
-            ac = as_completed([submit(s) for s in islice(pending, 2 * threads + 2)])
+            def submit():
+                chunk = [pending.popleft() for _ in range(min(chunk_size(), len(pending)))]
+                key = "morphsurf-runs-" + hashlib.sha256("".join(s.key for s in chunk).encode()).hexdigest()[:32]
+                by_key[key] = chunk
+                return client.submit(execute_runs, [(s, refs[s.key]) for s in chunk], self.hook,
+                                     self.retries, self.run_process, key=key)
+
+            ac = as_completed([submit() for _ in range(min(2 * threads + 2, len(pending)))])
             for batch in ac.batches():
                 rows = []
                 for f in batch:
-                    s = by_key.pop(f.key)
+                    chunk = by_key.pop(f.key)
                     try:
-                        res = f.result()
+                        results = f.result()
                     except (CancelledError, asyncio.CancelledError):
                         # the scheduler lost the task (a closed connection, a restart): not a
-                        # result of the run, so it is not stored and a rerun does it
-                        raise SweepError(f"--cluster {self.cluster}: the scheduler cancelled run "
-                                         f"{s.key} ({self.stats['ran']} runs stored); rerun to "
-                                         f"do the rest") from None
+                        # result of the runs, so they are not stored and a rerun does them
+                        raise SweepError(f"--cluster {self.cluster}: the scheduler cancelled runs "
+                                         f"{chunk[0].key}... ({self.stats['ran'] + len(self._buffer)} "
+                                         f"runs stored); rerun to do the rest") from None
                     except KilledWorker as e:
-                        res = {"status": "failed",
-                               "error": f"the worker process died while running it, {self.retries + 1} "
-                                        f"attempts (a crash such as a segfault, or killed); last on "
-                                        f"{e.last_worker.address}"}
+                        results = [{"status": "failed",
+                                    "error": f"the worker process died while running it, {self.retries + 1} "
+                                             f"attempts (a crash such as a segfault, or killed); last on "
+                                             f"{e.last_worker.address}"}] * len(chunk)
                     except Exception as e:
-                        res = {"status": "failed", "error": f"{type(e).__name__}: {e}".splitlines()[0]}
+                        results = [{"status": "failed",
+                                    "error": f"{type(e).__name__}: {e}".splitlines()[0]}] * len(chunk)
                     f.release()
-                    rows.append(self._row(s, res))
+                    for s, res in zip(chunk, results):
+                        if res.get("task_time_s") is not None:
+                            own[0] += res["task_time_s"]
+                            own[1] += 1
+                        rows.append(self._row(s, res))
                 self._store(rows, prog)
-                for s in islice(pending, len(batch)):
-                    ac.add(submit(s))
+                for _ in range(len(batch)):
+                    if pending:
+                        ac.add(submit())
         finally:
             client.close()
             if cluster is not None:

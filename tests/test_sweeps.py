@@ -4,7 +4,9 @@ mid-sweep, runs that segfault their worker, and `morphsurf report` against the c
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
+import re
 import os
 import signal
 import subprocess
@@ -197,10 +199,17 @@ def test_dask_workers_one_killed_mid_sweep_every_run_stored_once_as_the_pool_giv
                 killed.update(pid=int(pid), key=key)
                 return
 
+    printed = io.StringIO()
     runner = Runner(tmp_path / "dask_store", cluster=address, retries=None, on_stored=kill_one,
-                    hook=partial(sweep_hooks.log_and_sleep, str(log), 0.25))
+                    hook=partial(sweep_hooks.log_and_sleep, str(log), 0.25), flush_seconds=0,
+                    progress_stream=printed)
     runner(tasks, "kill test")
     assert killed, "no worker was killed mid-sweep"
+    # the scheduler, the workers and the dashboard's address, then progress and the last count
+    text = printed.getvalue()
+    assert re.search(rf"dask: scheduler {re.escape(address)}, 2 workers, dashboard http://127\.0\.0\.1:\d+/status,",
+                     text), text
+    assert "kill test: 10/10 done, 0 failed," in text and "runs/s, ETA" in text
     assert runner.retries == 3  # the scheduler's own allowed-failures (Dask's default) is used
     counts = raw_counts(runner.store)
     assert set(counts) == set(keys) and set(counts.values()) == {1}  # every run stored, once
@@ -229,15 +238,25 @@ def test_run_that_segfaults_its_worker_is_failed_after_retries_and_the_sweep_goe
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]))
     tasks = tasks_of(tiny, ("funnel",), range(5), mode="inprocess")
     log = tmp_path / "attempts.log"
-    runner = Runner(tmp_path / "store", cluster=cluster, workers=2, retries=1,
+    printed = io.StringIO()
+    runner = Runner(tmp_path / "store", cluster=cluster, workers=2, retries=1, progress_stream=printed,
                     hook=partial(sweep_hooks.segfault_seed, str(log), 2))
     res = runner(tasks, "segfault test")
+    assert "segfault test: 5/5 done, 1 failed," in printed.getvalue()
+    if cluster == "local":  # the LocalCluster's scheduler and dashboard addresses are printed
+        assert re.search(r"dask: scheduler tcp://127\.0\.0\.1:\d+, 2 workers, dashboard "
+                         r"http://127\.0\.0\.1:\d+/status, a run is retried 1 times", printed.getvalue())
     rows = {r["seed"]: r for r in runner.store.rows().values()}
     assert sorted(rows) == [0, 1, 2, 3, 4]
-    assert rows[2]["status"] == "failed" and "worker process died" in rows[2]["error"]
-    assert "2 attempts" in rows[2]["error"]
+    assert rows[2]["status"] == "failed" and "2 attempts" in rows[2]["error"]
+    if cluster is None:
+        assert "worker process died" in rows[2]["error"]
+    else:  # the run's own process died, by the signal named; the workers lived on
+        assert "run's process died while running it (killed by SIGSEGV)" in rows[2]["error"]
+        assert len({r["worker"] for r in rows.values()}) == 2  # a restarted worker has a new address
     attempts = [ln.split() for ln in open(log)]
     assert sum(a[1] == "2" for a in attempts) == 2  # 1 + retries
+    assert len({a[2] for a in attempts if a[1] == "2"}) == 2  # each attempt in a fresh process
     assert all(rows[s]["status"] == "ok" for s in (0, 1, 3, 4))
     assert res[2] is None and all(res[i] is not None for i in (0, 1, 3, 4))
     assert set(raw_counts(runner.store).values()) == {1}
@@ -275,3 +294,72 @@ def test_bad_sweep_options_are_one_line_errors(tmp_path, capsys, args, fragment)
                   *[f"--set={k}={json.dumps(v)}" for k, v in TINY.items()], *args])
     err = capsys.readouterr().err
     assert rc == 2 and fragment in err and err.count("\n") == 1 + err.count("compare paper_grid_si:")
+
+
+# -- the CLI: a real Ctrl-C, --retry-failed ---------------------------------------------------------------
+def _sweep_cmd(out: Path, seeds: int, *extra) -> list[str]:
+    return [sys.executable, "-m", "orchestrator.cli", "sweep", "paper_grid_si", "--taus", "0,0.3",
+            "--laws", "wave,funnel", "--seeds", str(seeds), "--mode", "inprocess", "--workers", "2",
+            "--out", str(out), "--store", str(out / "store"),
+            *[f"--set={k}={json.dumps(v)}" for k, v in {**TINY, "run.stop_time": 60.0}.items()], *extra]
+
+
+def test_sigint_stops_a_cli_sweep_with_130_and_the_rerun_does_exactly_the_missing_runs(tmp_path):
+    out = tmp_path / "sw"
+    cmd = _sweep_cmd(out, 12)  # 2 laws x 2 lags x 12 layouts = 48 runs of ~0.2 s
+    # its own session and process group: SIGINT is not ignored (as it is for a background job
+    # of a non-interactive shell), and it goes to the pool processes too, as Ctrl-C on a terminal
+    p = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdin=subprocess.DEVNULL,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list((out / "store" / "runs").glob("part-*.parquet")):  # some runs are stored
+            assert p.poll() is None and time.monotonic() < deadline, "the sweep stored nothing"
+            time.sleep(0.05)
+        os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert p.returncode == 130, err
+    last = err.strip().splitlines()[-1]
+    m = re.fullmatch(rf"interrupted: partial results in {re.escape(str(out))} \((\d+) of 48 runs stored in "
+                     rf"{re.escape(str(out / 'store'))}; rerun the same command to do the other (\d+)\)", last)
+    assert m, last
+    n = int(m.group(1))
+    assert 0 < n < 48 and int(m.group(2)) == 48 - n
+    before = Store(out / "store").rows()
+    assert len(before) == n and {r["status"] for r in before.values()} == {"ok"}  # no run failed by the signal
+    again = subprocess.run(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert f"48 runs, {n} already in {out / 'store'}, {48 - n} to run" in again.stderr
+    after = Store(out / "store").rows()
+    assert len(after) == 48 and {r["status"] for r in after.values()} == {"ok"}
+    assert set(raw_counts(Store(out / "store")).values()) == {1}  # none stored twice
+    for k, r in before.items():  # the runs stored before were not run again
+        assert after[k]["finished_at"] == r["finished_at"]
+
+
+def test_retry_failed_flag_reruns_a_failed_run_and_stores_it_once_as_ok(tmp_path):
+    out = tmp_path / "sw"
+    cmd = _sweep_cmd(out, 1)  # 4 runs
+    assert cli(cmd[3:]) == 0
+    st = Store(out / "store")
+    rows = st.rows()
+    bad = sorted(rows)[0]
+    # the store rewritten with one run as failed (as a crashed run is stored)
+    for f in st.files():
+        f.unlink()
+    st.append([{**r, "status": "failed", "error": "the worker process died", "convergence_time_s": None}
+               if k == bad else r for k, r in rows.items()])
+    assert st.rows()[bad]["status"] == "failed"
+    assert cli(cmd[3:]) == 0  # without the flag a failed run counts as done
+    assert st.rows()[bad]["status"] == "failed"
+    assert cli([*cmd[3:], "--retry-failed"]) == 0
+    now = st.rows()
+    assert now[bad]["status"] == "ok" and now[bad]["error"] is None
+    assert now[bad]["convergence_time_s"] == rows[bad]["convergence_time_s"]  # same run, same result
+    assert now[bad]["finished_at"] > rows[bad]["finished_at"]  # it was run again
+    assert all(now[k]["finished_at"] == rows[k]["finished_at"] for k in rows if k != bad)  # the others not
+    assert set(raw_counts(st).values()) == {1} and len(now) == 4
