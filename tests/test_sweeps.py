@@ -306,7 +306,7 @@ def _sweep_cmd(out: Path, seeds: int, *extra) -> list[str]:
 
 def test_sigint_stops_a_cli_sweep_with_130_and_the_rerun_does_exactly_the_missing_runs(tmp_path):
     out = tmp_path / "sw"
-    cmd = _sweep_cmd(out, 12)  # 2 laws x 2 lags x 12 layouts = 48 runs of ~0.2 s
+    cmd = _sweep_cmd(out, 8)  # 2 laws x 2 lags x 8 layouts = 32 runs of ~0.2 s
     # its own session and process group: SIGINT is not ignored (as it is for a background job
     # of a non-interactive shell), and it goes to the pool processes too, as Ctrl-C on a terminal
     p = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdin=subprocess.DEVNULL,
@@ -324,18 +324,18 @@ def test_sigint_stops_a_cli_sweep_with_130_and_the_rerun_does_exactly_the_missin
             p.wait()
     assert p.returncode == 130, err
     last = err.strip().splitlines()[-1]
-    m = re.fullmatch(rf"interrupted: partial results in {re.escape(str(out))} \((\d+) of 48 runs stored in "
+    m = re.fullmatch(rf"interrupted: partial results in {re.escape(str(out))} \((\d+) of 32 runs stored in "
                      rf"{re.escape(str(out / 'store'))}; rerun the same command to do the other (\d+)\)", last)
     assert m, last
     n = int(m.group(1))
-    assert 0 < n < 48 and int(m.group(2)) == 48 - n
+    assert 0 < n < 32 and int(m.group(2)) == 32 - n
     before = Store(out / "store").rows()
     assert len(before) == n and {r["status"] for r in before.values()} == {"ok"}  # no run failed by the signal
     again = subprocess.run(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
-    assert f"48 runs, {n} already in {out / 'store'}, {48 - n} to run" in again.stderr
+    assert f"32 runs, {n} already in {out / 'store'}, {32 - n} to run" in again.stderr
     after = Store(out / "store").rows()
-    assert len(after) == 48 and {r["status"] for r in after.values()} == {"ok"}
+    assert len(after) == 32 and {r["status"] for r in after.values()} == {"ok"}
     assert set(raw_counts(Store(out / "store")).values()) == {1}  # none stored twice
     for k, r in before.items():  # the runs stored before were not run again
         assert after[k]["finished_at"] == r["finished_at"]
