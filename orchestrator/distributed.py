@@ -300,9 +300,13 @@ class Progress:
         self.label, self.total, self.stream = label, total, stream or sys.stderr
         self.tty = getattr(self.stream, "isatty", lambda: False)()
         self.every = 0.0 if self.tty else every
-        self.t0 = time.perf_counter()
-        self.last = self.t0
+        self.start()
         self.done = self.failed = 0
+        self.shown = None
+
+    def start(self) -> None:
+        """The clock of the rate and ETA starts (when the first run is sent, after start-up)."""
+        self.t0 = self.last = time.perf_counter()
 
     def text(self) -> str:
         el = time.perf_counter() - self.t0
@@ -317,11 +321,15 @@ class Progress:
         now = time.perf_counter()
         if now - self.last >= self.every:
             self.last = now
+            self.shown = (self.done, self.failed)
             self.stream.write(("\r" if self.tty else "") + self.text() + ("" if self.tty else "\n"))
             self.stream.flush()
 
     def close(self) -> None:
-        self.stream.write(("\r" if self.tty else "") + self.text() + "\n")
+        if self.tty:
+            self.stream.write("\r" + self.text() + "\n")
+        elif self.shown != (self.done, self.failed):  # not the line just printed again
+            self.stream.write(self.text() + "\n")
         self.stream.flush()
 
 
@@ -495,6 +503,7 @@ class Runner:
         n = self.workers or os.cpu_count() or 1
         self.stats["workers"] = n
         self.stats["t_first_submit"] = time.perf_counter()
+        prog.start()
         queue = deque(todo)
         while queue:
             # a Ctrl-C reaches the pool processes too: they stop their run between ticks
@@ -578,7 +587,7 @@ class Runner:
         nw = len(client.scheduler_info(n_workers=-1)["workers"]) if cluster is None else n
         stream.write(f"dask: scheduler {client.scheduler.address}, {nw} workers, dashboard "
                      f"{client.dashboard_link}, a run is retried {self.retries} times if its "
-                     f"worker dies\n")
+                     f"{'run process' if self.run_process else 'worker'} dies\n")
         return client, cluster
 
     def _run_dask(self, todo: list[RunSpec], paths: dict, prog: Progress) -> None:
@@ -602,6 +611,7 @@ class Runner:
             threads = sum(client.nthreads().values()) or 1
             self.stats["workers"] = threads
             self.stats["t_first_submit"] = time.perf_counter()
+            prog.start()
             pending = deque(todo)
             by_key: dict = {}
             own = [0.0, 0]  # sum and count of the runs' own time so far
