@@ -1,12 +1,14 @@
 """Benchmark (run by hand, not a test): cost per simulated second of each plant.
 
-    .venv/bin/python benchmarks/bench_plants.py [--seconds 30] [--base-commit 12b04fd]
+    .venv/bin/python benchmarks/bench_plants.py [--seconds 30] [--repeat 5] [--base-commit 12b04fd]
 
 Records the node heights a closed-loop in-process run feeds its plant at every step (S(5,6)
 with 20 objects in SI with ideal actuators and with a 0.1 s lag at 5 plant substeps, and the
 prototype T), then replays them through: the plant core as it was at ``--base-commit``
 (today's, loaded from git), the current core with the paper's model, the 3-D model with held
-and with moving heights, and the MuJoCo plant block. All in one run, so the ratios compare.
+and with moving heights, and the MuJoCo plant block. All in one run, so the ratios compare; the point-mass cores are
+replayed ``--repeat`` times, interleaved, and the fastest replay of each counts (the others
+measure the other processes on the machine, not the code).
 """
 from __future__ import annotations
 
@@ -112,6 +114,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=30.0, help="simulated seconds per case")
     ap.add_argument("--base-commit", default="12b04fd", help="commit of today's plant core")
+    ap.add_argument("--repeat", type=int, default=5, help="replays of each point-mass core (fastest counts)")
     a = ap.parse_args()
     old = old_core(a.base_commit)
     cases = [
@@ -124,28 +127,35 @@ def main():
     ]
     print(f"cost per simulated second [ms/s], {a.seconds:g} s replayed per case; old = plant core at "
           f"{a.base_commit}")
-    cols = ("old core", "paper", "3-D held", "3-D moving", "MuJoCo", "paper/old", "3-D mov/old")
+    cols = ("old core", "paper", "3-D held", "3-D moving", "MuJoCo", "paper/old", "held/old",
+            "3-D mov/old")
     print(f"{'case':<26}" + "".join(f"{c:>12}" for c in cols))
     for label, sc in cases:
         Zs, hs = record(sc)
         o = sc.data["objects"]
         base = dict(g=o["g"], b=o["b"], mass=o["mass"], mu_s=o["mu_s"], mu_k=o["mu_k"], h_max=o["h_max"])
         T = float(np.sum(hs))
-        t_old = replay_core(old, sc, Zs, hs, old.PlantParams(**base))
-        t_pap = replay_core(P, sc, Zs, hs, P.PlantParams(**base, model="paper"))
         r = o["radius"]
-        t_held = replay_core(P, sc, Zs, hs, P.PlantParams(**base, radius=r, moving_surface=False))
-        try:
-            t_mov = replay_core(P, sc, Zs, hs, P.PlantParams(**base, radius=r), moving=True) \
-                if sc["actuators.tau"] > 0 else float("nan")  # ideal actuators launch objects
-        except RuntimeError:
-            t_mov = float("nan")
+        runs = {"old": lambda: replay_core(old, sc, Zs, hs, old.PlantParams(**base)),
+                "paper": lambda: replay_core(P, sc, Zs, hs, P.PlantParams(**base, model="paper")),
+                "held": lambda: replay_core(P, sc, Zs, hs, P.PlantParams(**base, radius=r,
+                                                                          moving_surface=False)),
+                "moving": lambda: replay_core(P, sc, Zs, hs, P.PlantParams(**base, radius=r),
+                                              moving=True)}
+        best = {k: float("inf") for k in runs}
+        for _ in range(a.repeat):
+            for k, f in runs.items():
+                try:
+                    best[k] = min(best[k], f())
+                except P.SimulationError:  # the moving surface on S(5,6): not simulable
+                    best[k] = float("nan")
+        t_old, t_pap, t_held, t_mov = best["old"], best["paper"], best["held"], best["moving"]
         mj_sc = sc.with_overrides({"plant.model": "mujoco"})
         from fmus.surface_plant.mujoco_block import MujocoPlantBlock
         t_mj = replay_block(MujocoPlantBlock(system.structure_of(mj_sc)), mj_sc, Zs, hs)
         row = [t_old, t_pap, t_held, t_mov, t_mj]
         print(f"{label:<26}" + "".join(f"{1e3 * v / T:>12.1f}" for v in row)
-              + f"{t_pap / t_old:>12.2f}{t_mov / t_old:>12.2f}", flush=True)
+              + f"{t_pap / t_old:>12.2f}{t_held / t_old:>12.2f}{t_mov / t_old:>12.2f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -270,6 +270,61 @@ def test_surface_dropping_faster_than_gravity_leaves_the_object_in_free_fall():
     assert s.x[0] == 5.0 and s.y[0] == 10.0
 
 
+def _flying(m, x, y, vx, vy, z, vz):
+    s = P.initial_state(m, [x], [y], [vx], [vy])
+    s.fly[0], s.z[0], s.vz[0] = True, z, vz
+    return s
+
+
+@pytest.mark.parametrize("e", [0.5, 0.8])
+def test_bouncing_to_rest_takes_the_zeno_time(e):
+    """Dropped from H onto a level plane with landing restitution e: the fall takes v0/g
+    (v0 = sqrt(2gH)), the n-th rebound 2·eⁿ·v0/g, so the bounces end at
+    T = (v0/g)(1 + e)/(1 - e). The plant stops the sequence when a rebound would rise less
+    than rest_length (ℓ = 1e-6·min(W, L)): it comes to rest no later than T and no earlier
+    than the missing tail 2·sqrt(2gℓ)/(g(1 - e)) before it; meanwhile it drifts at its
+    horizontal speed (frictionless, 1e-9)."""
+    H, vx = 1.0, 0.3
+    m = P.PlantModel(Grid(1, 1, 10.0, 10.0), P.PlantParams(b=0.0, landing_restitution=e))
+    v0 = np.sqrt(2 * G * H)
+    T = v0 / G * (1 + e) / (1 - e)
+    tail = 2 * np.sqrt(2 * G * 1e-6 * 10.0) / (G * (1 - e))
+    Z = np.full((2, 2), 2.0)
+    for t_end, flying in ((T - tail - 1e-6, True), (T + 1e-9, False)):
+        s = _flying(m, 2.0, 5.0, vx, 0.0, 2.0 + H, 0.0)
+        P.step(m, s, Z, 0.0, t_end)
+        assert bool(s.fly[0]) is flying, t_end
+        assert s.x[0] == pytest.approx(2.0 + vx * t_end, abs=1e-9)
+    assert s.impacts < 40  # a finite sequence: log(2gH/(2gℓ))/log(1/e²) rebounds
+
+
+@pytest.mark.parametrize("u, ux, uy", [(0.8, 0.0, 0.0), (0.5, 0.05, -0.08)])
+def test_landing_on_a_rising_tilting_plane(u, ux, uy):
+    """An object in free flight over a plane z_s = z0 + (sx + ux·t)·x + (sy + uy·t)·y + u·t
+    whose heights move linearly within one step: the gap
+    H + vz·t - g t²/2 - z_s(x0 + vx t, y0 + vy t, t) is a quadratic in t (hand expanded
+    below); the plant has the object flying at 1 - 1e-7 of its positive root and landed
+    (restitution 0) at 1 + 1e-7 of it."""
+    sx, sy, z0 = 0.1, -0.05, 1.0
+    x0, y0, vx, vy, H, vz = 3.0, 4.0, 0.7, -0.4, 2.0, 1.5
+    m = P.PlantModel(Grid(1, 1, 10.0, 10.0), P.PlantParams(b=0.0))
+    zs0 = z0 + sx * x0 + sy * y0
+    # gap(t) = c0 + c1 t + c2 t² with
+    c0 = H - zs0
+    c1 = vz - (sx * vx + sy * vy + ux * x0 + uy * y0 + u)
+    c2 = -0.5 * G - (ux * vx + uy * vy)
+    t_land = (-c1 - np.sqrt(c1 * c1 - 4 * c2 * c0)) / (2 * c2)
+    for f, flying in ((1 - 1e-7, True), (1 + 1e-7, False)):
+        h = f * t_land
+        xs = np.array([[0.0], [10.0]]) * np.ones((1, 2))
+        ys = np.ones((2, 1)) * np.array([[0.0, 10.0]])
+        Z0 = z0 + sx * xs + sy * ys
+        Z1 = z0 + (sx + ux * h) * xs + (sy + uy * h) * ys + u * h
+        s = _flying(m, x0, y0, vx, vy, H, vz)
+        P.step(m, s, Z1, 0.0, h, Z0=Z0)
+        assert bool(s.fly[0]) is flying, f
+
+
 # --- disks --------------------------------------------------------------------------------------
 @pytest.mark.parametrize("e", [1.0, 0.5])
 def test_two_disk_collision(e):
@@ -296,6 +351,31 @@ def test_two_disk_collision(e):
     ke0 = 0.5 * (va @ va + vb @ vb)
     ke1 = 0.5 * np.sum(s.vx ** 2 + s.vy ** 2)
     assert ke1 - ke0 == pytest.approx(-(1 - e * e) / 4 * (vr @ n) ** 2, abs=1e-12)
+
+
+@pytest.mark.parametrize("steps", [1, 3])
+def test_disks_accelerating_into_each_other_within_one_long_step_collide(steps):
+    """Two disks released at rest on both sides of a symmetric valley (slopes ±0.5) meet at
+    x = 0.9 / 1.1 after t_c = sqrt(2·0.6/a), a = g·s/(1 + s²), rebound elastically and are
+    back at rest at their starts at 2·t_c, here reached in one or three communication steps
+    (the collision broad phase must allow for the acceleration, or they pass through each
+    other). Collisions are resolved at the end of chunks of at most h_max: the velocity errs
+    by at most 2·a·h_max, the position by that times t_c."""
+    r, sl = 0.1, 0.5
+    Z = np.array([[0.5, 0.5], [0.0, 0.0], [0.5, 0.5]])
+    m = P.PlantModel(Grid(2, 1, 1.0, 1.0), P.PlantParams(b=0.0, radius=r, restitution=1.0))
+    a = G * sl / (1 + sl * sl)
+    tc = np.sqrt(2 * 0.6 / a)
+    s = P.initial_state(m, [0.3, 1.7], [0.5, 0.5])
+    h = 2 * tc / steps
+    for k in range(steps):
+        P.step(m, s, Z, k * h, h)
+        assert s.x[1] - s.x[0] >= 2 * r * (1 - 1e-9)
+    assert s.collisions == 1
+    dv = 2 * a * m.params.h_max
+    np.testing.assert_allclose(s.vx, [0.0, 0.0], atol=1.01 * dv)
+    np.testing.assert_allclose(s.x, [0.3, 1.7], atol=1.01 * dv * tc)
+    assert s.x[0] + s.x[1] == pytest.approx(2.0, abs=1e-12)  # the valley's symmetry
 
 
 @pytest.mark.parametrize("radius, delivered", [(0.05, True), (0.07, False)])

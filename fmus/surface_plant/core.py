@@ -15,7 +15,7 @@ import numpy as np
 
 from ..common.geometry import GeometryError, Grid, patch_gradient, patch_height
 
-__all__ = ["PlantParams", "Exit", "PlantModel", "PlantState", "initial_state", "step",
+__all__ = ["SimulationError", "PlantParams", "Exit", "PlantModel", "PlantState", "initial_state", "step",
            "accelerations", "surface_height", "energy", "MODELS", "CREASES"]
 
 _SIDES = {"W": (0, -1), "E": (0, +1), "S": (1, -1), "N": (1, +1)}
@@ -24,6 +24,10 @@ MODELS = ("physical", "paper")
 #: concave-crease laws: "smooth" (limit of a small fillet: speed kept, energy conserved),
 #: "inelastic" (the velocity component normal to the new cell is lost)
 CREASES = ("smooth", "inelastic")
+
+
+class SimulationError(RuntimeError):
+    """A step the plant cannot simulate (more events than its limit); the message names why."""
 
 
 @dataclass(frozen=True)
@@ -679,11 +683,23 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             state.zdot = None
         K = state.x.size
         if p.radius > 0 and K > 1:
-            n = max(1, int(np.ceil(h / p.h_max - 1e-9)))
-            for q in range(n):
-                ta, tb = t0 + h * q / n, t0 + h * (q + 1) / n
-                _run(model, state, surf, ta, tb - ta, max_events)
-                _collide(model, state, surf, tb, tb - ta)
+            # collisions are resolved at the end of chunks of at most h/n <= h_max; a
+            # stretch in which no two disks can reach each other (_free_time) is one chunk
+            hc = h / max(1, int(np.ceil(h / p.h_max - 1e-9)))
+            t, end = t0, t0 + h
+            while True:
+                left = end - t
+                tau = _free_time(model, state, surf, left)
+                last = tau >= left - 1e-9 * hc
+                if not last:
+                    tau = max(tau, hc)
+                    last = tau >= left - 1e-9 * hc
+                tb = end if last else t + tau
+                _run(model, state, surf, t, tb - t, max_events)
+                _collide(model, state, surf, tb, tb - t)
+                if last:
+                    break
+                t = tb
         else:
             _run(model, state, surf, t0, h, max_events)
     return state
@@ -713,7 +729,10 @@ def _run(model, state, surf, t0, h, max_events):
             if live.size == 0:
                 continue
         _slide(model, state, surf, live, t0, el, rem)
-    raise RuntimeError(f"more than {max_events} events in one step of {h} s at t = {t0}")
+    raise SimulationError(
+        f"more than {max_events} events in one step of {h} s at t = {t0} (crossings and "
+        f"walls {state.events}, impacts {state.impacts}, flights {state.flights}, collisions "
+        f"{state.collisions} so far); plant.surface = 'held' or more run.plant_substeps may help")
 
 
 def _slide(model, s, surf, live, t0, el, rem):
@@ -739,7 +758,10 @@ def _slide(model, s, surf, live, t0, el, rem):
         return
     P = _Patch(model, surf, i, j)
     ax, ay, geff = _accel(model, P, x, y, vx, vy, t, None)
-    lift = geff <= 0.0  # the surface curves or accelerates away faster than gravity
+    # the surface curves or accelerates away faster than gravity: a normal force below
+    # -1e-6·g lifts the object off (within that band contact holds: the gap it would open
+    # over a step is far below rest_length)
+    lift = geff < -1e-6 * p.g
     if lift.any():
         for q in np.flatnonzero(lift):
             _launch(model, s, surf, int(live[q]), t[q])
@@ -1002,10 +1024,27 @@ def _on_line(model, s, surf, k, axis, side, t):
     _wall(model, s, surf, k, axis, t)
 
 
+def _grad1(model, surf, x, y, i, j, t):
+    """Floor gradient (gx, gy) of cell (i, j)'s patch at one point and time, on Python floats
+    (an event touches one object: size-1 numpy expressions cost ~1 µs an operation)."""
+    g = model.grid
+    Z = surf.Z0
+    z1, z2, z3, z4 = float(Z[i, j]), float(Z[i + 1, j]), float(Z[i + 1, j + 1]), float(Z[i, j + 1])
+    if surf.moving:
+        R = surf.Zd
+        d = t - surf.t0
+        z1 += float(R[i, j]) * d
+        z2 += float(R[i + 1, j]) * d
+        z3 += float(R[i + 1, j + 1]) * d
+        z4 += float(R[i, j + 1]) * d
+    u = (x - i * g.W) / g.W
+    v = (y - j * g.L) / g.L
+    return (((z2 - z1) * (1 - v) + (z3 - z4) * v) / g.W,
+            ((z4 - z1) * (1 - u) + (z3 - z2) * u) / g.L)
+
+
 def _point_grad(model, surf, k, s, i, j, t):
-    a = np.array
-    gx, gy, _ = _grad(model, surf, a([s.x[k]]), a([s.y[k]]), a([i]), a([j]), a([t]))
-    return np.array([gx[0], gy[0]])
+    return np.array(_grad1(model, surf, float(s.x[k]), float(s.y[k]), int(i), int(j), float(t)))
 
 
 def _crease(model, s, surf, k, axis, side, ni, nj, t):
@@ -1016,31 +1055,36 @@ def _crease(model, s, surf, k, axis, side, ni, nj, t):
     across the line turns into B keeping its size ("smooth", a fillet's limit; also for a
     ridge too flat to fly over) or loses its part normal to B ("inelastic", concave only)."""
     i, j = int(s.ci[k]), int(s.cj[k])
-    gA = _point_grad(model, surf, k, s, i, j, t)
-    gB = _point_grad(model, surf, k, s, ni, nj, t)
-    v = np.array([s.vx[k], s.vy[k]])
+    x, y, t = float(s.x[k]), float(s.y[k]), float(t)
+    gA = _grad1(model, surf, x, y, i, j, t)
+    gB = _grad1(model, surf, x, y, int(ni), int(nj), t)
+    v = [float(s.vx[k]), float(s.vy[k])]
     convex = side * (gB[axis] - gA[axis]) < 0
-    dz = (gA - gB) @ v  # relative vertical speed over plane B
+    nB = 1.0 + gB[0] * gB[0] + gB[1] * gB[1]
+    dz = (gA[0] - gB[0]) * v[0] + (gA[1] - gB[1]) * v[1]  # relative vertical speed over plane B
     if convex:
-        vn = dz / np.sqrt(1.0 + gB @ gB)  # speed off plane B, > 0
+        vn = dz / math.sqrt(nB)  # speed off plane B, > 0
         if vn * vn > 2.0 * model.params.g * model.rest_length:
             _launch(model, s, surf, k, t)
             return
     elif model.params.crease == "inelastic":
-        v = v + dz * gB / (1.0 + gB @ gB)
-        s.vx[k], s.vy[k] = v
+        s.vx[k], s.vy[k] = v[0] + dz * gB[0] / nB, v[1] + dz * gB[1] / nB
         return
-    n = np.zeros(2)
-    n[axis] = side
-    tau = np.zeros(2)
-    tau[1 - axis] = 1.0
-    sl = gA[1 - axis]  # the line's slope, shared by both cells
-    alpha = (v @ tau + (gA @ v) * sl) / np.sqrt(1.0 + sl * sl)
-    nuA = n - gA * (gA @ n) / (1.0 + gA @ gA)
-    nuB = n - gB * (gB @ n) / (1.0 + gB @ gB)
-    beta = (v @ n) / np.sqrt(n @ nuA)
-    v = alpha * tau / np.sqrt(1.0 + sl * sl) + beta * nuB / np.sqrt(n @ nuB)
-    s.vx[k], s.vy[k] = v
+    # n = side·e_axis (across the line), tau = e_other (along it)
+    o = 1 - axis
+    nA = 1.0 + gA[0] * gA[0] + gA[1] * gA[1]
+    sl = gA[o]  # the line's slope, shared by both cells
+    rs = math.sqrt(1.0 + sl * sl)
+    alpha = (v[o] + (gA[0] * v[0] + gA[1] * v[1]) * sl) / rs
+    # nu = n - g(g·n)/(1 + |g|²): the in-plane direction across the line, n·nu = 1 - g_a²/(1 + |g|²)
+    beta = side * v[axis] / math.sqrt(1.0 - gA[axis] * gA[axis] / nA)
+    cB = side * gB[axis] / nB
+    nuB = [-gB[0] * cB, -gB[1] * cB]
+    nuB[axis] += side
+    fB = beta / math.sqrt(1.0 - gB[axis] * gB[axis] / nB)
+    out = [fB * nuB[0], fB * nuB[1]]
+    out[o] += alpha / rs
+    s.vx[k], s.vy[k] = out
 
 
 def _wall(model, s, surf, k, axis, t):
@@ -1083,38 +1127,44 @@ def _launch(model, s, surf, k, t):
 
 
 def _fly(model, s, surf, k, t0, el, rem):
-    """Ballistic flight to the next event: landing on the patch (a quadratic in t for a
-    straight horizontal path over a bilinear patch, heights frozen over the capped step),
-    a cell line, or the cap h_max."""
+    """Ballistic flight to the next event: landing on the patch, a cell line, or the end of
+    the step. Along a straight horizontal path the height of a bilinear patch whose corners
+    move linearly in time is a cubic in time, so the landing is the first root at which the
+    gap closes (exact; a quadratic over a static cell)."""
     p = model.params
     gr = model.grid
     i, j = int(s.ci[k]), int(s.cj[k])
-    # over a static cell the landing time is exact; over a moving one the heights are frozen
-    # at the end of a step of at most h_max
-    tau = min(rem[k], p.h_max) if surf.moving and surf.cell_moving[i, j] else rem[k]
+    tau = rem[k]
     t = t0 + el[k]
     lo_x, hi_x, lo_y, hi_y = model.bounds
     x, y, z, vx, vy, vz = s.x[k], s.y[k], s.z[k], s.vx[k], s.vy[k], s.vz[k]
     a = np.array
-    z1, z2, z3, z4 = (float(c[0]) for c in surf.corners(a([i]), a([j]), a([t + tau])))
+    z1, z2, z3, z4 = (float(c[0]) for c in surf.corners(a([i]), a([j]), a([t])))
+    if surf.moving:
+        r1, r2, r3, r4 = (float(c) for c in surf.rates(i, j))
+    else:
+        r1 = r2 = r3 = r4 = 0.0
     X0, Y0 = (x - i * gr.W) / gr.W, (y - j * gr.L) / gr.L
     dX, dY = vx / gr.W, vy / gr.L
-    w = z1 - z2 + z3 - z4
-    F0 = z1 + (z2 - z1) * X0 + (z4 - z1) * Y0 + w * X0 * Y0
-    F1 = (z2 - z1) * dX + (z4 - z1) * dY + w * (X0 * dY + Y0 * dX)
-    F2 = w * dX * dY
-    q0, q1, q2 = z - F0, vz - F1, -0.5 * p.g - F2
+    B, C, w = z2 - z1, z4 - z1, z1 - z2 + z3 - z4
+    rB, rC, rw = r2 - r1, r4 - r1, r1 - r2 + r3 - r4
+    cross = X0 * dY + Y0 * dX
+    F0 = z1 + B * X0 + C * Y0 + w * X0 * Y0
+    F1 = r1 + B * dX + rB * X0 + C * dY + rC * Y0 + w * cross + rw * X0 * Y0
+    F2 = rB * dX + rC * dY + w * dX * dY + rw * cross
+    F3 = rw * dX * dY
+    q0, q1, q2, q3 = z - F0, vz - F1, -0.5 * p.g - F2, -F3
     tol = model.rest_length
     vtol = np.sqrt(2.0 * p.g * tol)
     t_land = np.inf
-    if not math.isfinite(q0 + q1 + q2):
+    if not math.isfinite(q0 + q1 + q2 + q3):
         t_land = 0.0  # diverged: land and let the outputs say it is not finite
     elif q0 < -tol or (q0 <= tol and q1 < -vtol):
         t_land = 0.0  # below the surface (it rose) or touching it and moving into it
     else:
-        roots = np.roots([q2, q1, q0]) if q2 != 0 else (np.array([-q0 / q1]) if q1 != 0 else [])
+        roots = np.roots([q3, q2, q1, q0])  # leading zeros are dropped
         for r in sorted(np.real(rt) for rt in roots if abs(np.imag(rt)) <= 1e-12):
-            if r > 0 and q1 + 2 * q2 * r < 0:  # crossing the surface downwards
+            if r > 0 and q1 + r * (2 * q2 + 3 * q3 * r) < 0:  # crossing the surface downwards
                 t_land = r
                 break
     tx = ((hi_x[i, j] - x) / vx if vx > 0 else (lo_x[i, j] - x) / vx if vx < 0 else np.inf)
@@ -1228,6 +1278,45 @@ def _surface_impulse(model, s, surf, t0, h):
 
 
 # --- collisions between disks -----------------------------------------------------------------
+def _free_time(model, s, surf, tmax):
+    """A time in [0, tmax] before which no two disks can touch (broad phase of collisions).
+
+    On a static surface the normal force does no work, walls and creases do not raise the
+    3-D speed (restitution <= 1, flight is free fall) and friction only slows, so an object
+    of 3-D speed V moves at most V·τ + g·τ²/2 horizontally in τ; two disks with a gap D
+    between their rims cannot meet before (V_a + V_b)·τ + g·τ² = D. A moving surface does
+    work on the objects: no bound, 0 (collisions are checked every chunk)."""
+    if surf.moving:
+        return 0.0
+    idx = np.flatnonzero(s.active)
+    if idx.size < 2:
+        return tmax
+    p = model.params
+    Z = surf.Z0
+    g = model.grid
+    m = g.mask
+    # steepest slope of any present cell (the patch gradient is largest at a corner)
+    sx = np.maximum(np.abs(Z[1:, :-1] - Z[:-1, :-1]), np.abs(Z[1:, 1:] - Z[:-1, 1:]))[m] / g.W
+    sy = np.maximum(np.abs(Z[:-1, 1:] - Z[:-1, :-1]), np.abs(Z[1:, 1:] - Z[1:, :-1]))[m] / g.L
+    smax = float(np.max(np.hypot(sx, sy))) if sx.size else 0.0
+    vx, vy, vz = s.vx[idx], s.vy[idx], s.vz[idx]
+    V = np.where(s.fly[idx], np.sqrt(vx * vx + vy * vy + vz * vz),
+                 np.hypot(vx, vy) * math.sqrt(1.0 + smax * smax))
+    V = 1.01 * V + 1e-12  # margin against round-off and the integrators' errors
+    x, y = s.x[idx], s.y[idx]
+    dx = x[None, :] - x[:, None]
+    dy = y[None, :] - y[:, None]
+    gap = np.sqrt(dx * dx + dy * dy) - 2.0 * p.radius
+    Vs = V[None, :] + V[:, None]
+    gg = 1.01 * p.g
+    tau = 2.0 * gap / (Vs + np.sqrt(Vs * Vs + 4.0 * gg * np.maximum(gap, 0.0)))
+    np.fill_diagonal(tau, np.inf)
+    t = float(np.min(tau))
+    if not math.isfinite(t):
+        return 0.0 if math.isnan(t) else tmax
+    return min(max(t, 0.0), tmax)
+
+
 def _collide(model, s, surf, t, dt):
     """Disks closer than 2r and approaching: rewound along their straight paths to contact,
     exchange momentum along the line of centres (equal masses, restitution), moved on.
