@@ -314,7 +314,8 @@ CASES: list[Case] = [
     Case("reset", "init; doStep; fmi2Reset; init; doStep (then like a fresh instance)", OK, (), "step",
          lambda i, c: (max(i.dll.fmi2Reset(i.c), i.init(), i.step(0.0, H)), True)),
     Case("model_failure", "g = 1e300, heights 1e11: doStep overflows; doStep again; fmi2Reset", ERROR,
-         ("obj[1].x = nan", "not finite", "error state"), "init", _model_failure, ("plant",)),
+         # which object overflows first depends on the plant's flight rules: any obj[k].x
+         ("].x = nan", "not finite", "error state"), "init", _model_failure, ("plant",)),
     Case("fault_z_nan", "fmi2SetReal(fault_z[.] = NaN)", ERROR, ("fault_z", "nan"), "init",
          lambda i, c: (i.set(c["fault_z"], math.nan), True), ("actuators",)),
     Case("fault_time_nan", "fmi2SetReal(fault_time[.] = NaN)", ERROR, ("fault_time", "nan"), "init",
