@@ -110,6 +110,10 @@ class PlantBlock(Block):
         self.Z[self._ia, self._ja] = buf[self._zs]
         self.Z0 = self.Z.copy()
         self._moving = params.moving_surface and not params.paper
+        # the heights at initialisation need not be the surface's (a host may deliver the
+        # actuators' initial heights only after it): the first step holds its heights, the
+        # surface moves from the second step on
+        self._first = True
         self._write(buf)
 
     def initial_dependencies(self) -> dict[int, list[int] | None]:
@@ -143,7 +147,9 @@ class PlantBlock(Block):
         if self._moving:
             self.Z0, self.Z = self.Z, self.Z0
         self.Z[self._ia, self._ja] = buf[self._zs]
-        core.step(self.model, self.state, self.Z, t, h, self.Z0 if self._moving else None)
+        moving = self._moving and not self._first
+        self._first = False
+        core.step(self.model, self.state, self.Z, t, h, self.Z0 if moving else None)
         self._write(buf)
 
     def _write(self, buf: np.ndarray) -> None:
