@@ -229,6 +229,10 @@ TRACK_WEIGHTS = (0.75, 0.0677)
 TRACK_BAND = 0.375
 #: LQR weights of the single-cell law, in the same units
 SINGLE_WEIGHTS = (0.1, 0.2258)
+#: law 'track''s far-field approach (docs/control.md), without units: the extra speed cap in
+#: units of sqrt(g·W), the rate at which it fades in units of sqrt(g/W), and the distance
+#: below which there is none, in cell sizes; chosen on scenario A in SI (seeds 0-9)
+TRACK_BOOST = (0.1354, 0.1129, 2.0)
 
 
 def designed_gains(sc) -> dict:
@@ -246,8 +250,12 @@ def designed_gains(sc) -> dict:
         g = lqr_gains(m, wE * m.W, wV * math.sqrt(m.g * m.W))
         out.update({f"K{axis}": g.K, f"D{axis}": g.D, f"F{axis}": g.F, f"M{axis}": g.M})
     if law == "track":
-        s = sc.data["surface"]
-        out["band"] = TRACK_BAND * min(s["W"], s["L"])
+        s, o = sc.data["surface"], sc.data["objects"]
+        W = min(s["W"], s["L"])
+        out["band"] = TRACK_BAND * W
+        vb, rb, db = TRACK_BOOST
+        out.update(boost=vb * math.sqrt(o["g"] * W), boost_rate=rb * math.sqrt(o["g"] / W),
+                   boost_from=db * W)
     return out
 
 

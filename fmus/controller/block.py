@@ -60,6 +60,12 @@ class ControllerBlock(Block):
                  "track law: half-width of the target box about (xr, yr), 0 inside it")
         self.add("mu_s", "parameter", p.get("mu_s", 0.0), "one", "track law: static friction compensated")
         self.add("mu_k", "parameter", p.get("mu_k", 0.0), "one", "track law: kinetic friction compensated")
+        self.add("boost", "parameter", p.get("boost", d.boost), "speed",
+                 "track law: extra approach speed far from the target (0: none)")
+        self.add("boost_rate", "parameter", p.get("boost_rate", d.boost_rate), "rate",
+                 "track law: rate at which the extra speed fades with the distance")
+        self.add("boost_from", "parameter", p.get("boost_from", d.boost_from), "length",
+                 "track law: distance to the target box below which there is no extra speed")
         # the controller's model of its actuators (estimator and command shaping)
         self.add("tau", "parameter", p.get("tau", 0.0), "time", "actuator time constant (model)")
         self.add("v_max", "parameter", p.get("v_max", 0.0), "speed", "actuator slew limit (model), 0: none")
@@ -93,7 +99,8 @@ class ControllerBlock(Block):
             Ir=self.param(buf, "Ir", integer=True), Jr=self.param(buf, "Jr", integer=True),
             stroke=self.param(buf, "stroke"), a=self.param(buf, "a"),
             **{k: self.param(buf, k) for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy", "xr", "yr",
-                                                 "exit_tilt", "blend", "predict", "Fx", "Fy", "band", "mu_s", "mu_k")},
+                                                 "exit_tilt", "blend", "predict", "Fx", "Fy", "band", "mu_s", "mu_k",
+                                                 "boost", "boost_rate", "boost_from")},
             exit_side=self.param(buf, "exit_side", integer=True))
         try:
             p.validate(self.grid)

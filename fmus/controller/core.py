@@ -66,6 +66,11 @@ class ControlParams:
         position error is 0 (only velocities are fed back there); 0 targets the point.
     mu_s, mu_k : float
         Law 'track': Coulomb friction coefficients the law compensates (0: none).
+    boost, boost_rate, boost_from : float
+        Law 'track': far from its target an object may approach faster than the linear law's
+        K·M/D, by up to ``boost`` [length/s]: min(boost, boost_rate·(d - boost_from)) where d
+        is its distance to the target box and ``boost_rate`` [1/s] sets how gently it slows
+        down to K·M/D by ``boost_from`` [length] (docs/control.md). 0: off.
     """
 
     law: str = "wave"
@@ -90,6 +95,9 @@ class ControlParams:
     band: float = 0.0
     mu_s: float = 0.0
     mu_k: float = 0.0
+    boost: float = 0.0
+    boost_rate: float = 0.0
+    boost_from: float = 0.0
 
     def validate(self, grid: Grid) -> None:
         """Raise ValueError naming the parameter that is out of range for ``grid``."""
@@ -112,7 +120,7 @@ class ControlParams:
             raise ValueError(f"predict must be finite and >= 0, got {self.predict!r}")
         if not (0.0 <= self.blend <= 1.0):
             raise ValueError(f"blend must be in [0, 1], got {self.blend!r}")
-        for name in ("mu_s", "mu_k"):
+        for name in ("mu_s", "mu_k", "boost", "boost_rate", "boost_from"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)!r}")
         if not (np.isfinite(self.band) and self.band >= 0):
@@ -286,7 +294,8 @@ def command(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None, z
 CREEP = 0.2
 
 
-def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_k=0.0, push=None):
+def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_k=0.0, push=None,
+                boost=None):
     """One axis of law 'track': per line (column or row) the midrange of the per-object
     state feedbacks over the objects on it, minus F times its estimated actual difference;
     lines without objects are level (0). With Coulomb friction (mu_s, mu_k) each object's
@@ -295,10 +304,14 @@ def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_
     or creeps towards it slower than ``CREEP``·size per second. ``push`` (per object, default
     none) marks objects that are pushed towards their target with the whole share and not
     braked (an object heading for an exit): their command is (1+F)·cap, which the lag
-    feedback -F·d_hat turns into a difference of cap."""
+    feedback -F·d_hat turns into a difference of cap. ``boost`` (per object, [length/s], >= 0)
+    raises the approach speed the law aims at towards the target by that much: the command
+    adds -D·sign(err)·boost."""
     d = np.zeros(count)
     if err.size:
         u = -K * err - D * vel
+        if boost is not None:
+            u = u - D * np.sign(err) * boost
         if mu_s > 0 or mu_k > 0:
             moving = np.abs(vel) > 1e-6 * size
             # scaled by 1 + F: the lag feedback leaves a steady difference of u / (1 + F)
@@ -398,10 +411,16 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
     ax, ay = p.a * p.stroke, (1.0 - p.a) * p.stroke
     # error to the target box (0 inside it), saturated
     x_lo, x_hi, y_lo, y_hi, px, py = _exit_targets(grid, p, ci, cj)
-    ex = _sat(xa - np.clip(xa, x_lo, x_hi), p.Mx)
-    ey = _sat(ya - np.clip(ya, y_lo, y_hi), p.My)
-    dz1 = _axis_track(ex, ua, ci, grid.n, p.Kx, p.Dx, p.Fx, h1, ax, grid.W, p.mu_s, p.mu_k, px)
-    dz2 = _axis_track(ey, va, cj, grid.m, p.Ky, p.Dy, p.Fy, h2, ay, grid.L, p.mu_s, p.mu_k, py)
+    dx = xa - np.clip(xa, x_lo, x_hi)
+    dy = ya - np.clip(ya, y_lo, y_hi)
+    ex, ey = _sat(dx, p.Mx), _sat(dy, p.My)
+    bx = by = None
+    if p.boost > 0:
+        # a faster approach while far out, slowing to the linear law's speed by boost_from
+        bx = np.minimum(p.boost, p.boost_rate * np.maximum(np.abs(dx) - p.boost_from, 0.0))
+        by = np.minimum(p.boost, p.boost_rate * np.maximum(np.abs(dy) - p.boost_from, 0.0))
+    dz1 = _axis_track(ex, ua, ci, grid.n, p.Kx, p.Dx, p.Fx, h1, ax, grid.W, p.mu_s, p.mu_k, px, bx)
+    dz2 = _axis_track(ey, va, cj, grid.m, p.Ky, p.Dy, p.Fy, h2, ay, grid.L, p.mu_s, p.mu_k, py, by)
     side = _SIDES[int(p.exit_side)]
     if side is not None:
         # the exit's line: the whole share towards the exit once every object on it is on
