@@ -115,3 +115,22 @@ def test_prototype_t_track_delivers_before_the_wave_with_shaping_in_cosimulation
                                                  "run.stop_time": 4.0, "run.hold_time": 0.5})
         times[law] = _delivered_at(system.run(sc, mode="inprocess"))
     assert times["track"] <= times["wave"] - PERIOD + 1e-9, times
+
+
+def test_track_far_field_boost_by_hand():
+    # scenario A's grid S(5,6), 2 m cells, reference C(3,1): target box x in [4.25, 5.75],
+    # y in [0.25, 1.75]. Boost 0.5 m/s, fading at 0.25/s, none within 4 m of the box.
+    g = Grid(5, 6, 2.0, 2.0)
+    p = ControlParams(law="track", Ir=3, Jr=1, stroke=1.0, a=0.5, Kx=0.1, Ky=0.1, Mx=2.0, My=2.0,
+                      Dx=0.4, Dy=0.4, xr=5.0, yr=1.0, band=0.75, boost=0.5, boost_rate=0.25,
+                      boost_from=4.0)
+    # one object at a time, at rest in column 3 (inside the box along x), in rows 6, 4 and 3:
+    # y errors 9.25, 5.0 and 3.25 m, saturated at 2 -> -K·2 = -0.2; boosts
+    # min(0.5, 0.25·(d - 4)) = 0.5, 0.25 and 0 -> commands -0.2 - 0.4·boost = -0.4, -0.3, -0.2
+    # (each profile spans at most the 0.5 m share, so none is scaled down)
+    for y, row, want in ((11.0, 5, -0.4), (6.75, 3, -0.3), (5.0, 2, -0.2)):
+        for q, expect in ((p, want), (ControlParams(**{**p.__dict__, "boost": 0.0}), -0.2)):
+            _, d1, d2 = core.command(g, q, np.array([5.0]), np.array([y]), np.zeros(1), np.zeros(1),
+                                     None, np.zeros((6, 7)))
+            assert d2[row] == pytest.approx(expect, abs=1e-12), (y, q.boost)
+            assert d1[2] == 0.0     # inside the box along x, at rest: nothing to do
