@@ -134,3 +134,23 @@ def test_track_far_field_boost_by_hand():
                                      None, np.zeros((6, 7)))
             assert d2[row] == pytest.approx(expect, abs=1e-12), (y, q.boost)
             assert d1[2] == 0.0     # inside the box along x, at rest: nothing to do
+
+
+def test_far_field_boost_speeds_up_scenario_a_on_unseen_layouts():
+    # scenario A in SI at tau = 0.3 s, three layouts no tuning saw (seeds 20-22): the designed
+    # track law against the same gains without the boost; at least 10 % faster on average
+    # (measured 33.8 s against 40.5 s)
+    from orchestrator import control_design as cd
+    base = load("paper_grid_si").with_overrides({"controller.law": "track", "actuators.tau": 0.3,
+                                                 "run.stop_time": 120.0, "run.plant_substeps": 2})
+    g = cd.designed_gains(base)
+    assert g["boost"] > 0
+    plain = base.with_overrides({"controller.design": "none",
+                                 **{f"controller.{k}": v for k, v in g.items()
+                                    if k not in ("boost", "boost_rate", "boost_from")}})
+    times = {}
+    for name, sc in (("boost", base), ("plain", plain)):
+        t = [system.run(sc, seed=s, mode="inprocess").metrics.convergence_time_s for s in (20, 21, 22)]
+        assert all(v is not None for v in t), (name, t)
+        times[name] = float(np.mean(t))
+    assert times["boost"] <= 0.9 * times["plain"], times
