@@ -85,7 +85,8 @@ def measure(name, runner, tasks) -> dict:
     total = time.perf_counter() - t0
     st = runner.stats
     rows = list(runner.store.rows().values())
-    assert len(rows) == len(tasks) and all(r["status"] == "ok" for r in rows), name
+    bad = [r["error"] for r in rows if r["status"] != "ok"]
+    assert len(rows) == len(tasks) and not bad, f"{name}: {len(bad)} failed, e.g. {bad[:1]}"
     own = sum(r["task_time_s"] for r in rows) / len(rows)
     cpu = sum(r["task_cpu_s"] for r in rows) / len(rows)
     phase = st["t_last_stored"] - st["t_first_submit"]

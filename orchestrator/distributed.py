@@ -610,6 +610,7 @@ class Runner:
                 refs[s.key] = refs[pk]
             threads = sum(client.nthreads().values()) or 1
             self.stats["workers"] = threads
+            self.stats["tasks_sent"] = 0
             self.stats["t_first_submit"] = time.perf_counter()
             prog.start()
             pending = deque(todo)
@@ -626,6 +627,7 @@ class Runner:
                 chunk = [pending.popleft() for _ in range(min(chunk_size(), len(pending)))]
                 key = "morphsurf-runs-" + hashlib.sha256("".join(s.key for s in chunk).encode()).hexdigest()[:32]
                 by_key[key] = chunk
+                self.stats["tasks_sent"] += 1
                 return client.submit(execute_runs, [(s, refs[s.key]) for s in chunk], self.hook,
                                      self.retries, self.run_process, key=key)
 
