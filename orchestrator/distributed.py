@@ -1,8 +1,9 @@
 """Many runs on a local process pool or on Dask distributed, each stored as it finishes.
 
 The FMUs are built once by the caller; Dask workers get them through a worker plugin (sent
-again to every new or restarted worker) and only parameters change from run to run. Runs
-already in the store are skipped, so an interrupted sweep resumes where it stopped.
+again to every new or restarted worker) and run them in persistent child processes, and only
+parameters change from run to run. Runs already in the store are skipped, so an interrupted
+sweep resumes where it stopped.
 """
 from __future__ import annotations
 
