@@ -110,7 +110,10 @@ def test_interrupted_sweep_resumes_with_exactly_the_missing_runs(tiny, tmp_path)
         if len(stored) >= 4:
             raise KeyboardInterrupt
 
-    first = Runner(tmp_path / "store", workers=2, on_stored=interrupt)
+    # flush_seconds=0: each finished run is written (and reported) at once, so the interrupt
+    # lands after exactly 4 stored runs however fast the machine (with the default 1 s
+    # coalescing a fast machine writes all 10 in one batch before the callback runs)
+    first = Runner(tmp_path / "store", workers=2, on_stored=interrupt, flush_seconds=0.0)
     with pytest.raises(SweepError, match=r"interrupted: \d+ of 10 runs stored"):
         first(tasks, "resume test")
     before = set(Store(tmp_path / "store").keys())

@@ -100,7 +100,7 @@ class MujocoPlantBlock(Block):
         for (I, J) in g.cells:
             parts.append(f'<body name="plate{I}_{J}" mocap="true" pos="{(I - 0.5) * W!r} {(J - 0.5) * L!r} 0">'
                          f'<geom type="box" size="{W / 2!r} {L / 2!r} {t / 2!r}" pos="0 0 {-t / 2!r}" '
-                         f'friction="0 0 0" contype="1" conaffinity="2" solmix="1000"/></body>')
+                         f'friction="0 0 0" contype="1" conaffinity="2"/></body>')
         for k, (x0, y0, x1, y1) in enumerate(self._wall_segments(W, L)):
             cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
             hx = max(abs(x1 - x0) / 2, 0.0) + (t / 2 if x0 == x1 else 0.0)
@@ -109,7 +109,7 @@ class MujocoPlantBlock(Block):
             ox, oy = self._wall_out[k]
             parts.append(f'<geom name="wall{k}" type="box" pos="{cx + ox * t / 2!r} {cy + oy * t / 2!r} '
                          f'{wall_h / 2 - stroke!r}" size="{hx!r} {hy!r} {wall_h / 2 + stroke!r}" '
-                         f'friction="0 0 0" contype="1" conaffinity="2" solmix="1000" '
+                         f'friction="0 0 0" contype="1" conaffinity="2" priority="1" '
                          f'solref="{ref}"/>')
         for k in range(self.K):
             if self.shape == "sphere":
