@@ -77,14 +77,23 @@ def _rising(t):
     return Z + 0.5 * 0.5 * 9.81 * t * t
 
 
+def _rising_open(t):
+    """The same rise on a 200 m cell: no wall within reach over 5 s."""
+    Z = _plane(1, 1, 200.0, [40.0], [-20.0])
+    return Z + 0.5 * 0.5 * 9.81 * t * t
+
+
 def _tilting(t):
     """A cell tilting from level to a slope of 0.25 over 2 s, then held."""
     s = min(t / 2.0, 1.0)
     return _plane(1, 1, 40.0, [10.0 * s], [0.0], base=10.0)
 
 
-_MOCAP = ("MuJoCo's mocap plates move without a velocity: the contact sees the object's "
-          "velocity, not the relative one, and pushes by penetration")
+_RISE_WALL = ("MuJoCo's drag (joint damping) acts on the absolute velocity, the point plant's on "
+              "the sliding velocity: b·f_t adds to the normal force (5.8 % without walls); the "
+              "wall impacts under g_eff = 1.5 g add the rest (5.0 % at b = 0; not explained)")
+_TILT = ("the tilt's sudden stop throws the point up (f_t drops by more than g·h within a "
+         "step); the sphere, in a soft contact, is thrown less")
 
 SCENES = [
     Scene("slide, viscous (b = 0.1), two-axis tilt", 1, 1, 40.0, _static(_plane(1, 1, 40.0, [4.0], [2.0])),
@@ -105,10 +114,12 @@ SCENES = [
     Scene("ridge fast enough to fly over", 2, 1, 10.0, _static(_ridge()),
           [2.0], [10.0], [6.0], [0.0], {"b": 0.0}, same=False,
           why="a sphere pivots about the ridge edge before it leaves (a point leaves at once)"),
+    Scene("surface rising at 0.5 g, no wall in reach, b = 0", 1, 1, 200.0, _rising_open,
+          [100.0], [100.0], [0.0], [0.0], {"b": 0.0}, h=0.002),
     Scene("surface rising at 0.5 g under a sliding object", 1, 1, 40.0, _rising,
-          [20.0], [20.0], [0.0], [0.0], {"b": 0.1}, h=0.002, same=False, why=_MOCAP),
+          [20.0], [20.0], [0.0], [0.0], {"b": 0.1}, h=0.002, same=False, why=_RISE_WALL),
     Scene("surface tilting under an object at rest", 1, 1, 40.0, _tilting,
-          [20.0], [20.0], [0.0], [0.0], {"b": 0.1}, h=0.002, same=False, why=_MOCAP),
+          [20.0], [20.0], [0.0], [0.0], {"b": 0.1}, h=0.002, same=False, why=_TILT),
     Scene("rolling sphere (mu = 0.1) on a tilt of 0.2", 1, 1, 40.0,
           _static(_plane(1, 1, 40.0, [8.0], [0.0])), [5.0], [20.0], [0.0], [0.0],
           {"b": 0.0, "mu_s": 0.1, "mu_k": 0.1}, same=False,

@@ -1,5 +1,6 @@
 """The surface plant on MuJoCo: the same variables as :class:`.block.PlantBlock`, with the
-cells as kinematically driven plates (mocap bodies), the objects as spheres or flat-bottomed
+cells as kinematically driven plates (heavy free bodies whose pose and velocity are set
+from the heights at every MuJoCo step), the objects as spheres or flat-bottomed
 boxes with contact friction, walls as boxes along the outline (docs/physics.md)."""
 from __future__ import annotations
 
@@ -97,10 +98,6 @@ class MujocoPlantBlock(Block):
         parts = [f'<mujoco model="morphsurf"><option timestep="{h!r}" gravity="0 0 {-gr!r}" '
                  f'integrator="implicitfast" cone="elliptic" impratio="10"/>',
                  '<default><geom solref="0.004 1" solimp="0.95 0.99 0.001"/></default><worldbody>']
-        for (I, J) in g.cells:
-            parts.append(f'<body name="plate{I}_{J}" mocap="true" pos="{(I - 0.5) * W!r} {(J - 0.5) * L!r} 0">'
-                         f'<geom type="box" size="{W / 2!r} {L / 2!r} {t / 2!r}" pos="0 0 {-t / 2!r}" '
-                         f'friction="0 0 0" contype="1" conaffinity="2"/></body>')
         for k, (x0, y0, x1, y1) in enumerate(self._wall_segments(W, L)):
             cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
             hx = max(abs(x1 - x0) / 2, 0.0) + (t / 2 if x0 == x1 else 0.0)
@@ -120,6 +117,16 @@ class MujocoPlantBlock(Block):
             parts.append(f'<body name="obj{k}" pos="0 0 {(2 * k + 2) * stroke!r}"><freejoint/>'
                          f'<geom name="g{k}" {geom} mass="{mass!r}" friction="{mu!r} 0 0" '
                          f'condim="{cond}" contype="2" conaffinity="1"/></body>')
+        # plates: free bodies after the objects (qpos/qvel of objects first), posed with
+        # their velocity at the start of every step (MuJoCo's contacts with mocap bodies miss
+        # the plate's velocity); weightless (gravcomp) and heavy, so that within a step they
+        # move at that velocity (an object's contact changes it by ~1e-6 relative)
+        M = 1e6 * mass * max(1, self.K)
+        for (I, J) in g.cells:
+            parts.append(f'<body name="plate{I}_{J}" pos="{(I - 0.5) * W!r} {(J - 0.5) * L!r} 0" '
+                         f'gravcomp="1"><freejoint/>'
+                         f'<geom type="box" size="{W / 2!r} {L / 2!r} {t / 2!r}" pos="0 0 {-t / 2!r}" '
+                         f'mass="{M!r}" friction="0 0 0" contype="1" conaffinity="2"/></body>')
         parts.append("</worldbody>")
         if collide and self.K > 1:
             # object pairs with their own contact (restitution through the damping ratio)
@@ -202,7 +209,8 @@ class MujocoPlantBlock(Block):
             self.mjm, mujoco.mjtObj.mjOBJ_BODY, f"plate{I}_{J}")]) for I, J in self.model.grid.cells]
         # the plates grow with their tilt: a bounding radius that covers any tilt
         self.mjm.geom_rbound[self._plate_geoms] = 2.0 * np.hypot(W, L)
-        self._set_plates(self.Z)
+        self._pq, self._pv = 7 * self.K, 6 * self.K
+        self._set_plates(self._poses(self.Z))
         x0 = buf[self.group("x0")]
         y0 = buf[self.group("y0")]
         try:
@@ -243,19 +251,49 @@ class MujocoPlantBlock(Block):
     def _corners(Z, i, j):
         return Z[i, j], Z[i + 1, j], Z[i + 1, j + 1], Z[i, j + 1]
 
-    def _set_plates(self, Z):
-        """Plate poses from the heights; each plate's top face is resized so that its floor
-        projection covers its cell (exact along x; along y to within L·|gx·gy|/2)."""
+    def _poses(self, Z):
+        """Plate poses (qpos rows: centre, quaternion) from the heights, and resize each
+        plate's top face so that its floor projection covers its cell (exact along x; along
+        y to within L·|gx·gy|/2)."""
         gs = self.mjm.geom_size
+        P = np.empty((len(self._plate_geoms), 7))
         for k, (I, J) in enumerate(self.model.grid.cells):
             zc, gx, gy, q = plate_pose(*self._corners(Z, I - 1, J - 1), self.W, self.L)
-            self.mjd.mocap_pos[k, 2] = zc
-            self.mjd.mocap_quat[k] = q
+            P[k, :3] = ((I - 0.5) * self.W, (J - 0.5) * self.L, zc)
+            P[k, 3:] = q
             gid = self._plate_geoms[k]
             sx = math.sqrt(1.0 + gx * gx)
             gs[gid, 0] = 0.5 * self.W * sx
             # the plate's y axis n x ex has floor-y component sqrt(1+gx²)/sqrt(1+gx²+gy²)
             gs[gid, 1] = 0.5 * self.L * math.sqrt(1.0 + gx * gx + gy * gy) / sx
+        return P
+
+    def _set_plates(self, P0, P1=None, dt=None):
+        """Plates at poses P0, moving to P1 over dt (their velocity, which the contacts see:
+        linear in world axes, angular in the plate's frame, MuJoCo's free-joint convention:
+        the rotation vector of conj(q0)·q1 over dt)."""
+        nq, nv = self._pq, self._pv
+        self.mjd.qpos[nq:] = P0.ravel()
+        if P1 is None:
+            self.mjd.qvel[nv:] = 0.0
+            return
+        V = np.zeros((P0.shape[0], 6))
+        V[:, 2] = (P1[:, 2] - P0[:, 2]) / dt
+        w0, v0 = P0[:, 3], -P0[:, 4:7]  # conj(q0)
+        w1, v1 = P1[:, 3], P1[:, 4:7]
+        w = w0 * w1 - np.sum(v0 * v1, axis=1)
+        cr = np.empty_like(v0)  # v0 x v1 (np.cross costs ~100 µs on these small arrays)
+        cr[:, 0] = v0[:, 1] * v1[:, 2] - v0[:, 2] * v1[:, 1]
+        cr[:, 1] = v0[:, 2] * v1[:, 0] - v0[:, 0] * v1[:, 2]
+        cr[:, 2] = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+        v = w0[:, None] * v1 + w1[:, None] * v0 + cr
+        sgn = np.where(w < 0, -1.0, 1.0)  # the shorter way round
+        w, v = w * sgn, v * sgn[:, None]
+        nrm = np.sqrt(np.einsum("ij,ij->i", v, v))
+        ang = 2.0 * np.arctan2(nrm, w)
+        f = np.where(nrm > 0, ang / np.where(nrm > 0, nrm, 1.0), 2.0)
+        V[:, 3:] = v * f[:, None] / dt
+        self.mjd.qvel[nv:] = V.ravel()
 
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
         mj = self.mj
@@ -265,12 +303,16 @@ class MujocoPlantBlock(Block):
         self.mjm.opt.timestep = h / n
         moving = not np.array_equal(Z1, self.Z)
         if moving:
-            # the plates follow the heights linearly over the step, one pose per MuJoCo step
-            for s in range(1, n + 1):
-                self._set_plates(self.Z + (Z1 - self.Z) * (s / n))
+            # the plates start the step at the pose of its start with the velocity that
+            # reaches the pose of its end (centre heights linear, as the node heights; the
+            # rotation at a constant rate); top faces sized for the end pose
+            Pa = self._poses(self.Z)
+            self._set_plates(Pa, self._poses(Z1), h)
+            for s in range(n):
                 mj.mj_step(self.mjm, self.mjd)
                 self._contacts()
         else:
+            self._set_plates(self._poses(Z1))
             mj.mj_step(self.mjm, self.mjd, n)
             self._contacts()
         self.Z = Z1
