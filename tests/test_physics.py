@@ -359,8 +359,8 @@ def test_disks_accelerating_into_each_other_within_one_long_step_collide(steps):
     x = 0.9 / 1.1 after t_c = sqrt(2·0.6/a), a = g·s/(1 + s²), rebound elastically and are
     back at rest at their starts at 2·t_c, here reached in one or three communication steps
     (the collision broad phase must allow for the acceleration, or they pass through each
-    other). Collisions are resolved at the end of chunks of at most h_max: the velocity errs
-    by at most 2·a·h_max, the position by that times t_c."""
+    other). Collisions are resolved at the end of chunks of at most h_max/10: the velocity
+    errs by at most 2·a·h_max/10, the position by that times t_c."""
     r, sl = 0.1, 0.5
     Z = np.array([[0.5, 0.5], [0.0, 0.0], [0.5, 0.5]])
     m = P.PlantModel(Grid(2, 1, 1.0, 1.0), P.PlantParams(b=0.0, radius=r, restitution=1.0))
@@ -372,7 +372,7 @@ def test_disks_accelerating_into_each_other_within_one_long_step_collide(steps):
         P.step(m, s, Z, k * h, h)
         assert s.x[1] - s.x[0] >= 2 * r * (1 - 1e-9)
     assert s.collisions == 1
-    dv = 2 * a * m.params.h_max
+    dv = 2 * a * m.params.h_max / 10
     np.testing.assert_allclose(s.vx, [0.0, 0.0], atol=1.01 * dv)
     np.testing.assert_allclose(s.x, [0.3, 1.7], atol=1.01 * dv * tc)
     assert s.x[0] + s.x[1] == pytest.approx(2.0, abs=1e-12)  # the valley's symmetry

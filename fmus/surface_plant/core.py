@@ -628,6 +628,8 @@ def _rk4_1(model, P, q, x, y, vx, vy, t, dt, hold):
 
 
 _SCALAR = 4  # up to this many objects on rough cells, RK4 runs on Python floats
+#: collisions are resolved at the end of chunks of at most this fraction of h_max
+_COLLIDE_CHUNK = 0.1
 
 
 def _rk4_any(model, P, x, y, vx, vy, t, dt, hold):
@@ -683,9 +685,11 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             state.zdot = None
         K = state.x.size
         if p.radius > 0 and K > 1:
-            # collisions are resolved at the end of chunks of at most h/n <= h_max; a
-            # stretch in which no two disks can reach each other (_free_time) is one chunk
-            hc = h / max(1, int(np.ceil(h / p.h_max - 1e-9)))
+            # collisions are resolved at the end of chunks of at most h_max/10 (the error
+            # of that, ~2·a·chunk in velocity a collision, drives the chatter of queued
+            # disks: at h_max the sized scenario A means moved by ~20 %); a stretch in which
+            # no two disks can reach each other (_free_time) is one chunk
+            hc = h / max(1, int(np.ceil(h / (_COLLIDE_CHUNK * p.h_max) - 1e-9)))
             t, end = t0, t0 + h
             while True:
                 left = end - t
