@@ -233,6 +233,9 @@ SINGLE_WEIGHTS = (0.1, 0.2258)
 #: units of sqrt(g·W), the rate at which it fades in units of sqrt(g/W), and the distance
 #: below which there is none, in cell sizes; chosen on scenario A in SI (seeds 0-9)
 TRACK_BOOST = (0.1354, 0.1129, 2.0)
+#: law 'track''s gain on the error of objects in the reference cell but outside the box
+#: (without an exit); chosen on scenario A in SI (seeds 0-9); 2.5 already gives outliers
+TRACK_EDGE_GAIN = 2.0
 
 
 def designed_gains(sc) -> dict:
@@ -255,7 +258,7 @@ def designed_gains(sc) -> dict:
         out["band"] = TRACK_BAND * W
         vb, rb, db = TRACK_BOOST
         out.update(boost=vb * math.sqrt(o["g"] * W), boost_rate=rb * math.sqrt(o["g"] / W),
-                   boost_from=db * W)
+                   boost_from=db * W, edge_gain=TRACK_EDGE_GAIN)
     return out
 
 

@@ -66,6 +66,8 @@ class ControllerBlock(Block):
                  "track law: rate at which the extra speed fades with the distance")
         self.add("boost_from", "parameter", p.get("boost_from", d.boost_from), "length",
                  "track law: distance to the target box below which there is no extra speed")
+        self.add("edge_gain", "parameter", p.get("edge_gain", d.edge_gain), "one",
+                 "track law: gain on the error of objects in the reference cell outside the box")
         # the controller's model of its actuators (estimator and command shaping)
         self.add("tau", "parameter", p.get("tau", 0.0), "time", "actuator time constant (model)")
         self.add("v_max", "parameter", p.get("v_max", 0.0), "speed", "actuator slew limit (model), 0: none")
@@ -100,7 +102,7 @@ class ControllerBlock(Block):
             stroke=self.param(buf, "stroke"), a=self.param(buf, "a"),
             **{k: self.param(buf, k) for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy", "xr", "yr",
                                                  "exit_tilt", "blend", "predict", "Fx", "Fy", "band", "mu_s", "mu_k",
-                                                 "boost", "boost_rate", "boost_from")},
+                                                 "boost", "boost_rate", "boost_from", "edge_gain")},
             exit_side=self.param(buf, "exit_side", integer=True))
         try:
             p.validate(self.grid)

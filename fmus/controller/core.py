@@ -71,6 +71,10 @@ class ControlParams:
         K·M/D, by up to ``boost`` [length/s]: min(boost, boost_rate·(d - boost_from)) where d
         is its distance to the target box and ``boost_rate`` [1/s] sets how gently it slows
         down to K·M/D by ``boost_from`` [length] (docs/control.md). 0: off.
+    edge_gain : float
+        Law 'track' without an exit: factor on the position error of an object that is inside
+        the reference cell but outside the target box, on the reference column (x) or row
+        (y); 1: none (docs/control.md).
     """
 
     law: str = "wave"
@@ -98,6 +102,7 @@ class ControlParams:
     boost: float = 0.0
     boost_rate: float = 0.0
     boost_from: float = 0.0
+    edge_gain: float = 1.0
 
     def validate(self, grid: Grid) -> None:
         """Raise ValueError naming the parameter that is out of range for ``grid``."""
@@ -120,7 +125,7 @@ class ControlParams:
             raise ValueError(f"predict must be finite and >= 0, got {self.predict!r}")
         if not (0.0 <= self.blend <= 1.0):
             raise ValueError(f"blend must be in [0, 1], got {self.blend!r}")
-        for name in ("mu_s", "mu_k", "boost", "boost_rate", "boost_from"):
+        for name in ("mu_s", "mu_k", "boost", "boost_rate", "boost_from", "edge_gain"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)!r}")
         if not (np.isfinite(self.band) and self.band >= 0):
@@ -413,6 +418,13 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
     x_lo, x_hi, y_lo, y_hi, px, py = _exit_targets(grid, p, ci, cj)
     dx = xa - np.clip(xa, x_lo, x_hi)
     dy = ya - np.clip(ya, y_lo, y_hi)
+    if p.edge_gain != 1.0 and not p.exit_side:
+        # inside the reference cell's line and cell, outside the box: a stiffer pull inwards,
+        # so that an object on the cell's border is not left creeping there by the midrange
+        inx = (np.abs(xa - p.xr) <= 0.5 * grid.W) & (cj == p.Jr - 1)
+        iny = (np.abs(ya - p.yr) <= 0.5 * grid.L) & (ci == p.Ir - 1)
+        dx = np.where(inx, p.edge_gain * dx, dx)
+        dy = np.where(iny, p.edge_gain * dy, dy)
     ex, ey = _sat(dx, p.Mx), _sat(dy, p.My)
     bx = by = None
     if p.boost > 0:
