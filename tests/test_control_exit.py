@@ -136,10 +136,10 @@ def test_track_far_field_boost_by_hand():
             assert d1[2] == 0.0     # inside the box along x, at rest: nothing to do
 
 
-def test_far_field_boost_speeds_up_scenario_a_on_unseen_layouts():
+def test_far_field_boost_and_edge_gain_speed_up_scenario_a_on_unseen_layouts():
     # scenario A in SI at tau = 0.3 s, three layouts no tuning saw (seeds 20-22): the designed
-    # track law against the same gains without the boost; at least 10 % faster on average
-    # (measured 33.8 s against 40.5 s)
+    # track law against the same LQR gains without the boost and the edge gain; at least 10 %
+    # faster on average (measured 27.1 s against 40.5 s)
     from orchestrator import control_design as cd
     base = load("paper_grid_si").with_overrides({"controller.law": "track", "actuators.tau": 0.3,
                                                  "run.stop_time": 120.0, "run.plant_substeps": 2})
@@ -147,10 +147,25 @@ def test_far_field_boost_speeds_up_scenario_a_on_unseen_layouts():
     assert g["boost"] > 0
     plain = base.with_overrides({"controller.design": "none",
                                  **{f"controller.{k}": v for k, v in g.items()
-                                    if k not in ("boost", "boost_rate", "boost_from")}})
+                                    if k not in ("boost", "boost_rate", "boost_from", "edge_gain")}})
     times = {}
     for name, sc in (("boost", base), ("plain", plain)):
         t = [system.run(sc, seed=s, mode="inprocess").metrics.convergence_time_s for s in (20, 21, 22)]
         assert all(v is not None for v in t), (name, t)
         times[name] = float(np.mean(t))
     assert times["boost"] <= 0.9 * times["plain"], times
+
+
+def test_track_edge_gain_by_hand():
+    # scenario A's grid: reference cell x in [4, 6], box [4.25, 5.75]. An object in the
+    # reference row at x = 5.95 (in the cell, 0.2 m outside the box): error 0.2, doubled to
+    # 0.4 -> -K·0.4 = -0.04 with K = 0.1; in column 4 (x = 6.2, outside the cell) it stays
+    # 0.45 -> -0.045; and an exit turns the rule off
+    g = Grid(5, 6, 2.0, 2.0)
+    p = ControlParams(law="track", Ir=3, Jr=1, stroke=1.0, Kx=0.1, Ky=0.1, Mx=2.0, My=2.0,
+                      xr=5.0, yr=1.0, band=0.75, edge_gain=2.0)
+    for x, col, want, q in ((5.95, 2, -0.04, p), (6.2, 3, -0.045, p),
+                            (5.95, 2, -0.02, ControlParams(**{**p.__dict__, "edge_gain": 1.0}))):
+        _, d1, _ = core.command(g, q, np.array([x]), np.array([1.0]), np.zeros(1), np.zeros(1),
+                                None, np.zeros((6, 7)))
+        assert d1[col] == pytest.approx(want, abs=1e-12), (x, q.edge_gain)
