@@ -201,6 +201,10 @@ def _run_process_main() -> None:
     results = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # anything a run prints goes to stderr, never into the result stream
     requests = sys.stdin.buffer
+    # import what a run needs before saying ready: the start-up (about a second of imports) is
+    # then part of the worker's start-up, not of its first run or of the sweep's time per run
+    from . import system  # noqa: F401, PLC0415
+    _send(results, {"ready": os.getpid()})
     while True:
         try:
             msg = _receive(requests)
@@ -223,16 +227,30 @@ class RunProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-c", "from orchestrator.distributed import _run_process_main as m; m()"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, close_fds=True)
+        self.ready = False
+
+    def _died(self) -> ChildProcessError:
+        rc = self.proc.wait()
+        how = f"killed by {signal.Signals(-rc).name}" if rc < 0 else f"exit code {rc}"
+        return ChildProcessError(how)
+
+    def wait_ready(self) -> None:
+        """Block until the process has imported what runs need (its first message)."""
+        if not self.ready:
+            try:
+                _receive(self.proc.stdout)
+            except (EOFError, OSError):
+                raise self._died() from None
+            self.ready = True
 
     def run(self, spec: RunSpec, fmus, hook) -> dict:
         """The run's result; raises ``ChildProcessError`` (naming the signal) if the process died."""
+        self.wait_ready()
         try:
             _send(self.proc.stdin, (spec, fmus, hook))
             return _receive(self.proc.stdout)
         except (EOFError, BrokenPipeError, OSError):
-            rc = self.proc.wait()
-            how = f"killed by {signal.Signals(-rc).name}" if rc < 0 else f"exit code {rc}"
-            raise ChildProcessError(how) from None
+            raise self._died() from None
 
 
 #: idle run processes of this worker process (a task takes one, and gives it back after)
@@ -241,11 +259,20 @@ _IDLE_LOCK = threading.Lock()
 
 
 def start_run_processes(n: int) -> None:
-    """Start run processes until ``n`` are idle (a worker starts them with its FMUs, so that
-    the first runs do not wait for a Python start-up)."""
+    """Start run processes until ``n`` are idle and wait until they are ready (a worker starts
+    them with its FMUs, so that neither the first runs nor the sweep's time per run include a
+    Python start-up: the plugin's set-up, which the client waits for, does)."""
     with _IDLE_LOCK:
+        started = []
         while len(_IDLE) < n:
-            _IDLE.append(RunProcess())
+            started.append(RunProcess())
+            _IDLE.append(started[-1])
+    for rp in started:  # started together, so their start-ups overlap
+        try:
+            rp.wait_ready()
+        except ChildProcessError:
+            with _IDLE_LOCK:
+                _IDLE.remove(rp)  # the next run starts a fresh one
 
 
 def execute_in_run_process(spec: RunSpec, fmus, hook=None, retries: int = 2) -> dict:
