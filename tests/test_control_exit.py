@@ -105,13 +105,17 @@ def test_prototype_t_track_delivers_before_the_wave_through_the_simulated_rig(tm
     assert times["track"] <= times["wave"] - PERIOD + 1e-9, times
 
 
-def test_prototype_t_track_delivers_before_the_wave_with_shaping_in_cosimulation():
-    # `morphsurf run prototype_t --controller LAW --set controller.shape=1`: at least one
-    # control period earlier. (Without shaping the wave delivers one period sooner; see
-    # docs/control.md.)
+@pytest.mark.parametrize("cells_flat", [{"controller.shape": 1}, {"actuators.model": "firmware"}],
+                         ids=["shaping", "firmware-actuators"])
+def test_prototype_t_track_delivers_before_the_wave_with_flat_cells_in_cosimulation(cells_flat):
+    # `morphsurf run prototype_t --controller LAW --set controller.shape=1`, or with the
+    # firmware's coordinated straight-line motion (`--set actuators.model='firmware'`, the
+    # prototype's own actuators): the cells stay planar and track delivers at least one
+    # control period earlier. (With the default per-node lag the cells warp by up to 27 mm
+    # and the wave delivers one period sooner; see docs/control.md.)
     times = {}
     for law in ("wave", "track"):
-        sc = load("prototype_t").with_overrides({"controller.law": law, "controller.shape": 1,
+        sc = load("prototype_t").with_overrides({"controller.law": law, **cells_flat,
                                                  "run.stop_time": 4.0, "run.hold_time": 0.5})
         times[law] = _delivered_at(system.run(sc, mode="inprocess"))
     assert times["track"] <= times["wave"] - PERIOD + 1e-9, times

@@ -46,28 +46,24 @@ class ControllerBlock(Block):
                                  ("Dx", "time", "velocity gain x"), ("Dy", "time", "velocity gain y"),
                                  ("xr", "length", "reference point x"), ("yr", "length", "reference point y")):
             self.add(name, "parameter", p.get(name, getattr(d, name)), unit, "single-cell law: " + what)
-        self.add("exit_tilt", "parameter", p.get("exit_tilt", d.exit_tilt), "one",
-                 "share of the stroke tilting the reference cell towards its exit")
-        self.add("predict", "parameter", p.get("predict", d.predict), "time",
-                 "look-ahead horizon of the occupancy of distributed/wave/blend (0: the paper's laws)")
-        self.add("blend", "parameter", p.get("blend", d.blend), "one",
-                 "law 'blend': share of the stroke laid out as the static funnel (rest: wave)")
-        self.add("Fx", "parameter", p.get("Fx", d.Fx), "one",
-                 "single-cell/track laws: feedback of the estimated actual dZ1")
-        self.add("Fy", "parameter", p.get("Fy", d.Fy), "one",
-                 "single-cell/track laws: feedback of the estimated actual dZ2")
-        self.add("band", "parameter", p.get("band", d.band), "length",
-                 "track law: half-width of the target box about (xr, yr), 0 inside it")
-        self.add("mu_s", "parameter", p.get("mu_s", 0.0), "one", "track law: static friction compensated")
-        self.add("mu_k", "parameter", p.get("mu_k", 0.0), "one", "track law: kinetic friction compensated")
-        self.add("boost", "parameter", p.get("boost", d.boost), "speed",
-                 "track law: extra approach speed far from the target (0: none)")
-        self.add("boost_rate", "parameter", p.get("boost_rate", d.boost_rate), "rate",
-                 "track law: rate at which the extra speed fades with the distance")
-        self.add("boost_from", "parameter", p.get("boost_from", d.boost_from), "length",
-                 "track law: distance to the target box below which there is no extra speed")
-        self.add("edge_gain", "parameter", p.get("edge_gain", d.edge_gain), "one",
-                 "track law: gain on the error of objects in the reference cell outside the box")
+        _D = object()  # default from core.ControlParams
+        for name, unit, what, default in (
+                ("exit_tilt", "one", "share of the stroke tilting the reference cell towards its exit", _D),
+                ("predict", "time", "look-ahead horizon of the occupancy of distributed/wave/blend "
+                                    "(0: the paper's laws)", _D),
+                ("blend", "one", "law 'blend': share of the stroke laid out as the static funnel (rest: wave)", _D),
+                ("Fx", "one", "single-cell/track laws: feedback of the estimated actual dZ1", _D),
+                ("Fy", "one", "single-cell/track laws: feedback of the estimated actual dZ2", _D),
+                ("band", "length", "track law: half-width of the target box about (xr, yr), 0 inside it", _D),
+                ("mu_s", "one", "track law: static friction compensated", 0.0),
+                ("mu_k", "one", "track law: kinetic friction compensated", 0.0),
+                ("boost", "speed", "track law: extra approach speed far from the target (0: none)", _D),
+                ("boost_rate", "rate", "track law: rate at which the extra speed fades with the distance", _D),
+                ("boost_from", "length", "track law: distance to the target box below which there is no "
+                                         "extra speed", _D),
+                ("edge_gain", "one", "track law: gain on the error of objects in the reference cell outside "
+                                     "the box", _D)):
+            self.add(name, "parameter", p.get(name, getattr(d, name) if default is _D else default), unit, what)
         # the controller's model of its actuators (estimator and command shaping)
         self.add("tau", "parameter", p.get("tau", 0.0), "time", "actuator time constant (model)")
         self.add("v_max", "parameter", p.get("v_max", 0.0), "speed", "actuator slew limit (model), 0: none")
