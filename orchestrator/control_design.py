@@ -290,15 +290,8 @@ def bang_bang_time(D: float, A: float, b: float, v_end: float = 0.0) -> float:
         t2 = math.log((v1 + c) / (v_end + c)) / b
         return c * (t1 - t2) - v_end / b, t1 + t2
 
-    # accelerating only, up to speed v_end: covers D without braking?
-    if v_end < c:
-        t_acc = -math.log(1 - v_end / c) / b
-        if parts(t_acc)[0] >= D:
-            lo, hi = 0.0, t_acc
-            for _ in range(200):
-                mid = 0.5 * (lo + hi)
-                lo, hi = (mid, hi) if c * mid - c * (1 - math.exp(-b * mid)) / b < D else (lo, mid)
-            return hi
+    # D(t1) rises continuously through t1 = -ln(1 - v_end/c)/b, where braking starts to be
+    # needed (before it parts() gives no braking), so one bisection covers both cases
     lo, hi = 0.0, 1.0
     while parts(hi)[0] < D:
         hi *= 2.0

@@ -129,6 +129,16 @@ def _worker_name() -> str:
         return f"pool:{os.uname().nodename}:{os.getpid()}"
 
 
+def _bundle_paths(fmus, where: str):
+    """``fmus`` as FMU paths: a bundle digest is looked up among the bundles shipped to this
+    worker (a MorphsurfError naming the worker if it was not), anything else is returned."""
+    if not isinstance(fmus, str):
+        return fmus
+    if fmus not in _BUNDLES:
+        raise MorphsurfError(f"FMU bundle {fmus} was not shipped to worker {where}")
+    return _BUNDLES[fmus]
+
+
 def execute_run(spec: RunSpec, fmus, hook=None) -> dict:
     """Run one spec in this process; never raises for a failing run (status 'failed').
 
@@ -142,11 +152,8 @@ def execute_run(spec: RunSpec, fmus, hook=None) -> dict:
     try:
         if hook is not None:
             hook(spec)
-        if isinstance(fmus, str):
-            if fmus not in _BUNDLES:
-                raise MorphsurfError(f"FMU bundle {fmus} was not shipped to worker {out['worker']}")
-            fmus = _BUNDLES[fmus]
-        r = system.run(Scenario(spec.scenario), seed=spec.seed, mode=spec.mode, fmu_paths=fmus,
+        r = system.run(Scenario(spec.scenario), seed=spec.seed, mode=spec.mode,
+                       fmu_paths=_bundle_paths(fmus, out["worker"]),
                        record_z=False)
         out.update(status="ok", error=None, cosim_status=r.status, wall_time_s=r.wall_time,
                    setup_time_s=r.extra.get("setup_time_s"),
@@ -284,11 +291,10 @@ def execute_in_run_process(spec: RunSpec, fmus, hook=None, retries: int = 2) -> 
     that the FMUs were shipped to.
     """
     where = _worker_name()
-    if isinstance(fmus, str):
-        if fmus not in _BUNDLES:
-            return {"status": "failed", "error": f"FMU bundle {fmus} was not shipped to worker {where}",
-                    "worker": where}
-        fmus = _BUNDLES[fmus]
+    try:
+        fmus = _bundle_paths(fmus, where)  # resolved here: the files are in this worker's directory
+    except MorphsurfError as e:
+        return {"status": "failed", "error": str(e), "worker": where}
     how = ""
     for attempt in range(1 + retries):
         with _IDLE_LOCK:

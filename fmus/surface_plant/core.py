@@ -690,14 +690,11 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             # disks: at h_max the sized scenario A means moved by ~20 %); a stretch in which
             # no two disks can reach each other (_free_time) is one chunk
             hc = h / max(1, int(np.ceil(h / (_COLLIDE_CHUNK * p.h_max) - 1e-9)))
+            smax = None if surf.moving else _steepest_slope(model, surf)
             t, end = t0, t0 + h
             while True:
-                left = end - t
-                tau = _free_time(model, state, surf, left)
-                last = tau >= left - 1e-9 * hc
-                if not last:
-                    tau = max(tau, hc)
-                    last = tau >= left - 1e-9 * hc
+                tau = max(_free_time(model, state, smax, end - t), hc)
+                last = tau >= end - t - 1e-9 * hc
                 tb = end if last else t + tau
                 _run(model, state, surf, t, tb - t, max_events)
                 _collide(model, state, surf, tb, tb - t)
@@ -1282,27 +1279,31 @@ def _surface_impulse(model, s, surf, t0, h):
 
 
 # --- collisions between disks -----------------------------------------------------------------
-def _free_time(model, s, surf, tmax):
+def _steepest_slope(model, surf):
+    """The steepest floor slope of any present cell of a static surface (a bilinear patch's
+    gradient is largest at a corner)."""
+    Z, g = surf.Z0, model.grid
+    m = g.mask
+    sx = np.maximum(np.abs(Z[1:, :-1] - Z[:-1, :-1]), np.abs(Z[1:, 1:] - Z[:-1, 1:]))[m] / g.W
+    sy = np.maximum(np.abs(Z[:-1, 1:] - Z[:-1, :-1]), np.abs(Z[1:, 1:] - Z[1:, :-1]))[m] / g.L
+    return float(np.max(np.hypot(sx, sy))) if sx.size else 0.0
+
+
+def _free_time(model, s, smax, tmax):
     """A time in [0, tmax] before which no two disks can touch (broad phase of collisions).
 
     On a static surface the normal force does no work, walls and creases do not raise the
     3-D speed (restitution <= 1, flight is free fall) and friction only slows, so an object
     of 3-D speed V moves at most V·τ + g·τ²/2 horizontally in τ; two disks with a gap D
-    between their rims cannot meet before (V_a + V_b)·τ + g·τ² = D. A moving surface does
-    work on the objects: no bound, 0 (collisions are checked every chunk)."""
-    if surf.moving:
+    between their rims cannot meet before (V_a + V_b)·τ + g·τ² = D. ``smax`` is the steepest
+    slope of the surface (:func:`_steepest_slope`), None for a moving surface: that does work
+    on the objects, so there is no bound, 0 (collisions are checked every chunk)."""
+    if smax is None:
         return 0.0
     idx = np.flatnonzero(s.active)
     if idx.size < 2:
         return tmax
     p = model.params
-    Z = surf.Z0
-    g = model.grid
-    m = g.mask
-    # steepest slope of any present cell (the patch gradient is largest at a corner)
-    sx = np.maximum(np.abs(Z[1:, :-1] - Z[:-1, :-1]), np.abs(Z[1:, 1:] - Z[:-1, 1:]))[m] / g.W
-    sy = np.maximum(np.abs(Z[:-1, 1:] - Z[:-1, :-1]), np.abs(Z[1:, 1:] - Z[1:, :-1]))[m] / g.L
-    smax = float(np.max(np.hypot(sx, sy))) if sx.size else 0.0
     vx, vy, vz = s.vx[idx], s.vy[idx], s.vz[idx]
     V = np.where(s.fly[idx], np.sqrt(vx * vx + vy * vy + vz * vz),
                  np.hypot(vx, vy) * math.sqrt(1.0 + smax * smax))
