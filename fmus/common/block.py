@@ -51,6 +51,14 @@ def units_for(length: str) -> dict[str, tuple[str, dict]]:
     }
 
 
+def object_count(structure: dict) -> int:
+    """The structure's number of objects (``structure["objects"]``), refused below 1."""
+    K = int(structure["objects"])
+    if K < 1:
+        raise BlockError(f"objects must be >= 1, got {K}")
+    return K
+
+
 class Block:
     """Base class: subclasses fill ``self.vars`` in ``__init__`` and implement
     :meth:`initialize` and :meth:`step` over the buffer ``buf`` (index = position in vars)."""

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..common.block import Block, BlockError
+from ..common.block import Block, BlockError, object_count
 from ..common.geometry import Grid
 from . import core
 
@@ -23,9 +23,7 @@ class ControllerBlock(Block):
         super().__init__(structure)
         g = Grid(int(structure["n"]), int(structure["m"]), 1.0, 1.0, structure.get("mask"))
         self.grid0 = g
-        K = int(structure["objects"])
-        if K < 1:
-            raise BlockError(f"objects must be >= 1, got {K}")
+        K = object_count(structure)
         p = structure.get("params", {})
         d = core.ControlParams()
         law = p.get("law", d.law)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..common.block import Block, BlockError
+from ..common.block import Block, BlockError, object_count
 from ..common.geometry import Grid, non_planarity
 from . import core
 
@@ -37,9 +37,7 @@ class PlantBlock(Block):
         super().__init__(structure)
         self.model0 = plant_structure_model(structure)
         g = self.model0.grid
-        K = int(structure["objects"])
-        if K < 1:
-            raise BlockError(f"objects must be >= 1, got {K}")
+        K = object_count(structure)
         self.K = K
         d = core.PlantParams()
         p = structure.get("params", {})

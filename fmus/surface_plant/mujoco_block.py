@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from ..common.block import Block, BlockError
+from ..common.block import Block, BlockError, object_count
 from ..common.geometry import non_planarity
 from . import core
 from .block import declare_objects_and_surface, plant_structure_model
@@ -55,9 +55,7 @@ class MujocoPlantBlock(Block):
         super().__init__(structure)
         self.model0 = plant_structure_model(structure)
         g = self.model0.grid
-        K = int(structure["objects"])
-        if K < 1:
-            raise BlockError(f"objects must be >= 1, got {K}")
+        K = object_count(structure)
         self.K = K
         self.shape = structure.get("shape", "sphere")
         if self.shape not in SHAPES:
