@@ -50,6 +50,18 @@ class ActuatorParams:
             raise ValueError(f"stroke l must be finite and > 0, got {self.stroke!r}")
 
 
+
+def _with_faults(znew, z, fault_mode, fault_z, stroke: float) -> np.ndarray:
+    """The heights after a step, clipped to [0, stroke], with the faulty actuators' own:
+    a stuck one stays at ``fault_z`` (default: where it was, ``z``), a dead one drops to 0."""
+    if fault_mode is not None:
+        fm = np.asarray(fault_mode)
+        if fm.any():
+            fz = np.clip(np.asarray(fault_z, float), 0.0, stroke) if fault_z is not None else z
+            znew = np.where(fm == FAULT_STUCK, fz, znew)
+            znew = np.where(fm == FAULT_DEAD, 0.0, znew)
+    return np.clip(znew, 0.0, stroke)
+
 def step(z: np.ndarray, cmd: np.ndarray, h: float, p: ActuatorParams,
          fault_mode: np.ndarray | None = None, fault_z: np.ndarray | None = None) -> np.ndarray:
     """Positions after a step h with the command held; returns a new array.
@@ -80,13 +92,7 @@ def step(z: np.ndarray, cmd: np.ndarray, h: float, p: ActuatorParams,
         znew = target - e * np.exp(-h / p.tau)
     else:
         znew = target.copy()
-    if fault_mode is not None:
-        fm = np.asarray(fault_mode)
-        if fm.any():
-            fz = np.clip(np.asarray(fault_z, float), 0.0, p.stroke) if fault_z is not None else z
-            znew = np.where(fm == FAULT_STUCK, fz, znew)
-            znew = np.where(fm == FAULT_DEAD, 0.0, znew)
-    return np.clip(znew, 0.0, p.stroke)
+    return _with_faults(znew, z, fault_mode, fault_z, p.stroke)
 
 
 @dataclass(frozen=True)
@@ -170,10 +176,4 @@ def firmware_step(z: np.ndarray, cmd: np.ndarray, t: float, h: float, m: Firmwar
                 znew = target.copy()
                 break
             znew = znew + d * (step / dmax)
-    if fault_mode is not None:
-        fm = np.asarray(fault_mode)
-        if fm.any():
-            fz = np.clip(np.asarray(fault_z, float), 0.0, m.stroke) if fault_z is not None else z
-            znew = np.where(fm == FAULT_STUCK, fz, znew)
-            znew = np.where(fm == FAULT_DEAD, 0.0, znew)
-    return np.clip(znew, 0.0, m.stroke)
+    return _with_faults(znew, z, fault_mode, fault_z, m.stroke)
