@@ -92,8 +92,10 @@ def t_fmus(tmp_path_factory):
 
 
 def test_prototype_t_track_delivers_before_the_wave_through_the_simulated_rig(tmp_path, t_fmus):
-    # `morphsurf hil prototype_t --simulated --controller LAW`, stepped, default settings:
-    # track must deliver at least one control period (1/11 s) before the wave
+    # `morphsurf hil prototype_t --simulated --controller LAW`, stepped, default settings
+    # (the board's firmware in simavr drives the actuators; the delivery is the tracker's, at a
+    # control instant: wave 3.09 s, track 2.64 s): track must deliver at least one control
+    # period (1/11 s) before the wave in the same configuration
     times = {}
     for law in ("wave", "track"):
         sc = load("prototype_t").with_overrides({"controller.law": law, "run.stop_time": 4.0,
@@ -105,19 +107,27 @@ def test_prototype_t_track_delivers_before_the_wave_through_the_simulated_rig(tm
     assert times["track"] <= times["wave"] - PERIOD + 1e-9, times
 
 
-@pytest.mark.parametrize("cells_flat", [{"controller.shape": 1}, {"actuators.model": "firmware"}],
-                         ids=["shaping", "firmware-actuators"])
-def test_prototype_t_track_delivers_before_the_wave_with_flat_cells_in_cosimulation(cells_flat):
-    # `morphsurf run prototype_t --controller LAW --set controller.shape=1`, or with the
-    # firmware's coordinated straight-line motion (`--set actuators.model='firmware'`, the
-    # prototype's own actuators): the cells stay planar and track delivers at least one
-    # control period earlier. (With the default per-node lag the cells warp by up to 27 mm
-    # and the wave delivers one period sooner; see docs/control.md.)
+@pytest.mark.parametrize("setting", [{}, {"controller.shape": 1},
+                                     {"controller.shape": 1, "actuators.model": "lag"}],
+                         ids=["as-shipped", "shaping", "lag-actuators-shaping"])
+def test_prototype_t_track_delivers_before_the_wave_in_cosimulation(setting):
+    # `morphsurf run prototype_t --controller LAW` as shipped (the firmware's coordinated
+    # straight-line motion: wave 2.73 s, track 2.27 s), with `--set controller.shape=1` (2.45 s,
+    # 2.27 s), and with shaping on per-node lagging actuators (`--set actuators.model='lag'`:
+    # 2.45 s, 2.36 s). The cells stay planar in each, and track must deliver at least one control
+    # period (1/11 s) before the wave of the same configuration. (Lagging actuators without
+    # shaping warp the cells by up to 27.5 mm and the wave delivers one period sooner; see
+    # docs/control.md.) Planar: within the 0.1 mm command resolution (measured at most 0.07 mm).
+    # As shipped, the scenario models the prototype's actuators, which follow the firmware's
+    # motion law (hardware/prototype.toml [motion]):
+    assert load("prototype_t")["actuators.model"] == "firmware"
     times = {}
     for law in ("wave", "track"):
-        sc = load("prototype_t").with_overrides({"controller.law": law, **cells_flat,
+        sc = load("prototype_t").with_overrides({"controller.law": law, **setting,
                                                  "run.stop_time": 4.0, "run.hold_time": 0.5})
-        times[law] = _delivered_at(system.run(sc, mode="inprocess"))
+        r = system.run(sc, mode="inprocess")
+        times[law] = _delivered_at(r)
+        assert r.metrics.max_nonplanarity < 0.1, (law, r.metrics.max_nonplanarity)
     assert times["track"] <= times["wave"] - PERIOD + 1e-9, times
 
 

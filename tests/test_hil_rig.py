@@ -75,13 +75,16 @@ def test_prototype_t_u_turn_through_the_rig_is_deterministic_and_matches_the_cos
     t_rig = d["time"][np.argmax(d["rig.obj[1].delivered"] > 0.5)]
     t_vis = d["time"][np.argmax(d["vision.obj[1].delivered"] > 0.5)]
     assert 0.0 <= t_vis - t_rig <= 2 / 7 + 1e-9
-    # the pure co-simulation of the same scenario delivers too. Its actuators move each node on
-    # its own (lag, 23 mm/s) where the firmware moves the whole pose along a straight line at
-    # 20 mm/s, so the rig tilts later: its arrival differs by less than 2 s (docs/hil.md)
+    # the pure co-simulation of the same scenario delivers too, at nearly the same time: its
+    # actuators are the firmware's motion law modelled (the scenario's default), the rig's the
+    # firmware in simavr with the L12-I following its pulses two 20 ms ticks later. The plant's
+    # delivery on the rig (every base tick, 1/77 s) is within two control periods of the
+    # co-simulation's (sampled at the control instants, 1/11 s; measured 0.039 s later; docs/hil.md)
     co = system.run(sc, mode="inprocess")
-    t_co = co.metrics.arrival_times_s[0]
+    assert sc["actuators.model"] == "firmware"
     assert co.metrics.delivered == 1 and a.metrics.delivered == 1
-    assert abs(a.metrics.arrival_times_s[0] - t_co) < 2.0
+    t_co = co.time[np.argmax(co.delivered[:, 0])]
+    assert abs(t_rig - t_co) <= 2 / 11 + 1e-9, (t_rig, t_co)
     # the end of the run levelled and stopped the surface
     ev = [e["event"] for e in a.extra["events"]]
     assert ev[-2:] == ["level_at_end", "stopped"]

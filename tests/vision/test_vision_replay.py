@@ -20,9 +20,13 @@ def test_tracker_follows_the_u_turn_and_sees_the_delivery():
     plant's."""
     # the tracker is checked on the U-turn of the paper's point-mass model (the 3-D model
     # with a 20 mm disk delivers when the disk's edge, not its centre, reaches the exit)
+    # and on lagging actuators, the run these bounds were set for (the scenario's default is the
+    # firmware's motion law, under which this point reaches 640 mm/s and its velocity turns by
+    # up to 132 mm/s between control instants without a wall, which a constant-velocity filter
+    # at 7 Hz does not follow within 40 mm/s)
     sc = load("prototype_t").with_overrides({"run.stop_time": 3.0, "run.hold_time": 1.0,
                                              "plant.model": "paper", "objects.radius": 0.0,
-                                             "plant.restitution": 1.0})
+                                             "plant.restitution": 1.0, "actuators.model": "lag"})
     r = system.run(sc, mode="inprocess")
     assert r.delivered[-1, 0]
     geom = SurfaceGeometry.from_scenario(sc)
