@@ -123,7 +123,10 @@ def main():
         ("S(5,6)/20 SI tau=0.1 x5", load("paper_grid_si").with_overrides(
             {"run.stop_time": a.seconds, "controller.law": "wave", "actuators.tau": 0.1,
              "run.plant_substeps": 5})),
-        ("prototype T", load("prototype_t").with_overrides({"run.stop_time": a.seconds})),
+        # pinned to the lagging actuators that docs/physics.md's figures were taken with (the
+        # scenario's default is now the firmware's law, whose cells stay planar)
+        ("prototype T, lag", load("prototype_t").with_overrides({"run.stop_time": a.seconds,
+                                                                 "actuators.model": "lag"})),
     ]
     print(f"cost per simulated second [ms/s], {a.seconds:g} s replayed per case; old = plant core at "
           f"{a.base_commit}")

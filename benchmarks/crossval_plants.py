@@ -4,7 +4,8 @@
 
 Prints, for every scene of orchestrator/crossval.py, the largest distance between the two
 trajectories over 5 s, the distance travelled, their ratio and, where the models differ,
-why; then the prototype T (closed loop, U-turn to the exit) with each plant.
+why; then the prototype T (closed loop, U-turn to the exit) with each plant, under each actuator
+model (the scenario's first).
 """
 from __future__ import annotations
 
@@ -31,18 +32,22 @@ def main():
               f"  {'yes ' if r['same'] else 'no  '}  {r['why']}", flush=True)
     if a.no_t:
         return
-    print("\nprototype T (60 s, U-turn to the exit of C(2,1)), in-process:")
-    print(f"{'plant':<12}{'delivered':>10}{'arrival s':>11}{'wall s':>9}")
-    for model in ("paper", "physical", "mujoco"):
-        over = {"plant.model": model}
-        if model == "paper":
-            over["objects.radius"] = 0.0
-        sc = load("prototype_t").with_overrides(over)
-        t0 = time.perf_counter()
-        r = system.run(sc, mode="inprocess", record_z=False)
-        arr = r.summary().get("arrival_times_s") or [None]
-        print(f"{model:<12}{r.metrics.delivered:>10}{arr[0] if arr[0] is not None else float('nan'):>11.3f}"
-              f"{time.perf_counter() - t0:>9.2f}", flush=True)
+    print("\nprototype T (60 s, U-turn to the exit of C(2,1)), in-process, with the scenario's "
+          f"actuators ({load('prototype_t')['actuators.model']}) and then the other model:")
+    print(f"{'actuators':<11}{'plant':<12}{'delivered':>10}{'arrival s':>11}{'wall s':>9}")
+    own = load("prototype_t")["actuators.model"]
+    for act in [own] + [m for m in ("firmware", "lag") if m != own]:
+        for model in ("paper", "physical", "mujoco"):
+            over = {"plant.model": model, "actuators.model": act}
+            if model == "paper":
+                over["objects.radius"] = 0.0
+            sc = load("prototype_t").with_overrides(over)
+            t0 = time.perf_counter()
+            r = system.run(sc, mode="inprocess", record_z=False)
+            arr = r.summary().get("arrival_times_s") or [None]
+            print(f"{act:<11}{model:<12}{r.metrics.delivered:>10}"
+                  f"{arr[0] if arr[0] is not None else float('nan'):>11.3f}"
+                  f"{time.perf_counter() - t0:>9.2f}", flush=True)
 
 
 if __name__ == "__main__":
