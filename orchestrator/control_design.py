@@ -222,7 +222,7 @@ def settling_time(t, err, tol: float) -> float | None:
 
 # --- scenario-time design ---------------------------------------------------------------------
 #: LQR weights of law 'track': error scale in cell sizes W, speed scale in units of sqrt(g·W)
-#: (dimensionless, so one choice serves SI and the paper's units); chosen on scenario A in SI
+#: (dimensionless); chosen on scenario A in SI. The speed scale is at least TRACK_FRICTION's
 TRACK_WEIGHTS = (0.75, 0.0677)
 #: half-width of law 'track''s target box in cell sizes: objects come to rest inside the
 #: reference cell, a quarter cell from its borders, rather than at its centre
@@ -236,6 +236,14 @@ TRACK_BOOST = (0.1354, 0.1129, 2.0)
 #: law 'track''s gain on the error of objects in the reference cell but outside the box
 #: (without an exit); chosen on scenario A in SI (seeds 0-9); 2.5 already gives outliers
 TRACK_EDGE_GAIN = 2.0
+#: law 'track''s speeds in friction units, used where they are the larger: the LQR speed scale
+#: and the boost in units of b·W, the boost's fade rate in units of b. Objects on one line
+#: share its slope, so their speed differences decay only through friction, at the rate b: a
+#: speed whose decay length v/b spans 1.5 cells is what the line can still reconcile. On
+#: scenario A in SI (b·W = 0.2 m/s) these are the values above, to 0.05 %; in the paper's
+#: units (100 times weaker gravity, b·W = 20 cm/s) they are ten times the dynamic ones, where
+#: the dynamic scale alone left track at 306 s (docs/control.md)
+TRACK_FRICTION = (1.5, 3.0, 2.5)
 
 
 def designed_gains(sc) -> dict:
@@ -247,17 +255,20 @@ def designed_gains(sc) -> dict:
     if how == "none" or law not in ("track", "single_cell") or (law == "single_cell" and how != "lqr"):
         return {}
     wE, wV = TRACK_WEIGHTS if law == "track" else SINGLE_WEIGHTS
+    fv, fb, fr = TRACK_FRICTION if law == "track" else (0.0, 0.0, 0.0)
     out = {}
     for axis in ("x", "y"):
         m = model_of(sc, axis)
-        g = lqr_gains(m, wE * m.W, wV * math.sqrt(m.g * m.W))
+        g = lqr_gains(m, wE * m.W, max(wV * math.sqrt(m.g * m.W), fv * m.b * m.W))
         out.update({f"K{axis}": g.K, f"D{axis}": g.D, f"F{axis}": g.F, f"M{axis}": g.M})
     if law == "track":
         s, o = sc.data["surface"], sc.data["objects"]
         W = min(s["W"], s["L"])
         out["band"] = TRACK_BAND * W
         vb, rb, db = TRACK_BOOST
-        out.update(boost=vb * math.sqrt(o["g"] * W), boost_rate=rb * math.sqrt(o["g"] / W),
+        b = o["b"] / o["mass"]
+        out.update(boost=max(vb * math.sqrt(o["g"] * W), fb * b * W),
+                   boost_rate=max(rb * math.sqrt(o["g"] / W), fr * b),
                    boost_from=db * W, edge_gain=TRACK_EDGE_GAIN)
     return out
 

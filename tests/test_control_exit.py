@@ -170,6 +170,40 @@ def test_far_field_boost_and_edge_gain_speed_up_scenario_a_on_unseen_layouts():
     assert times["boost"] <= 0.9 * times["plain"], times
 
 
+def test_track_speeds_in_friction_units_by_hand():
+    # control_design.TRACK_FRICTION: the LQR speed scale is max(0.0677·sqrt(g·W), 1.5·b·W),
+    # the boost max(0.1354·sqrt(g·W), 3·b·W), its fade rate max(0.1129·sqrt(g/W), 2.5·b).
+    # Paper units (g = 9.81 cm/s², W = 200 cm, b = 0.1 1/s): sqrt(g·W) = 44.29 cm/s, so the
+    # friction terms win: boost 3·0.1·200 = 60 cm/s, rate 0.25 1/s. SI (W = 2 m): 0.1354·4.429
+    # = 0.5997 < 0.6 = 3·0.1·2. Prototype T (b = 0, Coulomb friction): the dynamic terms alone
+    from orchestrator import control_design as cd
+    g = cd.designed_gains(load("paper_grid").with_overrides({"controller.law": "track"}))
+    assert g["boost"] == pytest.approx(60.0, rel=1e-12)
+    assert g["boost_rate"] == pytest.approx(0.25, rel=1e-12)
+    g = cd.designed_gains(load("paper_grid_si").with_overrides({"controller.law": "track"}))
+    assert g["boost"] == pytest.approx(0.6, rel=1e-12)
+    t = load("prototype_t").with_overrides({"controller.law": "track"})
+    W = min(t.data["surface"]["W"], t.data["surface"]["L"])
+    g = cd.designed_gains(t)
+    assert g["boost"] == pytest.approx(0.1354 * (t.data["objects"]["g"] * W) ** 0.5, rel=1e-12)
+
+
+def test_track_speeds_in_friction_units_halve_scenario_a_in_paper_units(monkeypatch):
+    # scenario A in the paper's units (gravity 100 times weaker than in SI, so friction
+    # dominates), two layouts no tuning saw (seeds 20, 21): the design with speeds in friction
+    # units against the dynamic scale alone (TRACK_FRICTION = 0), which is what the design
+    # gave before; at most 0.6 times its time (20 layouts: 133.1 s against about 306 s)
+    from orchestrator import control_design as cd
+    base = load("paper_grid").with_overrides({"controller.law": "track", "run.stop_time": 400.0})
+    times = {}
+    for name, scales in (("friction", cd.TRACK_FRICTION), ("dynamic", (0.0, 0.0, 0.0))):
+        monkeypatch.setattr(cd, "TRACK_FRICTION", scales)  # read when the run designs its gains
+        t = [system.run(base, seed=s, mode="inprocess").metrics.convergence_time_s for s in (20, 21)]
+        assert all(v is not None for v in t), (name, t)
+        times[name] = float(np.mean(t))
+    assert times["friction"] <= 0.6 * times["dynamic"], times
+
+
 def test_track_edge_gain_by_hand():
     # scenario A's grid: reference cell x in [4, 6], box [4.25, 5.75]. An object in the
     # reference row at x = 5.95 (in the cell, 0.2 m outside the box): error 0.2, doubled to
