@@ -34,7 +34,7 @@ from .scenario import Scenario, timing
 from .store import Store, code_version, flatten, run_key
 
 __all__ = ["SweepError", "RunSpec", "make_specs", "execute_run", "execute_in_run_process", "execute_runs",
-           "FmuBundle", "ShipFmus", "Runner", "Progress"]
+           "FmuBundle", "ShipFmus", "Runner", "Progress", "DASK_SETTINGS", "dask_env"]
 
 
 class SweepError(MorphsurfError):
@@ -371,6 +371,31 @@ class Progress:
 #: address schemes of a Dask scheduler
 _SCHEMES = ("tcp://", "tls://", "ws://", "wss://", "inproc://")
 
+#: Dask settings of our LocalCluster (its scheduler, nannies and workers), recommended for a
+#: `dask scheduler` and `dask worker` processes started by hand (:func:`dask_env`). Dask's
+#: defaults wake every server 50 times a second to time its event loop (``tick``), read the
+#: process's CPU and memory twice a second (``system-monitor``) and the worker's memory ten times
+#: a second (``memory.monitor-interval``). An idle LocalCluster of two workers took 0.09-0.13
+#: core with them and 0.02 with these (docs/sweeps.md, Performance), CPU that the runs' processes
+#: wait for on a small machine. What they give up: an event loop blocked for more than
+#: ``admin.tick.limit`` (3 s) is still reported, to the second rather than to 20 ms; the
+#: dashboard's CPU and memory plots update every 5 s; a worker process over its memory limit is
+#: paused or restarted up to a second later (the runs' own memory is in the run processes, which
+#: the worker's monitor does not see). The statistical profiler samples each worker every 10 ms;
+#: our runs go on in another process, so it profiles nothing and costs the GIL.
+DASK_SETTINGS = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
+
+def dask_env(settings: dict = DASK_SETTINGS) -> dict:
+    """``settings`` as the environment variables that `dask scheduler` / `dask worker` read
+    (``distributed.admin.tick.interval`` -> ``DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL``)."""
+    return {"DASK_" + k.upper().replace(".", "__").replace("-", "_"): str(v) for k, v in settings.items()}
+
 
 def _allowed_failures(n=None, dask_scheduler=None):
     if n is not None:
@@ -516,10 +541,13 @@ class Runner:
 
     def _store(self, rows: list[dict], prog: Progress, flush: bool = False) -> None:
         """Buffer ``rows``; write the buffer as one file once ``flush_seconds`` have passed
-        since the last write (or when ``flush``)."""
+        since the last write, when it holds the last of the runs to do, or when ``flush``."""
         self._buffer.extend(rows)
         now = time.perf_counter()
-        if not self._buffer or not (flush or now - self._flushed >= self.flush_seconds):
+        # the last runs are written as soon as they are in, not after the cluster or the
+        # pool has shut down (a LocalCluster takes most of a second to close)
+        last = self.stats["ran"] + len(self._buffer) >= self.stats["to_run"]
+        if not self._buffer or not (flush or last or now - self._flushed >= self.flush_seconds):
             return
         rows, self._buffer = self._buffer, []
         self.store.append(rows)
@@ -600,9 +628,8 @@ class Runner:
         stream = self.progress_stream or sys.stderr
         if self.cluster == "local":
             n = self.workers or os.cpu_count() or 1
-            # no statistical profiler in the workers: its 10 ms sampling thread competes for the
-            # GIL with the run (runs took ~10 % longer with it, docs/sweeps.md)
-            with dask.config.set({"distributed.worker.profile.enabled": False,
+            # the nannies pass this configuration on to the worker processes they start
+            with dask.config.set({**DASK_SETTINGS,
                                   "distributed.scheduler.worker-saturation": self.saturation,
                                   "distributed.scheduler.allowed-failures": self.retries
                                   if self.retries is not None else 2}):

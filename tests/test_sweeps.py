@@ -22,7 +22,7 @@ from orchestrator import experiments as ex
 from orchestrator import system
 from orchestrator.cli import main as cli
 from orchestrator.metrics import Metrics
-from orchestrator.distributed import Runner, SweepError, make_specs
+from orchestrator.distributed import DASK_SETTINGS, Runner, SweepError, dask_env, make_specs
 from orchestrator.scenario import load
 from orchestrator.store import Store, code_version, run_key
 
@@ -232,6 +232,51 @@ def test_dask_workers_one_killed_mid_sweep_every_run_stored_once_as_the_pool_giv
     for k in keys:
         for m in METRICS:
             assert rows[k][m] == ref[k][m], (k, m)  # tolerance 0: same FMUs, same parameters
+
+
+# -- the LocalCluster's settings, the last rows ----------------------------------------------------------
+def _intervals_ms(dask_scheduler=None, dask_worker=None):
+    """A server's periodic callbacks: name -> interval in ms (run on the scheduler, workers, nannies)."""
+    server = dask_scheduler or dask_worker
+    return {k: float(pc.callback_time) for k, pc in server.periodic_callbacks.items()}
+
+
+def test_localcluster_runs_with_our_dask_settings_and_the_last_rows_are_written_before_it_closes(
+        tiny, tmp_path):
+    from dask.config import collect_env, get as config_get
+    from dask.utils import parse_timedelta
+    from distributed import default_client
+
+    # the environment variables docs/sweeps.md recommends for hand-started processes say the same
+    env_config = collect_env(dask_env())
+    assert {k: config_get(k, config=env_config) for k in DASK_SETTINGS} == DASK_SETTINGS
+    ms = {k: 1000 * parse_timedelta(v) for k, v in DASK_SETTINGS.items() if isinstance(v, str)}
+    assert ms == {"distributed.admin.tick.interval": 1000.0,  # Dask's defaults: 20, 500, 100 ms
+                  "distributed.admin.system-monitor.interval": 5000.0,
+                  "distributed.worker.memory.monitor-interval": 1000.0}
+    seen = []
+
+    def on_stored(rows):  # inside the sweep: the cluster that ran the rows is still up
+        client = default_client()  # ValueError once the sweep's client is closed
+        seen.append((len(rows), client.status, client.run_on_scheduler(_intervals_ms),
+                     client.run(_intervals_ms), client.run(_intervals_ms, nanny=True)))
+
+    tasks = tasks_of(tiny, ("funnel",), range(4), mode="inprocess")
+    # no write by time: only the rule "the buffer holds the last run to do" writes before the end
+    runner = Runner(tmp_path / "store", cluster="local", workers=2, flush_seconds=3600.0,
+                    on_stored=on_stored, progress_stream=io.StringIO())
+    runner(tasks, "settings test")
+    assert [(n, status) for n, status, *_ in seen] == [(4, "running")]  # one write, cluster up
+    _, _, sched, workers, nannies = seen[0]
+    assert len(workers) == len(nannies) == 2
+    tick, monitor = ms["distributed.admin.tick.interval"], ms["distributed.admin.system-monitor.interval"]
+    for server in [sched, *workers.values(), *nannies.values()]:
+        assert server["tick"] == tick and server["monitor"] == monitor  # tolerance 0: set values
+    for server in [*workers.values(), *nannies.values()]:
+        assert server["memory_monitor"] == ms["distributed.worker.memory.monitor-interval"]
+    for w in workers.values():  # no statistical profiler: its callbacks are not there
+        assert not {"profile", "profile-cycle"} & set(w)
+    assert {r["status"] for r in runner.store.rows().values()} == {"ok"}
 
 
 # -- runs that crash their worker ------------------------------------------------------------------------
