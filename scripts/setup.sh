@@ -21,13 +21,14 @@ fi
 full=.venv/.morphsurf-installed          # the package with its test extras
 lean=.venv/.morphsurf-installed-main     # the package alone
 if [ "$main_only" = 1 ]; then
-    if { [ ! -f "$full" ] || [ pyproject.toml -nt "$full" ]; } &&
-       { [ ! -f "$lean" ] || [ pyproject.toml -nt "$lean" ]; }; then
-        .venv/bin/python -m pip install --disable-pip-version-check -q -e .
+    if { [ ! -f "$full" ] || [ pyproject.toml -nt "$full" ] || [ constraints.txt -nt "$full" ]; } &&
+       { [ ! -f "$lean" ] || [ pyproject.toml -nt "$lean" ] || [ constraints.txt -nt "$lean" ]; }; then
+        .venv/bin/python -m pip install --disable-pip-version-check -q -c constraints.txt -e .
         touch "$lean"
     fi
-elif [ ! -f "$full" ] || [ pyproject.toml -nt "$full" ]; then
+elif [ ! -f "$full" ] || [ pyproject.toml -nt "$full" ] || [ constraints.txt -nt "$full" ]; then
     .venv/bin/python -m pip install --disable-pip-version-check -q --upgrade pip
-    .venv/bin/python -m pip install --disable-pip-version-check -q -e '.[test]'
+    # the tested versions (constraints.txt): a set-up never picks up an unseen upstream release
+    .venv/bin/python -m pip install --disable-pip-version-check -q -c constraints.txt -e '.[test]'
     touch "$full"
 fi
