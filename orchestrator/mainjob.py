@@ -1,6 +1,7 @@
 """The main job (``morphsurf main``, ``scripts/main.sh``): scenario A co-simulated through the
-FMUs for the three laws (one showcase layout, paper units and SI, with plots), then the table
-over many random layouts run in-process, and a reading computed from what was measured.
+FMUs for the paper's three laws and the designed law 'track' (one showcase layout, paper units
+and SI, with plots), then the table over many random layouts run in-process, and a reading
+computed from what was measured.
 """
 from __future__ import annotations
 
@@ -22,18 +23,22 @@ __all__ = ["add_parser", "cmd_main", "TABLE_STOP", "PAPER"]
 TABLE_STOP = {"paper_grid": 330.0, "paper_grid_si": 160.0}
 #: the paper's convergence times of scenario A, s
 PAPER = {"wave": 70.0, "distributed": 130.0, "funnel": 200.0}
+#: the laws the main job runs: the paper's three, then the designed law (docs/control.md)
+LAWS = ex.LAW_ORDER + ("track",)
 
 
 def add_parser(sub, workers) -> None:
     m = sub.add_parser(
-        "main", help="the main job: scenario A, three controllers, tables and plots (~1 min)",
+        "main", help="the main job: scenario A, the paper's three controllers and track, tables and plots (~2 min)",
         description="Scenario A (5 x 6 cells, 20 objects, reference C(3,1)) in the paper's units "
                     "and in SI: layout 0 co-simulated through the three FMUs for the wave, "
-                    "distributed and funnel laws (results.csv, summary.json, plots each), then "
+                    "distributed and funnel laws and the designed law track (results.csv, "
+                    "summary.json, plots each), then "
                     "--seeds layouts per law run in-process (the same models bit for bit) for the "
                     f"tables; every run stops at {TABLE_STOP['paper_grid']:g} s (paper units) or "
                     f"{TABLE_STOP['paper_grid_si']:g} s (SI). Prints both tables, the deviation from "
-                    "the paper's 70 / 130 / 200 s, and a reading of the difference.")
+                    "the paper's 70 / 130 / 200 s, a reading of the difference, and track against the "
+                    "fastest of the paper's laws.")
     m.add_argument("--seeds", type=_int1, default=20, help="layouts per law for the tables (default 20)")
     workers(m)
     m.add_argument("--out", default="results/main", help="output folder (default results/main)")
@@ -65,7 +70,7 @@ def cmd_main(a) -> int:
 
     t0 = time.perf_counter()
     seeds = list(range(a.seeds))
-    print(f"main job: scenario A, layout 0 co-simulated through the FMUs for {', '.join(ex.LAW_ORDER)} "
+    print(f"main job: scenario A, layout 0 co-simulated through the FMUs for {', '.join(LAWS)} "
           f"in the paper's units and in SI; then {len(seeds)} layouts per law in-process for the "
           f"tables; runs stop at {TABLE_STOP['paper_grid']:g} s (paper units) and "
           f"{TABLE_STOP['paper_grid_si']:g} s (SI)")
@@ -77,7 +82,7 @@ def cmd_main(a) -> int:
             od.file(f"{name}/fmus")
             paths = system.build_fmus(sc, out / name / "fmus")
             show[name] = {}
-            for law in ex.LAW_ORDER:
+            for law in LAWS:
                 s2 = sc.with_overrides({"controller.law": law, "run.stop_time": TABLE_STOP[name]})
                 d = f"{name}/{law}"
                 for f in ("results.csv", "summary.json", "positions.png", "velocities.png", "surface.png"):
@@ -90,7 +95,7 @@ def cmd_main(a) -> int:
                 print(f"{name} [{sc['units']}] {law:<12} layout 0 (FMUs): " + _verdict(r)
                       + f"; {r.simulated_time:g} s simulated in {r.wall_time + r.extra['setup_time_s']:.1f} s")
             st = sc.with_overrides({"run.stop_time": TABLE_STOP[name]})
-            stats = ex.compare(st, seeds, "inprocess", workers=a.workers)
+            stats = ex.compare(st, seeds, "inprocess", laws=LAWS, workers=a.workers)
             rows, text = _table(st, stats, f"\n{name} [{sc['units']} units]: {len(seeds)} random layouts, "
                                            f"in-process, stop time {TABLE_STOP[name]:g} s")
             print(text)
@@ -109,7 +114,8 @@ def cmd_main(a) -> int:
 
 
 def _order(rows) -> list[str]:
-    m = {r["law"]: r["mean_settled_s"] for r in rows if r["settled"]}
+    """The paper's laws, fastest first (the ones with a settled layout)."""
+    m = {r["law"]: r["mean_settled_s"] for r in rows if r["settled"] and r["law"] in PAPER}
     return sorted(m, key=m.get)
 
 
@@ -132,7 +138,7 @@ def _reading(report, show) -> list[str]:
                f"SI {' < '.join(o_si)}")
     if o_si == o_paper:
         out.append("SI keeps the ordering of the paper's units.")
-        return out
+        return out + _track_line(report)
     rev = "reverses" if o_si == o_paper[::-1] else "changes"
     out.append(f"SI {rev} the ordering. Measured on layout 0 (FMU runs):")
     for law in ex.LAW_ORDER:
@@ -153,4 +159,26 @@ def _reading(report, show) -> list[str]:
     else:
         out.append(f"Re-exits from the reference cell do not explain it on layout 0 ({slow_si} "
                    f"{re_slow}, {fast_si} {re_fast}); the cause is not settled by these runs.")
-    return out
+    return out + _track_line(report)
+
+
+def _track_line(report) -> list[str]:
+    """Law track against the fastest of the paper's laws, in each unit system."""
+    parts = []
+    for name, units in (("paper_grid_si", "SI"), ("paper_grid", "paper units")):
+        rows = {r["law"]: r for r in report[name]}
+        t, order = rows.get("track"), _order(report[name])
+        if t is None or not order:
+            continue
+        best = rows[order[0]]
+        if not t["settled"]:
+            parts.append(f"{units}: no layout settled (the fastest paper law, {order[0]}, "
+                         f"{best['mean_settled_s']:.1f} s)")
+            continue
+        ratio = best["mean_settled_s"] / t["mean_settled_s"]
+        than = (f"{ratio:.2f} times as fast as" if ratio >= 1 else f"{1 / ratio:.2f} times as long as")
+        parts.append(f"{units} {t['mean_settled_s']:.1f} s, {t['settled']}/{t['runs']} settled "
+                     f"({than} {order[0]}, {best['mean_settled_s']:.1f} s)")
+    if not parts:
+        return []
+    return ["Beyond the paper, the designed law track (docs/control.md): " + "; ".join(parts) + "."]

@@ -1,0 +1,40 @@
+"""Issue 11's SI targets on scenario A, as docs/control.md's Results table states them: law
+track over 20 layouts (seeds 0-19), in-process, the table's own settings (run.stop_time 200 s,
+run.plant_substeps 2). The simulation is deterministic, so these are the table's numbers; the
+references are the issue's targets (30 s, 45 s at tau = 3 s) and the static funnel's mean over
+the same layouts (twice as fast: at most half of it)."""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import pytest
+
+from orchestrator import experiments as ex
+from orchestrator.scenario import load
+
+SEEDS = range(20)
+
+
+@lru_cache(maxsize=None)
+def _stats(law, tau):
+    sc = load("paper_grid_si").with_overrides({"actuators.tau": tau, "run.stop_time": 200.0,
+                                               "run.plant_substeps": 2})
+    return ex.compare(sc, SEEDS, "inprocess", laws=(law,), workers=2)[0]
+
+
+@pytest.mark.parametrize("tau, target", [(0.0, 30.0), (0.1, 30.0), (0.3, 30.0), (1.0, 30.0),
+                                         (3.0, 45.0)])
+def test_track_settles_every_layout_within_the_target(tau, target):
+    # measured 29.2 / 26.5 / 29.3 / 28.1 / 30.9 s (docs/control.md); the margin at tau = 0 and
+    # 0.3 s is under a second, so any change to the law or its design that costs time fails here
+    st = _stats("track", tau)
+    assert st.settled == 20, st.times
+    assert st.mean() <= target, (tau, st.mean())
+    assert st.nonplanarity <= 1e-9          # separable: planar to round-off (stroke 1 m)
+
+
+def test_track_is_twice_as_fast_as_the_funnel_without_lag():
+    # the funnel is the fastest of the paper's laws in SI (60.4 s in the main job's table)
+    track, funnel = _stats("track", 0.0), _stats("funnel", 0.0)
+    assert funnel.settled == 20, funnel.times
+    assert track.mean() <= 0.5 * funnel.mean(), (track.mean(), funnel.mean())
