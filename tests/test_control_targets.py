@@ -38,3 +38,20 @@ def test_track_is_twice_as_fast_as_the_funnel_without_lag():
     track, funnel = _stats("track", 0.0), _stats("funnel", 0.0)
     assert funnel.settled == 20, funnel.times
     assert track.mean() <= 0.5 * funnel.mean(), (track.mean(), funnel.mean())
+
+
+def test_main_job_reading_of_track_by_hand():
+    # orchestrator.mainjob._track_line on the main job's table means: 60.4 / 29.2 = 2.068 and
+    # 133.1 / 72.6 = 1.833; the paper's laws alone decide which is the fastest
+    from orchestrator.mainjob import _track_line
+
+    def row(law, mean, settled=20):
+        return {"law": law, "runs": 20, "settled": settled, "mean_settled_s": mean}
+
+    report = {"paper_grid_si": [row("wave", 87.5), row("distributed", 80.3), row("funnel", 60.4),
+                                row("track", 29.2)],
+              "paper_grid": [row("wave", 72.6), row("distributed", 132.0), row("funnel", 202.0),
+                             row("track", 133.1)]}
+    (line,) = _track_line(report)
+    assert "SI 29.2 s, 20/20 settled (2.07 times as fast as funnel, 60.4 s)" in line
+    assert "paper units 133.1 s, 20/20 settled (1.83 times as long as wave, 72.6 s)" in line
