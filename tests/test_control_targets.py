@@ -55,3 +55,19 @@ def test_main_job_reading_of_track_by_hand():
     (line,) = _track_line(report)
     assert "SI 29.2 s, 20/20 settled (2.07 times as fast as funnel, 60.4 s)" in line
     assert "paper units 133.1 s, 20/20 settled (1.83 times as long as wave, 72.6 s)" in line
+
+
+def test_every_law_settles_under_the_prototypes_slew_limit_with_planar_cells():
+    # issue 11: with the prototype's slew limit (0.23 m/s, tau = 0.2 s) every law settles in
+    # at least 95 % of the 20 layouts (19) and the largest non-planarity stays below 1 % of the
+    # stroke (1 cm). The slew defaults of `sweep --slew` (shaping; look-ahead 0.5 s for wave,
+    # distributed, blend) as docs/control.md's table ran them; measured 20, 19, 20, 20, 20
+    # settled and at most 2.3e-15 m
+    sc = load("paper_grid_si").with_overrides({"run.stop_time": 200.0, "run.plant_substeps": 2})
+    laws = ("wave", "distributed", "funnel", "blend", "track")
+    res = ex.lag_sweep(sc, [0.2], SEEDS, 0.23, laws=laws, workers=2, keep=set())
+    for law in laws:
+        st = res[(law, 0.2)]
+        assert len(st.times) == 20, law
+        assert st.settled >= 19, (law, st.times)
+        assert st.nonplanarity < 0.01 * sc["surface.stroke"], (law, st.nonplanarity)
