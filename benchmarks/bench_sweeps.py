@@ -158,6 +158,48 @@ def run_all(sc, paths, n, workers, tmp: Path, tag: str, saturation: float, backe
         yield measure(name, backend, tasks)
 
 
+def idle_cores(workers: int, seconds: float, settings: dict) -> dict:
+    """CPU (cores) of an idle LocalCluster like the runner's, with ``settings`` on top of Dask's
+    defaults: this process (scheduler, nannies, client) and each worker, over ``seconds``."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    with dask.config.set(settings):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address="127.0.0.1:0")
+    try:
+        with Client(cluster):
+            time.sleep(2.0)  # the start-up's tail
+            procs = [psutil.Process(), *psutil.Process().children(recursive=True)]
+            spawned = ["spawn_main" in " ".join(p.cmdline()) for p in procs]  # the nannies' workers
+            c0 = [sum(p.cpu_times()[:2]) for p in procs]
+            t0 = time.perf_counter()
+            time.sleep(seconds)
+            c1 = [sum(p.cpu_times()[:2]) for p in procs]
+            el = time.perf_counter() - t0
+    finally:
+        cluster.close()
+    per = [(b - a) / el for a, b in zip(c0, c1)]
+    return {"sweep process": per[0], "workers": [c for c, w in zip(per, spawned) if w],
+            "other": sum(c for c, w in zip(per[1:], spawned[1:]) if not w), "total": sum(per)}
+
+
+def main_idle(workers: int, seconds: float) -> None:
+    from orchestrator.distributed import DASK_SETTINGS
+
+    load0 = os.getloadavg()
+    print(f"an idle LocalCluster of {workers} workers, {seconds:g} s each; load average before "
+          f"{load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
+    profile_off = {"distributed.worker.profile.enabled": False}
+    for name, settings in (("Dask's defaults, profiler off", profile_off), ("DASK_SETTINGS", DASK_SETTINGS)):
+        r = idle_cores(workers, seconds, settings)
+        print(f"  {name:<32} {r['total']:.3f} cores: this process (scheduler, nannies, client) "
+              f"{r['sweep process']:.3f}, workers {' '.join(f'{w:.3f}' for w in r['workers'])}, other "
+              f"{r['other']:.3f}", flush=True)
+    load1 = os.getloadavg()
+    print(f"load average after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
+
+
 def median(xs):
     xs = sorted(xs)
     return (xs[(len(xs) - 1) // 2] + xs[len(xs) // 2]) / 2
@@ -180,7 +222,12 @@ def main() -> None:
     p.add_argument("--saturation", type=float, default=1.1,
                    help="Dask worker-saturation (1.1: Dask's default, a second task queued on each worker; "
                         "1.0: one at a time)")
+    p.add_argument("--idle", type=float, default=0.0, metavar="SECONDS",
+                   help="only this: the CPU of an idle LocalCluster with Dask's defaults and with ours "
+                        "(orchestrator.distributed.DASK_SETTINGS), SECONDS each")
     a = p.parse_args()
+    if a.idle:
+        return main_idle(a.workers, a.idle)
     backends = a.backends.split(",")
     if backends[0] != "pool" or not set(backends) <= set(BACKENDS):
         p.error(f"--backends {a.backends}: a list of {', '.join(BACKENDS)}, pool first")
