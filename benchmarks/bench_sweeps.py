@@ -213,7 +213,7 @@ def main() -> None:
                    help="runs of at least 1 s per backend and round (0: none); 100 on 2 workers are 50 rounds "
                         "of runs, so the start and the last round weigh about 1 %% (20 weighed 5 %%)")
     p.add_argument("--long-stop-time", type=float, default=400.0,
-                   help="simulated seconds of a long run (400: 1.2-1.3 s of a core here, comfortably >= 1 s)")
+                   help="simulated seconds of a long run (400: 1.3-1.5 s of a core here, comfortably >= 1 s)")
     p.add_argument("--rounds", type=int, default=1,
                    help="repetitions; each round runs every backend in turn, short then long runs, and its "
                         "ratios are to that round's pool; the summary gives the median and the range")
