@@ -255,7 +255,7 @@ def designed_gains(sc) -> dict:
     if how == "none" or law not in ("track", "single_cell") or (law == "single_cell" and how != "lqr"):
         return {}
     wE, wV = TRACK_WEIGHTS if law == "track" else SINGLE_WEIGHTS
-    fv, fb, fr = TRACK_FRICTION if law == "track" else (0.0, 0.0, 0.0)
+    fv = TRACK_FRICTION[0] if law == "track" else 0.0
     out = {}
     for axis in ("x", "y"):
         m = model_of(sc, axis)
@@ -266,7 +266,8 @@ def designed_gains(sc) -> dict:
         W = min(s["W"], s["L"])
         out["band"] = TRACK_BAND * W
         vb, rb, db = TRACK_BOOST
-        b = o["b"] / o["mass"]
+        _, fb, fr = TRACK_FRICTION
+        b = m.b                                 # the friction rate, the same on both axes
         out.update(boost=max(vb * math.sqrt(o["g"] * W), fb * b * W),
                    boost_rate=max(rb * math.sqrt(o["g"] / W), fr * b),
                    boost_from=db * W, edge_gain=TRACK_EDGE_GAIN)

@@ -177,8 +177,12 @@ def test_track_speeds_in_friction_units_by_hand():
     # friction terms win: boost 3·0.1·200 = 60 cm/s, rate 0.25 1/s. SI (W = 2 m): 0.1354·4.429
     # = 0.5997 < 0.6 = 3·0.1·2. Prototype T (b = 0, Coulomb friction): the dynamic terms alone
     from orchestrator import control_design as cd
-    g = cd.designed_gains(load("paper_grid").with_overrides({"controller.law": "track"}))
+    paper = load("paper_grid").with_overrides({"controller.law": "track"})
+    g = cd.designed_gains(paper)
     assert g["boost"] == pytest.approx(60.0, rel=1e-12)
+    # the LQR speed scale: 1.5·0.1·200 = 30 cm/s, not 0.0677·44.29 = 3.0 cm/s (E = 0.75·200)
+    want = cd.lqr_gains(cd.model_of(paper, "x"), 150.0, 30.0)
+    assert (g["Kx"], g["Dx"]) == pytest.approx((want.K, want.D), rel=1e-12)
     assert g["boost_rate"] == pytest.approx(0.25, rel=1e-12)
     g = cd.designed_gains(load("paper_grid_si").with_overrides({"controller.law": "track"}))
     assert g["boost"] == pytest.approx(0.6, rel=1e-12)
