@@ -9,13 +9,14 @@ paper's horizontal model. One event loop calls a small function per effect.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..common.geometry import GeometryError, Grid, patch_gradient, patch_height
 
-__all__ = ["SimulationError", "PlantParams", "Exit", "PlantModel", "PlantState", "initial_state", "step",
+__all__ = ["SimulationError", "StepBudgetError", "StepBudget", "DEFAULT_BUDGET", "PlantParams", "Exit", "PlantModel", "PlantState", "initial_state", "step",
            "accelerations", "surface_height", "energy", "MODELS", "CREASES"]
 
 _SIDES = {"W": (0, -1), "E": (0, +1), "S": (1, -1), "N": (1, +1)}
@@ -28,6 +29,51 @@ CREASES = ("smooth", "inelastic")
 
 class SimulationError(RuntimeError):
     """A step the plant cannot simulate (more events than its limit); the message names why."""
+
+
+class StepBudgetError(SimulationError):
+    """A step that would cost more than its :class:`StepBudget`; names the object and its speed."""
+
+
+# --- the cost of one step ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class StepBudget:
+    """What one call of :func:`step` may cost before it gives up with :class:`StepBudgetError`.
+
+    The event loop takes one pass per event of the busiest object, so a step's cost grows with
+    the cell lines an object crosses: ``|vx| + |vy|`` times the time left, over the smaller
+    cell side. That estimate is checked before the first pass and every 64 passes (the speed
+    may grow within a step), and refused above ``crossings``. ``passes`` caps the passes
+    outright (Zeno-like chatter at one line) and ``seconds`` the wall time of the step, a
+    last resort against anything the other two miss (the only machine-dependent one).
+    """
+
+    crossings: float = 1000.0
+    passes: int = 100000
+    seconds: float = 30.0
+
+
+DEFAULT_BUDGET = StepBudget()
+
+
+def _over_budget(model, state, live, rem, t, budget, started, passes):
+    """Raise StepBudgetError if the live objects' remaining motion exceeds the budget."""
+    speed = np.abs(state.vx[live]) + np.abs(state.vy[live])
+    lines = speed * rem[live] / min(model.grid.W, model.grid.L)
+    q = int(np.argmax(lines))
+    k = int(live[q])
+    what = (f"obj[{k + 1}] at ({state.x[k]:.6g}, {state.y[k]:.6g}) moves at speed "
+            f"({state.vx[k]:.3g}, {state.vy[k]:.3g}) (length unit per s)")
+    if not lines[q] <= budget.crossings:  # NaN too
+        raise StepBudgetError(
+            f"{what}: it would cross about {lines[q]:.3g} cell lines in the {rem[k]:.6g} s left "
+            f"of the step at t = {t!r}, more than the step budget of {budget.crossings:g}")
+    if passes >= budget.passes or time.monotonic() - started > budget.seconds:
+        raise StepBudgetError(
+            f"{what}: the step at t = {t!r} has taken {passes} event passes and "
+            f"{time.monotonic() - started:.3g} s, past the step budget of {budget.passes} passes "
+            f"or {budget.seconds:g} s (crossings and walls {state.events}, impacts "
+            f"{state.impacts}, flights {state.flights}, collisions {state.collisions} so far)")
 
 
 @dataclass(frozen=True)
@@ -661,13 +707,14 @@ def _hermite_root(p0, v0, p1, v1, dt, bound):
 
 # --- the step ---------------------------------------------------------------------------------
 def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: float,
-         Z0: np.ndarray | None = None, max_events: int = 100000) -> PlantState:
+         Z0: np.ndarray | None = None, budget: StepBudget = DEFAULT_BUDGET) -> PlantState:
     """Advance all objects from t0 to t0 + h; ``Z`` are the node heights at t0 + h.
 
     With ``Z0`` (the heights at t0) and ``moving_surface`` the heights move linearly from Z0
     to Z over the step (physical model); otherwise ``Z`` is held over the whole step. Modifies
     ``state`` in place and returns it. Heights have shape (n+1, m+1); values of nodes that do
-    not exist are never read.
+    not exist are never read. A step that would cost more than ``budget`` raises
+    :class:`StepBudgetError` (the state is then partly advanced).
     """
     if not h > 0:
         raise ValueError(f"step size must be > 0, got {h!r}")
@@ -692,28 +739,31 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             hc = h / max(1, int(np.ceil(h / (_COLLIDE_CHUNK * p.h_max) - 1e-9)))
             smax = None if surf.moving else _steepest_slope(model, surf)
             t, end = t0, t0 + h
+            started = time.monotonic()
             while True:
                 tau = max(_free_time(model, state, smax, end - t), hc)
                 last = tau >= end - t - 1e-9 * hc
                 tb = end if last else t + tau
-                _run(model, state, surf, t, tb - t, max_events)
+                _run(model, state, surf, t, tb - t, budget, started)
                 _collide(model, state, surf, tb, tb - t)
                 if last:
                     break
                 t = tb
         else:
-            _run(model, state, surf, t0, h, max_events)
+            _run(model, state, surf, t0, h, budget, time.monotonic())
     return state
 
 
-def _run(model, state, surf, t0, h, max_events):
+def _run(model, state, surf, t0, h, budget, started):
     """The event loop: each pass advances every live object to its next event or cap."""
     rem = np.where(state.active, h, 0.0)
     el = np.zeros_like(rem)
-    for it in range(max_events):
+    for it in range(budget.passes + 1):
         live = np.flatnonzero(rem > 0.0)
         if live.size == 0:
             return
+        if it % 64 == 0:
+            _over_budget(model, state, live, rem, t0, budget, started, it)
         if it % 64 == 63:
             # a diverged object (overflowing inputs) stops here; its outputs are not finite
             v = np.abs(state.vx[live]) + np.abs(state.vy[live]) + np.abs(state.vz[live])
@@ -730,10 +780,9 @@ def _run(model, state, surf, t0, h, max_events):
             if live.size == 0:
                 continue
         _slide(model, state, surf, live, t0, el, rem)
-    raise SimulationError(
-        f"more than {max_events} events in one step of {h} s at t = {t0} (crossings and "
-        f"walls {state.events}, impacts {state.impacts}, flights {state.flights}, collisions "
-        f"{state.collisions} so far); plant.surface = 'held' or more run.plant_substeps may help")
+    live = np.flatnonzero(rem > 0.0)
+    if live.size:
+        _over_budget(model, state, live, rem, t0, budget, started, budget.passes)
 
 
 def _slide(model, s, surf, live, t0, el, rem):
