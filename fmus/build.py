@@ -2,8 +2,11 @@
 
 The structure (n, m, mask, number of objects, exits, length unit) is baked into each FMU;
 parameters become FMI parameters whose start values come from ``structure['params']``.
-Each FMU bundles the pure-Python code it needs as a package of its own name
-(``msurf_plant_lib``, ...), so FMUs of different structures load side by side in one process.
+Each FMU bundles the pure-Python code it needs as a package whose name carries the digest of
+that code (``msurf_plant_<digest>_lib``, ...), so FMUs built from different code load side by
+side in one process, each running its own. The FMI binary inside (fmus/common/fmi2_layer.c)
+is built with zig's C compiler (PyPI ``ziglang``) for glibc 2.17 and for 64-bit Windows, with
+no path of this machine in it.
 """
 from __future__ import annotations
 
@@ -13,7 +16,6 @@ import os
 import shutil
 import subprocess
 import sys
-import sysconfig
 import tempfile
 import zipfile
 from pathlib import Path
@@ -112,11 +114,26 @@ def validate(structure: dict) -> dict:
     return s
 
 
-def _stage_library(kind: str, dest: Path, variant: str = "") -> str:
+def _code_files(kind: str) -> list[Path]:
     sub = KINDS[kind][0]
-    # a variant (the MuJoCo plant) gets a package of its own: a plant FMU loaded and freed
-    # before leaves msurf_plant_lib in sys.modules pointing at its deleted resources
-    lib = f"msurf_{kind}{variant}_lib"
+    return [HERE / "common" / f for f in _COMMON] + sorted((HERE / sub).glob("*.py"))
+
+
+def _code_digest(kind: str) -> str:
+    """Digest of the model code an FMU of ``kind`` bundles (names its package)."""
+    h = hashlib.sha1()
+    for f in _code_files(kind):
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:10]
+
+
+def _stage_library(kind: str, dest: Path, variant: str = "") -> str:
+    """Copy the model code into ``dest``/msurf_<kind><variant>_<code digest>_lib; returns its
+    name. A variant (the MuJoCo plant) gets a package of its own: the package of a plant FMU
+    loaded before may point at that FMU's deleted resources, where a module the variant needs
+    and the other did not import can no longer be found."""
+    sub = KINDS[kind][0]
+    lib = f"msurf_{kind}{variant}_{_code_digest(kind)}_lib"
     root = dest / lib
     (root / "common").mkdir(parents=True)
     (root / sub).mkdir()
@@ -130,57 +147,55 @@ def _stage_library(kind: str, dest: Path, variant: str = "") -> str:
 
 def _digest(kind: str, s: dict, extra: str = "") -> str:
     h = hashlib.sha1(repr(sorted(s.items())).encode() + extra.encode())
-    sub = KINDS[kind][0]
-    for f in ([HERE / "common" / f for f in _COMMON + (_LAYER,)]
-              + sorted((HERE / sub).glob("*.py"))):
+    for f in _code_files(kind) + [HERE / "common" / _LAYER]:
         h.update(f.read_bytes())
     return h.hexdigest()[:10]
 
 
-def _python_link() -> dict[str, str]:
-    """Include directory, library directory, library name and shared-library path of the
-    running Python (what fmi2_layer.c is compiled and linked against)."""
-    cv = sysconfig.get_config_var
-    inc = sysconfig.get_paths()["include"]
-    libdir = cv("LIBDIR") or ""
-    ver = cv("LDVERSION") or cv("py_version_short")
-    soname = cv("INSTSONAME") or f"libpython{ver}.so"
-    cands = [Path(libdir) / soname, Path(libdir) / f"libpython{ver}.so",
-             Path(cv("LIBPL") or libdir) / f"libpython{ver}.so"]
-    lib = next((p for p in cands if p.exists()), None)
-    if lib is None or not (Path(inc) / "Python.h").exists():
-        raise BuildError(f"the FMI binary needs Python's headers and shared library "
-                         f"(looked for {inc}/Python.h and {cands[0]}): install the "
-                         f"python{ver} development files")
-    return {"include": inc, "libdir": str(lib.parent), "lib": f"python{ver}",
-            "libpython": str(lib.resolve())}
+#: platform folder -> (zig target, binary suffix); glibc 2.17 covers RHEL 7 and later
+TARGETS = {"linux64": ("x86_64-linux-gnu.2.17", ".so"), "win64": ("x86_64-windows-gnu", ".dll")}
 
 
-def fmi_binary() -> Path:
-    """The project's FMI 2.0 binary (fmi2_layer.c) compiled for the running Python; cached
-    per source and interpreter in ``$XDG_CACHE_HOME/morphsurf`` (or ~/.cache/morphsurf)."""
+def fmi_binary(platform: str = "linux64") -> Path:
+    """The project's FMI 2.0 binary (fmi2_layer.c) for ``platform`` (a key of :data:`TARGETS`),
+    compiled with zig's C compiler (the ``ziglang`` package, a dependency) and stripped; cached
+    per source and target in ``$XDG_CACHE_HOME/morphsurf`` (or ~/.cache/morphsurf)."""
     src = HERE / "common" / _LAYER
-    link = _python_link()
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not cc:
-        raise BuildError("the FMI binary needs a C compiler (cc or gcc on PATH, or $CC)")
-    flags = ["-O2", "-g", "-shared", "-fPIC", "-fvisibility=hidden", "-Wall", "-Wextra",
-             "-Wno-unused-parameter", f"-I{link['include']}"]
-    libs = [f"-L{link['libdir']}", f"-l{link['lib']}", f"-Wl,-rpath,{link['libdir']}", "-ldl",
-            "-lpthread", "-lm"]
-    key = hashlib.sha1(src.read_bytes() + repr((cc, flags, libs, link, sys.version)).encode())
+    target, suffix = TARGETS[platform]
+    try:
+        import ziglang
+    except ImportError:
+        raise BuildError("the FMI binary is compiled with zig's C compiler: install the package "
+                         "'ziglang' (pip install ziglang)") from None
+    zig_version = getattr(ziglang, "__version__", None) or _dist_version("ziglang")
+    flags = ["-target", target, "-O2", "-shared", "-std=c11", "-Wall", "-Wextra", "-Werror",
+             "-Wno-unused-parameter", "-Wno-format-truncation", "-s"]
+    if platform == "linux64":
+        flags += ["-fPIC", "-fvisibility=hidden", "-D_GNU_SOURCE"]
+    libs = ["-ldl", "-lpthread", "-lm"] if platform == "linux64" else []
+    key = hashlib.sha1(src.read_bytes() + repr((flags, libs, zig_version)).encode())
     cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "morphsurf"
-    out = cache / f"fmi2_layer_{key.hexdigest()[:12]}.so"
+    out = cache / f"fmi2_layer_{platform}_{key.hexdigest()[:12]}{suffix}"
     if out.exists():
         return out
     cache.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(f".{os.getpid()}.tmp")
-    cmd = [*cc.split(), *flags, str(src), "-o", str(tmp), *libs]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode != 0:
-        raise BuildError(f"compiling {src.name} failed ({' '.join(cmd)}):\n{r.stderr.strip()}")
-    os.replace(tmp, out)  # atomic: parallel builds may race, each writes a whole file
+    with tempfile.TemporaryDirectory(prefix="msurf_cc_") as tmp:
+        # compiled in a neutral folder from a copy: the source's path cannot end up in it
+        shutil.copy2(src, Path(tmp) / _LAYER)
+        cmd = [sys.executable, "-m", "ziglang", "cc", *flags, _LAYER, "-o", "out" + suffix, *libs]
+        r = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp, stdin=subprocess.DEVNULL)
+        if r.returncode != 0:
+            raise BuildError(f"compiling {src.name} for {platform} failed ({' '.join(cmd)}):\n"
+                             f"{r.stderr.strip()[-3000:]}")
+        tmp_out = out.with_suffix(f".{os.getpid()}.tmp")
+        shutil.copyfile(Path(tmp) / ("out" + suffix), tmp_out)
+    os.replace(tmp_out, out)  # atomic: parallel builds may race, each writes a whole file
     return out
+
+
+def _dist_version(name: str) -> str:
+    from importlib.metadata import version
+    return version(name)
 
 
 def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
@@ -199,7 +214,7 @@ def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
             raise BuildError(f"{label} must be finite and > 0, got {v!r}")
     if step_size is None:
         step_size = float(s["params"].get("period", 1.0 / 11.0))
-    binary = fmi_binary()
+    binaries = {p: fmi_binary(p) for p in TARGETS}
     sub, block_cls, model = KINDS[kind]
     block_mod = "block"
     if kind == "plant" and s.get("plant_engine") == "mujoco":  # the MuJoCo-backed plant
@@ -235,37 +250,49 @@ def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
         raw = tmp / f"{model}.pythonfmu.fmu"
         FmuBuilder.build_FMU(script, dest=raw, project_files=[tmp / lib, entry],
                              needsExecutionTool=False)
-        _finish_archive(raw, dest, model, module, binary)
+        _finish_archive(raw, dest, model, module, lib, binaries, s, kind)
     log.info("built %s", dest)
     return dest
 
 
-def _finish_archive(raw: Path, dest: Path, model: str, module: str, binary: Path) -> None:
-    """pythonfmu's archive with the project's FMI binary in place of pythonfmu's, without
-    pythonfmu's own sources and Windows binary (unused at run time), and with the settings
-    the binary reads (Python installation, entry module, GUID)."""
+def _finish_archive(raw: Path, dest: Path, model: str, module: str, lib: str,
+                    binaries: dict[str, Path], s: dict, kind: str) -> None:
+    """pythonfmu's archive with the project's FMI binaries in place of pythonfmu's, without
+    pythonfmu's own sources (unused at run time), with the settings the binary reads (entry
+    module, package, GUID: no path) and with documentation/ (FMI 2.0's place for what a
+    user must know)."""
     import xml.etree.ElementTree as ET
 
-    link = _python_link()
+    from .documentation import external_dependencies, index_html
+
     with zipfile.ZipFile(raw) as zin:
-        guid = ET.fromstring(zin.read("modelDescription.xml")).get("guid")
-        settings = (f"executable={sys.executable}\nlibpython={link['libpython']}\n"
-                    f"module={module}_entry\nguid={guid}\n")
+        md = ET.fromstring(zin.read("modelDescription.xml"))
+        guid = md.get("guid")
+        settings = (f"entry={module}_entry\npackage={lib}\nguid={guid}\n"
+                    "python=CPython 3.9-3.13 with numpy (the host's, or MORPHSURF_FMU_PYTHON, "
+                    "or python3 on PATH)\n")
         tmp = dest.with_suffix(".fmu.tmp")
+        when = (2024, 1, 1, 0, 0, 0)
+
+        def put(zout, name, data, mode=0o644):
+            info = zipfile.ZipInfo(name, date_time=when)
+            info.external_attr = mode << 16
+            info.compress_type = zipfile.ZIP_DEFLATED
+            zout.writestr(info, data)
+
         with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zout:
             for item in zin.infolist():
                 name = item.filename
-                if name.startswith(("binaries/", "resources/pythonfmu/")):
+                if name.startswith(("binaries/", "resources/pythonfmu/", "documentation/")):
                     continue
-                out = zipfile.ZipInfo(name, date_time=item.date_time)
-                out.external_attr = item.external_attr
-                out.compress_type = zipfile.ZIP_DEFLATED  # pythonfmu stores them uncompressed
-                zout.writestr(out, zin.read(name))
-            zout.writestr("resources/morphsurf_python.txt", settings)
-            info = zipfile.ZipInfo(f"binaries/linux64/{model}.so", date_time=(2024, 1, 1, 0, 0, 0))
-            info.external_attr = 0o755 << 16  # executable, as hosts that exec-check expect
-            info.compress_type = zipfile.ZIP_DEFLATED
-            zout.writestr(info, binary.read_bytes())
+                put(zout, name, zin.read(name), (item.external_attr >> 16) or 0o644)
+            put(zout, "resources/morphsurf_fmu.txt", settings)
+            put(zout, "documentation/index.html", index_html(md, s, kind))
+            put(zout, "documentation/externalDependencies.html", external_dependencies())
+            for platform, binary in binaries.items():
+                suffix = TARGETS[platform][1]
+                # executable, as hosts that exec-check expect
+                put(zout, f"binaries/{platform}/{model}{suffix}", binary.read_bytes(), 0o755)
     os.replace(tmp, dest)
 
 

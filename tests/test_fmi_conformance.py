@@ -174,9 +174,11 @@ def test_binary_runs_in_a_c_host_without_libpython_preload(fmu_paths, tmp_path):
     outs = [v for v in svs if v.get("causality") == "output"]
     vrs = [v.get("valueReference") for v in ins + outs]
     so = d / "binaries" / "linux64" / "MorphsurfActuators.so"
-    r = subprocess.run([str(exe), str(so), (d / "resources").as_uri(), root.get("guid"), "0.1", "10",
-                        "0.06", str(len(ins)), *vrs],
-                       capture_output=True, text=True, env={"PATH": "/usr/bin:/bin"}, timeout=300)
+    args = [str(exe), str(so), (d / "resources").as_uri(), root.get("guid"), "0.1", "10", "0.06",
+            str(len(ins)), *vrs]
+    # a user's Python with numpy, named as a user would (the project's venv stands in for it)
+    r = subprocess.run(args, capture_output=True, text=True, timeout=300,
+                       env={"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": sys.executable})
     assert r.returncode == 0 and "DONE" in r.stdout, r.stdout + r.stderr
     assert "STATUS step0 3" in r.stdout and "STATUS set_output 3" in r.stdout
     got = {ln.split()[1]: float(ln.split()[2]) for ln in r.stdout.splitlines() if ln.startswith("OUT")}
@@ -188,3 +190,25 @@ def test_binary_runs_in_a_c_host_without_libpython_preload(fmu_paths, tmp_path):
     assert ref["travel"][-1] > 0.1  # the actuators did move
     for v in outs:
         assert abs(got[v.get("valueReference")] - ref[v.get("name")][-1]) <= 1e-15, v.get("name")
+    # a Python without numpy found as python3 on PATH, or a MORPHSURF_FMU_PYTHON that names no
+    # Python: one message naming what is missing, and no instance ("no Python found" at all:
+    # tests/test_receiving_machine.py and the Windows binary under Wine)
+    for env, expect in (({"PATH": str(_python_without_numpy(tmp_path))}, "numpy cannot be imported"),
+                        ({"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": str(tmp_path / "nope")},
+                         "MORPHSURF_FMU_PYTHON does not name a usable Python")):
+        r = subprocess.run(args, capture_output=True, text=True, timeout=300, env=env)
+        logs = [ln for ln in r.stdout.splitlines() if ln.startswith("LOG 3")]
+        assert r.returncode == 1 and "instantiate failed" in r.stdout, r.stdout
+        assert len(logs) == 1 and expect in logs[0], r.stdout
+
+
+def _python_without_numpy(tmp_path):
+    """A folder whose python3 is a venv of the interpreter under test without numpy."""
+    import venv
+
+    d = tmp_path / "bare"
+    if not (d / "bin" / "python3").exists():
+        venv.EnvBuilder(with_pip=False, symlinks=True).create(d)
+        r = subprocess.run([str(d / "bin" / "python3"), "-c", "import numpy"], capture_output=True)
+        assert r.returncode != 0, "the bare venv must not see numpy"
+    return d / "bin"

@@ -353,7 +353,8 @@ def test_fmus_run_on_their_bundled_code_with_numpy_and_the_standard_library_only
         print("ADDED", added)
         assert not foreign, foreign
         libs = sorted(m for m in added if m.startswith("msurf_"))
-        assert {{"msurf_plant_lib", "msurf_actuators_lib", "msurf_controller_lib"}} <= set(libs), libs
+        kinds = {{m.split("_")[1] for m in libs if m.endswith("_lib")}}
+        assert kinds == {{"plant", "actuators", "controller"}}, libs  # msurf_<kind>_<digest>_lib
         print("OK")
     """)
     out = subprocess.run([_sys.executable, "-c", code], capture_output=True, text=True, timeout=120,

@@ -31,6 +31,9 @@ class Var:
     description: str = ""
     kind: str = "real"
     group: str | None = None
+    #: largest |value| fmi2SetReal accepts (None: any finite value for a parameter, the
+    #: block's ``input_limit`` for an input)
+    limit: float | None = None
 
 
 def units_for(length: str) -> dict[str, tuple[str, dict]]:
@@ -78,9 +81,9 @@ class Block:
 
     # --- declaration ----------------------------------------------------------------------
     def add(self, name, causality, start=0.0, unit=None, description="", kind="real",
-            group=None) -> int:
+            group=None, limit=None) -> int:
         u = self.units[unit][0] if unit else None
-        self.vars.append(Var(name, causality, float(start), u, description, kind, group))
+        self.vars.append(Var(name, causality, float(start), u, description, kind, group, limit))
         idx = len(self.vars) - 1
         if group is not None:
             self._groups.setdefault(group, []).append(idx)
@@ -132,6 +135,30 @@ class Block:
             k = idx[int(np.flatnonzero(big)[0])]
             raise BlockError(f"input {self.vars[k].name} = {buf[k]!r} is outside "
                              f"[-{self.input_limit:g}, {self.input_limit:g}]")
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """The state an initialised block carries beyond its value buffer, as named arrays of
+        float64, int64 or bool (the FMU state; never code). Default: none."""
+        return {}
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`state_arrays` into a block just initialised from the state's buffer;
+        ValueError names the first array that is missing, of the wrong size or out of range."""
+        own = self.state_arrays()
+        if set(arrays) != set(own):
+            raise ValueError(f"state arrays {sorted(arrays)}, expected {sorted(own)}")
+        shaped = {}
+        for name, a in own.items():
+            a, b = np.asarray(a), arrays[name]
+            if b.dtype != a.dtype or b.size != a.size:
+                raise ValueError(f"state array {name} is {b.dtype}[{b.size}], expected {a.dtype}[{a.size}]")
+            if b.dtype.kind == "f" and np.isinf(b).any():  # NaN may mean "not yet" (a block checks)
+                raise ValueError(f"state array {name} holds an infinite value")
+            shaped[name] = b.reshape(a.shape)
+        self._load_state(shaped)
+
+    def _load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        """Assign checked state arrays (subclasses check their ranges here)."""
 
     def initial_dependencies(self) -> dict[int, list[int] | None] | None:
         """For the model description: output index -> indices of the parameters and inputs

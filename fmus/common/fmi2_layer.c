@@ -1,31 +1,55 @@
 /* morphsurf's FMI 2.0 co-simulation binary: every fmi2* entry point of the three FMUs.
  *
- * It embeds (or joins) the Python interpreter, creates one BlockRuntime per instance
- * (fmus/common/runtime.py) and keeps a pointer to that runtime's float64 value buffer
- * (index = value reference), so fmi2Get/SetReal and fmi2Get/SetInteger are plain C array
- * copies with no Python object per scalar and no Python call at all. Python runs only for
- * instantiation, initialisation, doStep, reset and the FMU state.
+ * One binary for every CPython from 3.9 to 3.13, with no path of the build machine in it: it
+ * includes no Python.h and links no libpython. The dozen Python C-API functions it calls
+ * (all of the stable ABI) are looked up at run time: in the process itself when the host
+ * already runs an interpreter (fmpy, ecospy, libcosimpy are Python hosts), otherwise in a
+ * libpython found from MORPHSURF_FMU_PYTHON, then python3 on PATH, then the usual install
+ * locations, whose version is checked before it is started. fmi2Instantiate then imports the
+ * FMU's bundled model code from its resources (numpy first) without touching sys.path; if
+ * anything is missing it returns NULL with one log message naming it and how to provide it.
  *
- * No Python exception ever leaves a Python call made here: each result is checked, the
- * exception is fetched, formatted into the log and cleared, and every reference taken is
- * released exactly once. The interpreter is never finalised: it is initialised once per
- * process (only if the host has none) and lives until the process exits, so nothing runs in
- * a library destructor and no Python object is touched after exit starts.
+ * Each instance holds one Python callable, its BlockRuntime's ``fmi`` method
+ * (fmus/common/runtime.py), which catches every exception itself and answers a string, and
+ * a pointer to the runtime's float64 value buffer (index = value reference), so
+ * fmi2Get/SetReal and fmi2Get/SetInteger are plain C array copies with no Python call at
+ * all. Python runs only for instantiation, initialisation, doStep, reset and the FMU state.
+ * The interpreter is never finalised: nothing runs in a library destructor.
  *
- * Built by fmus/build.py with the machine's C compiler against the running Python's
- * libpython (see docs/fmi.md).
+ * Built by fmus/build.py with zig's C compiler for x86_64-linux-gnu.2.17 (glibc 2.17 is
+ * enough) and x86_64-windows-gnu (see docs/fmi.md).
  */
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
-
-#include <dlfcn.h>
 #include <math.h>
-#include <pthread.h>
 #include <stdarg.h>
+#include <stddef.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <wchar.h>
+
+#ifdef _WIN32
+#define WIN32_LEAN_AND_MEAN
+#include <windows.h>
+#define EXPORT __declspec(dllexport)
+#define THREAD_LOCAL _Thread_local
+static SRWLOCK py_lock = SRWLOCK_INIT;
+static void lock(void) { AcquireSRWLockExclusive(&py_lock); }
+static void unlock(void) { ReleaseSRWLockExclusive(&py_lock); }
+#define PATH_SEP ';'
+#else
+#include <dlfcn.h>
+#include <limits.h>
+#include <pthread.h>
+#include <sys/stat.h>
+#include <unistd.h>
+#define EXPORT __attribute__((visibility("default")))
+#define THREAD_LOCAL __thread
+static pthread_mutex_t py_lock = PTHREAD_MUTEX_INITIALIZER;
+static void lock(void) { pthread_mutex_lock(&py_lock); }
+static void unlock(void) { pthread_mutex_unlock(&py_lock); }
+#define PATH_SEP ':'
+#endif
 
 /* ---- FMI 2.0 types (the ABI of fmi2TypesPlatform.h / fmi2FunctionTypes.h) ------------ */
 typedef void *fmi2Component;
@@ -57,14 +81,14 @@ typedef struct {
     fmi2ComponentEnvironment componentEnvironment;
 } fmi2CallbackFunctions;
 
-#define EXPORT __attribute__((visibility("default")))
-
 /* ---- instance ------------------------------------------------------------------------ */
 enum { ST_INSTANTIATED = 1, ST_INIT, ST_STEP, ST_TERMINATED, ST_ERROR };
 static const char *STATE_NAME[] = {"?", "instantiated", "initialization mode", "step mode",
                                    "terminated", "error"};
 /* variable kinds, as written by BlockRuntime.meta: causality + 4 * integer */
 enum { C_PARAMETER = 0, C_INPUT = 1, C_OUTPUT = 2 };
+
+typedef struct PyObj PyObject; /* opaque: only ever passed back to Python's own functions */
 
 typedef struct {
     char *name;
@@ -74,14 +98,12 @@ typedef struct {
     double t;          /* time at which the next step must start */
     double t0;         /* start time (fmi2SetupExperiment) */
     int dirty;         /* initialization mode: a value was set since the outputs were computed */
-    PyObject *rt;      /* the BlockRuntime */
-    PyObject *array;   /* rt.buf, a C-contiguous float64 ndarray that is never reallocated */
-    Py_buffer view;    /* export of array (pins its memory) */
-    double *buf;
+    PyObject *fmi;     /* the BlockRuntime's bound method ``fmi`` (keeps the runtime alive) */
+    double *buf;       /* rt.buf: C-contiguous float64, never reallocated */
     size_t n;
-    unsigned char *meta;   /* n bytes: causality | 4 * is_integer */
-    double *limit;         /* n values: largest accepted |value| */
-    char *err_state_reason;
+    const unsigned char *meta; /* rt.meta: n bytes, causality | 4 * is_integer */
+    const double *limit;       /* rt.limit: n values, largest accepted |value| */
+    char guid[64];
 } Inst;
 
 typedef struct {
@@ -90,11 +112,13 @@ typedef struct {
     int32_t state;
     int32_t dirty;
     double t, t0;
+    char guid[64];
     size_t blob_size;
     char *blob;
 } State;
 
 #define STATE_MAGIC 0x4d534653u /* "MSFS" */
+#define STATE_VERSION 2u        /* 1: the pickled states of before (refused) */
 
 static void *alloc_mem(const fmi2CallbackFunctions *cb, size_t n, size_t size)
 {
@@ -112,8 +136,8 @@ static void free_mem(const fmi2CallbackFunctions *cb, void *p)
 /* Shortest text that reads back as the same double (like Python's repr), for messages. */
 static const char *num(double x)
 {
-    static __thread char bufs[8][40];
-    static __thread int ix;
+    static THREAD_LOCAL char bufs[8][40];
+    static THREAD_LOCAL int ix;
     char *b = bufs[ix++ & 7];
     for (int prec = 1; prec <= 17; prec++) {
         snprintf(b, 40, "%.*g", prec, x);
@@ -160,50 +184,467 @@ static fmi2Status refuse(Inst *c, const char *fmt, ...)
     return fmi2Error;
 }
 
-/* ---- Python ---------------------------------------------------------------------------- */
-static pthread_mutex_t py_lock = PTHREAD_MUTEX_INITIALIZER;
+/* ---- the Python C API, resolved at run time ------------------------------------------- */
+#define PY_MIN_MINOR 9
+#define PY_MAX_MINOR 13
+#define Py_file_input 257
 
-/* The pending Python exception as a string (traceback included), cleared; malloc'ed. */
+static struct {
+    int (*IsInitialized)(void);
+    void (*InitializeEx)(int);
+    void (*SetProgramName)(const wchar_t *);
+    wchar_t *(*DecodeLocale)(const char *, size_t *);
+    void *(*EvalSaveThread)(void);
+    int (*GILEnsure)(void);
+    void (*GILRelease)(int);
+    const char *(*GetVersion)(void);
+    PyObject *(*CompileString)(const char *, const char *, int);
+    PyObject *(*EvalCode)(PyObject *, PyObject *, PyObject *);
+    PyObject *(*DictNew)(void);
+    int (*DictSetItemString)(PyObject *, const char *, PyObject *);
+    PyObject *(*DictGetItemString)(PyObject *, const char *);
+    PyObject *(*EvalGetBuiltins)(void);
+    PyObject *(*CallObject)(PyObject *, PyObject *);
+    PyObject *(*VaBuildValue)(const char *, va_list);
+    const char *(*UnicodeAsUTF8)(PyObject *);
+    int (*BytesAsStringAndSize)(PyObject *, char **, ptrdiff_t *);
+    PyObject *(*BytesFromStringAndSize)(const char *, ptrdiff_t);
+    void (*DecRef)(PyObject *);
+    void (*IncRef)(PyObject *);
+    PyObject *(*ErrOccurred)(void);
+    void (*ErrFetch)(PyObject **, PyObject **, PyObject **);
+    void (*ErrClear)(void);
+    PyObject *(*ObjectStr)(PyObject *);
+} py;
+static int py_ready;           /* py filled and an interpreter running */
+static PyObject *py_boot_code; /* the compiled bootstrap below */
+static char py_origin[1200];   /* which Python, for messages */
+
+#ifdef _WIN32
+typedef HMODULE lib_t;
+static void *sym(lib_t h, const char *name) { return (void *)GetProcAddress(h, name); }
+#else
+typedef void *lib_t;
+static void *sym(lib_t h, const char *name) { return dlsym(h, name); }
+#endif
+
+/* Fill ``py`` from a library handle (or the process); 0 ok, else the missing name in err. */
+static int resolve_api(lib_t h, char *err, size_t errsize)
+{
+    struct { void **slot; const char *name; } t[] = {
+        {(void **)&py.IsInitialized, "Py_IsInitialized"},
+        {(void **)&py.InitializeEx, "Py_InitializeEx"},
+        {(void **)&py.SetProgramName, "Py_SetProgramName"},
+        {(void **)&py.DecodeLocale, "Py_DecodeLocale"},
+        {(void **)&py.EvalSaveThread, "PyEval_SaveThread"},
+        {(void **)&py.GILEnsure, "PyGILState_Ensure"},
+        {(void **)&py.GILRelease, "PyGILState_Release"},
+        {(void **)&py.GetVersion, "Py_GetVersion"},
+        {(void **)&py.CompileString, "Py_CompileString"},
+        {(void **)&py.EvalCode, "PyEval_EvalCode"},
+        {(void **)&py.DictNew, "PyDict_New"},
+        {(void **)&py.DictSetItemString, "PyDict_SetItemString"},
+        {(void **)&py.DictGetItemString, "PyDict_GetItemString"},
+        {(void **)&py.EvalGetBuiltins, "PyEval_GetBuiltins"},
+        {(void **)&py.CallObject, "PyObject_CallObject"},
+        {(void **)&py.VaBuildValue, "Py_VaBuildValue"},
+        {(void **)&py.UnicodeAsUTF8, "PyUnicode_AsUTF8"},
+        {(void **)&py.BytesAsStringAndSize, "PyBytes_AsStringAndSize"},
+        {(void **)&py.BytesFromStringAndSize, "PyBytes_FromStringAndSize"},
+        {(void **)&py.DecRef, "Py_DecRef"},
+        {(void **)&py.IncRef, "Py_IncRef"},
+        {(void **)&py.ErrOccurred, "PyErr_Occurred"},
+        {(void **)&py.ErrFetch, "PyErr_Fetch"},
+        {(void **)&py.ErrClear, "PyErr_Clear"},
+        {(void **)&py.ObjectStr, "PyObject_Str"},
+    };
+    for (size_t i = 0; i < sizeof t / sizeof t[0]; i++) {
+        *t[i].slot = sym(h, t[i].name);
+        if (!*t[i].slot) {
+            snprintf(err, errsize, "%s lacks %s", py_origin, t[i].name);
+            return -1;
+        }
+    }
+    return 0;
+}
+
+/* "3.12.1 (main, ...)" -> 12; -1 if not CPython 3.x */
+static int minor_of_version(const char *v)
+{
+    if (!v || v[0] != '3' || v[1] != '.') return -1;
+    return atoi(v + 2);
+}
+
+static int file_exists(const char *p)
+{
+#ifdef _WIN32
+    DWORD a = GetFileAttributesA(p);
+    return a != INVALID_FILE_ATTRIBUTES && !(a & FILE_ATTRIBUTE_DIRECTORY);
+#else
+    struct stat s;
+    return stat(p, &s) == 0 && S_ISREG(s.st_mode);
+#endif
+}
+
+/* Append "; text" to a report of what the search looked at. */
+static void note(char *seen, size_t size, const char *fmt, ...)
+{
+    size_t len = strlen(seen);
+    if (len + 4 >= size) return;
+    if (len) { strcat(seen, "; "); len += 2; }
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(seen + len, size - len, fmt, ap);
+    va_end(ap);
+}
+
+#ifndef _WIN32
+/* For a Python executable: its minor version and libpython (0), or a reason in seen (-1). */
+static int probe_exe(const char *exe, int *minor, char *lib, size_t libsize, char *seen, size_t seensize)
+{
+    char real[PATH_MAX];
+    if (access(exe, X_OK) != 0 || !realpath(exe, real)) {
+        note(seen, seensize, "%s: not an executable", exe);
+        return -1;
+    }
+    const char *base = strrchr(real, '/');
+    base = base ? base + 1 : real;
+    int m = -1;
+    if (strncmp(base, "python3.", 8) == 0) m = atoi(base + 8);
+    if (m < 0) { /* python3 itself, not a link to python3.X: a sibling python3.X that is it */
+        char dir[PATH_MAX], cand[PATH_MAX + 16], r2[PATH_MAX];
+        snprintf(dir, sizeof dir, "%.*s", (int)(base - real), real);
+        for (int k = PY_MAX_MINOR + 2; k >= 6 && m < 0; k--) {
+            snprintf(cand, sizeof cand, "%spython3.%d", dir, k);
+            if (realpath(cand, r2) && strcmp(r2, real) == 0) m = k;
+        }
+    }
+    if (m < 0) {
+        note(seen, seensize, "%s (-> %s): version unknown (not named python3.X)", exe, real);
+        return -1;
+    }
+    if (m < PY_MIN_MINOR || m > PY_MAX_MINOR) {
+        note(seen, seensize, "%s: Python 3.%d, not 3.%d-3.%d", exe, m, PY_MIN_MINOR, PY_MAX_MINOR);
+        return -1;
+    }
+    /* prefix = the folder above bin/; the standard library and libpython live under it */
+    char prefix[PATH_MAX];
+    snprintf(prefix, sizeof prefix, "%s", real);
+    for (int up = 0; up < 2; up++) {
+        char *s = strrchr(prefix, '/');
+        if (s) *s = 0;
+    }
+    char path[PATH_MAX + 64];
+    snprintf(path, sizeof path, "%s/lib/python3.%d/os.py", prefix, m);
+    if (!file_exists(path)) {
+        note(seen, seensize, "%s: Python 3.%d without its standard library (%s)", exe, m, path);
+        return -1;
+    }
+    const char *dirs[] = {"%s/lib", "%s/lib/x86_64-linux-gnu", "%s/lib64", "/usr/lib/x86_64-linux-gnu",
+                          "/usr/lib64", "/usr/lib", "/usr/local/lib"};
+    for (size_t i = 0; i < sizeof dirs / sizeof dirs[0]; i++) {
+        char d[PATH_MAX];
+        snprintf(d, sizeof d, dirs[i], prefix);
+        snprintf(lib, libsize, "%s/libpython3.%d.so.1.0", d, m);
+        if (file_exists(lib)) {
+            *minor = m;
+            return 0;
+        }
+    }
+    note(seen, seensize, "%s: Python 3.%d without a shared libpython3.%d.so.1.0 (a build without "
+         "--enable-shared)", exe, m, m);
+    return -1;
+}
+
+/* The first usable Python: MORPHSURF_FMU_PYTHON, else python3 (then python3.X) on PATH, else
+ * the usual locations. 0 with exe/lib/minor set, or -1 with err naming what was looked at. */
+static int find_python(char *exe, size_t exesize, char *lib, size_t libsize, int *minor, char *err, size_t errsize)
+{
+    char seen[3000] = "";
+    const char *env = getenv("MORPHSURF_FMU_PYTHON");
+    if (env && *env) {
+        snprintf(exe, exesize, "%s", env);
+        if (probe_exe(exe, minor, lib, libsize, seen, sizeof seen) == 0) return 0;
+        snprintf(err, errsize, "MORPHSURF_FMU_PYTHON does not name a usable Python (%s): point it at "
+                 "the python executable of a CPython 3.%d-3.%d with numpy", seen, PY_MIN_MINOR, PY_MAX_MINOR);
+        return -1;
+    }
+    char names[8][16];
+    int nn = 0;
+    snprintf(names[nn++], 16, "python3");
+    for (int k = PY_MAX_MINOR; k >= PY_MIN_MINOR; k--) snprintf(names[nn++], 16, "python3.%d", k);
+    const char *path = getenv("PATH");
+    char dirs[4096];
+    snprintf(dirs, sizeof dirs, "%s:/usr/local/bin:/usr/bin:/bin", path ? path : "");
+    for (int i = 0; i < nn; i++) {
+        char *save = NULL;
+        char work[4096];
+        snprintf(work, sizeof work, "%s", dirs);
+        for (char *d = strtok_r(work, ":", &save); d; d = strtok_r(NULL, ":", &save)) {
+            if (!*d) continue;
+            snprintf(exe, exesize, "%s/%s", d, names[i]);
+            if (access(exe, X_OK) != 0) continue;
+            if (probe_exe(exe, minor, lib, libsize, seen, sizeof seen) == 0) return 0;
+        }
+    }
+    snprintf(err, errsize, "no Python found: this FMU runs its model in CPython 3.%d-3.%d with numpy; "
+             "set MORPHSURF_FMU_PYTHON to that python executable, or put it on PATH as python3 "
+             "(looked at: %s)", PY_MIN_MINOR, PY_MAX_MINOR, seen[0] ? seen : "no python3 on PATH, "
+             "/usr/local/bin, /usr/bin or /bin");
+    return -1;
+}
+#else
+/* Windows: the python3X.dll beside the executable (or beside the home of its venv). */
+static int find_python(char *exe, size_t exesize, char *lib, size_t libsize, int *minor, char *err, size_t errsize)
+{
+    char seen[3000] = "";
+    const char *env = getenv("MORPHSURF_FMU_PYTHON");
+    if (env && *env) snprintf(exe, exesize, "%s", env);
+    else if (!SearchPathA(NULL, "python.exe", NULL, (DWORD)exesize, exe, NULL)) exe[0] = 0;
+    if (exe[0]) {
+        char dir[MAX_PATH];
+        snprintf(dir, sizeof dir, "%s", exe);
+        char *s = strrchr(dir, '\\');
+        if (!s) s = strrchr(dir, '/');
+        if (s) *s = 0;
+        char cfg[MAX_PATH + 32];
+        snprintf(cfg, sizeof cfg, "%s\\..\\pyvenv.cfg", dir);
+        FILE *f = fopen(cfg, "r");
+        if (f) { /* a venv: its python3X.dll is in the base installation ("home = ...") */
+            char line[1024];
+            while (fgets(line, sizeof line, f))
+                if (strncmp(line, "home", 4) == 0 && strchr(line, '=')) {
+                    char *v = strchr(line, '=') + 1;
+                    while (*v == ' ') v++;
+                    v[strcspn(v, "\r\n")] = 0;
+                    snprintf(dir, sizeof dir, "%s", v);
+                }
+            fclose(f);
+        }
+        for (int k = PY_MAX_MINOR; k >= PY_MIN_MINOR; k--) {
+            snprintf(lib, libsize, "%s\\python3%d.dll", dir, k);
+            if (file_exists(lib)) {
+                *minor = k;
+                return 0;
+            }
+        }
+        note(seen, sizeof seen, "%s: no python3%d.dll-python3%d.dll in %s", exe, PY_MIN_MINOR, PY_MAX_MINOR, dir);
+    }
+    snprintf(err, errsize, "no Python found: this FMU runs its model in CPython 3.%d-3.%d with numpy; "
+             "set MORPHSURF_FMU_PYTHON to that python.exe, or put it on PATH (looked at: %s)",
+             PY_MIN_MINOR, PY_MAX_MINOR, seen[0] ? seen : "no python.exe on PATH");
+    return -1;
+}
+#endif
+
+/* The interpreter of the process: the host's (a Python host) or one started here, once. */
+static int ensure_python(char *err, size_t errsize)
+{
+    int rc = 0;
+    lock();
+    if (py_ready) goto out;
+    /* 1. the host runs Python already (its symbols are in the process) */
+#ifdef _WIN32
+    HMODULE self = NULL;
+    for (int k = PY_MAX_MINOR; k >= PY_MIN_MINOR && !self; k--) {
+        char dll[32];
+        snprintf(dll, sizeof dll, "python3%d.dll", k);
+        self = GetModuleHandleA(dll);
+    }
+    lib_t proc = self;
+    int (*is_init)(void) = proc ? (int (*)(void))sym(proc, "Py_IsInitialized") : NULL;
+#else
+    lib_t proc = RTLD_DEFAULT; /* (void *)0: the global scope, the process's own symbols */
+    int (*is_init)(void) = (int (*)(void))sym(proc, "Py_IsInitialized");
+#endif
+    if (is_init && is_init()) {
+        snprintf(py_origin, sizeof py_origin, "the host's Python");
+        if ((rc = resolve_api(proc, err, errsize)) != 0) goto out;
+        int m = minor_of_version(py.GetVersion());
+        if (m < PY_MIN_MINOR || m > PY_MAX_MINOR) {
+            snprintf(err, errsize, "the host runs Python %.20s; this FMU needs CPython 3.%d-3.%d",
+                     py.GetVersion(), PY_MIN_MINOR, PY_MAX_MINOR);
+            rc = -1;
+            goto out;
+        }
+        snprintf(py_origin, sizeof py_origin, "the host's Python %.*s", (int)strcspn(py.GetVersion(), " "),
+                 py.GetVersion());
+        py_ready = 1;
+        goto out;
+    }
+    /* 2. find a Python installation, load its libpython with global symbols (extension
+     * modules such as numpy resolve Py* there) and start it */
+    char exe[2048], lib[2048];
+    int minor = 0;
+    if ((rc = find_python(exe, sizeof exe, lib, sizeof lib, &minor, err, errsize)) != 0) goto out;
+#ifdef _WIN32
+    lib_t h = LoadLibraryExA(lib, NULL, LOAD_WITH_ALTERED_SEARCH_PATH);
+    if (!h) {
+        snprintf(err, errsize, "cannot load %s (error %lu)", lib, (unsigned long)GetLastError());
+        rc = -1;
+        goto out;
+    }
+#else
+    lib_t h = dlopen(lib, RTLD_NOW | RTLD_GLOBAL | RTLD_NODELETE);
+    if (!h) {
+        snprintf(err, errsize, "cannot load %s (for %s): %s", lib, exe, dlerror());
+        rc = -1;
+        goto out;
+    }
+#endif
+    snprintf(py_origin, sizeof py_origin, "Python 3.%d at %s (%s)", minor, exe, lib);
+    if ((rc = resolve_api(h, err, errsize)) != 0) goto out;
+    if (minor_of_version(py.GetVersion()) != minor) {
+        snprintf(err, errsize, "%s reports version %.20s", py_origin, py.GetVersion());
+        rc = -1;
+        goto out;
+    }
+    if (!py.IsInitialized()) {
+        /* the executable's own path: Python finds its prefix and a venv's site-packages from it */
+        wchar_t *w = py.DecodeLocale(exe, NULL);
+        if (w) py.SetProgramName(w); /* kept: Python reads it for the life of the process */
+        py.InitializeEx(0);          /* 0: the host keeps its own signal handlers */
+        py.EvalSaveThread();         /* every FMI call takes the GIL with PyGILState_Ensure */
+    }
+    py_ready = 1;
+out:
+    unlock();
+    return rc;
+}
+
+/* The pending Python exception as one line, cleared; malloc'ed. GIL held. */
 static char *fetch_exception(void)
 {
     PyObject *type = NULL, *value = NULL, *tb = NULL;
-    PyErr_Fetch(&type, &value, &tb);
-    if (!type) return strdup("unknown Python error");
-    PyErr_NormalizeException(&type, &value, &tb);
+    py.ErrFetch(&type, &value, &tb);
     char *out = NULL;
-    PyObject *mod = PyImport_ImportModule("traceback");
-    if (mod) {
-        PyObject *lines = PyObject_CallMethod(mod, "format_exception", "OOO", type,
-                                              value ? value : Py_None, tb ? tb : Py_None);
-        if (lines) {
-            PyObject *sep = PyUnicode_FromString("");
-            if (sep) {
-                PyObject *joined = PyUnicode_Join(sep, lines);
-                if (joined) {
-                    const char *s = PyUnicode_AsUTF8(joined);
-                    if (s) out = strdup(s);
-                    Py_DECREF(joined);
-                }
-                Py_DECREF(sep);
-            }
-            Py_DECREF(lines);
-        }
-        Py_DECREF(mod);
-    }
-    PyErr_Clear(); /* anything raised while formatting */
-    if (!out) out = strdup("Python error (could not be formatted)");
-    Py_XDECREF(type);
-    Py_XDECREF(value);
-    Py_XDECREF(tb);
+    PyObject *s = value ? py.ObjectStr(value) : NULL;
+    const char *u = s ? py.UnicodeAsUTF8(s) : NULL;
+    out = strdup(u ? u : "unknown Python error");
+    if (s) py.DecRef(s);
+    py.ErrClear();
+    if (type) py.DecRef(type);
+    if (value) py.DecRef(value);
+    if (tb) py.DecRef(tb);
     return out;
 }
 
-/* Read "key=value" from resources/morphsurf_python.txt into out (empty if absent). */
+/* Loads the FMU's bundled package and entry module by file location (sys.path untouched) and
+ * instantiates its BlockRuntime. Every failure comes back as text naming what to provide. */
+static const char BOOT[] =
+    "def boot(resources, package, entry, guid, name, out):\n"
+    "    import sys\n"
+    "    who = 'Python %d.%d at %s' % (sys.version_info[0], sys.version_info[1], sys.executable or '?')\n"
+    "    try:\n"
+    "        import numpy\n"
+    "    except BaseException as e:\n"
+    "        return ('numpy cannot be imported in %s (%s: %s): install it there '\n"
+    "                '(python -m pip install numpy) or, in a host that is not Python, set '\n"
+    "                'MORPHSURF_FMU_PYTHON to a Python that has it' % (who, type(e).__name__, e))\n"
+    "    try:\n"
+    "        import importlib.util\n"
+    "        def load(mod_name, path, search=None):\n"
+    "            mod = sys.modules.get(mod_name)\n"
+    "            if mod is not None:\n"
+    "                return mod\n"
+    "            spec = importlib.util.spec_from_file_location(mod_name, path, submodule_search_locations=search)\n"
+    "            mod = importlib.util.module_from_spec(spec)\n"
+    "            sys.modules[mod_name] = mod\n"
+    "            try:\n"
+    "                spec.loader.exec_module(mod)\n"
+    "            except BaseException:\n"
+    "                for k in [k for k in sys.modules if k == mod_name or k.startswith(mod_name + '.')]:\n"
+    "                    del sys.modules[k]\n"
+    "                raise\n"
+    "            return mod\n"
+    "        pkg = resources + '/' + package\n"
+    "        load(package, pkg + '/__init__.py', [pkg])\n"
+    "        mod = load(entry, resources + '/' + entry + '.py')\n"
+    "        rt = mod.instantiate(guid, name)\n"
+    "        out['fmi'] = rt.fmi\n"
+    "        return rt.describe()\n"
+    "    except BaseException as e:\n"
+    "        import traceback\n"
+    "        tb = traceback.extract_tb(e.__traceback__)\n"
+    "        at = ' (at %s:%d)' % (tb[-1].filename, tb[-1].lineno) if tb else ''\n"
+    "        return 'the model code of this FMU does not run in %s: %s: %s%s' % (who, type(e).__name__, e, at)\n";
+
+/* Call fn(args) and hand back its str result (malloc'ed) or bytes (*blob, malloc'ed); NULL
+ * result text only when the call itself raised (then *msg is set). GIL held. */
+static char *call_text(PyObject *fn, char **blob, size_t *blob_size, const char *fmt, va_list ap)
+{
+    PyObject *args = py.VaBuildValue(fmt, ap);
+    if (!args) return NULL;
+    PyObject *res = py.CallObject(fn, args);
+    py.DecRef(args);
+    if (!res) return NULL;
+    char *out = NULL;
+    const char *s = py.UnicodeAsUTF8(res);
+    if (s) {
+        out = strdup(s);
+    } else if (blob) {
+        py.ErrClear();
+        char *p = NULL;
+        ptrdiff_t n = 0;
+        if (py.BytesAsStringAndSize(res, &p, &n) == 0 && (*blob = (char *)malloc(n ? (size_t)n : 1))) {
+            memcpy(*blob, p, (size_t)n);
+            *blob_size = (size_t)n;
+            out = strdup("");
+        }
+    } else {
+        py.ErrClear();
+        out = strdup("Ethe model answered neither text nor bytes");
+    }
+    py.DecRef(res);
+    return out;
+}
+
+/* fn(args) -> its str result (malloc'ed), NULL if it raised. GIL held. */
+static char *call_fn(PyObject *fn, const char *fmt, ...)
+{
+    va_list ap;
+    va_start(ap, fmt);
+    char *r = call_text(fn, NULL, NULL, fmt, ap);
+    va_end(ap);
+    return r;
+}
+
+/* rt.fmi(op, ...): 0 done, 1 refused (*msg), -1 failed in the model (*msg). GIL taken here. */
+static int rt_call(Inst *c, char **msg, char **blob, size_t *blob_size, const char *fmt, ...)
+{
+    int g = py.GILEnsure();
+    va_list ap;
+    va_start(ap, fmt);
+    char *r = call_text(c->fmi, blob, blob_size, fmt, ap);
+    va_end(ap);
+    int rc = 0;
+    if (!r) {
+        *msg = py.ErrOccurred() ? fetch_exception() : strdup("the model's answer could not be read");
+        rc = -1;
+    } else if (r[0] == 'R' || r[0] == 'E') {
+        *msg = strdup(r + 1);
+        rc = r[0] == 'R' ? 1 : -1;
+    }
+    free(r);
+    py.GILRelease(g);
+    return rc;
+}
+
+/* Enter the error state after a failure inside the model (its state may be half updated). */
+static fmi2Status fail(Inst *c, const char *what, const char *msg)
+{
+    c->state = ST_ERROR;
+    log_msg(c, fmi2Error, "%s failed: %s (the instance is now in error state: fmi2SetFMUstate, "
+            "fmi2Reset or fmi2FreeInstance)", what, msg);
+    return fmi2Error;
+}
+
+/* Read "key=value" from resources/morphsurf_fmu.txt into out (empty if absent). */
 static void read_setting(const char *resources, const char *key, char *out, size_t size)
 {
     out[0] = 0;
     char path[4096];
-    snprintf(path, sizeof path, "%s/morphsurf_python.txt", resources);
+    snprintf(path, sizeof path, "%s/morphsurf_fmu.txt", resources);
     FILE *f = fopen(path, "r");
     if (!f) return;
     char line[4096];
@@ -219,144 +660,19 @@ static void read_setting(const char *resources, const char *key, char *out, size
     fclose(f);
 }
 
-/* Make sure an interpreter runs. In a Python host it already does; in any other host this
- * initialises one (once per process) with the Python installation the FMU was built with. */
-static int ensure_python(const char *resources, char *err, size_t errsize)
-{
-    int rc = 0;
-    pthread_mutex_lock(&py_lock);
-    if (!Py_IsInitialized()) {
-        char exe[4096], lib[4096];
-        const char *env = getenv("MORPHSURF_FMU_PYTHON");
-        if (env && *env) snprintf(exe, sizeof exe, "%s", env);
-        else read_setting(resources, "executable", exe, sizeof exe);
-        read_setting(resources, "libpython", lib, sizeof lib);
-        /* Extension modules (numpy) resolve Py* symbols in the global scope: a host that
-         * loaded this library with RTLD_LOCAL has not put libpython there. RTLD_NODELETE
-         * keeps the interpreter mapped for the life of the process. */
-        if (lib[0] && !dlopen(lib, RTLD_NOW | RTLD_GLOBAL | RTLD_NODELETE)) {
-            snprintf(err, errsize, "cannot load %s: %s", lib, dlerror());
-            rc = -1;
-            goto out;
-        }
-        PyConfig config;
-        PyConfig_InitPythonConfig(&config);
-        config.install_signal_handlers = 0;
-        config.parse_argv = 0;
-        config.user_site_directory = 0;
-        PyStatus st = PyStatus_Ok();
-        if (exe[0]) st = PyConfig_SetBytesString(&config, &config.program_name, exe);
-        if (!PyStatus_Exception(st)) st = Py_InitializeFromConfig(&config);
-        PyConfig_Clear(&config);
-        if (PyStatus_Exception(st)) {
-            snprintf(err, errsize, "cannot initialise Python (%s): %s", exe,
-                     st.err_msg ? st.err_msg : "unknown error");
-            rc = -1;
-            goto out;
-        }
-        PyEval_SaveThread(); /* every FMI call takes the GIL with PyGILState_Ensure */
-    }
-out:
-    pthread_mutex_unlock(&py_lock);
-    return rc;
-}
-
-/* Call rt.<method>(args...): returns the result (new reference) or NULL with *msg set
- * (the formatted exception). The GIL must be held. */
-static PyObject *call_rt(Inst *c, const char *method, const char *fmt, char **msg, ...)
-{
-    PyObject *fn = PyObject_GetAttrString(c->rt, method);
-    if (!fn) {
-        *msg = fetch_exception();
-        return NULL;
-    }
-    PyObject *args;
-    va_list ap;
-    va_start(ap, msg);
-    args = fmt ? Py_VaBuildValue(fmt, ap) : PyTuple_New(0);
-    va_end(ap);
-    if (args && !PyTuple_Check(args)) {
-        PyObject *t = PyTuple_Pack(1, args);
-        Py_DECREF(args);
-        args = t;
-    }
-    PyObject *res = NULL;
-    if (args) {
-        res = PyObject_Call(fn, args, NULL);
-        Py_DECREF(args);
-    }
-    Py_DECREF(fn);
-    if (!res) *msg = fetch_exception();
-    return res;
-}
-
-/* A runtime method that returns None (success) or a str (refused, nothing changed).
- * Returns 0 ok, 1 refused (*msg set), -1 exception (*msg set). GIL held. */
-static int call_checked(Inst *c, const char *method, char **msg, const char *fmt, ...)
-{
-    PyObject *fn = PyObject_GetAttrString(c->rt, method);
-    if (!fn) {
-        *msg = fetch_exception();
-        return -1;
-    }
-    va_list ap;
-    va_start(ap, fmt);
-    PyObject *args = fmt ? Py_VaBuildValue(fmt, ap) : PyTuple_New(0);
-    va_end(ap);
-    if (args && !PyTuple_Check(args)) {
-        PyObject *t = PyTuple_Pack(1, args);
-        Py_DECREF(args);
-        args = t;
-    }
-    PyObject *res = NULL;
-    if (args) {
-        res = PyObject_Call(fn, args, NULL);
-        Py_DECREF(args);
-    }
-    Py_DECREF(fn);
-    if (!res) {
-        *msg = fetch_exception();
-        return -1;
-    }
-    int rc = 0;
-    if (PyUnicode_Check(res)) {
-        const char *s = PyUnicode_AsUTF8(res);
-        *msg = strdup(s ? s : "refused");
-        PyErr_Clear();
-        rc = 1;
-    }
-    Py_DECREF(res);
-    return rc;
-}
-
-/* Enter the error state after a failure inside the model (its state may be half updated). */
-static fmi2Status fail(Inst *c, const char *what, const char *msg)
-{
-    c->state = ST_ERROR;
-    log_msg(c, fmi2Error, "%s failed: %s (the instance is now in error state: fmi2SetFMUstate, "
-            "fmi2Reset or fmi2FreeInstance)", what, msg);
-    return fmi2Error;
-}
-
 /* ---- helpers ----------------------------------------------------------------------------- */
 static Inst *as_inst(fmi2Component c) { return (Inst *)c; }
 
 static int var_kind(Inst *c, size_t k) { return c->meta[k] & 3; }
 static int var_is_int(Inst *c, size_t k) { return (c->meta[k] >> 2) & 1; }
 
-/* The variable's name for messages (from the runtime; "vr N" if unavailable). GIL not held. */
+/* The variable's name for messages (from the runtime; "value reference N" if unavailable). */
 static void var_name(Inst *c, size_t k, char *out, size_t size)
 {
     snprintf(out, size, "value reference %zu", k);
-    PyGILState_STATE g = PyGILState_Ensure();
-    PyObject *r = PyObject_CallMethod(c->rt, "name", "n", (Py_ssize_t)k);
-    if (r) {
-        const char *s = PyUnicode_Check(r) ? PyUnicode_AsUTF8(r) : NULL;
-        if (s) snprintf(out, size, "%s", s);
-        Py_DECREF(r);
-    }
-    PyErr_Clear();
-    PyGILState_Release(g);
+    char *msg = NULL;
+    if (rt_call(c, &msg, NULL, NULL, "(sn)", "name", (ptrdiff_t)k) == 1 && msg) snprintf(out, size, "%s", msg);
+    free(msg);
 }
 
 static const char *kind_word(int kind)
@@ -414,9 +730,7 @@ static fmi2Status refresh_initial_outputs(Inst *c, const char *fn)
 {
     if (c->state != ST_INIT || !c->dirty) return fmi2OK;
     char *msg = NULL;
-    PyGILState_STATE g = PyGILState_Ensure();
-    int rc = call_checked(c, "preview", &msg, "(d)", c->t0);
-    PyGILState_Release(g);
+    int rc = rt_call(c, &msg, NULL, NULL, "(sd)", "preview", c->t0);
     if (rc == 0) {
         c->dirty = 0;
         return fmi2OK;
@@ -443,19 +757,37 @@ EXPORT fmi2Status fmi2SetDebugLogging(fmi2Component comp, fmi2Boolean loggingOn,
 static void destroy(Inst *c)
 {
     if (!c) return;
-    if (c->rt || c->array) {
-        PyGILState_STATE g = PyGILState_Ensure();
-        if (c->buf) PyBuffer_Release(&c->view);
-        Py_XDECREF(c->array);
-        Py_XDECREF(c->rt);
-        PyGILState_Release(g);
+    if (c->fmi) {
+        int g = py.GILEnsure();
+        py.DecRef(c->fmi);
+        py.GILRelease(g);
     }
-    free(c->meta);
-    free(c->limit);
-    free(c->err_state_reason);
     free(c->name);
     fmi2CallbackFunctions cb = c->cb;
     free_mem(&cb, c);
+}
+
+/* The resource location (a file URI, file:///path or file:/path, or a plain path) as a path. */
+static void resource_path(const char *loc, char *res, size_t size)
+{
+    if (strncmp(loc, "file://", 7) == 0) loc += 7;
+    else if (strncmp(loc, "file:", 5) == 0) loc += 5;
+    if (strncmp(loc, "localhost/", 10) == 0) loc += 9;
+#ifdef _WIN32
+    if (loc[0] == '/' && loc[1] && loc[2] == ':') loc++; /* file:///C:/... */
+#endif
+    size_t j = 0;
+    for (size_t i = 0; loc[i] && j < size - 1; i++) {
+        if (loc[i] == '%' && loc[i + 1] && loc[i + 2]) {
+            char hex[3] = {loc[i + 1], loc[i + 2], 0};
+            res[j++] = (char)strtol(hex, NULL, 16);
+            i += 2;
+        } else {
+            res[j++] = loc[i];
+        }
+    }
+    res[j] = 0;
+    while (j > 1 && (res[j - 1] == '/' || res[j - 1] == '\\')) res[--j] = 0;
 }
 
 EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
@@ -466,13 +798,6 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
     (void)visible;
     const char *name = instanceName ? instanceName : "";
     if (!functions) return NULL;
-    if (fmuType != fmi2CoSimulation) {
-        fmi2CallbackFunctions cb = *functions;
-        if (cb.logger)
-            cb.logger(cb.componentEnvironment, name, fmi2Error, "logStatusError",
-                      "fmi2Instantiate: this FMU supports co-simulation only");
-        return NULL;
-    }
     Inst *c = (Inst *)alloc_mem(functions, 1, sizeof(Inst));
     if (!c) return NULL;
     memset(c, 0, sizeof *c);
@@ -480,111 +805,78 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
     c->logging_on = loggingOn != 0;
     c->name = strdup(name);
     c->state = ST_INSTANTIATED;
-
-    /* resources location: a file URI (file:///path or file:/path) or a plain path */
-    char res[4096];
-    const char *loc = fmuResourceLocation ? fmuResourceLocation : "";
-    if (strncmp(loc, "file://", 7) == 0) loc += 7;
-    else if (strncmp(loc, "file:", 5) == 0) loc += 5;
-    if (strncmp(loc, "localhost/", 10) == 0) loc += 9;
-    /* percent-decoding of the URI */
-    size_t j = 0;
-    for (size_t i = 0; loc[i] && j < sizeof res - 1; i++) {
-        if (loc[i] == '%' && loc[i + 1] && loc[i + 2]) {
-            char hex[3] = {loc[i + 1], loc[i + 2], 0};
-            res[j++] = (char)strtol(hex, NULL, 16);
-            i += 2;
-        } else {
-            res[j++] = loc[i];
-        }
+    if (fmuType != fmi2CoSimulation) {
+        refuse(c, "fmi2Instantiate: this FMU supports co-simulation only");
+        destroy(c);
+        return NULL;
     }
-    res[j] = 0;
-    while (j > 1 && res[j - 1] == '/') res[--j] = 0;
+    char res[4096];
+    resource_path(fmuResourceLocation ? fmuResourceLocation : "", res, sizeof res);
     if (!res[0]) {
         refuse(c, "fmi2Instantiate: no resource location given");
         destroy(c);
         return NULL;
     }
-
-    char err[4600];
-    if (ensure_python(res, err, sizeof err) != 0) {
+    char entry[512], package[512];
+    read_setting(res, "entry", entry, sizeof entry);
+    read_setting(res, "package", package, sizeof package);
+    read_setting(res, "guid", c->guid, sizeof c->guid);
+    if (!entry[0] || !package[0]) {
+        refuse(c, "fmi2Instantiate: %s/morphsurf_fmu.txt is missing or names no entry module and package "
+               "(is the resource location this FMU's resources folder?)", res);
+        destroy(c);
+        return NULL;
+    }
+    if (c->guid[0] && fmuGUID && strcmp(c->guid, fmuGUID) != 0) {
+        refuse(c, "fmi2Instantiate: GUID %s does not match this FMU's %s", fmuGUID, c->guid);
+        destroy(c);
+        return NULL;
+    }
+    char err[6000];
+    if (ensure_python(err, sizeof err) != 0) {
         refuse(c, "fmi2Instantiate: %s", err);
         destroy(c);
         return NULL;
     }
-
-    char module[512], guid[256];
-    read_setting(res, "module", module, sizeof module);
-    read_setting(res, "guid", guid, sizeof guid);
-    if (!module[0]) {
-        refuse(c, "fmi2Instantiate: %s/morphsurf_python.txt names no module", res);
-        destroy(c);
-        return NULL;
-    }
-    if (guid[0] && fmuGUID && strcmp(guid, fmuGUID) != 0) {
-        refuse(c, "fmi2Instantiate: GUID %s does not match this FMU's %s", fmuGUID, guid);
-        destroy(c);
-        return NULL;
-    }
-
     char *msg = NULL;
     int ok = 0;
-    PyGILState_STATE g = PyGILState_Ensure();
+    int g = py.GILEnsure();
     do {
-        /* the resources directory on sys.path (once), then module.instantiate(guid) */
-        PyObject *sys_path = PySys_GetObject("path"); /* borrowed */
-        PyObject *dir = PyUnicode_FromString(res);
-        if (!sys_path || !dir) { Py_XDECREF(dir); msg = fetch_exception(); break; }
-        int has = PySequence_Contains(sys_path, dir);
-        if (has == 0 && PyList_Insert(sys_path, 0, dir) != 0) has = -1;
-        Py_DECREF(dir);
-        if (has < 0) { msg = fetch_exception(); break; }
-        PyObject *mod = PyImport_ImportModule(module);
-        if (!mod) { msg = fetch_exception(); break; }
-        c->rt = PyObject_CallMethod(mod, "instantiate", "ss", fmuGUID ? fmuGUID : "", name);
-        Py_DECREF(mod);
-        if (!c->rt) { msg = fetch_exception(); break; }
-        if (PyUnicode_Check(c->rt)) { /* refused (wrong GUID) */
-            const char *s = PyUnicode_AsUTF8(c->rt);
-            msg = strdup(s ? s : "refused");
-            PyErr_Clear();
-            break;
+        if (!py_boot_code) { /* compiled once per process; the GIL serialises this */
+            py_boot_code = py.CompileString(BOOT, "<morphsurf fmi2_layer boot>", Py_file_input);
+            if (!py_boot_code) { msg = fetch_exception(); break; }
         }
-        c->array = PyObject_GetAttrString(c->rt, "buf");
-        if (!c->array) { msg = fetch_exception(); break; }
-        if (PyObject_GetBuffer(c->array, &c->view, PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
-            msg = fetch_exception();
-            break;
+        PyObject *globals = py.DictNew();
+        PyObject *out = py.DictNew();
+        PyObject *r = NULL;
+        if (globals && out && py.DictSetItemString(globals, "__builtins__", py.EvalGetBuiltins()) == 0)
+            r = py.EvalCode(py_boot_code, globals, globals);
+        PyObject *boot = r ? py.DictGetItemString(globals, "boot") : NULL; /* borrowed */
+        char *text = boot ? call_fn(boot, "(sssssO)", res, package, entry, fmuGUID ? fmuGUID : "", name, out) : NULL;
+        if (!text) msg = py.ErrOccurred() ? fetch_exception() : strdup("the FMU's bootstrap did not run");
+        if (r) py.DecRef(r);
+        unsigned long long addr[3] = {0, 0, 0};
+        size_t n = 0;
+        if (text && sscanf(text, "OK %llu %zu %llu %llu", &addr[0], &n, &addr[1], &addr[2]) == 4) {
+            c->fmi = py.DictGetItemString(out, "fmi");
+            if (c->fmi) {
+                py.IncRef(c->fmi);
+                c->buf = (double *)(uintptr_t)addr[0];
+                c->n = n;
+                c->meta = (const unsigned char *)(uintptr_t)addr[1];
+                c->limit = (const double *)(uintptr_t)addr[2];
+                ok = 1;
+            } else {
+                msg = strdup("the FMU's bootstrap returned no runtime");
+            }
+        } else if (text) {
+            msg = strdup(text);
         }
-        if (c->view.itemsize != sizeof(double) || !c->view.format || strcmp(c->view.format, "d") != 0) {
-            PyBuffer_Release(&c->view);
-            msg = strdup("runtime buffer is not float64");
-            break;
-        }
-        c->buf = (double *)c->view.buf;
-        c->n = (size_t)(c->view.len / (Py_ssize_t)sizeof(double));
-        PyObject *meta = PyObject_GetAttrString(c->rt, "meta");
-        PyObject *limit = meta ? PyObject_GetAttrString(c->rt, "limit") : NULL;
-        if (!meta || !limit || !PyBytes_Check(meta) || !PyBytes_Check(limit)
-            || (size_t)PyBytes_Size(meta) != c->n || (size_t)PyBytes_Size(limit) != c->n * sizeof(double)) {
-            Py_XDECREF(meta);
-            Py_XDECREF(limit);
-            msg = PyErr_Occurred() ? fetch_exception() : strdup("runtime meta/limit do not match the buffer");
-            break;
-        }
-        c->meta = (unsigned char *)malloc(c->n ? c->n : 1);
-        c->limit = (double *)malloc((c->n ? c->n : 1) * sizeof(double));
-        if (c->meta && c->limit) {
-            memcpy(c->meta, PyBytes_AsString(meta), c->n);
-            memcpy(c->limit, PyBytes_AsString(limit), c->n * sizeof(double));
-            ok = 1;
-        } else {
-            msg = strdup("out of memory");
-        }
-        Py_DECREF(meta);
-        Py_DECREF(limit);
+        free(text);
+        if (globals) py.DecRef(globals);
+        if (out) py.DecRef(out);
     } while (0);
-    PyGILState_Release(g);
+    py.GILRelease(g);
     if (!ok) {
         refuse(c, "fmi2Instantiate: %s", msg ? msg : "failed");
         free(msg);
@@ -636,9 +928,7 @@ EXPORT fmi2Status fmi2ExitInitializationMode(fmi2Component comp)
         return refuse(c, "fmi2ExitInitializationMode: not allowed in %s (call fmi2EnterInitializationMode first)",
                       STATE_NAME[c->state]);
     char *msg = NULL;
-    PyGILState_STATE g = PyGILState_Ensure();
-    int rc = call_checked(c, "initialize", &msg, "(d)", c->t0);
-    PyGILState_Release(g);
+    int rc = rt_call(c, &msg, NULL, NULL, "(sd)", "initialize", c->t0);
     if (rc != 0) {
         /* initialize works on a copy and commits only on success: nothing changed */
         fmi2Status s = refuse(c, "fmi2ExitInitializationMode: %s (still in initialization mode)", msg ? msg : "");
@@ -666,9 +956,7 @@ EXPORT fmi2Status fmi2Reset(fmi2Component comp)
     Inst *c = as_inst(comp);
     if (!c) return fmi2Error;
     char *msg = NULL;
-    PyGILState_STATE g = PyGILState_Ensure();
-    int rc = call_checked(c, "reset", &msg, NULL);
-    PyGILState_Release(g);
+    int rc = rt_call(c, &msg, NULL, NULL, "(s)", "reset");
     if (rc != 0) {
         fmi2Status s = fail(c, "fmi2Reset", msg ? msg : "");
         free(msg);
@@ -794,6 +1082,10 @@ EXPORT fmi2Status fmi2SetString(fmi2Component comp, const fmi2ValueReference vr[
 }
 
 /* ---- FMU state: the C state machine, the clock and the runtime's state bytes ------------- */
+/* A state holds plain data only: this header (GUID, size, version, the state machine and the
+ * clock, all checked when it is given back) and the runtime's bytes (the value buffer and
+ * the block's named float64/int64/bool arrays, checked by runtime.py before anything is
+ * restored). Nothing in it is ever executed. */
 EXPORT fmi2Status fmi2GetFMUstate(fmi2Component comp, fmi2FMUstate *FMUstate)
 {
     Inst *c = as_inst(comp);
@@ -801,27 +1093,13 @@ EXPORT fmi2Status fmi2GetFMUstate(fmi2Component comp, fmi2FMUstate *FMUstate)
     if (!FMUstate) return refuse(c, "fmi2GetFMUstate: NULL state pointer");
     if (c->state == ST_ERROR)
         return refuse(c, "fmi2GetFMUstate: not allowed in error state");
-    char *msg = NULL;
-    PyGILState_STATE g = PyGILState_Ensure();
-    PyObject *bytes = call_rt(c, "get_state", NULL, &msg);
-    int ok = 0;
+    char *msg = NULL, *blob = NULL;
     size_t size = 0;
-    char *blob = NULL;
-    if (bytes && PyBytes_Check(bytes)) {
-        size = (size_t)PyBytes_Size(bytes);
-        blob = (char *)malloc(size ? size : 1);
-        if (blob) {
-            memcpy(blob, PyBytes_AsString(bytes), size);
-            ok = 1;
-        }
-    } else if (bytes && !msg) {
-        msg = strdup("get_state did not return bytes");
-    }
-    Py_XDECREF(bytes);
-    PyGILState_Release(g);
-    if (!ok) {
-        fmi2Status s = refuse(c, "fmi2GetFMUstate: %s", msg ? msg : "out of memory");
+    int rc = rt_call(c, &msg, &blob, &size, "(s)", "get_state");
+    if (rc != 0 || !blob) {
+        fmi2Status s = refuse(c, "fmi2GetFMUstate: %s", msg ? msg : "the model gave no state");
         free(msg);
+        free(blob);
         return s;
     }
     State *st = (State *)*FMUstate;
@@ -840,10 +1118,23 @@ EXPORT fmi2Status fmi2GetFMUstate(fmi2Component comp, fmi2FMUstate *FMUstate)
     st->dirty = c->dirty;
     st->t = c->t;
     st->t0 = c->t0;
+    memcpy(st->guid, c->guid, sizeof st->guid);
     st->blob = blob;
     st->blob_size = size;
     *FMUstate = st;
     return fmi2OK;
+}
+
+/* Why a state (from the host's memory or deserialised) is not one of this FMU's; NULL if it is. */
+static const char *state_mismatch(Inst *c, const State *st)
+{
+    if (!st || st->magic != STATE_MAGIC) return "not a state of this FMU";
+    if (st->n != c->n) return "a state of an FMU with another number of variables";
+    if (strncmp(st->guid, c->guid, sizeof st->guid) != 0) return "a state of an FMU with another GUID";
+    if (st->state < ST_INSTANTIATED || st->state > ST_TERMINATED || (st->dirty != 0 && st->dirty != 1))
+        return "a state with an unknown FMI state";
+    if (!isfinite(st->t) || !isfinite(st->t0) || st->t < st->t0) return "a state with a clock that is not finite";
+    return NULL;
 }
 
 EXPORT fmi2Status fmi2SetFMUstate(fmi2Component comp, fmi2FMUstate FMUstate)
@@ -851,14 +1142,19 @@ EXPORT fmi2Status fmi2SetFMUstate(fmi2Component comp, fmi2FMUstate FMUstate)
     Inst *c = as_inst(comp);
     if (!c) return fmi2Error;
     State *st = (State *)FMUstate;
-    if (!st || st->magic != STATE_MAGIC || st->n != c->n)
-        return refuse(c, "fmi2SetFMUstate: not a state of this FMU");
+    const char *why = state_mismatch(c, st);
+    if (why) return refuse(c, "fmi2SetFMUstate: %s", why);
     char *msg = NULL;
-    PyGILState_STATE g = PyGILState_Ensure();
-    int rc = call_checked(c, "set_state", &msg, "(y#)", st->blob, (Py_ssize_t)st->blob_size);
-    PyGILState_Release(g);
+    int g = py.GILEnsure();
+    PyObject *bytes = py.BytesFromStringAndSize(st->blob, (ptrdiff_t)st->blob_size);
+    py.GILRelease(g);
+    if (!bytes) return refuse(c, "fmi2SetFMUstate: out of memory");
+    int rc = rt_call(c, &msg, NULL, NULL, "(sOd)", "set_state", bytes, st->t0);
+    g = py.GILEnsure();
+    py.DecRef(bytes);
+    py.GILRelease(g);
     if (rc != 0) {
-        /* set_state validates before it changes anything */
+        /* set_state checks everything before it changes anything */
         fmi2Status s = refuse(c, "fmi2SetFMUstate: %s", msg ? msg : "");
         free(msg);
         return s;
@@ -884,8 +1180,9 @@ EXPORT fmi2Status fmi2FreeFMUstate(fmi2Component comp, fmi2FMUstate *FMUstate)
     return fmi2OK;
 }
 
-/* serialised form: magic, n, state, dirty, t, t0, blob size, blob (host byte order) */
-#define SER_HEADER (4 + 4 + 4 + 4 + 8 + 8 + 8)
+/* serialised form (little-endian hosts' byte order): magic, version, n, state, dirty, 4 bytes
+ * reserved, GUID (64 bytes, NUL-padded), t, t0, size of the runtime's bytes, those bytes */
+#define SER_HEADER (6 * 4 + 64 + 3 * 8)
 
 EXPORT fmi2Status fmi2SerializedFMUstateSize(fmi2Component comp, fmi2FMUstate FMUstate, size_t *size)
 {
@@ -907,11 +1204,15 @@ EXPORT fmi2Status fmi2SerializeFMUstate(fmi2Component comp, fmi2FMUstate FMUstat
     if (!serializedState || size < SER_HEADER + st->blob_size)
         return refuse(c, "fmi2SerializeFMUstate: buffer of %zu bytes, %zu needed", size, SER_HEADER + st->blob_size);
     char *p = serializedState;
+    uint32_t version = STATE_VERSION, reserved = 0;
     uint64_t bs = st->blob_size;
     memcpy(p, &st->magic, 4); p += 4;
+    memcpy(p, &version, 4); p += 4;
     memcpy(p, &st->n, 4); p += 4;
     memcpy(p, &st->state, 4); p += 4;
     memcpy(p, &st->dirty, 4); p += 4;
+    memcpy(p, &reserved, 4); p += 4;
+    memcpy(p, st->guid, 64); p += 64;
     memcpy(p, &st->t, 8); p += 8;
     memcpy(p, &st->t0, 8); p += 8;
     memcpy(p, &bs, 8); p += 8;
@@ -927,18 +1228,25 @@ EXPORT fmi2Status fmi2DeSerializeFMUstate(fmi2Component comp, const fmi2Byte ser
     if (!serializedState || !FMUstate || size < SER_HEADER)
         return refuse(c, "fmi2DeSerializeFMUstate: %zu bytes is not a serialised state of this FMU", size);
     State tmp;
+    memset(&tmp, 0, sizeof tmp);
     const char *p = serializedState;
+    uint32_t version;
     uint64_t bs;
     memcpy(&tmp.magic, p, 4); p += 4;
+    memcpy(&version, p, 4); p += 4;
     memcpy(&tmp.n, p, 4); p += 4;
     memcpy(&tmp.state, p, 4); p += 4;
     memcpy(&tmp.dirty, p, 4); p += 4;
+    p += 4;
+    memcpy(tmp.guid, p, 64); p += 64;
+    tmp.guid[63] = 0;
     memcpy(&tmp.t, p, 8); p += 8;
     memcpy(&tmp.t0, p, 8); p += 8;
     memcpy(&bs, p, 8); p += 8;
-    if (tmp.magic != STATE_MAGIC || tmp.n != c->n || bs != size - SER_HEADER
-        || tmp.state < ST_INSTANTIATED || tmp.state > ST_TERMINATED)
-        return refuse(c, "fmi2DeSerializeFMUstate: %zu bytes is not a serialised state of this FMU", size);
+    const char *why = version != STATE_VERSION ? "a state of another format version"
+                      : bs != size - SER_HEADER ? "its size does not match its header"
+                      : state_mismatch(c, &tmp);
+    if (why) return refuse(c, "fmi2DeSerializeFMUstate: %zu bytes: %s (refused)", size, why);
     State *st = (State *)alloc_mem(&c->cb, 1, sizeof(State));
     char *blob = (char *)malloc(bs ? bs : 1);
     if (!st || !blob) {
@@ -1001,9 +1309,7 @@ EXPORT fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPo
     if (!isfinite(t + h))
         return refuse(c, "fmi2DoStep: t + h = %s is not finite", num(t + h));
     char *msg = NULL;
-    PyGILState_STATE g = PyGILState_Ensure();
-    int rc = call_checked(c, "step", &msg, "(dd)", t, h);
-    PyGILState_Release(g);
+    int rc = rt_call(c, &msg, NULL, NULL, "(sdd)", "step", t, h);
     if (rc == 1) {
         fmi2Status s = refuse(c, "fmi2DoStep at t = %s: %s (step refused, clock kept)", num(t), msg);
         free(msg);

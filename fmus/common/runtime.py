@@ -1,53 +1,88 @@
 """Run-time side of the FMUs' own FMI 2.0 binary (fmi2_layer.c): one BlockRuntime per instance.
 
-The C layer reads and writes ``buf`` directly (index = value reference) and calls the methods
-below only for initialisation, steps, reset and the FMU state. A method returns None on
-success or a message when it refuses (and then has changed nothing); an exception means the
-model failed half-way, and the C layer puts the instance in its error state.
+The C layer reads and writes ``buf`` directly (index = value reference) and calls one Python
+function per instance, :meth:`BlockRuntime.fmi`, for initialisation, steps, reset and the FMU
+state. ``fmi`` never raises: it answers ``""`` (done), ``"R<message>"`` (refused, nothing
+changed) or ``"E<message>"`` (the model failed half-way: the C layer enters its error state),
+and ``get_state`` answers the state's bytes. A state is plain data (never pickle): the value
+buffer and the block's declared state arrays, each checked before anything is restored.
 """
 from __future__ import annotations
 
-import pickle
+import struct
 import sys
+import traceback
 
 import numpy as np
 
 from .block import Block
 
-__all__ = ["BlockRuntime"]
+__all__ = ["BlockRuntime", "STATE_FORMAT"]
 
 _CAUSALITY = {"parameter": 0, "input": 1, "output": 2}
+#: version of the serialised state's Python part (the C header carries its own)
+STATE_FORMAT = 1
+_HEAD = struct.Struct("<4sIII")          # magic, format, initialised, number of arrays
+_ENTRY = struct.Struct("<24scQ")         # name, dtype char, element count
+_DTYPES = {"d": np.float64, "q": np.int64, "?": np.bool_}
+_CODES = {np.dtype(v): k.encode() for k, v in _DTYPES.items()}
 
 
 class BlockRuntime:
     """A :class:`~.block.Block` with its value buffer, as the FMI layer drives it."""
 
     def __init__(self, block_cls: type[Block], structure: dict):
+        self._cls, self._structure = block_cls, structure
         self.block = block = block_cls(structure)
+        self.initialized = False
         self.buf = np.ascontiguousarray(block.start_values(), dtype=np.float64)
         self._start = self.buf.copy()
         n = len(block.vars)
         self._names = [v.name for v in block.vars]
-        meta = bytearray(n)
+        meta = np.zeros(n, dtype=np.uint8)
         limit = np.full(n, sys.float_info.max)
         for k, v in enumerate(block.vars):
             meta[k] = _CAUSALITY[v.causality] | (4 if v.kind == "integer" else 0)
-            if v.causality == "input":
+            if v.limit is not None:
+                limit[k] = v.limit
+            elif v.causality == "input":
                 limit[k] = block.input_limit
         #: per variable: causality code | 4 if Integer (read once by the C layer)
-        self.meta = bytes(meta)
-        #: per variable: the largest |value| fmi2SetReal accepts (float64 bytes)
-        self.limit = limit.tobytes()
+        self.meta = meta
+        #: per variable: the largest |value| fmi2SetReal accepts
+        self.limit = limit
         self._outputs = block.indices("output")
         o = self._outputs
         # the blocks declare their outputs last: a slice view checks them without a copy
         self._out_view = (slice(int(o[0]), int(o[-1]) + 1)
                           if o.size and np.array_equal(o, np.arange(o[0], o[-1] + 1)) else o)
-        # attributes that exist after construction describe the structure, not the state
-        self._static = frozenset(block.__dict__)
+
+    def describe(self) -> str:
+        """What the C layer reads once: addresses and size of the buffer, meta and limits."""
+        addr = [a.__array_interface__["data"][0] for a in (self.buf, self.meta, self.limit)]
+        return f"OK {addr[0]} {self.buf.size} {addr[1]} {addr[2]}"
 
     def name(self, k: int) -> str:
         return self._names[k]
+
+    # --- the one entry point of the C layer -----------------------------------------------
+    def fmi(self, op: str, *args):
+        """Run ``op`` (a method below); never raises (see the module docstring)."""
+        try:
+            out = getattr(self, "_op_" + op)(*args)
+        except BaseException as e:  # KeyboardInterrupt too: nothing may cross into C
+            text = "".join(traceback.format_exception_only(type(e), e)).strip()
+            tb = traceback.extract_tb(e.__traceback__)
+            where = f" (at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno})" if tb else ""
+            return "E" + text + where
+        if out is None:
+            return ""
+        if isinstance(out, bytes):
+            return out
+        return ("R" + out) if out else ""
+
+    def _op_name(self, k):
+        return self._names[int(k)]  # travels as a "refusal" text: "R" + the name
 
     # --- life cycle ----------------------------------------------------------------------
     def _initialized_copy(self, t0: float):
@@ -63,7 +98,7 @@ class BlockRuntime:
             return None, f"output {self._names[k]} = {float(work[k])!r} is not finite at initialisation"
         return work, None
 
-    def preview(self, t0: float):
+    def _op_preview(self, t0: float):
         """Initialization mode: compute the initial outputs from the values set so far."""
         work, why = self._initialized_copy(t0)
         if why is not None:
@@ -71,14 +106,15 @@ class BlockRuntime:
         self.buf[self._outputs] = work[self._outputs]
         return None
 
-    def initialize(self, t0: float):
+    def _op_initialize(self, t0: float):
         work, why = self._initialized_copy(t0)
         if why is not None:
             return why
+        self.initialized = True
         self.buf[:] = work
         return None
 
-    def step(self, t: float, h: float):
+    def _op_step(self, t: float, h: float):
         try:
             self.block.check_inputs(self.buf)
         except ValueError as e:
@@ -90,26 +126,78 @@ class BlockRuntime:
             raise FloatingPointError(f"output {self._names[k]} = {float(self.buf[k])!r} is not finite")
         return None
 
-    def reset(self):
+    def _op_reset(self):
         self.buf[:] = self._start
-        for key in [k for k in self.block.__dict__ if k not in self._static]:
-            delattr(self.block, key)
+        self.block, self.initialized = self._cls(self._structure), False
         return None
 
-    # --- FMU state: the buffer and the block's attributes set since construction ----------
-    def get_state(self) -> bytes:
-        dyn = {k: v for k, v in self.block.__dict__.items() if k not in self._static}
-        return pickle.dumps((self.buf.copy(), dyn), protocol=pickle.HIGHEST_PROTOCOL)
+    # --- FMU state: the buffer and the block's declared state arrays, as plain bytes ------
+    def _op_get_state(self):
+        arrays = self.block.state_arrays() if self.initialized else {}
+        parts = [_HEAD.pack(b"MSPY", STATE_FORMAT, int(self.initialized), len(arrays)),
+                 self.buf.tobytes()]
+        for name, a in arrays.items():
+            a = np.ascontiguousarray(a)
+            parts.append(_ENTRY.pack(name.encode(), _CODES[a.dtype], a.size))
+            parts.append(a.tobytes())
+        return b"".join(parts)
 
-    def set_state(self, blob: bytes):
+    def _op_set_state(self, blob: bytes, t0: float):
         try:
-            buf, dyn = pickle.loads(blob)
-            if not (isinstance(buf, np.ndarray) and buf.shape == self.buf.shape and isinstance(dyn, dict)):
-                raise ValueError("wrong shape")
-        except Exception as e:
-            return f"not a state of this FMU ({type(e).__name__}: {e})"
+            buf, arrays, init = self._parse_state(bytes(blob))
+        except ValueError as e:
+            return f"not a state of this FMU: {e}"
+        block = self._cls(self._structure)
+        if init:
+            work = buf.copy()
+            try:
+                block.initialize(work, float(t0))
+                block.load_state(arrays)
+            except ValueError as e:
+                return f"not a state of this FMU: {e}"
         self.buf[:] = buf
-        for key in [k for k in self.block.__dict__ if k not in self._static]:
-            delattr(self.block, key)
-        self.block.__dict__.update(dyn)
+        self.block, self.initialized = block, bool(init)
         return None
+
+    def _parse_state(self, blob: bytes):
+        """(buffer, arrays, initialised) from a state's bytes, checked: ValueError names why."""
+        if len(blob) < _HEAD.size:
+            raise ValueError(f"{len(blob)} bytes, shorter than its header")
+        magic, fmt, init, count = _HEAD.unpack_from(blob)
+        if magic != b"MSPY" or fmt != STATE_FORMAT or init not in (0, 1):
+            raise ValueError(f"unknown format ({magic!r}, version {fmt})")
+        pos = _HEAD.size
+        n = self.buf.size * 8
+        if len(blob) < pos + n:
+            raise ValueError("the value buffer is cut short")
+        buf = np.frombuffer(blob, np.float64, self.buf.size, pos).copy()
+        pos += n
+        if not np.isfinite(buf).all():
+            k = int(np.flatnonzero(~np.isfinite(buf))[0])
+            raise ValueError(f"{self._names[k]} = {buf[k]!r} is not finite")
+        too_big = np.abs(buf) > self.limit
+        if too_big.any():
+            k = int(np.flatnonzero(too_big)[0])
+            raise ValueError(f"{self._names[k]} = {buf[k]!r} is outside [-{self.limit[k]:g}, {self.limit[k]:g}]")
+        ints = self.meta & 4 != 0
+        if (buf[ints] != np.round(buf[ints])).any():
+            raise ValueError("an Integer variable holds a fraction")
+        arrays = {}
+        for _ in range(count):
+            if len(blob) < pos + _ENTRY.size:
+                raise ValueError("an array header is cut short")
+            name, code, size = _ENTRY.unpack_from(blob, pos)
+            pos += _ENTRY.size
+            dtype = _DTYPES.get(code.decode("latin-1"))
+            if dtype is None:
+                raise ValueError(f"array type {code!r} is not plain data")
+            nbytes = size * np.dtype(dtype).itemsize
+            if size > len(blob) or len(blob) < pos + nbytes:
+                raise ValueError("an array is cut short")
+            arrays[name.rstrip(b"\0").decode("ascii", "replace")] = np.frombuffer(blob, dtype, size, pos).copy()
+            pos += nbytes
+        if pos != len(blob):
+            raise ValueError(f"{len(blob) - pos} bytes after the last array")
+        if not init and arrays:
+            raise ValueError("arrays in the state of an uninitialised instance")
+        return buf, arrays, init

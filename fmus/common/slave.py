@@ -23,7 +23,8 @@ _CAUS = {"parameter": Fmi2Causality.parameter, "input": Fmi2Causality.input,
 
 #: CoSimulation attributes of the project's FMI binary (see docs/fmi.md)
 CAPABILITIES = {
-    "needsExecutionTool": "false",
+    # the model runs in a CPython the FMU does not contain (documentation/externalDependencies.html)
+    "needsExecutionTool": "true",
     "canHandleVariableCommunicationStepSize": "true",
     "canInterpolateInputs": "false",
     "maxOutputDerivativeOrder": "0",
@@ -34,6 +35,17 @@ CAPABILITIES = {
     "canSerializeFMUstate": "true",
     "providesDirectionalDerivative": "false",
 }
+
+
+def generation_tool() -> str:
+    """The truthful generationTool: the binary and model code are morphsurf's, the model
+    description's skeleton pythonfmu's."""
+    try:
+        from importlib.metadata import version
+        ours, theirs = version("morphsurf"), version("pythonfmu")
+    except Exception:  # not installed as distributions (a source checkout)
+        ours, theirs = "source", "?"
+    return f"morphsurf {ours} (fmi2_layer.c; model description skeleton by PythonFMU {theirs})"
 
 
 class _Real(Real):
@@ -107,6 +119,7 @@ class BlockSlave(Fmi2Slave):
     def to_xml(self, model_options=dict()):
         root = super().to_xml(model_options)
         block = self.block
+        root.set("generationTool", generation_tool())
         cs = root.find("CoSimulation")
         for key, value in CAPABILITIES.items():
             cs.set(key, value)

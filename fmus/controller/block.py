@@ -120,6 +120,21 @@ class ControllerBlock(Block):
         buf[self._d2] = 0.0
         buf[self._is] = 0.0
 
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        last = self._last
+        return {"sample": np.array([self.sampler.k], np.int64), "z_hat": self.z_hat,
+                "has_last": np.array([last is not None]),
+                "last_t": np.array([last[0] if last else 0.0]),
+                "last_cmd": last[1] if last else np.zeros_like(self.z_hat)}
+
+    def _load_state(self, a: dict[str, np.ndarray]) -> None:
+        if a["sample"][0] < 0 or np.isnan(a["z_hat"]).any() or np.isnan(a["last_cmd"]).any() \
+                or not np.isfinite(a["last_t"]).all():
+            raise ValueError("controller state out of range (negative sample count or NaN)")
+        self.sampler.k = int(a["sample"][0])
+        self.z_hat = a["z_hat"].copy()
+        self._last = (float(a["last_t"][0]), a["last_cmd"].copy()) if a["has_last"][0] else None
+
     def initial_dependencies(self) -> dict[int, list[int]]:
         # commands are 0 until the first sample, taken by the first step
         return {k: [] for k in self.indices("output")}

@@ -19,6 +19,30 @@ def plant_structure_model(structure: dict, W: float = 1.0, L: float = 1.0,
     return core.PlantModel(grid, params or core.PlantParams(), exits)
 
 
+#: the fastest an object may start (and be restored) at, in m/s: 1 km/s is far beyond any
+#: conveyed object and keeps a step's cost bounded (core.StepBudget)
+SPEED_LIMIT = 1e3
+#: the largest |position| (m) an object may be given: a surface of 1000 km
+POSITION_LIMIT = 1e6
+
+
+def object_speed_limit(units: dict) -> float:
+    """:data:`SPEED_LIMIT` in the block's length unit per second."""
+    return SPEED_LIMIT / float(units["length"][1]["factor"])
+
+
+def check_start_speeds(block: Block, buf: np.ndarray) -> None:
+    """BlockError naming the first initial velocity beyond :func:`object_speed_limit`."""
+    lim = object_speed_limit(block.units)
+    for g in ("vx0", "vy0"):
+        sl = block.group(g)
+        bad = np.flatnonzero(~(np.abs(buf[sl]) <= lim))
+        if bad.size:
+            k = sl.start + int(bad[0])
+            raise BlockError(f"parameter {block.vars[k].name} = {buf[k]!r} is beyond the speed "
+                             f"limit of {lim:g} {block.units['speed'][0]}")
+
+
 def _code(names: tuple, value) -> int:
     """Integer code of a named choice given by name or already as its code."""
     return names.index(value) if isinstance(value, str) else int(value)
@@ -91,6 +115,7 @@ class PlantBlock(Block):
             self.model = plant_structure_model(self.structure, W, L, params)
         except ValueError as e:
             raise BlockError(str(e)) from None
+        check_start_speeds(self, buf)
         try:
             self.state = core.initial_state(
                 self.model, buf[self.group("x0")], buf[self.group("y0")],
@@ -113,6 +138,48 @@ class PlantBlock(Block):
         # surface moves from the second step on
         self._first = True
         self._write(buf)
+
+    _FLOATS = ("x", "y", "vx", "vy", "z", "vz", "t_delivered")
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        s = self.state
+        out = {f: getattr(s, f) for f in self._FLOATS}
+        out.update(ci=s.ci.astype(np.int64), cj=s.cj.astype(np.int64), active=s.active, fly=s.fly,
+                   counts=np.array([s.events, s.impacts, s.flights, s.collisions], np.int64),
+                   has_zdot=np.array([s.zdot is not None]),
+                   zdot=np.zeros_like(self.Z) if s.zdot is None else s.zdot,
+                   Z=self.Z, Z0=self.Z0, first=np.array([self._first]))
+        return out
+
+    def _load_state(self, a: dict[str, np.ndarray]) -> None:
+        g = self.model.grid
+        ok = g.mask[a["ci"].clip(0, g.n - 1), a["cj"].clip(0, g.m - 1)]
+        ok &= (a["ci"] >= 0) & (a["ci"] < g.n) & (a["cj"] >= 0) & (a["cj"] < g.m)
+        if not ok.all():
+            raise ValueError(f"obj[{int(np.flatnonzero(~ok)[0]) + 1}] is on no present cell")
+        lim = object_speed_limit(self.units)
+        for f in self._FLOATS[:-1]:
+            bad = ~np.isfinite(a[f]) | ((np.abs(a[f]) > lim) if f in ("vx", "vy", "vz") else False)
+            if bad.any():
+                raise ValueError(f"obj[{int(np.flatnonzero(bad)[0]) + 1}].{f} = {a[f][bad][0]!r} "
+                                 "is not finite or beyond the speed limit")
+        for f, hi in (("x", g.n * g.W), ("y", g.m * g.L)):
+            bad = (a[f] < -1e-9 * hi) | (a[f] > hi * (1 + 1e-9))
+            if bad.any():
+                raise ValueError(f"obj[{int(np.flatnonzero(bad)[0]) + 1}].{f} = {a[f][bad][0]!r} "
+                                 f"is off the surface [0, {hi:g}]")
+        if (a["counts"] < 0).any() or not (np.isfinite(a["Z"]).all() and np.isfinite(a["Z0"]).all()
+                                           and np.isfinite(a["zdot"]).all()):
+            raise ValueError("plant state out of range (negative counts or non-finite heights)")
+        s = self.state
+        for f in self._FLOATS:
+            setattr(s, f, a[f].copy())
+        s.ci, s.cj = a["ci"].astype(np.intp), a["cj"].astype(np.intp)
+        s.active, s.fly = a["active"].copy(), a["fly"].copy()
+        s.events, s.impacts, s.flights, s.collisions = (int(v) for v in a["counts"])
+        s.zdot = a["zdot"].copy() if a["has_zdot"][0] else None
+        self.Z, self.Z0 = a["Z"].copy(), a["Z0"].copy()
+        self._first = bool(a["first"][0])
 
     def initial_dependencies(self) -> dict[int, list[int] | None]:
         # object k's initial state comes from its own start values and the scalar parameters;
@@ -186,11 +253,11 @@ def declare_objects_and_surface(block: Block, structure: dict, g, K: int, centre
                 I, J = cells[k % len(cells)]
                 v = (I - 0.5) * p.get("W", 1.0) if name == "x0" else (J - 0.5) * p.get("L", 1.0)
             block.add(f"obj[{k + 1}].{name}", "parameter", v, "length", f"{what} of object {k + 1}",
-                      group=name)
+                      group=name, limit=POSITION_LIMIT / float(block.units["length"][1]["factor"]))
     for name, what in (("vx0", "initial x velocity"), ("vy0", "initial y velocity")):
         for k in range(K):
             block.add(f"obj[{k + 1}].{name}", "parameter", 0.0, "speed", f"{what} of object {k + 1}",
-                      group=name)
+                      group=name, limit=object_speed_limit(block.units))
     for Ia, Ja in g.nodes:
         block.add(f"z[{Ia},{Ja}]", "input", 0.0, "length",
                   f"height of the actuator tip at node ({Ia},{Ja}); unconnected: 0", group="z")

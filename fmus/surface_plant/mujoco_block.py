@@ -11,7 +11,7 @@ import numpy as np
 from ..common.block import Block, BlockError, object_count
 from ..common.geometry import non_planarity
 from . import core
-from .block import declare_objects_and_surface, plant_structure_model
+from .block import check_start_speeds, declare_objects_and_surface, plant_structure_model
 
 __all__ = ["MujocoPlantBlock", "plate_pose", "SHAPES"]
 
@@ -215,6 +215,7 @@ class MujocoPlantBlock(Block):
             st = core.initial_state(self.model, x0, y0)  # validates and clamps like the point plant
         except ValueError as err:
             raise BlockError(str(err)) from None
+        check_start_speeds(self, buf)
         vx0, vy0 = buf[self.group("vx0")], buf[self.group("vy0")]
         self.active = np.ones(self.K, dtype=bool)
         self.t_del = np.full(self.K, np.nan)
@@ -244,6 +245,33 @@ class MujocoPlantBlock(Block):
         self._iimp = self.index("impacts")
         self.t = t0
         self._write(buf)
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        d = self.mjd
+        ex = np.array([self._exit_pos.get(k, (np.nan, np.nan)) for k in range(self.K)], float)
+        touch = np.array(sorted(self._touch), np.int64).reshape(-1)
+        return {"qpos": d.qpos, "qvel": d.qvel, "qacc_warmstart": d.qacc_warmstart,
+                "time": np.array([d.time, self.t]), "Z": self.Z, "active": self.active,
+                "t_del": self.t_del, "exit_pos": ex, "impacts": np.array([self.impacts], np.int64),
+                "n_touch": np.array([touch.size // 2], np.int64),
+                "touch": np.concatenate([touch, np.zeros(2 * len(self._wall_ids) * self.K - touch.size,
+                                                         np.int64)])}
+
+    def _load_state(self, a: dict[str, np.ndarray]) -> None:
+        nt = int(a["n_touch"][0])
+        if not (0 <= nt <= a["touch"].size // 2) or a["impacts"][0] < 0 \
+                or any(np.isnan(a[k]).any() for k in ("qpos", "qvel", "qacc_warmstart", "time", "Z")):
+            raise ValueError("MuJoCo plant state out of range (NaN or bad counts)")
+        d = self.mjd
+        d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = a["qpos"], a["qvel"], a["qacc_warmstart"]
+        d.time, self.t = float(a["time"][0]), float(a["time"][1])
+        self.Z = a["Z"].copy()
+        self.active, self.t_del = a["active"].copy(), a["t_del"].copy()
+        self._exit_pos = {k: (float(a["exit_pos"][k, 0]), float(a["exit_pos"][k, 1]))
+                          for k in np.flatnonzero(~self.active)}
+        self.impacts = int(a["impacts"][0])
+        pairs = a["touch"][:2 * nt].reshape(-1, 2)
+        self._touch = {(int(p), int(q)) for p, q in pairs}
 
     @staticmethod
     def _corners(Z, i, j):
