@@ -113,3 +113,19 @@ def test_result_does_not_depend_on_how_time_is_cut(z0, cmd, tau, v, cuts):
         z = step(z, np.array([cmd]), h, p)
     whole = step(np.array([z0]), np.array([cmd]), float(sum(cuts)), p)
     assert z[0] == pytest.approx(whole[0], abs=1e-12)
+
+
+def test_firmware_ticks_are_counted_on_libcosims_nanosecond_grid():
+    """libcosim steps 1/11 s as 90909090 ns, so step n ends n·0.9 ns before n/11 s; at every
+    whole second (n a multiple of 11) a 20 ms tick falls on that end. The ticks counted over
+    the steps must be those of the exact grid, (50·n) // 11 after step n (integer arithmetic),
+    for 2000 steps; with a tolerance of 1e-9 of a period one tick was lost per second."""
+    from fmus.actuator_dynamics.core import ticks_in
+
+    total, got, want = 0, [], []
+    for n in range(2000):
+        t = n * 90909090 * 1e-9
+        total += ticks_in(t, (n + 1) * 90909090 * 1e-9 - t, 0.02)
+        got.append(total)
+        want.append((50 * (n + 1)) // 11)
+    assert got == want

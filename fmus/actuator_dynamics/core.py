@@ -125,10 +125,16 @@ class FirmwareMotion:
                 raise ValueError(f"{name} must be finite and {'> 0' if lo_open else '>= 0'}, got {v!r}")
 
 
+#: tolerance of a tick instant, as a fraction of the period: hosts round time (libcosim's
+#: integer nanoseconds put the k-th step of 1/11 s k·0.9 ns early, 9 ns at t = 1 s), and a step
+#: that ends just before a tick must take it; 1e-3 covers 10^4 s of such rounding at 20 ms
+TICK_TOL = 1e-3
+
+
 def ticks_in(t: float, h: float, period: float) -> int:
-    """Number of ticks k·period (k >= 1) in the step (t, t + h]."""
-    eps = 1e-9  # t = start + n·h carries rounding; a tick at the step's end belongs to it
-    return int(np.floor((t + h) / period + eps)) - int(np.floor(t / period + eps))
+    """Number of ticks k·period (k >= 1) in the step (t, t + h], each tick within
+    :data:`TICK_TOL` of a period early counted as reached."""
+    return int(np.floor((t + h) / period + TICK_TOL)) - int(np.floor(t / period + TICK_TOL))
 
 
 def firmware_step(z: np.ndarray, cmd: np.ndarray, t: float, h: float, m: FirmwareMotion,
