@@ -239,7 +239,7 @@ def _sweep_args(q) -> None:
 
 
 def cmd_ssp(a) -> int:
-    from .ssp import export_ssp
+    from .ssp import export_note, export_ssp
 
     out = Path(a.out)
     if out.is_dir() or a.out.endswith(("/", "\\")):
@@ -251,12 +251,16 @@ def cmd_ssp(a) -> int:
         raise MorphsurfError(f"--out {a.out}: the folder {out.parent} does not exist")
     tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
     try:  # whole or not at all: written beside, then renamed
-        export_ssp(sc, tmp, seed)
+        export_ssp(sc, tmp, seed, multirate=a.multirate)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
     path = out
-    print(f"wrote {path}: {sc.name} [{sc['units']} units], layout seed {seed}, law {sc['controller.law']}")
+    print(f"wrote {path}: {sc.name} [{sc['units']} units], layout seed {seed}, law {sc['controller.law']}, "
+          "Jacobi coupling")
+    note = export_note(sc)
+    if note:
+        print(f"morphsurf: note: {note}", file=sys.stderr)
     return 0
 
 
@@ -386,6 +390,9 @@ def build_parser() -> Parser:
                          "Write the three FMUs, their connections and the run's parameters as an "
                          "SSP 1.0 archive.")
     x.add_argument("--out", required=True, metavar="FILE.ssp", help="the .ssp file to write (not a folder)")
+    x.add_argument("--multirate", action="store_true",
+                   help="each FMU at its own step (the controller at its sample period) instead of all "
+                        "at the base step; Ecos and libcosim then carry values differently (docs/hosts.md)")
     from . import mainjob
     mainjob.add_parser(sub, _workers)
     vision_cli.add_calibrate_parser(sub)

@@ -182,8 +182,10 @@ def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick",
                    "--stepSize", repr(base), "--stopTime", repr((n + 0.5) * base),
                    "--parameterSet", PARAMETER_SET, "--noParallel", "-l", "warn"]
             t0, c0 = time.perf_counter(), time.process_time()
-            # neither a libpython preload nor a Python path: the FMUs must find Python alone
+            # neither a libpython preload nor a Python path: the FMUs find their Python from
+            # MORPHSURF_FMU_PYTHON, as a user points a host that is not Python at one (this one)
             env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "PYTHONPATH", "PYTHONHOME")}
+            env.setdefault("MORPHSURF_FMU_PYTHON", sys.executable)
             p = subprocess.run(cmd, cwd=d, capture_output=True, text=True, stdin=subprocess.DEVNULL, env=env)
             wall = time.perf_counter() - t0
             u = resource.getrusage(resource.RUSAGE_CHILDREN)

@@ -9,9 +9,16 @@ SSD (see docs/hosts.md):
 - the same values are written as inline bindings in one parameter set, named
   :data:`PARAMETER_SET` in every component, because Ecos applies one set *by name* to all
   components at initialisation and libcosim applies the first (or the named) set;
-- each component carries its communication step as an ``osp:StepSizeHint`` annotation and the
-  DefaultExperiment the base step as an ``osp:FixedStepAlgorithm``, the annotations from which
-  libcosim and Ecos derive their decimation factors (multi-rate);
+- every component steps at the base step by default (the controller samples at its own period
+  inside its FMU, so the run is our master's multi-rate run with Ecos's every-tick transfer):
+  one step size is all FMPy has, and a slower component feeding a faster one is carried a base
+  step later by libcosim than by Ecos. ``multirate=True`` writes each component's own step
+  instead. The steps are ``osp:StepSizeHint`` annotations, the base step an
+  ``osp:FixedStepAlgorithm`` (the annotations libcosim and Ecos read), and each FMU's
+  DefaultExperiment carries the step it takes in the archive;
+- the coupling is Jacobi, the only one the other engines have, and the SSD says so
+  (``morphsurf:Coupling``, which ``morphsurf run x.ssp`` follows); parameters are typed as the
+  FMUs declare them;
 - ``resources/morphsurf.json`` holds the resolved scenario and layout, so ``morphsurf run``
   can compute the same metrics and plots as for a scenario file.
 """
@@ -29,32 +36,57 @@ from .component import ConfigError
 from .scenario import Scenario, initial_positions, timing
 from . import system
 
-__all__ = ["export_ssp", "PARAMETER_SET", "OSP_ANNOTATION", "SCENARIO_RESOURCE"]
+__all__ = ["export_ssp", "export_note", "PARAMETER_SET", "OSP_ANNOTATION", "MORPHSURF_ANNOTATION",
+           "SCENARIO_RESOURCE", "COUPLING"]
 
 NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
     "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
     "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
     "osp": "http://opensimulationplatform.com/SSP/OSPAnnotations",
+    "morphsurf": "urn:morphsurf:ssp:1",
 }
 OSP_ANNOTATION = "com.opensimulationplatform"
 """Annotation type under which libcosim and Ecos read step sizes."""
 PARAMETER_SET = "morphsurf"
 """Name of the one parameter set every component's binding uses (Ecos: ``--parameterSet``)."""
+MORPHSURF_ANNOTATION = "org.morphsurf"
+"""Annotation type of the coupling the archive's experiment is (``morphsurf:Coupling``)."""
 SCENARIO_RESOURCE = "resources/morphsurf.json"
 """Archive member with the resolved scenario, the layout seed and the step plan."""
 for _p, _u in NS.items():
     ET.register_namespace(_p, _u)
 
-_INTEGER = {"law", "Ir", "Jr", "exit_side", "shape"}
+#: the coupling of every exported archive: the only one FMPy, Ecos and libcosim have
+COUPLING = {"method": "jacobi", "transfer": "every-tick"}
 
 
 def _q(prefix: str, tag: str) -> str:
     return f"{{{NS[prefix]}}}{tag}"
 
 
-def export_ssp(sc: Scenario, out: str | Path, seed: int | None = None) -> Path:
-    """Write ``out`` (.ssp) for scenario ``sc`` with the layout of ``seed``; returns the path."""
+def export_note(sc: Scenario) -> str | None:
+    """What a user must know about exporting ``sc`` (its coupling differs), else None."""
+    if sc["run.method"] != COUPLING["method"]:
+        return (f"{sc.name} runs {sc['run.method']} coupling; the archive is one experiment in "
+                f"every host and couples {COUPLING['method']} (the only method FMPy, Ecos and "
+                f"libcosim have): --set run.method='{COUPLING['method']}' gives the same run "
+                "from the scenario")
+    return None
+
+
+def _declared_types(fmu: Path) -> dict[str, str]:
+    """Variable name -> 'Real' / 'Integer' as the FMU's model description declares it."""
+    with zipfile.ZipFile(fmu) as z:
+        md = ET.fromstring(z.read("modelDescription.xml"))
+    return {sv.get("name"): sv[0].tag for sv in md.find("ModelVariables")}
+
+
+def export_ssp(sc: Scenario, out: str | Path, seed: int | None = None, multirate: bool = False) -> Path:
+    """Write ``out`` (.ssp) for scenario ``sc`` with the layout of ``seed``; returns the path.
+
+    ``multirate``: each component at its own step (the controller at its sample period) rather
+    than all at the base step; Ecos and libcosim then transfer differently (docs/hosts.md)."""
     if sc["measurement.rate_hz"] > 0:
         raise ConfigError(f"{sc.name}: SSP export needs measurement.rate_hz = 0 (the camera "
                           "model is an in-process component, not an FMU)")
@@ -69,9 +101,10 @@ def export_ssp(sc: Scenario, out: str | Path, seed: int | None = None) -> Path:
         merged.update({k: v for k, v in p.items() if not k.startswith("obj[")})
     st["params"] = merged
     tm = timing(sc)
-    steps = {"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
+    steps = ({"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
+             if multirate else {"controller": 1, "actuators": 1, "plant": 1})
     with tempfile.TemporaryDirectory(prefix="msurf_ssp_") as tmp:
-        paths = build_all(st, tmp)
+        paths = build_all(st, tmp, {k: d * tm.base_step for k, d in steps.items()}, tm.stop_time)
         comps, conns, _ = system.assemble(sc, "fmu", paths)
         root = ET.Element(_q("ssd", "SystemStructureDescription"),
                           {"version": "1.0", "name": sc.name,
@@ -95,9 +128,12 @@ def export_ssp(sc: Scenario, out: str | Path, seed: int | None = None) -> Path:
             ps = ET.SubElement(ET.SubElement(pb, _q("ssd", "ParameterValues")), _q("ssv", "ParameterSet"),
                                {"version": "1.0", "name": PARAMETER_SET})
             plist = ET.SubElement(ps, _q("ssv", "Parameters"))
+            types = _declared_types(paths[name])
             for k, v in params[name].items():
                 pe = ET.SubElement(plist, _q("ssv", "Parameter"), {"name": k})
-                if k in _INTEGER:
+                if k not in types:
+                    raise ConfigError(f"{sc.name}: parameter {k!r} is not a variable of the {name} FMU")
+                if types[k] == "Integer":
                     ET.SubElement(pe, _q("ssv", "Integer"), {"value": str(int(v))})
                 else:
                     ET.SubElement(pe, _q("ssv", "Real"), {"value": repr(float(v))})
@@ -111,9 +147,13 @@ def export_ssp(sc: Scenario, out: str | Path, seed: int | None = None) -> Path:
                            {"startTime": "0.0", "stopTime": repr(tm.stop_time)})
         alg = _osp_annotation(de, "Algorithm", {})
         ET.SubElement(alg, _q("osp", "FixedStepAlgorithm"), {"baseStepSize": repr(tm.base_step)})
+        ann = de.find(_q("ssd", "Annotations"))
+        ET.SubElement(ET.SubElement(ann, _q("ssc", "Annotation"), {"type": MORPHSURF_ANNOTATION}),
+                      _q("morphsurf", "Coupling"), COUPLING)
         meta = {"scenario": json.loads(json.dumps(sc.data)), "seed": seed,
                 "x0": [float(v) for v in x0], "y0": [float(v) for v in y0],
                 "base_step": tm.base_step, "stop_time": tm.stop_time, "decimation": steps,
+                "coupling": COUPLING, "scenario_method": sc["run.method"],
                 "order": [n for n in ("controller", "actuators", "plant")]}
         out.parent.mkdir(parents=True, exist_ok=True)
         with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:

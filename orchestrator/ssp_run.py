@@ -19,7 +19,7 @@ from xml.etree import ElementTree as ET
 
 from .component import ConfigError
 from .master import Connection
-from .ssp import NS, OSP_ANNOTATION, PARAMETER_SET, SCENARIO_RESOURCE
+from .ssp import MORPHSURF_ANNOTATION, NS, OSP_ANNOTATION, PARAMETER_SET, SCENARIO_RESOURCE
 
 __all__ = ["SspError", "SspSystem", "open_ssp", "scenario_of"]
 
@@ -49,7 +49,11 @@ class SspSystem:
     base_step : float or None
         ``osp:FixedStepAlgorithm/@baseStepSize`` of the DefaultExperiment.
     start_time, stop_time : float or None
-        From the DefaultExperiment.
+        From the DefaultExperiment; ``morphsurf run`` runs from the one to the other.
+    method, transfer : str
+        The coupling the SSD declares (``morphsurf:Coupling`` in the DefaultExperiment's
+        annotations; Jacobi with every-tick transfer, the other engines' only coupling, when
+        it declares none).
     meta : dict or None
         ``resources/morphsurf.json`` (resolved scenario, seed, layout) when present.
     """
@@ -64,6 +68,8 @@ class SspSystem:
     start_time: float = 0.0
     stop_time: float | None = None
     meta: dict | None = None
+    method: str = "jacobi"
+    transfer: str = "every-tick"
 
     def decimation(self, base_step: float | None = None) -> dict[str, int]:
         """Integer decimation per component: step size / base step (refused if not integral)."""
@@ -95,14 +101,14 @@ def _tag(prefix: str, name: str) -> str:
     return f"{{{NS[prefix]}}}{name}"
 
 
-def _osp(el: ET.Element, tag: str) -> ET.Element | None:
+def _osp(el: ET.Element, tag: str, kind: str = OSP_ANNOTATION, prefix: str = "osp") -> ET.Element | None:
     """The first ``osp:TAG`` under ``el``'s ``ssd:Annotations`` of the OSP type, else None."""
     anns = el.find(_tag("ssd", "Annotations"))
     if anns is None:
         return None
     for ann in anns.findall(_tag("ssc", "Annotation")):
-        if ann.get("type") == OSP_ANNOTATION:
-            hit = ann.find(_tag("osp", tag))
+        if ann.get("type") == kind:
+            hit = ann.find(_tag(prefix, tag))
             if hit is not None:
                 return hit
     return None
@@ -195,20 +201,43 @@ def open_ssp(path, parameter_set: str | None = PARAMETER_SET) -> SspSystem:
                                    f"in ssd:Elements ({', '.join(fmus)})")
             conns.append(Connection(f"{se}.{sv}", f"{de}.{dv}"))
         base, start, stop = None, 0.0, None
+        coupling = {"method": "jacobi", "transfer": "every-tick"}
         de = root.find(_tag("ssd", "DefaultExperiment"))
         if de is not None:
-            start = float(de.get("startTime", 0.0))
-            stop = float(de.get("stopTime")) if de.get("stopTime") is not None else None
+            start = _time(de.get("startTime", "0.0"), f"{path}: DefaultExperiment/@startTime")
+            stop = (_time(de.get("stopTime"), f"{path}: DefaultExperiment/@stopTime")
+                    if de.get("stopTime") is not None else None)
+            if stop is not None and not stop > start:
+                raise SspError(f"{path}: DefaultExperiment stopTime {stop!r} is not after startTime {start!r}")
+            cp = _osp(de, "Coupling", MORPHSURF_ANNOTATION, "morphsurf")
+            if cp is not None:
+                coupling = {k: cp.get(k, v) for k, v in coupling.items()}
+                if coupling["method"] not in ("jacobi", "gauss-seidel") or \
+                        coupling["transfer"] not in ("every-tick", "common-ticks"):
+                    raise SspError(f"{path}: morphsurf:Coupling {coupling} is not a coupling our "
+                                   "master runs (method jacobi or gauss-seidel, transfer every-tick "
+                                   "or common-ticks)")
             alg = _osp(de, "Algorithm")
             fixed = alg.find(_tag("osp", "FixedStepAlgorithm")) if alg is not None else None
             if fixed is not None:
                 base = _positive(fixed.get("baseStepSize"), f"{path}: osp:FixedStepAlgorithm/@baseStepSize")
         meta_file = work / SCENARIO_RESOURCE
         meta = json.loads(meta_file.read_text()) if meta_file.is_file() else None
-        return SspSystem(path, work, fmus, conns, params, steps, base, start, stop, meta)
+        return SspSystem(path, work, fmus, conns, params, steps, base, start, stop, meta,
+                         coupling["method"], coupling["transfer"])
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
+
+
+def _time(text, where: str) -> float:
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise SspError(f"{where} = {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise SspError(f"{where} = {text!r} is not finite")
+    return v
 
 
 def _positive(text, where: str) -> float:
@@ -222,11 +251,15 @@ def _positive(text, where: str) -> float:
 
 
 def scenario_of(ssp: SspSystem):
-    """The scenario bundled by ``morphsurf ssp`` (validated again), with the archive's seed."""
+    """The scenario bundled by ``morphsurf ssp`` (validated again), with the archive's seed,
+    its SSD's coupling method and its duration (stopTime - startTime)."""
     from .scenario import validate
 
     if ssp.meta is None or "scenario" not in ssp.meta:
         raise SspError(f"{ssp.path}: no {SCENARIO_RESOURCE} in the archive, so no scenario to "
                        "compute metrics from (archives from 'morphsurf ssp' carry one)")
     sc = validate(json.loads(json.dumps(ssp.meta["scenario"])), f"{ssp.path}:{SCENARIO_RESOURCE}")
-    return sc.with_overrides([f"run.seed={int(ssp.meta['seed'])}"])
+    over = [f"run.seed={int(ssp.meta['seed'])}", f"run.method='{ssp.method}'"]
+    if ssp.stop_time is not None:
+        over.append(f"run.stop_time={ssp.stop_time - ssp.start_time!r}")
+    return sc.with_overrides(over)

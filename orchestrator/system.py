@@ -197,8 +197,11 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
         comps[name].set_parameters(p)
     K = len(x0)
     g = sc.grid()
-    cfg = CosimConfig(base_step=tm.base_step, stop_time=tm.stop_time, decimation=dec, order=order,
-                      method=sc["run.method"], transfer=transfer)
+    start = 0.0 if ssp is None else ssp.start_time  # the SSD's start (scenario_of: its duration)
+    if ssp is not None:
+        transfer = ssp.transfer
+    cfg = CosimConfig(base_step=tm.base_step, start_time=start, stop_time=start + tm.stop_time,
+                      decimation=dec, order=order, method=sc["run.method"], transfer=transfer)
     names = [f"plant.obj[{k}].{f}" for f in _FIELDS for k in range(1, K + 1)]
     extra_names = ["plant.max_nonplanarity", "actuators.travel", "actuators.max_error"]
     every = sc["run.record_every"]

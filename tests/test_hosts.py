@@ -25,12 +25,12 @@ from orchestrator.ssp import NS, PARAMETER_SET
 NAMES = [f"plant.obj[{k}].{f}" for f in "xy" for k in range(1, 21)]
 
 
-def _export(tmp_path_factory, name, law, substeps, stop=8.0):
+def _export(tmp_path_factory, name, law, substeps, stop=8.0, multirate=False):
     path = tmp_path_factory.mktemp(name) / f"{name}.ssp"
     over = [f"controller.law='{law}'", f"run.stop_time={stop}", "run.method='jacobi'",
             f"run.plant_substeps={substeps}"]
     assert cli(["ssp", "paper_grid_si", "--seed", "2", *sum((["--set", o] for o in over), []),
-                "--out", str(path)]) == 0
+                "--out", str(path)] + (["--multirate"] if multirate else [])) == 0
     return path
 
 
@@ -44,7 +44,7 @@ def single(tmp_path_factory):
 @pytest.fixture(scope="module")
 def multi(tmp_path_factory):
     """Multi-rate: controller at 1/11 s, actuators and plant at 1/22 s; wave law (reads positions)."""
-    p = _export(tmp_path_factory, "multi", "wave", 2)
+    p = _export(tmp_path_factory, "multi", "wave", 2, multirate=True)
     return p, {t: run_host("morphsurf", p, NAMES, transfer=t) for t in ("every-tick", "common-ticks")}
 
 
@@ -124,6 +124,8 @@ def test_libcosim_matches_our_master_on_its_nanosecond_grid(single, multi, case,
 
 
 def test_fmpy_refuses_a_multi_rate_archive_in_one_line(multi):
+    """FMPy's SSP runner has one step size for every component (it would run a multi-rate
+    archive at that step, a different experiment): our harness refuses to compare it."""
     path, _ = multi
     with pytest.raises(HostError, match="one step size for all components"):
         run_host("fmpy", path, NAMES)
