@@ -81,7 +81,7 @@ def _plan(ssp_path):
         return base, n, dec
 
 
-def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick",
+def record(host: str, ssp_path, names: list[str], transfer: str | None = None,
            base_step: float | None = None):
     """Run ``ssp_path`` in ``host`` in this process.
 
@@ -112,8 +112,10 @@ def record(host: str, ssp_path, names: list[str], transfer: str = "every-tick",
             for c in comps:
                 c.set_parameters(s.parameters.get(c.name, {}))
             rec = MemoryRecorder(names)
+            # the coupling the SSD declares; ``transfer`` overrides its transfer rule (to
+            # reproduce libcosim's on a multi-rate archive)
             cfg = CosimConfig(base_step=base, stop_time=s.start_time + n * base, start_time=s.start_time,
-                              decimation=dec, method="jacobi", transfer=transfer)
+                              decimation=dec, method=s.method, transfer=transfer or s.transfer)
             cosim = Cosimulation(comps, s.connections, cfg, [rec])
             cosim.setup()
             t0, c0 = time.perf_counter(), time.process_time()
@@ -217,7 +219,7 @@ def _read_ecos_csv(path: Path, names: list[str], n: int) -> np.ndarray:
     return np.array([[float(r[c]) for c in cols] for r in rows])
 
 
-def run_host(host: str, ssp_path, names: list[str], transfer: str = "every-tick",
+def run_host(host: str, ssp_path, names: list[str], transfer: str | None = None,
              base_step: float | None = None, timeout: float = 600.0) -> HostRun:
     """Run one host in a child process; raise HostError with its output if it fails.
 
@@ -229,7 +231,7 @@ def run_host(host: str, ssp_path, names: list[str], transfer: str = "every-tick"
     base = base if base_step is None else base_step
     with tempfile.TemporaryDirectory(prefix="morphsurf_host_") as d:
         out = Path(d) / "out.npz"
-        args = [sys.executable, "-m", "orchestrator.hosts", host, str(ssp_path), str(out), transfer,
+        args = [sys.executable, "-m", "orchestrator.hosts", host, str(ssp_path), str(out), transfer or "-",
                 repr(base_step) if base_step is not None else "-", *names]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         p = subprocess.run(args, capture_output=True, text=True, timeout=timeout, cwd=str(ROOT),
@@ -246,7 +248,8 @@ def run_host(host: str, ssp_path, names: list[str], transfer: str = "every-tick"
 
 def _main(argv: list[str]) -> int:
     host, ssp_path, out, transfer, base, *names = argv
-    values, wall, cpu = record(host, ssp_path, names, transfer, None if base == "-" else float(base))
+    values, wall, cpu = record(host, ssp_path, names, None if transfer == "-" else transfer,
+                               None if base == "-" else float(base))
     np.savez(out, values=values, wall=wall, cpu=cpu)
     return 0
 
