@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Debian packages that only the test suite needs (idempotent, non-interactive): libtbb12 for
-# the Ecos host (ecospy's libecosc.so links libtbb.so.12). Called by scripts/test.sh.
+# the Ecos host (ecospy's libecosc.so links libtbb.so.12), wine64 to load the FMUs' Windows DLL
+# in a C host (tests/test_fmu_safety.py). Called by scripts/test.sh.
 set -euo pipefail
-pkgs=(libtbb12)
+pkgs=(libtbb12 wine64)
 missing=()
 for p in "${pkgs[@]}"; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q '^install ok installed$' || missing+=("$p")

@@ -1,5 +1,6 @@
 /* A minimal non-Python FMI 2.0 co-simulation host for the tests: loads an FMU binary with
- * dlopen(RTLD_LOCAL) as C hosts do (no libpython preloaded), runs it and prints outputs.
+ * dlopen(RTLD_LOCAL) as C hosts do (no libpython preloaded), or LoadLibrary on Windows (built
+ * for it with zig cc -target x86_64-windows-gnu, run under Wine), runs it and prints outputs.
  *
  *   fmi_c_host BINARY RESOURCE_URI GUID H STEPS VALUE NIN VR [VR ...]
  *
@@ -8,11 +9,20 @@
  * output), then "OUT vr value" per output VR after STEPS steps of size H (17 significant
  * digits), and exits 0 when every call that should succeed did.
  */
-#include <dlfcn.h>
 #include <stdarg.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#ifdef _WIN32
+#include <windows.h>
+static void *dlopen_(const char *path) { return (void *)LoadLibraryA(path); }
+static void *dlsym(void *lib, const char *name) { return (void *)GetProcAddress((HMODULE)lib, name); }
+static const char *dlerror(void) { static char b[64]; snprintf(b, sizeof b, "error %lu", GetLastError()); return b; }
+static void dlclose(void *lib) { FreeLibrary((HMODULE)lib); }
+#else
+#include <dlfcn.h>
+static void *dlopen_(const char *path) { return dlopen(path, RTLD_NOW | RTLD_LOCAL); }
+#endif
 
 typedef void *comp_t;
 typedef struct {
@@ -50,7 +60,7 @@ int main(int argc, char **argv)
         fprintf(stderr, "usage: %s BINARY RESOURCE_URI GUID H STEPS VALUE NIN VR...\n", argv[0]);
         return 2;
     }
-    void *lib = dlopen(argv[1], RTLD_NOW | RTLD_LOCAL);
+    void *lib = dlopen_(argv[1]);
     if (!lib) {
         printf("dlopen: %s\n", dlerror());
         return 2;
@@ -69,6 +79,7 @@ int main(int argc, char **argv)
     comp_t c = fmi2Instantiate("chost", 1, argv[3], argv[2], &cb, 0, 0);
     if (!c) {
         printf("instantiate failed\n");
+        fflush(stdout);
         return 1;
     }
     double h = atof(argv[4]);

@@ -1,0 +1,275 @@
+"""What a receiving machine and a foreign host can rely on (docs/fmi.md): the shipped binaries
+need glibc 2.17 at most and carry no path of this machine; a serialised FMU state is plain data
+(a crafted one carrying a pickle payload is refused and runs nothing, a NaN clock too); FMUs
+whose bundled code differs each run their own in one process and leave sys.path as they found
+it; a plant step that would cost more than its budget answers fmi2Error within a second; the
+documentation every FMU carries; the Windows DLL loaded by a C host under Wine fails cleanly.
+
+References: the ELF headers (readelf/objdump, independent of our build), hand-derived
+expectations (a doubled travel, the state header layout of docs/fmi.md), twin instances.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import re
+import shutil
+import struct
+import subprocess
+import sys
+import textwrap
+import time
+import zipfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fmus.conformance import ERROR, OK, Fmu
+
+ROOT = Path(__file__).resolve().parent.parent
+KINDS = ("plant", "actuators", "controller")
+MODELS = {"plant": "MorphsurfPlant", "actuators": "MorphsurfActuators", "controller": "MorphsurfController"}
+SER_HEADER = 112  # docs/fmi.md: 6 x 4 bytes, GUID 64, t, t0, size
+
+
+def _machine_paths() -> list[str]:
+    """Paths of this machine that must not appear in an FMU: the checkout, the venv, the
+    build interpreter's installation and the home folder's caches."""
+    out = {str(ROOT), sys.prefix, sys.base_prefix, os.path.realpath(sys.executable),
+           str(Path.home() / ".cache")}
+    return sorted(p for p in out if len(p) > 4)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_shipped_binary_needs_glibc_2_17_and_names_no_path_of_this_machine(fmu_paths, kind, tmp_path):
+    path = fmu_paths(kind, "T")
+    with zipfile.ZipFile(path) as z:
+        names = z.namelist()
+        so = tmp_path / "b.so"
+        so.write_bytes(z.read(f"binaries/linux64/{MODELS[kind]}.so"))
+        members = {n: z.read(n) for n in names}
+    versions = set(re.findall(r"GLIBC_(\d+)\.(\d+)", subprocess.run(
+        ["objdump", "-T", str(so)], capture_output=True, text=True, check=True).stdout))
+    assert versions and max((int(a), int(b)) for a, b in versions) <= (2, 17), versions
+    dyn = subprocess.run(["readelf", "-d", str(so)], capture_output=True, text=True, check=True).stdout
+    needed = set(re.findall(r"\(NEEDED\).*\[(.+)\]", dyn))
+    assert needed <= {"libc.so.6", "libdl.so.2", "libm.so.6", "libpthread.so.0", "ld-linux-x86-64.so.2"}, needed
+    assert "RPATH" not in dyn and "RUNPATH" not in dyn
+    sections = subprocess.run(["readelf", "-S", "-W", str(so)], capture_output=True, text=True, check=True).stdout
+    assert ".symtab" not in sections and ".debug" not in sections  # stripped
+    assert f"binaries/win64/{MODELS[kind]}.dll" in names
+    for member, data in members.items():
+        for p in _machine_paths():
+            assert p.encode() not in data, (member, p)
+    md = ET.fromstring(members["modelDescription.xml"])
+    assert md.get("generationTool").startswith("morphsurf ")
+    assert md.find("CoSimulation").get("needsExecutionTool") == "true"
+    assert "documentation/externalDependencies.html" in names
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_every_fmu_documents_its_requirements_variables_and_an_example(fmu_paths, kind):
+    with zipfile.ZipFile(fmu_paths(kind, "T")) as z:
+        doc = z.read("documentation/index.html").decode()
+        md = ET.fromstring(z.read("modelDescription.xml"))
+    for phrase in ("Requirements", "CPython 3.9 to 3.13", "numpy", "MORPHSURF_FMU_PYTHON",
+                   "glibc 2.17", "fmpy.simulate_fmu", "untested"):
+        assert phrase in doc, phrase
+    for sv in md.find("ModelVariables"):  # every variable, with its unit
+        assert f"<code>{sv.get('name')}</code>" in doc, sv.get("name")
+        unit = sv[0].get("unit")
+        if unit:
+            assert f"<td>{unit}</td>" in doc
+
+
+def _state_bytes(i) -> bytes:
+    from fmpy.fmi2 import fmi2FMUstate
+
+    st = fmi2FMUstate()
+    assert i.dll.fmi2GetFMUstate(i.c, ctypes.byref(st)) == OK
+    size = ctypes.c_size_t()
+    assert i.dll.fmi2SerializedFMUstateSize(i.c, st, ctypes.byref(size)) == OK
+    buf = (ctypes.c_char * size.value)()
+    assert i.dll.fmi2SerializeFMUstate(i.c, st, buf, size) == OK
+    i.dll.fmi2FreeFMUstate(i.c, ctypes.byref(st))
+    return bytes(buf)
+
+
+def _restore(i, blob: bytes):
+    """(status of deserialise, status of set) for ``blob``."""
+    from fmpy.fmi2 import fmi2FMUstate
+
+    st = fmi2FMUstate()
+    buf = (ctypes.c_char * len(blob)).from_buffer_copy(blob)
+    s1 = i.dll.fmi2DeSerializeFMUstate(i.c, buf, ctypes.c_size_t(len(blob)), ctypes.byref(st))
+    s2 = i.dll.fmi2SetFMUstate(i.c, st) if s1 == OK else None
+    if s1 == OK:
+        i.dll.fmi2FreeFMUstate(i.c, ctypes.byref(st))
+    return s1, s2
+
+
+class _Payload:
+    """Unpickling this runs code: it creates the file ``path``."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        return (open, (str(self.path), "w"))
+
+
+def test_a_crafted_state_with_a_pickle_payload_is_refused_and_runs_nothing(fmu_paths, tmp_path):
+    """A state with this FMU's valid header (GUID, size, version, clock) whose body is a pickle
+    that would create a file: deserialising it is allowed (the header is right), setting it is
+    refused with fmi2Error, the file is never created, and the instance steps on exactly like a
+    twin that never saw it. A NaN or infinite clock in the header is refused at deserialisation;
+    a truncated body, an unknown array type and a pickled array at set."""
+    import pickle
+
+    f = Fmu(fmu_paths("plant", "T"), tmp_path / "x")
+    i, twin = f.instance(), f.instance()
+    try:
+        for inst in (i, twin):
+            assert inst.init() == OK and inst.step(0.0, 0.1) == OK
+        good = _state_bytes(i)
+        head = bytearray(good[:SER_HEADER])
+        assert head[:4] == b"SFSM"  # magic "MSFS" as a little-endian uint32
+        marker = tmp_path / "pwned"
+        body = pickle.dumps(_Payload(marker))
+        crafted = bytes(head[:104]) + struct.pack("<Q", len(body)) + body
+        mark = i.mark()
+        assert _restore(i, crafted) == (OK, ERROR)
+        assert not marker.exists()
+        assert "not a state of this FMU" in i.since(mark)
+        # the same bytes behind the runtime's own magic, and a real body with a pickled array
+        for body in (b"MSPY" + struct.pack("<III", 1, 1, 0) + body,
+                     good[SER_HEADER:SER_HEADER + 16 + 8 * 0] + pickle.dumps(np.zeros(3)),
+                     good[SER_HEADER:-9]):
+            assert _restore(i, bytes(head[:104]) + struct.pack("<Q", len(body)) + body) == (OK, ERROR)
+        assert not marker.exists()
+        for field, offset in (("t", 88), ("t0", 96)):
+            for bad in (float("nan"), float("inf")):
+                h = bytearray(good)
+                h[offset:offset + 8] = struct.pack("<d", bad)
+                assert _restore(i, bytes(h))[0] == ERROR, (field, bad)
+        other_guid = bytearray(good)
+        other_guid[24:28] = b"zzzz"
+        assert _restore(i, bytes(other_guid))[0] == ERROR
+        # nothing changed: the next steps are the twin's, bit for bit; the good state restores
+        for inst in (i, twin):
+            assert inst.step(0.1, 0.1) == OK
+        assert np.array_equal(i.snapshot()[1], twin.snapshot()[1])
+        assert _restore(i, good) == (OK, OK)
+    finally:
+        i.free()
+        twin.free()
+
+
+def test_two_fmus_with_different_bundled_code_each_run_their_own_and_leave_sys_path(tmp_path):
+    """FMU A is built from this checkout, FMU B from a copy whose actuator block counts every
+    metre travelled twice. In one process (fmpy, each extracted to a folder deleted after its
+    run), B's travel is twice A's for the same commands (hand-derived), A's equals its own
+    first run, and sys.path is the same list before and after."""
+    from tests.conftest import STRUCTURES
+
+    copy = tmp_path / "src"
+    shutil.copytree(ROOT / "fmus", copy / "fmus", ignore=shutil.ignore_patterns("__pycache__"))
+    blk = copy / "fmus" / "actuator_dynamics" / "block.py"
+    text = blk.read_text()
+    assert "buf[self._itr] += np.abs(dz).sum()" in text
+    blk.write_text(text.replace("buf[self._itr] += np.abs(dz).sum()", "buf[self._itr] += 2 * np.abs(dz).sum()"))
+    out = {}
+    for name, root in (("A", ROOT), ("B", copy)):
+        code = (f"import sys; sys.path.insert(0, {str(root)!r}); from fmus.build import build_fmu; "
+                f"print(build_fmu('actuators', {STRUCTURES['T']!r}, {str(tmp_path / name)!r}))")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        out[name] = r.stdout.strip().splitlines()[-1]
+    code = textwrap.dedent(f"""
+        import sys, fmpy
+        from fmpy import read_model_description
+        before = list(sys.path)
+        res = {{}}
+        for name, p in (("A", {out['A']!r}), ("B", {out['B']!r}), ("A2", {out['A']!r})):
+            md = read_model_description(p)
+            ins = [v.name for v in md.modelVariables if v.causality == "input"]
+            import numpy as np
+            sig = np.array([(0.0,) + (0.06,) * len(ins), (1.0,) + (0.06,) * len(ins)],
+                           dtype=[("time", float)] + [(n, float) for n in ins])
+            r = fmpy.simulate_fmu(p, stop_time=1.0, step_size=0.1, input=sig, output=["travel"])
+            res[name] = float(r["travel"][-1])
+        print("TRAVEL", res["A"], res["B"], res["A2"])
+        print("SAME_PATH", sys.path == before)
+        print("LIBS", sorted({{m.split(".")[0] for m in sys.modules if m.startswith("msurf_actuators_")}}))
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    line = next(ln for ln in r.stdout.splitlines() if ln.startswith("TRAVEL")).split()
+    a, b, a2 = (float(v) for v in line[1:])
+    assert a > 0.1 and b == pytest.approx(2 * a, rel=1e-12) and a2 == a
+    assert "SAME_PATH True" in r.stdout
+    libs = next(ln for ln in r.stdout.splitlines() if ln.startswith("LIBS"))
+    assert libs.count("_lib") == 2, libs  # two packages, one per code digest
+
+
+def test_a_plant_step_that_would_cost_too_much_answers_fmi2error_within_a_second(fmu_paths, tmp_path):
+    """An initial speed of 1e12 m/s is refused when set (beyond 1 km/s, the bound), and so is a
+    position of 1e300; with g = 1e16 on a cell tilted 1:1 an object reaches ~1e13 m/s within a
+    step of 1 ms: the step returns fmi2Error within a second, naming the object and its speed,
+    and the instance is in its error state (the next step is refused, fmi2Reset recovers)."""
+    f = Fmu(fmu_paths("plant", "S11"), tmp_path / "x")
+    i = f.instance()
+    try:
+        assert i.setup() == OK and i.enter() == OK
+        mark = i.mark()
+        assert i.set("obj[1].vx0", 1e12) == ERROR and "obj[1].vx0" in i.since(mark)
+        assert i.set("obj[1].x0", 1e300) == ERROR
+        assert i.set("g", 1e16) == OK and i.exit() == OK
+        z = {n: (1.0 if n in ("z[2,1]", "z[2,2]") else 0.0) for n in f.vr if n.startswith("z[")}
+        for n, v in z.items():
+            assert i.set(n, v) == OK
+        mark = i.mark()
+        t0 = time.monotonic()
+        assert i.step(0.0, 1e-3) == ERROR
+        assert time.monotonic() - t0 < 1.0
+        msg = i.since(mark)
+        assert "obj[1]" in msg and "speed" in msg and "step budget" in msg and "error state" in msg, msg
+        assert i.step(0.0, 1e-3) == ERROR
+        assert i.dll.fmi2Reset(i.c) == OK and i.init() == OK and i.step(0.0, 0.1) == OK
+    finally:
+        i.free()
+
+
+def test_the_windows_dll_fails_cleanly_in_a_c_host_under_wine(fmu_paths, tmp_path):
+    """tests/fmi_c_host.c cross-compiled for 64-bit Windows loads the actuator FMU's win64 DLL
+    under Wine (which has no Python): fmi2Instantiate returns NULL after one message saying
+    that no Python was found. (Whether the DLL runs its model with a Windows CPython is
+    untested: no Windows CPython can be had on this machine.)"""
+    wine = shutil.which("wine64") or next((p for p in ("/usr/lib/wine/wine64",) if os.path.exists(p)), None)
+    assert wine, "wine64 is installed by scripts/install_test_deps.sh"
+    exe = tmp_path / "host.exe"
+    subprocess.run([sys.executable, "-m", "ziglang", "cc", "-target", "x86_64-windows-gnu", "-O1", "-o",
+                    str(exe), str(ROOT / "tests" / "fmi_c_host.c")], check=True, cwd=tmp_path)
+    path = fmu_paths("actuators", "T")
+    d = tmp_path / "fmu"
+    with zipfile.ZipFile(path) as z:
+        z.extractall(d)
+        guid = ET.fromstring(z.read("modelDescription.xml")).get("guid")
+    dll = "Z:" + str(d / "binaries" / "win64" / "MorphsurfActuators.dll").replace("/", "\\")
+    env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "WINEPREFIX": str(_wine_prefix()),
+           "WINEDEBUG": "-all"}
+    r = subprocess.run([wine, str(exe), dll, "file:///Z:" + str(d / "resources"), guid, "0.1", "2", "0.06",
+                        "1", "0", "1"], capture_output=True, text=True, timeout=300, env=env,
+                       stdin=subprocess.DEVNULL)
+    logs = [ln for ln in r.stdout.splitlines() if ln.startswith("LOG")]
+    assert r.returncode == 1 and "instantiate failed" in r.stdout, r.stdout + r.stderr
+    assert len(logs) == 1 and logs[0].startswith("LOG 3 chost: fmi2Instantiate: no Python found"), logs
+
+
+def _wine_prefix() -> Path:
+    """One Wine prefix per machine, kept (creating it takes seconds)."""
+    p = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "morphsurf" / "wine"
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return p
