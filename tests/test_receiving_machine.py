@@ -1,0 +1,194 @@
+"""The receiving machine: FMUs and an SSP archive built here run where the project never was.
+
+Each host runs in a private mount namespace (``unshare -m``) in which this checkout (and so its
+venv), the build interpreter's installation and every libpython of the build's Python version
+are hidden (tmpfs over the folders, /dev/null bound over the libraries), from fresh venvs of
+the machine's other CPythons holding only what a user installs (scripts/receiving_venvs.sh,
+cached: numpy and the hosts). The runner there is tests/receiving_run.py, copied out first; it
+imports nothing of ours. References: the project's own run of the same archive in its master
+(on libcosim's nanosecond grid for libcosim), and our C host's run outside the namespace.
+
+Without numpy: libcosimpy and our C host fail with one message naming numpy. FMPy cannot be
+installed without numpy (it imports it itself). Ecos (ecospy and its CLI) logs our message at
+its debug level but goes on as if the FMU had been instantiated, with outputs at 0: the FMU
+cannot stop a host that ignores a NULL from fmi2Instantiate (scripts/ecos, our launcher of the
+CLI, exits 3 then).
+"""
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchestrator.cli import main as cli
+from orchestrator.hosts import run_host
+
+ROOT = Path(__file__).resolve().parent.parent
+K = 6
+NAMES = [f"plant.obj[{k}].{f}" for f in "xy" for k in range(1, K + 1)]
+STOP, STEP = 4.0, 1 / 11
+
+
+def _build_version_libs() -> list[str]:
+    """Every libpython of the build's version on this machine (files, not links)."""
+    v = f"{sys.version_info[0]}.{sys.version_info[1]}"
+    pats = [f"/usr/lib/x86_64-linux-gnu/libpython{v}*.so*", f"/usr/lib/libpython{v}*.so*",
+            f"/usr/local/lib/libpython{v}*.so*", f"/root/.pyenv/versions/*/lib/libpython{v}*.so*",
+            f"{sys.base_prefix}/lib/libpython{v}*.so*"]
+    return sorted({p for pat in pats for p in glob.glob(pat) if os.path.isfile(p) and not os.path.islink(p)})
+
+
+def _hidden_dirs() -> list[str]:
+    """The checkout, its venv and the build interpreter's installation, inner folders first
+    (a tmpfs over a parent would hide the mount point of an inner one)."""
+    return sorted({str(ROOT), os.path.realpath(sys.base_prefix), os.path.realpath(sys.prefix)},
+                  key=len, reverse=True)
+
+
+def _ns(cmd: list[str], env: dict, cwd: Path, timeout=300) -> subprocess.CompletedProcess:
+    """Run ``cmd`` with ``env`` only, in a mount namespace where the project, the build
+    interpreter and every libpython of its version are hidden."""
+    # the libraries first: some lie inside a folder hidden next
+    mounts = [f"mount --bind /dev/null {f}" for f in _build_version_libs()]
+    mounts += [f"mount -t tmpfs tmpfs {d!s}" for d in _hidden_dirs() if os.path.isdir(d)]
+    script = " && ".join(mounts + ['exec "$@"'])
+    return subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script, "ns", *cmd],
+                          capture_output=True, text=True, env=env, cwd=cwd, timeout=timeout,
+                          stdin=subprocess.DEVNULL)
+
+
+@pytest.fixture(scope="module")
+def rx(tmp_path_factory):
+    if not shutil.which("unshare"):
+        pytest.fail("unshare (util-linux) is needed for the receiving-machine test")
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "receiving_venvs.sh")], capture_output=True,
+                       text=True, timeout=1200, stdin=subprocess.DEVNULL)
+    assert r.returncode == 0, r.stderr[-2000:]
+    venvs = Path(r.stdout.strip().splitlines()[-1])
+    d = tmp_path_factory.mktemp("rx")
+    archive = d / "a.ssp"
+    over = ["controller.law='funnel'", f"run.stop_time={STOP}", f"objects.count={K}"]
+    assert cli(["ssp", "paper_grid_si", "--seed", "3", *sum((["--set", o] for o in over), []),
+                "--out", str(archive)]) == 0
+    runner = d / "receiving_run.py"
+    shutil.copy2(ROOT / "tests" / "receiving_run.py", runner)
+    ours = run_host("morphsurf", archive, NAMES)
+    ours_ns = run_host("morphsurf", archive, NAMES, transfer="common-ticks", base_step=90909090e-9)
+    return venvs, d, archive, runner, ours, ours_ns
+
+
+def _env(venv: Path, **extra) -> dict:
+    return {"PATH": f"{venv}/bin:/usr/bin:/bin", "HOME": "/tmp", "LANG": "C.UTF-8", **extra}
+
+
+def _run(rx, venv_name, host, **extra):
+    venvs, d, archive, runner, _, _ = rx
+    venv = venvs / venv_name
+    assert (venv / ".complete").exists(), f"{venv} was not created (scripts/receiving_venvs.sh)"
+    out = d / f"{venv_name}_{host}.csv"
+    r = _ns([str(venv / "bin" / "python"), str(runner), host, str(archive), repr(STOP), repr(STEP),
+             str(out), *NAMES], _env(venv, **extra), d)
+    return r, out
+
+
+def test_the_namespace_hides_the_project_and_every_build_version_libpython(rx):
+    venvs, d, *_ = rx
+    v = f"{sys.version_info[0]}.{sys.version_info[1]}"
+    code = ("import ctypes, os, sys; print(os.path.exists(%r), os.path.exists(%r));\n"
+            "try:\n ctypes.CDLL('libpython%s.so.1.0'); print('LOADED')\n"
+            "except OSError as e: print('NOLIB')") % (str(ROOT / "fmus"), sys.base_prefix + "/bin", v)
+    r = _ns([str(venvs / "py3.12" / "bin" / "python"), "-c", code], _env(venvs / "py3.12"), d)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", "False", "NOLIB"], r.stdout
+    assert _build_version_libs(), "the build's libpython must be on this machine to be hidden"
+
+
+@pytest.mark.parametrize("venv, host", [("py3.10", "fmpy"), ("py3.12", "fmpy"), ("py3.13", "fmpy"),
+                                        ("py3.13", "ecospy"), ("py3.10", "ecospy"),
+                                        ("py3.12", "libcosimpy")])
+def test_a_fresh_venv_of_another_python_runs_the_archive_as_the_project_does(rx, venv, host):
+    """Equal to the project's run to 1e-9 m at every tick (libcosim: on its nanosecond grid);
+    FMPy and libcosim give no values before their first step."""
+    *_, ours, ours_ns = rx
+    r, out = _run(rx, venv, host)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    got = np.loadtxt(out, delimiter=",", ndmin=2)
+    ref = ours_ns.values if host == "libcosimpy" else ours.values
+    assert got.shape == ref.shape
+    d = np.abs(got - ref)
+    assert np.isnan(d[1:]).sum() == 0
+    assert float(np.nanmax(d)) <= 1e-9, float(np.nanmax(d))
+    assert float(np.nanmax(np.abs(ref[-1] - ref[0]))) > 0.01  # the objects moved
+
+
+def _c_host(rx, tmp):
+    """tests/fmi_c_host.c built here, the archive's actuator FMU extracted, and its args."""
+    archive = rx[2]
+    exe = tmp / "fmi_c_host"
+    if not exe.exists():
+        cc = shutil.which("cc") or shutil.which("gcc")
+        subprocess.run([cc, "-O1", "-o", str(exe), str(ROOT / "tests" / "fmi_c_host.c"), "-ldl"], check=True)
+    fmu = tmp / "act"
+    with zipfile.ZipFile(archive) as z:
+        (tmp / "act.fmu").write_bytes(z.read("resources/MorphsurfActuators.fmu"))
+    with zipfile.ZipFile(tmp / "act.fmu") as z:
+        z.extractall(fmu)
+        root = ET.fromstring(z.read("modelDescription.xml"))
+    svs = root.find("ModelVariables").findall("ScalarVariable")
+    ins = [v.get("valueReference") for v in svs if v.get("causality") == "input"]
+    outs = [v.get("valueReference") for v in svs if v.get("causality") == "output"]
+    return [str(exe), str(fmu / "binaries" / "linux64" / "MorphsurfActuators.so"), (fmu / "resources").as_uri(),
+            root.get("guid"), str(STEP), "20", "0.3", str(len(ins)), *ins, *outs]
+
+
+def test_a_c_host_runs_the_fmu_on_cpython_3_9_as_on_the_build_python(rx, tmp_path):
+    """The C host (no Python of its own) with MORPHSURF_FMU_PYTHON naming the 3.9 venv, in the
+    namespace, gives the outputs it gives outside with the build's Python (1e-9)."""
+    venvs = rx[0]
+    args = _c_host(rx, tmp_path)
+    ref = subprocess.run(args, capture_output=True, text=True, timeout=300,
+                         env={"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": sys.executable})
+    assert ref.returncode == 0, ref.stdout
+    r = _ns(args, {"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": str(venvs / "py3.9" / "bin" / "python")},
+            tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    outs = lambda p: {ln.split()[1]: float(ln.split()[2]) for ln in p.stdout.splitlines() if ln.startswith("OUT")}  # noqa: E731
+    a, b = outs(ref), outs(r)
+    assert a.keys() == b.keys() and len(a) > 3
+    assert max(abs(a[k] - b[k]) for k in a) <= 1e-9
+
+
+def test_without_numpy_the_hosts_fail_with_one_message_naming_numpy(rx, tmp_path):
+    venvs = rx[0]
+    nonumpy = venvs / "py3.12-nonumpy"
+    r, _ = _run(rx, "py3.12-nonumpy", "libcosimpy")
+    assert r.returncode == 3 and "FAILED" in r.stdout
+    assert "fmi2Instantiate: numpy cannot be imported in Python 3.12" in r.stdout + r.stderr
+    # ecospy: the message at Ecos's debug level (Ecos itself goes on with zeros)
+    r, _ = _run(rx, "py3.12-nonumpy", "ecospy", RX_LOG="debug")
+    assert "fmi2Instantiate: numpy cannot be imported in Python 3.12" in r.stdout + r.stderr
+    args = _c_host(rx, tmp_path)
+    r = _ns(args, {"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": str(nonumpy / "bin" / "python")}, tmp_path)
+    logs = [ln for ln in r.stdout.splitlines() if ln.startswith("LOG 3")]
+    assert r.returncode == 1 and len(logs) == 1 and "numpy cannot be imported" in logs[0], r.stdout
+    assert "python -m pip install numpy" in logs[0]
+
+
+def test_without_any_usable_python_the_c_host_is_told_which_pythons_it_looked_at(rx, tmp_path):
+    """In the namespace the system's python3 (the build's version) has lost its libpython: the
+    FMU says no Python was found and why each candidate was unusable."""
+    args = _c_host(rx, tmp_path)
+    r = _ns(args, {"PATH": "/usr/bin:/bin"}, tmp_path)
+    logs = [ln for ln in r.stdout.splitlines() if ln.startswith("LOG 3")]
+    assert r.returncode == 1 and len(logs) == 1, r.stdout + r.stderr
+    assert "no Python found" in logs[0] and "MORPHSURF_FMU_PYTHON" in logs[0], logs[0]
+    v = f"{sys.version_info[0]}.{sys.version_info[1]}"
+    assert f"without a shared libpython{v}.so.1.0" in logs[0], logs[0]
