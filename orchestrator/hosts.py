@@ -64,7 +64,7 @@ class HostRun:
 
 
 def ecos_launcher() -> Path:
-    """The project's launcher of the Ecos CLI (sets the exec bit and preloads libpython)."""
+    """The project's launcher of the Ecos CLI (sets the exec bit, fails when an FMU logged an error)."""
     return ROOT / "scripts" / "ecos"
 
 
