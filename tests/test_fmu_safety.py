@@ -273,3 +273,39 @@ def _wine_prefix() -> Path:
     p = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "morphsurf" / "wine"
     p.parent.mkdir(parents=True, exist_ok=True)
     return p
+
+
+@pytest.mark.parametrize("engine", ["point", "mujoco"])
+def test_a_plant_state_restored_from_its_bytes_steps_on_bit_for_bit(tmp_path, engine):
+    """Both plants (the point-mass core and the MuJoCo block) on the T, heights tilting every
+    cell: state after 3 steps serialised, 3 more steps, the state deserialised and set (in a
+    fresh instance too), 3 steps again: every variable equal, bit for bit (the objects moved)."""
+    from fmus.build import build_fmu
+    from tests.conftest import STRUCTURES
+
+    st = dict(STRUCTURES["T"], **({"plant_engine": "mujoco"} if engine == "mujoco" else {}))
+    f = Fmu(build_fmu("plant", st, tmp_path / "b"), tmp_path / "x")
+    i, j = f.instance(), f.instance()
+    try:
+        z = {n: 0.02 * int(n[2]) for n in f.vr if n.startswith("z[")}  # rises along x
+        for inst in (i, j):
+            assert inst.init() == OK
+            for n, v in z.items():
+                assert inst.set(n, v) == OK
+        h = 0.05
+        for k in range(3):
+            assert i.step(k * h, h) == OK
+        blob = _state_bytes(i)
+        for k in range(3, 6):
+            assert i.step(k * h, h) == OK
+        ref = i.snapshot()[1]
+        for inst in (i, j):  # the same instance, and a fresh one that never stepped
+            assert _restore(inst, blob) == (OK, OK)
+            for k in range(3, 6):
+                assert inst.step(k * h, h) == OK, inst.since(0)
+            assert np.array_equal(inst.snapshot()[1], ref)
+        x0, x = i.get_reals([f.vr["obj[1].x0"], f.vr["obj[1].x"]])[1]
+        assert abs(x - x0) > 1e-4, (x0, x)  # the object moved downhill
+    finally:
+        i.free()
+        j.free()
