@@ -65,3 +65,61 @@ def test_morphsurf_run_of_the_archive_equals_the_scenario_run_with_jacobi(case, 
     assert cli(["run", scenario, "--seed", "2", *sum((["--set", o] for o in over), []),
                 "--set", "run.method='jacobi'", "--out", str(tmp_path / "b")]) == 0
     assert (tmp_path / "a" / "results.csv").read_bytes() == (tmp_path / "b" / "results.csv").read_bytes()
+
+
+def _rewrite_ssd(src, dst, edit):
+    """Copy archive ``src`` to ``dst`` with its SystemStructure.ssd passed through ``edit``."""
+    import zipfile
+
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename == "SystemStructure.ssd":
+                data = edit(data.decode()).encode()
+            zout.writestr(item, data)
+    return dst
+
+
+def test_the_archive_declares_its_experiment_and_morphsurf_run_follows_the_ssd(tmp_path):
+    """The SSD of a default export declares Jacobi coupling; every FMU's DefaultExperiment has
+    the base step and the stop time; Integer parameters are ssv:Integer. `morphsurf run` of
+    the archive follows the SSD: with its stopTime edited to 4 s it stops at 4 s, and with
+    its coupling edited to Gauss-Seidel it writes the scenario's Gauss-Seidel run, byte for byte."""
+    import json
+    import zipfile
+    import xml.etree.ElementTree as ET
+
+    from orchestrator.ssp import NS
+
+    path = tmp_path / "a.ssp"
+    over = ["controller.law='funnel'", "run.stop_time=8.0", "run.plant_substeps=2", "objects.count=6"]
+    sets = sum((["--set", o] for o in over), [])
+    assert cli(["ssp", "paper_grid_si", "--seed", "2", *sets, "--out", str(path)]) == 0
+    base = 1 / 22
+    with zipfile.ZipFile(path) as z:
+        ssd = z.read("SystemStructure.ssd").decode()
+        for name in ("MorphsurfPlant", "MorphsurfActuators", "MorphsurfController"):
+            (tmp_path / "f.fmu").write_bytes(z.read(f"resources/{name}.fmu"))
+            with zipfile.ZipFile(tmp_path / "f.fmu") as f:
+                de = ET.fromstring(f.read("modelDescription.xml")).find("DefaultExperiment")
+            assert float(de.get("stepSize")) == pytest.approx(base, rel=1e-15) and float(de.get("stopTime")) == 8.0
+    root = ET.fromstring(ssd)
+    cp = root.find(f".//{{{NS['morphsurf']}}}Coupling")
+    assert (cp.get("method"), cp.get("transfer")) == ("jacobi", "every-tick")
+    typed = {p.get("name"): p[0].tag.split("}")[1] for p in root.iter(f"{{{NS['ssv']}}}Parameter")}
+    for name in ("model", "physics", "crease", "moving_surface", "law", "Ir", "Jr"):
+        assert typed[name] == "Integer", name
+    assert typed["tau"] == typed["W"] == "Real"
+
+    short = _rewrite_ssd(path, tmp_path / "short.ssp", lambda t: t.replace('stopTime="8.0"', 'stopTime="4.0"'))
+    assert cli(["run", str(short), "--out", str(tmp_path / "s")]) == 0
+    rows = (tmp_path / "s" / "results.csv").read_text().strip().splitlines()
+    assert float(rows[-1].split(",")[0]) == pytest.approx(4.0, abs=1e-9)
+    assert json.loads((tmp_path / "s" / "summary.json").read_text())["scenario"]["run"]["stop_time"] == \
+        pytest.approx(4.0, abs=1e-9)
+
+    gs = _rewrite_ssd(path, tmp_path / "gs.ssp", lambda t: t.replace('method="jacobi"', 'method="gauss-seidel"'))
+    assert cli(["run", str(gs), "--out", str(tmp_path / "g")]) == 0
+    assert cli(["run", "paper_grid_si", "--seed", "2", *sets, "--set", "run.method='gauss-seidel'",
+                "--out", str(tmp_path / "h")]) == 0
+    assert (tmp_path / "g" / "results.csv").read_bytes() == (tmp_path / "h" / "results.csv").read_bytes()

@@ -129,31 +129,33 @@ def test_a_fresh_venv_of_another_python_runs_the_archive_as_the_project_does(rx,
     assert float(np.nanmax(np.abs(ref[-1] - ref[0]))) > 0.01  # the objects moved
 
 
-def _c_host(rx, tmp):
-    """tests/fmi_c_host.c built here, the archive's actuator FMU extracted, and its args."""
+def _c_host(rx, tmp, model="MorphsurfActuators"):
+    """tests/fmi_c_host.c built here, one of the archive's FMUs extracted, and its args."""
     archive = rx[2]
     exe = tmp / "fmi_c_host"
     if not exe.exists():
         cc = shutil.which("cc") or shutil.which("gcc")
         subprocess.run([cc, "-O1", "-o", str(exe), str(ROOT / "tests" / "fmi_c_host.c"), "-ldl"], check=True)
-    fmu = tmp / "act"
+    fmu = tmp / model
     with zipfile.ZipFile(archive) as z:
-        (tmp / "act.fmu").write_bytes(z.read("resources/MorphsurfActuators.fmu"))
-    with zipfile.ZipFile(tmp / "act.fmu") as z:
+        (tmp / f"{model}.fmu").write_bytes(z.read(f"resources/{model}.fmu"))
+    with zipfile.ZipFile(tmp / f"{model}.fmu") as z:
         z.extractall(fmu)
         root = ET.fromstring(z.read("modelDescription.xml"))
     svs = root.find("ModelVariables").findall("ScalarVariable")
     ins = [v.get("valueReference") for v in svs if v.get("causality") == "input"]
     outs = [v.get("valueReference") for v in svs if v.get("causality") == "output"]
-    return [str(exe), str(fmu / "binaries" / "linux64" / "MorphsurfActuators.so"), (fmu / "resources").as_uri(),
+    return [str(exe), str(fmu / "binaries" / "linux64" / f"{model}.so"), (fmu / "resources").as_uri(),
             root.get("guid"), str(STEP), "20", "0.3", str(len(ins)), *ins, *outs]
 
 
-def test_a_c_host_runs_the_fmu_on_cpython_3_9_as_on_the_build_python(rx, tmp_path):
+@pytest.mark.parametrize("model", ["MorphsurfPlant", "MorphsurfActuators", "MorphsurfController"])
+def test_a_c_host_runs_each_fmu_on_cpython_3_9_as_on_the_build_python(rx, tmp_path, model):
     """The C host (no Python of its own) with MORPHSURF_FMU_PYTHON naming the 3.9 venv, in the
-    namespace, gives the outputs it gives outside with the build's Python (1e-9)."""
+    namespace, gives the outputs it gives outside with the build's Python (1e-9); every input
+    held at 0.3 for 20 steps."""
     venvs = rx[0]
-    args = _c_host(rx, tmp_path)
+    args = _c_host(rx, tmp_path, model)
     ref = subprocess.run(args, capture_output=True, text=True, timeout=300,
                          env={"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": sys.executable})
     assert ref.returncode == 0, ref.stdout
@@ -164,6 +166,7 @@ def test_a_c_host_runs_the_fmu_on_cpython_3_9_as_on_the_build_python(rx, tmp_pat
     a, b = outs(ref), outs(r)
     assert a.keys() == b.keys() and len(a) > 3
     assert max(abs(a[k] - b[k]) for k in a) <= 1e-9
+    assert any(v != 0.0 for v in a.values())  # something was computed
 
 
 def test_without_numpy_the_hosts_fail_with_one_message_naming_numpy(rx, tmp_path):
@@ -192,3 +195,17 @@ def test_without_any_usable_python_the_c_host_is_told_which_pythons_it_looked_at
     assert "no Python found" in logs[0] and "MORPHSURF_FMU_PYTHON" in logs[0], logs[0]
     v = f"{sys.version_info[0]}.{sys.version_info[1]}"
     assert f"without a shared libpython{v}.so.1.0" in logs[0], logs[0]
+
+
+def test_our_ecos_launcher_exits_3_naming_numpy_where_ecos_would_go_on(rx, tmp_path):
+    """The Ecos CLI itself goes on after a NULL fmi2Instantiate; scripts/ecos shows the FMU's
+    message and exits 3 (its FMUs pointed at the venv without numpy)."""
+    venvs, _, archive, *_ = rx
+    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "PYTHONPATH")}
+    env["MORPHSURF_FMU_PYTHON"] = str(venvs / "py3.12-nonumpy" / "bin" / "python")
+    r = subprocess.run([str(ROOT / "scripts" / "ecos"), "simulate", "--path", str(archive), "--stepSize",
+                        repr(STEP), "--stopTime", repr(2.5 * STEP), "--parameterSet", "morphsurf",
+                        "--noParallel", "-l", "warn"], capture_output=True, text=True, cwd=tmp_path,
+                       env=env, timeout=300, stdin=subprocess.DEVNULL)
+    assert r.returncode == 3, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
+    assert "fmi2Instantiate: numpy cannot be imported in Python 3.12" in r.stdout + r.stderr
