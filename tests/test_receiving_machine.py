@@ -149,17 +149,18 @@ def _c_host(rx, tmp, model="MorphsurfActuators"):
             root.get("guid"), str(STEP), "20", "0.3", str(len(ins)), *ins, *outs]
 
 
-@pytest.mark.parametrize("model", ["MorphsurfPlant", "MorphsurfActuators", "MorphsurfController"])
-def test_a_c_host_runs_each_fmu_on_cpython_3_9_as_on_the_build_python(rx, tmp_path, model):
-    """The C host (no Python of its own) with MORPHSURF_FMU_PYTHON naming the 3.9 venv, in the
-    namespace, gives the outputs it gives outside with the build's Python (1e-9); every input
-    held at 0.3 for 20 steps."""
+@pytest.mark.parametrize("venv, model", [("py3.9", "MorphsurfPlant"), ("py3.9", "MorphsurfActuators"),
+                                         ("py3.9", "MorphsurfController"), ("py3.13", "MorphsurfPlant")])
+def test_a_c_host_runs_each_fmu_on_another_cpython_as_on_the_build_python(rx, tmp_path, venv, model):
+    """The C host (no Python of its own) with MORPHSURF_FMU_PYTHON naming a venv of 3.9 or 3.13
+    (numpy in the venv's site-packages), in the namespace, gives the outputs it gives outside
+    with the build's Python (1e-9); every input held at 0.3 for 20 steps."""
     venvs = rx[0]
     args = _c_host(rx, tmp_path, model)
     ref = subprocess.run(args, capture_output=True, text=True, timeout=300,
                          env={"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": sys.executable})
     assert ref.returncode == 0, ref.stdout
-    r = _ns(args, {"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": str(venvs / "py3.9" / "bin" / "python")},
+    r = _ns(args, {"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": str(venvs / venv / "bin" / "python")},
             tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     outs = lambda p: {ln.split()[1]: float(ln.split()[2]) for ln in p.stdout.splitlines() if ln.startswith("OUT")}  # noqa: E731

@@ -1,11 +1,12 @@
 /* morphsurf's FMI 2.0 co-simulation binary: every fmi2* entry point of the three FMUs.
  *
  * One binary for every CPython from 3.9 to 3.13, with no path of the build machine in it: it
- * includes no Python.h and links no libpython. The dozen Python C-API functions it calls
- * (all of the stable ABI) are looked up at run time: in the process itself when the host
+ * includes no Python.h and links no libpython. The 25 Python C-API functions it calls are
+ * looked up at run time: in the process itself when the host
  * already runs an interpreter (fmpy, ecospy, libcosimpy are Python hosts), otherwise in a
  * libpython found from MORPHSURF_FMU_PYTHON, then python3 on PATH, then the usual install
- * locations, whose version is checked before it is started. fmi2Instantiate then imports the
+ * locations, whose version is checked before it is started (all 25 are exported by every
+ * CPython 3.9-3.13; Py_SetProgramName is deprecated since 3.11). fmi2Instantiate then imports the
  * FMU's bundled model code from its resources (numpy first) without touching sys.path; if
  * anything is missing it returns NULL with one log message naming it and how to provide it.
  *
