@@ -250,7 +250,9 @@ def test_the_windows_dll_fails_cleanly_in_a_c_host_under_wine(fmu_paths, tmp_pat
     wine = shutil.which("wine64") or next((p for p in ("/usr/lib/wine/wine64",) if os.path.exists(p)), None)
     assert wine, "wine64 is installed by scripts/install_test_deps.sh"
     exe = tmp_path / "host.exe"
-    subprocess.run([sys.executable, "-m", "ziglang", "cc", "-target", "x86_64-windows-gnu", "-O1", "-o",
+    # -O2 as the FMU's DLL (fmus/build.py): zig then reuses the C library it built for that
+    # (building mingw-w64's for another optimisation level takes over a minute on a new machine)
+    subprocess.run([sys.executable, "-m", "ziglang", "cc", "-target", "x86_64-windows-gnu", "-O2", "-s", "-o",
                     str(exe), str(ROOT / "tests" / "fmi_c_host.c")], check=True, cwd=tmp_path)
     path = fmu_paths("actuators", "T")
     d = tmp_path / "fmu"
