@@ -66,7 +66,11 @@ class BoardRejected(LinkError):
 
     def __init__(self, reject: P.Reject):
         self.reject = reject
-        detail = f", cell {reject.detail}" if reject.detail != 0xFF else ""
+        if reject.reason_name == "LAW":
+            from .lawspec import law_detail_name
+            detail = f": {law_detail_name(reject.detail)}"
+        else:
+            detail = f", cell {reject.detail}" if reject.detail != 0xFF else ""
         super().__init__(f"board rejected the frame: {reject.reason_name}{detail}")
 
 
@@ -185,6 +189,8 @@ class SerialLink:
                         f"firmware spec 0x{reply.spec_hash:08X} with {reply.n_actuators} actuators, "
                         f"this side 0x{P.SPEC.hash:08X} with {P.SPEC.n_actuators}: reflash the board")
                 self.pong = reply
+                # POSITIONS and LAW_OUTPUT are sized by the law layout the board was built for
+                self._parser.set_counts({"block": reply.law_block, "nodes": reply.law_nodes})
                 old, self.boot_id = self.boot_id, reply.boot_id
                 if old is not None and old != reply.boot_id:
                     self.counters.board_resets += 1
@@ -321,6 +327,23 @@ class SerialLink:
 
     def status(self) -> P.Status:
         return self.request(P.GetStatus(), P.Status)
+
+    # ------------------------------------------------------------------ law mode
+    def start_law(self, msg: P.StartLaw) -> P.LawAck:
+        """Start (or restart) the board's law; raises BoardRejected (LAW) when it refuses."""
+        return self.request(msg, P.LawAck)
+
+    def positions(self, block: P.Positions) -> P.LawAck:
+        """Send one POSITIONS block (a set is complete with its last object)."""
+        return self.request(block, P.LawAck)
+
+    def law_output(self) -> P.LawOutput:
+        """The node heights of the board's last law evaluation."""
+        return self.request(P.GetLaw(), P.LawOutput)
+
+    def step_law(self) -> P.LawOutput:
+        """Evaluate a stepped law once (START_LAW with the STEPPED flag); its heights."""
+        return self.request(P.StepLaw(), P.LawOutput)
 
 
 def _check_finite(h: np.ndarray) -> None:

@@ -12,24 +12,29 @@ from typing import ClassVar, Iterable, Sequence, Union
 
 import numpy as np
 
-from .spec import load_spec
+from .spec import _CTYPES, load_spec
 
 __all__ = [
     "SPEC", "REJECT_REASONS", "ProtocolError", "CobsError",
     "crc16", "crc16_reference", "cobs_encode", "cobs_decode",
     "encode_frame", "encode", "decode_message",
     "Ping", "SetHeights", "Level", "Stop", "GetStatus", "Pong", "Status", "Reject",
+    "StartLaw", "Positions", "GetLaw", "StepLaw", "LawAck", "LawOutput", "LAW_MODES", "LAW_CODES",
     "Frame", "Rejection", "FrameParser", "check_heights", "separable_heights", "mm_to_fixed", "fixed_to_mm",
 ]
 
 SPEC = load_spec()
 _P = SPEC["protocol"]
+_TYPE_SIZE = {t: v[2] for t, v in _CTYPES.items()}
 HEADER_SIZE = _P["header_size"]
 CRC_SIZE = _P["crc_size"]
 REJECT_REASONS: dict[int, str] = {code: name for name, code in SPEC.reject.items()}
 N_ACT = SPEC.n_actuators
 STROKE = SPEC["actuator"]["stroke"]
 FLAT_TOL = SPEC["safety"]["flat_tolerance"]
+#: law mode code -> name (OFF, CONTROL, HOLD, LEVEL), and law name -> code (the controller FMU's)
+LAW_MODES: dict[int, str] = {code: name for name, code in SPEC["law"]["modes"].items()}
+LAW_CODES: dict[str, int] = dict(SPEC["law"]["laws"])
 
 
 class ProtocolError(ValueError):
@@ -98,28 +103,60 @@ def encode_frame(msg_id: int, seq: int, payload: bytes = b"") -> bytes:
 
 
 class _Message:
+    """A message of the spec. Messages sized by the law layout (POSITIONS, LAW_OUTPUT) take
+    their counts from the values when packed and from the payload's size when unpacked."""
     NAME: ClassVar[str]
 
     @classmethod
-    def spec(cls):
-        return SPEC.messages[cls.NAME]
+    def spec(cls, counts: dict[str, int] | None = None):
+        if counts is None:
+            return SPEC.messages[cls.NAME]
+        return SPEC.templates[cls.NAME].resolve(counts)
 
     def pack(self) -> bytes:
-        values = []
-        for f in fields(self):
+        values, counts = [], {}
+        for f, fs in zip(fields(self), SPEC.templates[self.NAME].fields):
             v = getattr(self, f.name)
+            if isinstance(fs.count, str):
+                if counts.setdefault(fs.count, len(v)) != len(v):
+                    raise ProtocolError(f"{self.NAME}: field {f.name} has {len(v)} values, "
+                                        f"{fs.count} = {counts[fs.count]}")
             values.extend(v if isinstance(v, (tuple, list)) else [v])
-        return struct.pack(self.spec().struct_format, *values)
+        try:
+            return struct.pack(self.spec(counts if counts else None).struct_format, *values)
+        except struct.error as e:
+            raise ProtocolError(f"{self.NAME}: {e}") from None
+
+    @classmethod
+    def counts_for_size(cls, size: int) -> dict[str, int] | None:
+        """The layout counts that give a payload of ``size`` bytes (None: a fixed-size message,
+        or no count fits)."""
+        tpl = SPEC.templates[cls.NAME]
+        if not tpl.sized_by_layout:
+            return None
+        fixed = sum(f.size for f in tpl.fields if not isinstance(f.count, str))
+        per, name = 0, None
+        for f in tpl.fields:
+            if isinstance(f.count, str):
+                per += _TYPE_SIZE[f.type]
+                name = f.count
+        k, rest = divmod(size - fixed, per)
+        return {name: k} if rest == 0 and k >= 1 else None
 
     @classmethod
     def unpack(cls, payload: bytes):
         ms = cls.spec()
+        if SPEC.templates[cls.NAME].sized_by_layout:
+            counts = cls.counts_for_size(len(payload))
+            if counts is None:
+                raise ProtocolError(f"{cls.NAME}: payload of {len(payload)} bytes fits no layout")
+            ms = cls.spec(counts)
         if len(payload) != ms.size:
             raise ProtocolError(f"{cls.NAME}: payload of {len(payload)} bytes, expected {ms.size}")
         flat = struct.unpack(ms.struct_format, payload)
         values, k = [], 0
-        for f in ms.fields:
-            values.append(flat[k] if f.count == 1 else tuple(flat[k:k + f.count]))
+        for f, tf in zip(ms.fields, SPEC.templates[cls.NAME].fields):
+            values.append(flat[k] if tf.count == 1 else tuple(flat[k:k + f.count]))
             k += f.count
         return cls(*values)
 
@@ -163,6 +200,10 @@ class Pong(_Message):
     n_actuators: int
     spec_hash: int
     boot_id: int
+    law_hash: int = 0
+    law_nodes: int = 0
+    law_objects: int = 0
+    law_block: int = 0
 
 
 @dataclass(frozen=True)
@@ -183,6 +224,17 @@ class Status(_Message):
     duplicates: int
     watchdog_trips: int
     boot_id: int
+    law_mode: int = 0
+    law_ticks: int = 0
+    law_cycles: int = 0
+    law_max_cycles: int = 0
+    law_late: int = 0
+    stale_ms: int = 0
+    ram_free: int = 0
+
+    @property
+    def law_mode_name(self) -> str:
+        return LAW_MODES.get(self.law_mode, f"UNKNOWN({self.law_mode})")
 
     @property
     def target_mm(self) -> np.ndarray:
@@ -227,8 +279,80 @@ class Reject(_Message):
         return REJECT_REASONS.get(self.reason, f"UNKNOWN({self.reason})")
 
 
-Message = Union[Ping, SetHeights, Level, Stop, GetStatus, Pong, Status, Reject]
-_CLASSES = {c.NAME: c for c in (Ping, SetHeights, Level, Stop, GetStatus, Pong, Status, Reject)}
+@dataclass(frozen=True)
+class StartLaw(_Message):
+    """Start the board's law (hardware/lawspec.py builds it from a controller's parameters):
+    ``param`` are the [law] params in spec order; ``structure`` the law layout's hash."""
+    NAME = "START_LAW"
+    structure: int
+    law: int
+    Ir: int
+    Jr: int
+    exit_side: int
+    shape: int
+    flags: int
+    param: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Positions(_Message):
+    """One block of a set of object states (the set is identified by ``t_ms``)."""
+    NAME = "POSITIONS"
+    t_ms: int
+    age_ms: int
+    first: int
+    count: int
+    delivered: int
+    x: tuple[float, ...]
+    y: tuple[float, ...]
+    vx: tuple[float, ...]
+    vy: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class GetLaw(_Message):
+    NAME = "GET_LAW"
+
+
+@dataclass(frozen=True)
+class StepLaw(_Message):
+    NAME = "STEP_LAW"
+
+
+@dataclass(frozen=True)
+class LawAck(_Message):
+    NAME = "LAW_ACK"
+    mode: int
+    ticks: int
+    blocks: int
+    next_us: int
+    boot_id: int
+
+    @property
+    def mode_name(self) -> str:
+        return LAW_MODES.get(self.mode, f"UNKNOWN({self.mode})")
+
+
+@dataclass(frozen=True)
+class LawOutput(_Message):
+    """The node heights of the board's last law evaluation (law node order, scenario unit)."""
+    NAME = "LAW_OUTPUT"
+    tick: int
+    t_ms: int
+    mode: int
+    boot_id: int
+    next_us: int
+    z: tuple[float, ...]
+
+    @property
+    def mode_name(self) -> str:
+        return LAW_MODES.get(self.mode, f"UNKNOWN({self.mode})")
+
+
+Message = Union[Ping, SetHeights, Level, Stop, GetStatus, Pong, Status, Reject, StartLaw, Positions, GetLaw,
+                StepLaw, LawAck, LawOutput]
+_CLASSES = {c.NAME: c for c in (Ping, SetHeights, Level, Stop, GetStatus, Pong, Status, Reject, StartLaw,
+                                Positions, GetLaw, StepLaw, LawAck, LawOutput)}
 _BY_ID = {SPEC.messages[name].id: cls for name, cls in _CLASSES.items()}
 
 for _name, _cls in _CLASSES.items():  # the dataclasses must follow the spec field by field
@@ -284,27 +408,38 @@ class FrameParser:
     direction : "to_host" (a PC reading the board) or "to_board" (the firmware's rules).
     max_encoded : longest accepted chunk; default: the firmware's limit for "to_board",
         otherwise room for the longest message.
+    counts : the law layout's message counts (``block``, ``nodes``; default: the default
+        build's), which size POSITIONS and LAW_OUTPUT (see :meth:`set_counts`).
 
     Counters: ``frames_ok``, ``rejected`` (per reason name), ``bytes_in``.
     """
 
-    def __init__(self, direction: str = "to_host", max_encoded: int | None = None):
+    def __init__(self, direction: str = "to_host", max_encoded: int | None = None,
+                 counts: dict[str, int] | None = None):
         if direction not in ("to_host", "to_board"):
             raise ValueError(direction)
         self.direction = direction
-        self._sizes = {m.id: m.size for m in SPEC.messages.values() if m.dir == direction}
-        if max_encoded is None:
-            if direction == "to_board":
-                max_encoded = _P["max_encoded_to_board"]
-            else:
-                longest = HEADER_SIZE + CRC_SIZE + max(self._sizes.values())
-                max_encoded = longest + longest // 254 + 1
-        self.max_encoded = max_encoded
+        self._fixed_max = max_encoded
+        self.set_counts(counts)
         self._buf = bytearray()
         self._overflow = False
         self.frames_ok = 0
         self.rejected = {name: 0 for name in SPEC.reject}
         self.bytes_in = 0
+
+    def set_counts(self, counts: dict[str, int] | None) -> None:
+        """Size the layout-dependent messages for a board built for another law layout."""
+        msgs = SPEC.messages if counts is None else SPEC.messages_for(counts)
+        self._sizes = {m.id: m.size for m in msgs.values() if m.dir == self.direction}
+        max_encoded = self._fixed_max
+        if max_encoded is None:
+            if self.direction == "to_board":
+                max_encoded = SPEC.max_encoded_to_board(msgs)
+            else:
+                longest = HEADER_SIZE + CRC_SIZE + max(self._sizes.values())
+                max_encoded = longest + longest // 254 + 1
+        self.max_encoded = max_encoded
+
 
     @property
     def rejected_total(self) -> int:

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .build import build
+from .build import MARKER_PIN, MCUS, build
 
-__all__ = ["SimBoardError", "BoardState", "SimBoard"]
+__all__ = ["SimBoardError", "BoardState", "LawTiming", "RamScan", "SimBoard"]
 
 
 class SimBoardError(RuntimeError):
@@ -39,6 +39,32 @@ class BoardState:
     frame_pulse_us: np.ndarray   # the ten widths of the last complete pulse frame
 
 
+@dataclass(frozen=True)
+class LawTiming:
+    """The firmware's law evaluations as the harness timed them on the marker pin (CPU cycles,
+    interrupts included): count, last, longest, shortest, sum."""
+    n: int
+    last: int
+    max: int
+    min: int
+    total: int
+    busy: bool
+
+
+@dataclass(frozen=True)
+class RamScan:
+    """The longest run of SRAM bytes still holding the firmware's paint pattern."""
+    start: int
+    length: int
+    ram_start: int
+    ram_end: int
+
+    @property
+    def high_water(self) -> int:
+        """Bytes of SRAM written at some time since boot (static data, heap and stack)."""
+        return self.ram_end + 1 - self.ram_start - self.length
+
+
 class SimBoard:
     """The firmware in simavr. Nothing starts until ``start()`` (or ``with``).
 
@@ -48,15 +74,21 @@ class SimBoard:
     speed : 0 for stepped simulated time (advances on ``run`` and while UART bytes flow, plus
         ``grace_ms`` after the last byte); > 0 to free-run at that multiple of real time.
     link : optional path of a symlink to the pty (a stable port name across ``unplug``).
+    law : the law config the firmware is built for (default: ``lawspec.default_config()``).
+    mcu : the AVR (``hardware.build.MCUS``): the Uno's ATmega328P, or the Mega's ATmega2560.
     """
 
     def __init__(self, initial_mm: float = 50.0, speed: float = 0.0, grace_ms: float = 5.0,
-                 link: str | os.PathLike | None = None, timeout: float = 30.0):
+                 link: str | os.PathLike | None = None, timeout: float = 30.0, law=None,
+                 mcu: str = "atmega328p"):
         self.initial_mm = initial_mm
         self.speed = speed
         self.grace_ms = grace_ms
         self.link = Path(link) if link else None
         self.timeout = timeout
+        self.law = law
+        self.mcu = mcu
+        self.artifacts = None
         self.pty: str | None = None
         self._proc: subprocess.Popen | None = None
         self._log = None
@@ -71,9 +103,13 @@ class SimBoard:
         return str(self.link) if self.link else self.pty
 
     def start(self) -> "SimBoard":
-        art = build()
+        art = self.artifacts = build(law=self.law, mcu=self.mcu)
+        from .spec import load_spec
+        pins = MCUS[self.mcu]["pins"]
         cmd = [str(art.harness), "--elf", str(art.elf), "--initial-mm", repr(self.initial_mm),
-               "--grace-ms", repr(self.grace_ms), "--speed", repr(self.speed)]
+               "--grace-ms", repr(self.grace_ms), "--speed", repr(self.speed), "--mcu", self.mcu,
+               "--pins", ",".join(pins[p] for p in load_spec()["surface"]["pins"]),
+               "--marker", pins[MARKER_PIN]]
         if self.link:
             cmd += ["--link", str(self.link)]
         self._log = tempfile.TemporaryFile()
@@ -209,6 +245,20 @@ class SimBoard:
                 sample(self.state())
             if self.time() < end - 1e-9:
                 link.ping()
+
+    def law_timing(self) -> LawTiming:
+        """The law evaluations timed on the marker pin since start (or ``law_timing_reset``)."""
+        kv = dict(tok.split("=", 1) for tok in self._cmd("law").split()[1:])
+        return LawTiming(int(kv["n"]), int(kv["last"]), int(kv["max"]), int(kv["min"]), int(kv["total"]),
+                         kv["busy"] == "1")
+
+    def law_timing_reset(self) -> None:
+        self._cmd("law_reset")
+
+    def ram_scan(self) -> RamScan:
+        """SRAM never written since boot, found by the harness in the simulated memory."""
+        kv = dict(tok.split("=", 1) for tok in self._cmd("ram").split()[1:])
+        return RamScan(int(kv["start"]), int(kv["len"]), int(kv["ramstart"]), int(kv["ramend"]))
 
     def unplug(self) -> str:
         """Replace the pty by a new one (like a USB cable pulled and plugged back)."""

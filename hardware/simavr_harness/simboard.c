@@ -8,10 +8,16 @@
  * grace period after the last UART byte, so a test paces itself on simulated time.
  *
  * Control: one command per line on stdin, one reply line on stdout:
- *   run MS | time | state | reset_stats | pace SPEED | unplug | reset | quit
+ *   run MS | time | state | reset_stats | pace SPEED | unplug | reset | law | ram | quit
  * `time` also gives rx= (the instant the last byte from the pty entered the UART); `reset`
  * resets the CPU as the reset pin would (RAM and I/O cleared, EEPROM kept), while simulated
- * time, the pty and the actuator models go on.
+ * time, the pty and the actuator models go on. `law` reports the firmware's law evaluations,
+ * timed in cycles on its marker pin (raised for each evaluation); `law_reset` restarts that
+ * record; `ram` the longest run of SRAM bytes still holding the firmware's paint pattern.
+ * The board may run another AVR (--mcu) with its own pin mapping (--pins, --marker: port
+ * letter and bit, e.g. D2 or E4). The firmware sleeps when idle; a sleeping CPU skips to its
+ * next event, so simulated time is cheap when nothing happens. Stepped mode does not pause
+ * during a law evaluation (marker high), as it does not while UART bytes are pending.
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -52,6 +58,11 @@ typedef struct {
 static avr_t *avr;
 static FILE *ctl;
 static channel_t ch[MS_N_ACT];
+/* law evaluations timed on the marker pin */
+static int marker_level;
+static avr_cycle_count_t marker_rise;
+static unsigned long long law_n, law_last, law_max, law_min, law_total;
+#define PAINT 0xC5
 static double frame_w[MS_N_ACT];     /* all widths of the last complete pulse frame */
 static double speed_mm_s = MS_ACT_SPEED / 10.0;
 static double stroke_mm = MS_STROKE / 10.0;
@@ -111,6 +122,48 @@ static void pin_hook(avr_irq_t *irq, uint32_t value, void *param) {
     if (w > c->maxw) c->maxw = w;
     if ((intptr_t)param == MS_N_ACT - 1)  /* channels pulse in index order: a frame is done */
         for (int k = 0; k < MS_N_ACT; k++) frame_w[k] = ch[k].width_us;
+}
+
+static void marker_hook(avr_irq_t *irq, uint32_t value, void *param) {
+    (void)irq; (void)param;
+    int v = value ? 1 : 0;
+    if (v == marker_level) return;
+    marker_level = v;
+    last_activity = avr->cycle;      /* the reply follows an evaluation: the grace starts here */
+    if (v) { marker_rise = avr->cycle; return; }
+    unsigned long long c = avr->cycle - marker_rise;
+    law_n++;
+    law_last = c;
+    law_total += c;
+    if (c > law_max) law_max = c;
+    if (!law_min || c < law_min) law_min = c;
+}
+
+static void law_reset(void) { law_n = law_last = law_max = law_min = law_total = 0; }
+
+/* The longest run of SRAM bytes still holding the paint pattern: (start address, length). */
+static void ram_scan(unsigned *start, unsigned *len) {
+    unsigned best = 0, best_at = 0, run = 0;
+    for (unsigned a = avr->ioend + 1; a <= avr->ramend; a++) {
+        if (avr->data[a] == PAINT) {
+            if (++run > best) { best = run; best_at = a + 1 - run; }
+        } else run = 0;
+    }
+    *start = best_at;
+    *len = best;
+}
+
+static void sleep_none(avr_t *a, avr_cycle_count_t how_long) { (void)a; (void)how_long; }
+static avr_cycle_count_t wake_timer(avr_t *a, avr_cycle_count_t when, void *param) {
+    (void)a; (void)when; (void)param;
+    return 0;
+}
+
+static int parse_pin(const char *s, char *port, int *bit) {
+    if (!s || s[0] < 'A' || s[0] > 'L' || s[1] < '0' || s[1] > '7') return -1;
+    *port = s[0];
+    *bit = s[1] - '0';
+    return 0;
 }
 
 static void uart_out_hook(avr_irq_t *irq, uint32_t value, void *param) {
@@ -225,6 +278,7 @@ static void board_reset(avr_cycle_count_t *run_until) {
         ch[k].rise = 0;
         ch[k].level = 0;          /* outputs become inputs: no pulse in progress */
     }
+    marker_level = 0;
     last_activity = last_activity > c ? last_activity - c : 0;
     if (*run_until > c) *run_until -= c; else *run_until = 0;
     feeding = 0;
@@ -232,7 +286,7 @@ static void board_reset(avr_cycle_count_t *run_until) {
 }
 
 static int uart_busy(void) {
-    return rx_head != rx_tail || avr->cycle < last_activity + grace_cycles;
+    return rx_head != rx_tail || avr->cycle < last_activity + grace_cycles || marker_level;
 }
 
 static void pace_reset(void) {
@@ -249,18 +303,21 @@ static void pace_sleep(void) {
 }
 
 int main(int argc, char **argv) {
-    const char *elf = NULL;
+    const char *elf = NULL, *mcu = "atmega328p", *pins = NULL, *marker = "B4";
     double initial_mm = MS_SAFE_HEIGHT / 10.0, grace_ms = 5.0;
     long baud = MS_BAUDRATE;
     for (int i = 1; i < argc; i++) {
         if (!strcmp(argv[i], "--elf") && i + 1 < argc) elf = argv[++i];
+        else if (!strcmp(argv[i], "--mcu") && i + 1 < argc) mcu = argv[++i];
+        else if (!strcmp(argv[i], "--pins") && i + 1 < argc) pins = argv[++i];
+        else if (!strcmp(argv[i], "--marker") && i + 1 < argc) marker = argv[++i];
         else if (!strcmp(argv[i], "--link") && i + 1 < argc) snprintf(linkpath, sizeof linkpath, "%s", argv[++i]);
         else if (!strcmp(argv[i], "--initial-mm") && i + 1 < argc) initial_mm = atof(argv[++i]);
         else if (!strcmp(argv[i], "--grace-ms") && i + 1 < argc) grace_ms = atof(argv[++i]);
         else if (!strcmp(argv[i], "--speed") && i + 1 < argc) pace_speed = atof(argv[++i]);
         else if (!strcmp(argv[i], "--baud") && i + 1 < argc) baud = atol(argv[++i]);
         else if (!strcmp(argv[i], "--trace")) trace = 1;
-        else { fprintf(stderr, "usage: %s --elf FILE [--link PATH] [--initial-mm MM] [--grace-ms MS] [--speed X] [--baud B] [--trace]\n", argv[0]); return 2; }
+        else { fprintf(stderr, "usage: %s --elf FILE [--mcu NAME] [--pins P0,P1,...] [--marker PB] [--link PATH] [--initial-mm MM] [--grace-ms MS] [--speed X] [--baud B] [--trace]\n", argv[0]); return 2; }
     }
     if (!elf) { fprintf(stderr, "--elf is required\n"); return 2; }
     /* Replies go to the original stdout; simavr's own messages (it logs to stdout) to stderr. */
@@ -272,16 +329,19 @@ int main(int argc, char **argv) {
     elf_firmware_t fw;
     memset(&fw, 0, sizeof fw);
     if (elf_read_firmware(elf, &fw)) { fprintf(stderr, "cannot read %s\n", elf); return 1; }
-    snprintf(fw.mmcu, sizeof fw.mmcu, "atmega328p");  /* Arduino ELFs carry no .mmcu section */
+    snprintf(fw.mmcu, sizeof fw.mmcu, "%s", mcu);  /* Arduino ELFs carry no .mmcu section */
     fw.frequency = F_CPU_HZ;
     avr = avr_make_mcu_by_name(fw.mmcu);
-    if (!avr) return 1;
+    if (!avr) { fprintf(stderr, "unknown mcu %s\n", mcu); return 1; }
     avr_init(avr);
     avr_load_firmware(avr, &fw);
     avr->log = 1;
-    /* INT0/INT1 level-trigger polling on D2/D3 costs a factor ~5 in speed; the pins are outputs. */
-    avr_extint_set_strict_lvl_trig(avr, 0, 0);
-    avr_extint_set_strict_lvl_trig(avr, 1, 0);
+    /* The harness paces itself (stepped, or pace_sleep): a sleeping CPU skips to its next
+     * event without simavr's own wall-clock sleep. */
+    avr->sleep = sleep_none;
+    /* Level-trigger polling of the external interrupts on output pins (INT0/INT1 are D2/D3 on
+     * the Uno, INT4/INT5 on the Mega) costs a factor ~5 in speed. */
+    for (int n = 0; n < 8; n++) avr_extint_set_strict_lvl_trig(avr, n, 0);
 
     uint32_t flags = 0;
     avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &flags);
@@ -294,12 +354,32 @@ int main(int argc, char **argv) {
     byte_cycles = (avr_cycle_count_t)(F_CPU_HZ * 10 / baud) + 1;
     grace_cycles = (avr_cycle_count_t)(grace_ms * 1e-3 * F_CPU_HZ);
 
+    const char *pp = pins;
     for (int k = 0; k < MS_N_ACT; k++) {
-        int pin = MS_PINS[k];
-        char port = pin < 8 ? 'D' : (pin < 14 ? 'B' : 'C');
-        int bit = pin < 8 ? pin : (pin < 14 ? pin - 8 : pin - 14);
-        avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(port), bit), pin_hook, (void *)(intptr_t)k);
+        char port;
+        int bit;
+        if (pp) {                      /* --pins: one port letter and bit per channel */
+            if (parse_pin(pp, &port, &bit)) { fprintf(stderr, "--pins: bad entry for channel %d\n", k); return 2; }
+            pp = strchr(pp, ',');
+            if (pp) pp++;
+            else if (k < MS_N_ACT - 1) { fprintf(stderr, "--pins: %d entries, need %d\n", k + 1, MS_N_ACT); return 2; }
+        } else {                       /* the Uno's Arduino pin numbering */
+            int pin = MS_PINS[k];
+            port = pin < 8 ? 'D' : (pin < 14 ? 'B' : 'C');
+            bit = pin < 8 ? pin : (pin < 14 ? pin - 8 : pin - 14);
+        }
+        avr_irq_t *irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(port), bit);
+        if (!irq) { fprintf(stderr, "no port %c on %s\n", port, mcu); return 2; }
+        avr_irq_register_notify(irq, pin_hook, (void *)(intptr_t)k);
         ch[k].pos_mm = ch[k].cmd_mm = initial_mm;
+    }
+    {
+        char port;
+        int bit;
+        if (parse_pin(marker, &port, &bit)) { fprintf(stderr, "--marker: bad pin %s\n", marker); return 2; }
+        avr_irq_t *irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(port), bit);
+        if (!irq) { fprintf(stderr, "no port %c on %s\n", port, mcu); return 2; }
+        avr_irq_register_notify(irq, marker_hook, NULL);
     }
     reset_stats();
 
@@ -317,6 +397,8 @@ int main(int argc, char **argv) {
             /* 1 ms chunks; 100 us when paced, so the pty sees bytes about when a wire would */
             avr_cycle_count_t end = avr->cycle + (pace_speed > 0 ? F_CPU_HZ / 10000 : F_CPU_HZ / 1000);
             if (run_pending && run_until < end && run_until > avr->cycle) end = run_until;
+            /* a sleeping CPU skips to its next event: make the end of this slice one */
+            avr_cycle_timer_register(avr, end - avr->cycle, wake_timer, NULL);
             while (avr->cycle < end) {
                 int st = avr_run(avr);
                 if (st == cpu_Crashed || st == cpu_Done) break;
@@ -354,6 +436,17 @@ int main(int argc, char **argv) {
                     fprintf(ctl, "ok t=%llu\n", now_ns(avr->cycle));
                 } else if (!strcmp(line, "state")) {
                     print_state();
+                } else if (!strcmp(line, "law")) {
+                    fprintf(ctl, "ok n=%llu last=%llu max=%llu min=%llu total=%llu busy=%d\n",
+                            law_n, law_last, law_max, law_min, law_total, marker_level);
+                } else if (!strcmp(line, "law_reset")) {
+                    law_reset();
+                    fprintf(ctl, "ok\n");
+                } else if (!strcmp(line, "ram")) {
+                    unsigned start, len;
+                    ram_scan(&start, &len);
+                    fprintf(ctl, "ok start=%u len=%u ramstart=%u ramend=%u\n", start, len,
+                            (unsigned)avr->ioend + 1, (unsigned)avr->ramend);
                 } else if (!strcmp(line, "reset_stats")) {
                     reset_stats();
                     fprintf(ctl, "ok\n");

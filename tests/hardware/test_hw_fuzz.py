@@ -10,9 +10,14 @@ import time
 import numpy as np
 import serial
 
+from dataclasses import replace
+
 from hardware import protocol as P
+from hardware.lawspec import default_config, positions_detail, start_law_detail
 from hardware.link import BoardRejected, SerialLink
 from hardware.protocol import SPEC
+
+LAYOUT = default_config().layout                 # the layout of the board under test
 
 N_FRAMES = 5000          # corrupted frames in the stream test
 N_RANDOM = 20000         # plus this many uniformly random bytes
@@ -25,7 +30,7 @@ def corrupt(rng: np.random.Generator, i: int) -> bytes:
     """One bad chunk (with its delimiter), cycling through the ways a frame goes wrong."""
     seq = i & 0xFF
     frame = P.encode(P.SetHeights(tuple(int(v) for v in rng.integers(-2000, 3000, 10))), seq)[:-1]
-    kind = i % 8
+    kind = i % 9
     if kind == 0:                                   # one bit flipped
         bad = bytearray(frame)
         bad[rng.integers(len(bad))] ^= 1 << int(rng.integers(8))
@@ -39,7 +44,7 @@ def corrupt(rng: np.random.Generator, i: int) -> bytes:
     if kind == 3:                                   # line noise
         return bytes(rng.integers(1, 256, int(rng.integers(1, 60)), dtype=np.uint8)) + b"\x00"
     if kind == 4:                                   # good CRC, wrong type (incl. board->host types)
-        msg_id = int(rng.choice([0x00, 0x06, 0x7F, 0x81, 0x82, 0x83, 0xFF]))
+        msg_id = int(rng.choice([0x00, 0x09, 0x7F, 0x81, 0x82, 0x83, 0x84, 0x85, 0xFF]))
         return P.encode_frame(msg_id, seq, bytes(rng.integers(0, 256, 20, dtype=np.uint8)))
     if kind == 5:                                   # good CRC, wrong payload size
         size = int(rng.choice([0, 2, 19, 21, 30]))
@@ -48,8 +53,21 @@ def corrupt(rng: np.random.Generator, i: int) -> bytes:
         body = bytearray(P.cobs_decode(frame)[:-2])
         body[2] = (body[2] + int(rng.integers(1, 255))) & 0xFF
         return P.cobs_encode(bytes(body) + P.crc16(bytes(body)).to_bytes(2, "little")) + b"\x00"
-    # well-formed but unsafe: random heights, cells not flat
-    return P.encode(P.SetHeights(tuple(int(v) for v in rng.integers(0, 1000, 10))), seq)
+    if kind == 7:                                   # well-formed but unsafe: random heights, cells not flat
+        return P.encode(P.SetHeights(tuple(int(v) for v in rng.integers(0, 1000, 10))), seq)
+    # well-formed law frames the board refuses: a START_LAW for another layout or law, or object
+    # states that are not finite
+    base = default_config().start_law()
+    pick = int(rng.integers(3))
+    if pick == 0:
+        msg = replace(base, structure=int(rng.integers(0, 2**32)) ^ 1 | 1)
+    elif pick == 1:
+        msg = replace(base, law=int(rng.choice([3, 4, 6, 255])), param=tuple(rng.uniform(-1e3, 1e3, len(base.param))))
+    else:
+        v = [float(x) for x in rng.uniform(0, 500, 4)]
+        v[int(rng.integers(4))] = float(rng.choice([np.nan, np.inf, -np.inf]))
+        msg = P.Positions(int(rng.integers(0, 2**32)), 0, 0, 1, 0, (v[0],), (v[1],), (v[2],), (v[3],))
+    return P.encode(msg, seq)
 
 
 def expected_counts(stream: bytes) -> tuple[int, dict[str, int]]:
@@ -61,6 +79,10 @@ def expected_counts(stream: bytes) -> tuple[int, dict[str, int]]:
             rejected[ev.reason_name] += 1
         elif ev.msg_id == SPEC.messages["SET_HEIGHTS"].id and P.check_heights(ev.message().height)[3] is not None:
             rejected["NOT_FLAT"] += 1
+        elif ev.msg_id == SPEC.messages["START_LAW"].id and start_law_detail(ev.message(), LAYOUT) is not None:
+            rejected["LAW"] += 1
+        elif ev.msg_id == SPEC.messages["POSITIONS"].id and positions_detail(ev.message(), LAYOUT) is not None:
+            rejected["LAW"] += 1
         else:
             ok += 1
     return ok, rejected

@@ -8,6 +8,7 @@ import pytest
 
 from hardware import protocol as P
 from hardware.prototype import PROTOTYPE_PATH
+from hardware.lawspec import default_config, generate_law_header
 from hardware.spec import SPEC_PATH, generate_header, load_spec
 
 
@@ -25,6 +26,9 @@ def test_actuator_order_is_row_major_over_the_present_nodes_of_the_T():
 def test_header_in_the_build_is_the_one_the_spec_generates(artifacts):
     assert artifacts.header.read_text() == generate_header()
     assert f"#define MS_SPEC_HASH 0x{load_spec().hash:08X}UL" in artifacts.header.read_text()
+    # and the law header the one the default law config generates
+    assert artifacts.law_header.read_text() == generate_law_header(default_config())
+    assert f"#define MS_LAW_HASH 0x{default_config().layout.hash:08X}UL" in artifacts.law_header.read_text()
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a host C compiler")
@@ -32,7 +36,8 @@ def test_c_struct_offsets_equal_the_python_layout(artifacts, tmp_path):
     """Compile the generated header on the host (packed, so the same as on the AVR) and compare
     every field's offset and size with the Python struct layout."""
     s = load_spec()
-    lines = ['#include <stdio.h>', '#include <stddef.h>', '#include "protocol_gen.h"', 'int main(void){']
+    lines = ['#include <stdio.h>', '#include <stddef.h>', '#include "protocol_gen.h"', '#include "law_gen.h"',
+             'int main(void){']
     expect = []
     for m in s.messages.values():
         off = 0
@@ -46,14 +51,24 @@ def test_c_struct_offsets_equal_the_python_layout(artifacts, tmp_path):
     src = tmp_path / "layout.c"
     src.write_text("\n".join(lines))
     exe = tmp_path / "layout"
-    subprocess.run(["cc", "-std=c11", "-I", str(artifacts.header.parent), str(src), "-o", str(exe)], check=True)
+    subprocess.run(["cc", "-std=c11", "-I", str(artifacts.header.parent), "-I", str(artifacts.law_header.parent),
+                    str(src), "-o", str(exe)], check=True)
     out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split("\n")
     assert out[:-1] == expect
 
 
 def test_dataclasses_pack_to_the_spec_sizes():
     assert len(P.SetHeights((0,) * 10).pack()) == load_spec().messages["SET_HEIGHTS"].size == 20
-    assert len(P.Status(0, 0, 0, 0, (0,) * 10, (0,) * 10, 0, 0, 0, (0,) * 8, 0, 0, 0, 0).pack()) == 77
+    # 77 bytes of protocol 2, a ninth rejection counter and the law's 19 bytes
+    assert len(P.Status(0, 0, 0, 0, (0,) * 10, (0,) * 10, 0, 0, 0, (0,) * 9, 0, 0, 0, 0).pack()) == 77 + 2 + 19
+    # 28 parameters of 4 bytes after 10 bytes of header fields
+    assert len(default_config().start_law().pack()) == 10 + 4 * 28
+    # sized by the layout: a block of 8 objects (16 bytes each after 9), 42 nodes (4 bytes after 15)
+    v = (0.0,) * 8
+    assert len(P.Positions(0, 0, 0, 8, 0, v, v, v, v).pack()) == 9 + 16 * 8
+    assert len(P.LawOutput(0, 0, 0, 0, 0, (0.0,) * 42).pack()) == 15 + 4 * 42
+    with pytest.raises(P.ProtocolError, match="y has 7 values"):
+        P.Positions(0, 0, 0, 8, 0, v, v[:7], v, v).pack()
 
 
 def test_inconsistent_spec_is_refused(tmp_path):

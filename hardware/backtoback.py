@@ -1,0 +1,136 @@
+"""Back-to-back runs: a scenario run in-process with the model law driving the plant, its
+controller's inputs recorded tick by tick, then replayed through SIL and PIL and compared.
+
+``record(scenario, law, seed)`` runs the scenario's co-simulation (the orchestrator's in-process
+components: plant, actuators, camera, and the controller FMU's block) and keeps, at every
+control tick, what the controller read (time, the objects' measured positions, velocities and
+delivery flags) and what it commanded. ``replay(runner, recording)`` feeds those inputs to any
+runner of ``hardware.boardlaw`` (model, SIL, PIL) and returns its heights per tick.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .boardlaw import Comparison
+from .lawspec import LawConfig
+
+__all__ = ["Recording", "record", "replay", "compare"]
+
+
+@dataclass
+class Recording:
+    """One closed-loop run's controller inputs and the model's commands, per control tick.
+
+    Arrays: ``t`` (T,), ``x, y, vx, vy, delivered`` (T, K), ``z`` (T, N) in the law's node
+    order; ``metrics`` is the run's metrics (orchestrator.metrics) as a dict."""
+    scenario: str
+    law: str
+    seed: int
+    config: LawConfig
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    delivered: np.ndarray
+    z: np.ndarray
+    metrics: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def inputs(self, k: int):
+        return self.t[k], self.x[k], self.y[k], self.vx[k], self.vy[k], self.delivered[k]
+
+    def changes(self) -> int:
+        """Ticks whose inputs differ from the previous tick's (sets a 'changed' PIL sends)."""
+        a = np.concatenate([self.x, self.y, self.vx, self.vy, self.delivered], axis=1)
+        return int(1 + np.count_nonzero(np.any(a[1:] != a[:-1], axis=1))) if len(a) else 0
+
+
+def record(scenario, law: str | None = None, seed: int | None = None, stop_time: float | None = None,
+           overrides=()) -> Recording:
+    """Run ``scenario`` (a name, path or loaded Scenario) in-process with the model law and
+    record its controller's inputs and commands at every control tick.
+
+    ``law`` and ``stop_time`` override the scenario's (``controller.law``, ``run.stop_time``);
+    ``overrides`` are more ``field=value`` assignments, as on the command line."""
+    from fmus.controller.block import ControllerBlock
+    from orchestrator import scenario as S, system
+    from orchestrator.inprocess import BlockComponent
+    from orchestrator.master import CosimConfig, Cosimulation
+    from orchestrator.observers import MemoryRecorder
+
+    sc = scenario if isinstance(scenario, S.Scenario) else S.load(scenario)
+    sets = list(overrides)
+    if law is not None:
+        sets.append(f"controller.law='{law}'")
+    if stop_time is not None:
+        sets.append(f"run.stop_time={float(stop_time)!r}")
+    if sets:
+        sc = S.apply_overrides(sc, sets)
+    seed = sc["run.seed"] if seed is None else seed
+
+    class Recorder(ControllerBlock):
+        """The controller FMU's block, keeping what each sample read and commanded."""
+
+        def initialize(self, buf, t0):
+            super().initialize(buf, t0)
+            self.log = []
+
+        def step(self, buf, t, h):
+            n = buf[self._is]
+            super().step(buf, t, h)
+            if buf[self._is] != n:
+                i = self._in
+                self.log.append((t, *(buf[i[k]].copy() for k in ("x", "y", "vx", "vy", "delivered")),
+                                 buf[self._cmd].copy()))
+
+    x0, y0 = S.initial_positions(sc, seed)
+    tm = S.timing(sc)
+    comps, conns, order = system.assemble(sc, "inprocess")
+    st = system.structure_of(sc)
+    block = Recorder(st)
+    comps["controller"] = BlockComponent(block, "controller")
+    params = system.parameters_of(sc, x0, y0)
+    for name, p in params.items():
+        comps[name].set_parameters(p)
+    dec = {"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
+    if "camera" in comps:
+        dec["camera"] = tm.dec_camera
+    cfg = CosimConfig(base_step=tm.base_step, stop_time=tm.stop_time, decimation=dec, order=order,
+                      method=sc["run.method"])
+    K = len(x0)
+    names = [f"plant.obj[{k}].{f}" for f in ("x", "y", "vx", "vy", "delivered") for k in range(1, K + 1)]
+    names += ["plant.max_nonplanarity", "actuators.travel", "actuators.max_error"]
+    rec = MemoryRecorder(names, every=tm.dec_controller)
+    cosim = Cosimulation(list(comps.values()), conns, cfg, [rec])
+    cosim.setup()
+    status = cosim.run()
+    metrics = system._result(sc, seed, tm, dec, params, sc.grid(), rec, None, [], x0, y0, 0.0, "inprocess",
+                             status, 0.0).metrics.as_dict()
+    config = LawConfig.from_controller(st, params["controller"])
+    cols = list(zip(*block.log))
+    t, x, y, vx, vy, dl, z = (np.array(c, float) for c in cols)
+    return Recording(sc["name"], sc["controller.law"], seed, config, t, x, y, vx, vy, dl, z, metrics)
+
+
+def replay(runner, rec: Recording, ticks: int | None = None, start: bool = True) -> np.ndarray:
+    """The heights ``runner`` (ModelLaw, SilLaw, PilLaw) gives on the recorded inputs, (T, N)."""
+    T = len(rec) if ticks is None else min(ticks, len(rec))
+    if start:
+        runner.start(float(rec.t[0]) if T else 0.0)
+    out = np.empty((T, rec.z.shape[1]))
+    for k in range(T):
+        out[k] = runner.step(*rec.inputs(k))
+    return out
+
+
+def compare(rec: Recording, z_board: np.ndarray) -> Comparison:
+    """The board's heights against the model's commands of the recording, tick by tick."""
+    c = Comparison(rec.config.layout)
+    for k in range(len(z_board)):
+        c.add(rec.z[k], z_board[k])
+    return c
