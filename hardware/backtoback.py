@@ -44,6 +44,23 @@ class Recording:
     def inputs(self, k: int):
         return self.t[k], self.x[k], self.y[k], self.vx[k], self.vy[k], self.delivered[k]
 
+    def until(self, t_end: float) -> "Recording":
+        """The ticks up to ``t_end`` (s)."""
+        n = int(np.searchsorted(self.t, t_end + 1e-9, side="right"))
+        return Recording(self.scenario, self.law, self.seed, self.config, self.t[:n], self.x[:n], self.y[:n],
+                         self.vx[:n], self.vy[:n], self.delivered[:n], self.z[:n], self.metrics)
+
+    def whole(self, after: float = 1.0) -> "Recording":
+        """The run up to its end of interest, plus ``after`` s: the tick every object is
+        delivered, else the convergence metric's rest time; the whole recording if neither."""
+        done = np.flatnonzero(np.all(self.delivered >= 0.5, axis=1))
+        if done.size:
+            return self.until(float(self.t[done[0]]) + after)
+        rest = self.metrics.get("rest_time_s")
+        if self.metrics.get("converged") and rest is not None:
+            return self.until(float(rest) + after)
+        return self
+
     def changes(self) -> int:
         """Ticks whose inputs differ from the previous tick's (sets a 'changed' PIL sends)."""
         a = np.concatenate([self.x, self.y, self.vx, self.vy, self.delivered], axis=1)
