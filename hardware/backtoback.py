@@ -1,5 +1,6 @@
 """Back-to-back runs: a scenario run in-process with the model law driving the plant, its
-controller's inputs recorded tick by tick, then replayed through SIL and PIL and compared.
+controller's inputs recorded tick by tick, then replayed through SIL and PIL and compared; and
+the same co-simulation with the board's law (SIL or PIL) as the controller, in the loop.
 
 ``record(scenario, law, seed)`` runs the scenario's co-simulation (the orchestrator's in-process
 components: plant, actuators, camera, and the controller FMU's block) and keeps, at every
@@ -68,12 +69,18 @@ class Recording:
 
 
 def record(scenario, law: str | None = None, seed: int | None = None, stop_time: float | None = None,
-           overrides=()) -> Recording:
+           overrides=(), board=None) -> Recording:
     """Run ``scenario`` (a name, path or loaded Scenario) in-process with the model law and
     record its controller's inputs and commands at every control tick.
 
     ``law`` and ``stop_time`` override the scenario's (``controller.law``, ``run.stop_time``);
-    ``overrides`` are more ``field=value`` assignments, as on the command line."""
+    ``overrides`` are more ``field=value`` assignments, as on the command line. With ``board``
+    (a callable taking the run's LawConfig and returning a runner of ``hardware.boardlaw``:
+    ``SilLaw``, ``PilLaw``), that runner is the controller instead, in the loop: at each
+    control tick it gets the controller's inputs and its heights (float32, as LAW_OUTPUT
+    carries them) go to the actuator model, which applies its own resolution (the prototype's
+    firmware model rounds to 0.1 mm, as the board does when it drives its actuators); ``z``
+    then holds its heights."""
     from fmus.controller.block import ControllerBlock
     from orchestrator import scenario as S, system
     from orchestrator.inprocess import BlockComponent
@@ -105,13 +112,40 @@ def record(scenario, law: str | None = None, seed: int | None = None, stop_time:
                 self.log.append((t, *(buf[i[k]].copy() for k in ("x", "y", "vx", "vy", "delivered")),
                                  buf[self._cmd].copy()))
 
+    class BoardController(Recorder):
+        """The controller FMU's variables and sampling, the board's law behind them."""
+
+        def __init__(self, structure, runner):
+            super().__init__(structure)
+            self.runner = runner
+
+        def initialize(self, buf, t0):
+            super().initialize(buf, t0)
+            self.runner.start(t0)
+
+        def step(self, buf, t, h):
+            if not self.sampler.due(t):
+                return
+            i = self._in
+            args = [buf[i[k]].copy() for k in ("x", "y", "vx", "vy", "delivered")]
+            z = self.runner.step(t, *args)
+            cmd = np.asarray(z, float)
+            buf[self._cmd] = cmd
+            d1, d2 = _differences(self.grid0, cmd)
+            buf[self._d1] = d1
+            buf[self._d2] = d2
+            buf[self._is] += 1
+            self.log.append((t, *args, np.asarray(z, float)))
+
     x0, y0 = S.initial_positions(sc, seed)
     tm = S.timing(sc)
     comps, conns, order = system.assemble(sc, "inprocess")
     st = system.structure_of(sc)
-    block = Recorder(st)
-    comps["controller"] = BlockComponent(block, "controller")
     params = system.parameters_of(sc, x0, y0)
+    config = LawConfig.from_controller(st, params["controller"])
+    runner = board(config) if board is not None else None
+    block = Recorder(st) if runner is None else BoardController(st, runner)
+    comps["controller"] = BlockComponent(block, "controller")
     for name, p in params.items():
         comps[name].set_parameters(p)
     dec = {"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
@@ -124,14 +158,34 @@ def record(scenario, law: str | None = None, seed: int | None = None, stop_time:
     names += ["plant.max_nonplanarity", "actuators.travel", "actuators.max_error"]
     rec = MemoryRecorder(names, every=tm.dec_controller)
     cosim = Cosimulation(list(comps.values()), conns, cfg, [rec])
-    cosim.setup()
-    status = cosim.run()
+    try:
+        cosim.setup()
+        status = cosim.run()
+    finally:
+        if runner is not None and hasattr(runner, "close"):
+            runner.close()
     metrics = system._result(sc, seed, tm, dec, params, sc.grid(), rec, None, [], x0, y0, 0.0, "inprocess",
                              status, 0.0).metrics.as_dict()
-    config = LawConfig.from_controller(st, params["controller"])
     cols = list(zip(*block.log))
     t, x, y, vx, vy, dl, z = (np.array(c, float) for c in cols)
     return Recording(sc["name"], sc["controller.law"], seed, config, t, x, y, vx, vy, dl, z, metrics)
+
+
+def _differences(grid, cmd):
+    """dZ1 per column and dZ2 per row of node heights ``cmd`` (Grid.nodes order), from a pair of
+    present nodes of each line (the board's commands are separable to its rounding)."""
+    Z = np.full((grid.n + 1, grid.m + 1), np.nan)
+    ia, ja = grid.node_index
+    Z[ia, ja] = cmd
+    d1 = np.zeros(grid.n)
+    d2 = np.zeros(grid.m)
+    for i in range(grid.n):
+        j = next(j for j in range(grid.m + 1) if np.isfinite(Z[i, j]) and np.isfinite(Z[i + 1, j]))
+        d1[i] = Z[i, j] - Z[i + 1, j]
+    for j in range(grid.m):
+        i = next(i for i in range(grid.n + 1) if np.isfinite(Z[i, j]) and np.isfinite(Z[i, j + 1]))
+        d2[j] = Z[i, j] - Z[i, j + 1]
+    return d1, d2
 
 
 def replay(runner, rec: Recording, ticks: int | None = None, start: bool = True) -> np.ndarray:

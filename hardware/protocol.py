@@ -319,8 +319,15 @@ class StepLaw(_Message):
     NAME = "STEP_LAW"
 
 
+class _LawMode:
+    @property
+    def mode_name(self) -> str:
+        """The law's mode by name (OFF, CONTROL, HOLD, LEVEL)."""
+        return LAW_MODES.get(self.mode, f"UNKNOWN({self.mode})")
+
+
 @dataclass(frozen=True)
-class LawAck(_Message):
+class LawAck(_LawMode, _Message):
     NAME = "LAW_ACK"
     mode: int
     ticks: int
@@ -328,13 +335,9 @@ class LawAck(_Message):
     next_us: int
     boot_id: int
 
-    @property
-    def mode_name(self) -> str:
-        return LAW_MODES.get(self.mode, f"UNKNOWN({self.mode})")
-
 
 @dataclass(frozen=True)
-class LawOutput(_Message):
+class LawOutput(_LawMode, _Message):
     """The node heights of the board's last law evaluation (law node order, scenario unit)."""
     NAME = "LAW_OUTPUT"
     tick: int
@@ -343,10 +346,6 @@ class LawOutput(_Message):
     boot_id: int
     next_us: int
     z: tuple[float, ...]
-
-    @property
-    def mode_name(self) -> str:
-        return LAW_MODES.get(self.mode, f"UNKNOWN({self.mode})")
 
 
 Message = Union[Ping, SetHeights, Level, Stop, GetStatus, Pong, Status, Reject, StartLaw, Positions, GetLaw,

@@ -87,3 +87,34 @@ def test_scenario_a_whole_run_back_to_back_pil(law, tmp_path):
     np.testing.assert_array_equal(zp, z32)
     assert block["max_command_diff_mm"] <= STEP_MM and block["ticks_compared"] == len(rec)
     assert block["max_share_of_budget"] <= 0.5
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_prototype_t_with_the_law_on_the_board_in_the_loop(law, tmp_path):
+    """The firmware in simavr as the controller of the co-simulation (plant and actuator models
+    in-process, the firmware's motion law for the actuators): the object is delivered at the
+    same control tick as with the controller FMU's law, and the whole closed loop is the float
+    SIL's, tick for tick (the board computes what SIL computes, so the loops never part)."""
+    fmu = t_run(law, "west")
+    stop = float(np.ceil(fmu.t[-1] + 0.5))                    # whole seconds: whole base steps
+    pil = record("prototype_t", law, 0, stop_time=stop,
+                 board=lambda c: PilLaw(c, mcu="atmega328p", clock="free", link_path=tmp_path / "uno.pty"))
+    sil = record("prototype_t", law, 0, stop_time=stop, board=SilLaw)
+    period = fmu.config.params["period"]
+    delivered = [float(r.t[np.flatnonzero(np.all(r.delivered >= 0.5, axis=1))[0]]) for r in (fmu, pil)]
+    assert abs(delivered[1] - delivered[0]) <= period + 1e-9
+    for a in ("x", "y", "vx", "vy", "delivered", "z"):
+        np.testing.assert_array_equal(getattr(pil, a), getattr(sil, a))
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_scenario_a_with_the_board_law_in_the_loop_converges_as_the_fmu_law(law):
+    """The board's law (SIL in float, which PIL equals bit for bit) as the controller on scenario
+    A's three layouts: every layout converges, the mean convergence time within 5 % of the
+    controller FMU's law on the same layouts."""
+    fmu = [a_run(law, s).metrics for s in A_SEEDS]
+    board = [record("paper_grid_si", law, s, stop_time=150.0, board=SilLaw).metrics for s in A_SEEDS]
+    assert all(m["converged"] for m in fmu + board)
+    mean_fmu = np.mean([m["convergence_time_s"] for m in fmu])
+    mean_board = np.mean([m["convergence_time_s"] for m in board])
+    assert abs(mean_board / mean_fmu - 1) <= 0.05

@@ -4,7 +4,6 @@ its layout header, its frames and their refusals, and its timing and RAM figures
 from __future__ import annotations
 
 import re
-import shutil
 import subprocess
 from dataclasses import replace
 
@@ -61,28 +60,6 @@ def test_the_law_header_describes_the_layout():
     # another law, other gains: the same layout, other compiled defaults
     other = generate_law_header(a_config("track", Kx=0.7))
     assert other != text and f"0x{A_LAYOUT.hash:08X}UL" in other and "MS_LAW_DEFAULT_LAW 5" in other
-
-
-@pytest.mark.skipif(shutil.which("cc") is None, reason="needs a host C compiler")
-def test_layout_sized_messages_have_the_python_offsets_in_c(tmp_path, artifacts):
-    """POSITIONS and LAW_OUTPUT for scenario A's layout (blocks of 8, 42 nodes), compiled on the host."""
-    from hardware.build import build_sil
-    lib = build_sil(A_LAYOUT)
-    lines = ['#include <stdio.h>', '#include <stddef.h>', '#include "law_gen.h"', 'int main(void){']
-    expect = []
-    for name in ("POSITIONS", "LAW_OUTPUT"):
-        m = A_LAYOUT.messages()[name]
-        off = 0
-        for f in m.fields:
-            c = f"ms_{name.lower()}_t"
-            lines.append(f'printf("%zu %zu\\n", offsetof({c}, {f.name}), sizeof((({c}*)0)->{f.name}));')
-            expect.append(f"{off} {f.size}")
-            off += f.size
-    lines.append("return 0;}")
-    (tmp_path / "m.c").write_text("\n".join(lines))
-    subprocess.run(["cc", "-std=c11", "-I", str(lib.parent), str(tmp_path / "m.c"), "-o", str(tmp_path / "m")],
-                   check=True)
-    assert subprocess.run([str(tmp_path / "m")], capture_output=True, text=True, check=True).stdout.split("\n")[:-1] == expect
 
 
 CASES_T = [t_config(law, shape, lag, side) for law in LAWS for shape, lag in ((0, False), (1, True))

@@ -32,14 +32,21 @@ def test_header_in_the_build_is_the_one_the_spec_generates(artifacts):
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a host C compiler")
-def test_c_struct_offsets_equal_the_python_layout(artifacts, tmp_path):
-    """Compile the generated header on the host (packed, so the same as on the AVR) and compare
-    every field's offset and size with the Python struct layout."""
-    s = load_spec()
+@pytest.mark.parametrize("layout", ["default", "scenario A"])
+def test_c_struct_offsets_equal_the_python_layout(artifacts, tmp_path, layout):
+    """Compile the generated headers on the host (packed, so the same as on the AVR) and compare
+    every field's offset and size with the Python struct layout; the messages sized by the law
+    layout for the default build's (one object, ten nodes) and scenario A's (blocks of eight
+    objects, 42 nodes)."""
+    from hardware.build import build_sil
+    from hardware.lawspec import LawLayout
+    lay = default_config().layout if layout == "default" else \
+        LawLayout(5, 6, tuple(tuple([True] * 6) for _ in range(5)), 20, "m")
+    law_dir = build_sil(lay).parent                            # holds this layout's law_gen.h
     lines = ['#include <stdio.h>', '#include <stddef.h>', '#include "protocol_gen.h"', '#include "law_gen.h"',
              'int main(void){']
     expect = []
-    for m in s.messages.values():
+    for m in lay.messages().values():
         off = 0
         for f in m.fields:
             cname = f"ms_{m.name.lower()}_t"
@@ -51,8 +58,7 @@ def test_c_struct_offsets_equal_the_python_layout(artifacts, tmp_path):
     src = tmp_path / "layout.c"
     src.write_text("\n".join(lines))
     exe = tmp_path / "layout"
-    subprocess.run(["cc", "-std=c11", "-I", str(artifacts.header.parent), "-I", str(artifacts.law_header.parent),
-                    str(src), "-o", str(exe)], check=True)
+    subprocess.run(["cc", "-std=c11", "-I", str(law_dir), str(src), "-o", str(exe)], check=True)
     out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split("\n")
     assert out[:-1] == expect
 
