@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     ap.add_argument("-n", type=int, default=300, help="round trips per message and mode")
     args = ap.parse_args(argv)
 
-    status = P.Status(0, 0, 0, 0, (500,) * 10, (500,) * 10, 0, 0, 1, (0,) * 8, 0, 0, 0, 0)
+    status = P.Status(0, 0, 0, 0, (500,) * 10, (500,) * 10, 0, 0, 1, (0,) * len(P.SPEC.reject), 0, 0, 0, 0)
     floors = {
         "SET_HEIGHTS->STATUS": wire_bytes(P.SetHeights((500,) * 10), status),
         "PING->PONG": wire_bytes(P.Ping(0x12345678), P.Pong(0x12345678, 0, 2, 2, 10, P.SPEC.hash, 1)),
