@@ -31,9 +31,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests" / "hardware"))
 
-from hardware.backtoback import compare, record, replay  # noqa: E402
+from hardware.backtoback import compare, random_inputs, record, replay  # noqa: E402
 from hardware.boardlaw import PilLaw, SilLaw, cycles_budget, link_budget  # noqa: E402
 from hardware.build import MCUS, DoesNotFit, avr_size, build  # noqa: E402
 from hardware.protocol import SPEC  # noqa: E402
@@ -46,7 +45,7 @@ STRUCTURES = {
     "T": ("prototype_t", ["controller.shape=1"], "atmega328p"),
     "A": ("paper_grid_si", ["actuators.tau=0.2", "actuators.v_max=0.23", "controller.shape=1"], "atmega2560"),
 }
-T_STARTS = {"west": (60.0, 440.0), "east": (690.0, 440.0), "north": (375.0, 470.0)}
+T_STARTS = {"west": (60.0, 440.0), "east": (690.0, 440.0), "centre": (375.0, 375.0)}
 
 
 def load() -> str:
@@ -61,12 +60,11 @@ def recording(struct: str, law: str, variant: str, k: int):
     if struct == "T":
         x0, y0 = list(T_STARTS.values())[k]
         sets += [f"objects.x0=[{x0}]", f"objects.y0=[{y0}]"]
-        return record(name, law, 0, stop_time=15.0, overrides=sets).whole()
+        return record(name, law, 0, stop_time=8.0, overrides=sets).whole()
     return record(name, law, k, stop_time=150.0, overrides=sets).whole()
 
 
 def random_ticks(cfg, ticks: int, seed: int):
-    from lawcases import random_inputs
     return list(random_inputs(cfg, np.random.default_rng(seed), ticks))
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from .boardlaw import Comparison
 from .lawspec import LawConfig
 
-__all__ = ["Recording", "record", "replay", "compare"]
+__all__ = ["Recording", "record", "replay", "compare", "random_inputs"]
 
 
 @dataclass
@@ -205,3 +205,22 @@ def compare(rec: Recording, z_board: np.ndarray) -> Comparison:
     for k in range(len(z_board)):
         c.add(rec.z[k], z_board[k])
     return c
+
+
+def random_inputs(cfg: LawConfig, rng: np.random.Generator, ticks: int):
+    """Per tick: t, x, y, vx, vy, delivered over the whole grid, with objects at rest, on cell
+    lines, at the walls, and delivered ones mixed in."""
+    g = cfg.grid()
+    K = cfg.layout.objects
+    period = cfg.params["period"]
+    for k in range(ticks):
+        x = rng.uniform(0, g.n * g.W, K)
+        y = rng.uniform(0, g.m * g.L, K)
+        vx = rng.normal(0, 0.3 * g.W, K)
+        vy = rng.normal(0, 0.3 * g.L, K)
+        r = rng.random(K)
+        vx[r < 0.15] = 0.0                                        # at rest
+        x[(r > 0.15) & (r < 0.25)] = np.round(x[(r > 0.15) & (r < 0.25)] / g.W) * g.W   # on a column line
+        y[r > 0.9] = g.m * g.L                                    # at the north wall
+        delivered = rng.random(K) < 0.1
+        yield k * period, x, y, vx, vy, delivered

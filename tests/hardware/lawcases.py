@@ -1,8 +1,8 @@
-"""Law configurations that exercise every branch of the board's law, and random inputs."""
+"""Law configurations that exercise every branch of the board's law; random inputs from
+hardware.backtoback."""
 from __future__ import annotations
 
-import numpy as np
-
+from hardware.backtoback import random_inputs  # noqa: F401 (the tests' inputs)
 from hardware.lawspec import LawConfig, LawLayout, default_config
 
 LAWS = ("funnel", "distributed", "wave", "track")
@@ -34,22 +34,3 @@ def a_config(law: str, shape: int = 1, exit_side: int = 0, **extra) -> LawConfig
              v_max=0.23, exit_tilt=0.2, predict=0.5, **_TRACK_A)
     p.update(extra)
     return LawConfig(A_LAYOUT, law, 3, 1, exit_side, shape, p)
-
-
-def random_inputs(cfg: LawConfig, rng: np.random.Generator, ticks: int):
-    """Per tick: t, x, y, vx, vy, delivered over the whole grid, with objects at rest, on cell
-    lines, at the walls, and delivered ones mixed in."""
-    g = cfg.grid()
-    K = cfg.layout.objects
-    period = cfg.params["period"]
-    for k in range(ticks):
-        x = rng.uniform(0, g.n * g.W, K)
-        y = rng.uniform(0, g.m * g.L, K)
-        vx = rng.normal(0, 0.3 * g.W, K)
-        vy = rng.normal(0, 0.3 * g.L, K)
-        r = rng.random(K)
-        vx[r < 0.15] = 0.0                                        # at rest
-        x[(r > 0.15) & (r < 0.25)] = np.round(x[(r > 0.15) & (r < 0.25)] / g.W) * g.W   # on a column line
-        y[r > 0.9] = g.m * g.L                                    # at the north wall
-        delivered = rng.random(K) < 0.1
-        yield k * period, x, y, vx, vy, delivered

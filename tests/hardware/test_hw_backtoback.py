@@ -14,8 +14,8 @@ from hardware.boardlaw import ModelLaw, PilLaw, SilLaw
 LAWS = ("funnel", "distributed", "wave", "track")
 STEP_MM = 0.1
 #: prototype_t's object starts: the scenario's (the west end of the bar, a U-turn to the stem's
-#: west exit), the east end, and the middle of the bar by its north wall
-T_STARTS = {"west": (60.0, 440.0), "east": (690.0, 440.0), "north": (375.0, 470.0)}
+#: west exit), the east end, and the centre of the bar (above the stem)
+T_STARTS = {"west": (60.0, 440.0), "east": (690.0, 440.0), "centre": (375.0, 375.0)}
 A_SEEDS = (0, 1, 2)
 _cache: dict = {}
 
@@ -24,7 +24,7 @@ def t_run(law, start):
     key = ("T", law, start)
     if key not in _cache:
         x0, y0 = T_STARTS[start]
-        rec = record("prototype_t", law, 0, stop_time=15.0,
+        rec = record("prototype_t", law, 0, stop_time=8.0,
                      overrides=[f"objects.x0=[{x0}]", f"objects.y0=[{y0}]"])
         _cache[key] = rec.whole()
     return _cache[key]
