@@ -27,7 +27,7 @@ __all__ = ["BuildError", "DoesNotFit", "Artifacts", "MCUS", "build", "build_sil"
 HERE = Path(__file__).resolve().parent
 BUILD_DIR = Path(os.environ.get("MORPHSURF_HW_BUILD", HERE.parent / "build" / "hardware"))
 _lock = threading.Lock()
-_cached: dict[tuple, "Artifacts"] = {}
+_cached: dict[tuple, "Artifacts | DoesNotFit"] = {}
 _sil_cached: dict[tuple, Path] = {}
 
 #: the AVRs the firmware builds for: Arduino board (arduino-mk BOARD_TAG, BOARD_SUB), SRAM and
@@ -94,13 +94,19 @@ def build(force: bool = False, law: LawConfig | None = None, mcu: str = "atmega3
     key = (law_text, mcu)
     with _lock:
         if key in _cached and not force:
+            if isinstance(_cached[key], DoesNotFit):
+                raise _cached[key]
             return _cached[key]
         gen = BUILD_DIR / "gen"
         gen.mkdir(parents=True, exist_ok=True)
         # Another process (a second test run in the same tree) may be building right now.
         with open(BUILD_DIR / ".lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
-            _cached[key] = _build_locked(gen, config, law_text, mcu)
+            try:
+                _cached[key] = _build_locked(gen, config, law_text, mcu)
+            except DoesNotFit as e:       # the same answer next time, without relinking
+                _cached[key] = e
+                raise
         return _cached[key]
 
 
