@@ -16,12 +16,15 @@ from typing import Sequence
 import numpy as np
 
 from fmus.common.geometry import Grid
+from fmus.common.inputs import read_text_input
 
 __all__ = ["PROTOTYPE_PATH", "PrototypeError", "Prototype", "load_prototype", "MM_PER_UNIT",
            "scenario_fields", "fill_scenario"]
 
 PROTOTYPE_PATH = Path(__file__).with_name("prototype.toml")
 REPO_ROOT = Path(__file__).resolve().parent.parent
+#: the largest prototype file read (the shipped one is 3 kB)
+PROTOTYPE_BYTES = 256 * 1024
 
 #: millimetres per scenario length unit
 MM_PER_UNIT = {"m": 1000.0, "cm": 10.0, "mm": 1.0}
@@ -158,10 +161,11 @@ def _need(d: dict, key: str, where: str, typ):
 def load_prototype(path: str | Path = PROTOTYPE_PATH) -> Prototype:
     """Read and check the prototype file; PrototypeError names the field that is wrong."""
     path = Path(path)
+    text = read_text_input(path, str(path), PROTOTYPE_BYTES, PrototypeError)
     try:
-        raw = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise PrototypeError(f"{path}: {e}") from None
+        raw = tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, RecursionError) as e:
+        raise PrototypeError(f"{path}: not valid TOML ({e})") from None
     where = str(path)
     s, a, mo = (raw.get(k, {}) for k in ("surface", "actuators", "motion"))
     n, m = _need(s, "cols", f"{where} [surface]", int), _need(s, "rows", f"{where} [surface]", int)
@@ -246,6 +250,8 @@ def fill_scenario(data: dict, source: str = "scenario") -> None:
     path = resolve_path(ref)
     if not path.exists():
         raise PrototypeError(f"{source}: surface.prototype = {ref!r}: no such file {path}")
+    if not path.is_file():
+        raise PrototypeError(f"{source}: surface.prototype = {ref!r}: {path} is not a regular file")
     proto = load_prototype(path)
     unit = data.get("length_unit", "m")
     for dotted, value in scenario_fields(proto, unit).items():

@@ -19,8 +19,9 @@ from hardware.vision import cli as vision_cli
 
 from .component import MorphsurfError
 from . import experiments as ex
-from .cli_support import (Parser, cell_ref, flat_sets, float_at_least, float_list, int_at_least,
-                          read_mask, run_command)
+from .cli_support import (Parser, cell_ref, cluster_address, flat_sets, float_at_least, float_list,
+                          int_at_least, read_mask, run_command)
+from .guards import MAX_SEED
 from .outputs import OutputDir
 from .scenario import SCENARIO_DIR, initial_positions, load
 from . import system
@@ -83,11 +84,18 @@ def _scenario(a):
 
 
 def cmd_run(a) -> int:
+    ssp = _ssp_argument(a)  # an SSP archive runs as its SSD says (docs/hosts.md)
+    if ssp is None:
+        return _run(a, None)
+    with ssp:  # the extracted FMUs are removed on every path
+        return _run(a, ssp)
+
+
+def _run(a, ssp) -> int:
     from .plots import plot_run
 
     from .ssp_run import scenario_of
 
-    ssp = _ssp_argument(a)  # an SSP archive runs as its SSD says (docs/hosts.md)
     sc = scenario_of(ssp) if ssp else _scenario(a)
     t_start = time.perf_counter()
     with OutputDir(a.out) as od:
@@ -106,9 +114,6 @@ def cmd_run(a) -> int:
             if getattr(e, "partial", None) is not None:  # what was done, marked interrupted
                 od.write_json("summary.json", e.partial.summary())
             raise
-        finally:
-            if ssp is not None:
-                ssp.close()
         summary = r.summary()
         od.write_json("summary.json", summary)
         for f in ("positions.png", "velocities.png", "surface.png"):
@@ -152,6 +157,10 @@ def _ssp_argument(a):
     return open_ssp(a.scenario)
 
 
+#: most layouts one compare or sweep takes (each is a run per law and lag)
+MAX_SEEDS = 100_000
+
+
 def _table(sc, stats, title):
     wave = next((s.mean() for s in stats if s.law == "wave"), None)
     rows = [s.row(wave) for s in stats]
@@ -161,6 +170,9 @@ def _table(sc, stats, title):
 def cmd_compare(a) -> int:
     from .plots import plot_distributions
 
+    if a.first_seed + a.seeds - 1 > MAX_SEED:
+        raise MorphsurfError(f"--first-seed {a.first_seed} --seeds {a.seeds}: the last seed "
+                             f"would be over {MAX_SEED}")
     sc = _scenario(a)
     with OutputDir(a.out) as od:
         out = od.path
@@ -227,12 +239,13 @@ def cmd_report(a) -> int:
 def _sweep_args(q) -> None:
     """Options of the stored, resumable experiments (compare, sweep)."""
     q.add_argument("--cluster", nargs="?", const="local", metavar="local|tcp://HOST:PORT",
+                   type=cluster_address,
                    help="run on Dask: 'local' (the default of a bare --cluster) starts a LocalCluster "
                         "over this machine's cores, tcp://HOST:PORT uses an existing scheduler; "
                         "without it a process pool")
     q.add_argument("--store", help="results store directory (default OUT/store); runs already "
                                    "in it are not run again")
-    q.add_argument("--retries", type=int, help="times a run whose worker process dies is tried "
+    q.add_argument("--retries", type=int_at_least(0, 100), help="times a run whose worker process dies is tried "
                                                "again (default 2; on an existing scheduler, its own)")
     q.add_argument("--retry-failed", action="store_true",
                    help="run again the runs the store holds as failed (the new row replaces the failed one)")
@@ -288,15 +301,16 @@ def _scenario_parser(sub, name: str, help: str, description: str):
     q.add_argument("--controller", choices=sorted(LAWS), metavar="LAW",
                    help=f"control law, one of {', '.join(sorted(LAWS))} (default: the scenario's "
                         "controller.law; wave in scenario A)")
-    q.add_argument("--seed", type=int_at_least(0),
+    q.add_argument("--seed", type=int_at_least(0, MAX_SEED),
                    help="layout seed >= 0 for random object positions (default: the scenario's run.seed, 0)")
     q.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
     return q
 
 
 def _workers(q) -> None:
-    q.add_argument("--workers", type=int_at_least(1),
-                   help=f"worker processes (default: every core, {os.cpu_count()} here)")
+    q.add_argument("--workers", type=int_at_least(1, 4096),
+                   help=f"worker processes (default and most: every core, {os.cpu_count()} here, "
+                        "and no more than the runs)")
 
 
 DESCRIPTION = """\
@@ -334,7 +348,7 @@ def build_parser() -> Parser:
     b.add_argument("--tau", type=float_at_least(0), help="actuator time constant [s]")
     b.add_argument("--W", type=float_at_least(0, strict=True), help="cell width along x [length unit]")
     b.add_argument("--L", type=float_at_least(0, strict=True), help="cell length along y [length unit]")
-    b.add_argument("--seed", type=int_at_least(0), default=0,
+    b.add_argument("--seed", type=int_at_least(0, MAX_SEED), default=0,
                    help="layout seed of the start values (default 0)")
     b.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
     b.add_argument("--out", required=True, help="folder for the three .fmu files")
@@ -349,8 +363,10 @@ def build_parser() -> Parser:
                                    "layouts; prints the table (settled runs counted, means over "
                                    "them only) and writes compare.csv, compare.json, compare.png.")
     c.add_argument("scenario", metavar="SCENARIO", help=f"a scenario name ({_scenarios()}) or a .toml file")
-    c.add_argument("--seeds", type=int_at_least(1), default=20, help="number of layouts (default 20)")
-    c.add_argument("--first-seed", type=int_at_least(0), default=0, help="first layout seed (default 0)")
+    c.add_argument("--seeds", type=int_at_least(1, MAX_SEEDS), default=20,
+                   help="number of layouts (default 20)")
+    c.add_argument("--first-seed", type=int_at_least(0, MAX_SEED), default=0,
+                   help="first layout seed (default 0)")
     c.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu",
                    help="FMU co-simulation or in-process models (default fmu)")
     _workers(c)
@@ -368,7 +384,8 @@ def build_parser() -> Parser:
     s.add_argument("--laws", default="wave,distributed,funnel,blend,track",
                    help=f"laws, comma-separated, of {', '.join(sorted(LAWS))} (default "
                         "wave,distributed,funnel,blend,track)")
-    s.add_argument("--seeds", type=int_at_least(1), default=10, help="number of layouts (default 10)")
+    s.add_argument("--seeds", type=int_at_least(1, MAX_SEEDS), default=10,
+                   help="number of layouts (default 10)")
     s.add_argument("--slew", type=float_at_least(0, strict=True),
                    help="actuator slew limit [length unit/s] (default: the scenario's actuators.v_max; 0 = none); "
                         "brings controller.shape=1 and, for wave/distributed/blend, controller.predict=0.5 "

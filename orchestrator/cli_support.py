@@ -18,7 +18,8 @@ from .component import MorphsurfError
 from .outputs import describe_oserror
 from . import signals
 
-__all__ = ["Parser", "int_at_least", "float_at_least", "float_list", "cell_ref", "read_mask",
+__all__ = ["Parser", "int_at_least", "float_at_least", "float_list", "cell_ref", "cluster_address",
+           "read_mask",
            "flat_sets", "run_command"]
 
 
@@ -42,9 +43,12 @@ def _type(name: str, conv, check, want: str):
     return parse
 
 
-def int_at_least(lo: int):
-    """An integer option >= ``lo``."""
-    return _type(f"int>={lo}", int, lambda v: v >= lo, f"an integer >= {lo}")
+def int_at_least(lo: int, hi: int | None = None):
+    """An integer option >= ``lo`` (and <= ``hi`` when given)."""
+    if hi is None:
+        return _type(f"int>={lo}", int, lambda v: v >= lo, f"an integer >= {lo}")
+    return _type(f"int in [{lo}, {hi}]", int, lambda v: lo <= v <= hi,
+                 f"an integer >= {lo} and <= {hi}")
 
 
 def float_at_least(lo: float, strict: bool = False):
@@ -85,6 +89,28 @@ def cell_ref(text: str):
 
 
 cell_ref.__name__ = "I,J"
+
+
+def cluster_address(text: str) -> str:
+    """``--cluster``: ``local``, or a scheduler address ``tcp://HOST:PORT`` (also tls://, ws://,
+    wss://) with a port in 1..65535."""
+    if text == "local":
+        return text
+    scheme, sep, rest = text.partition("://")
+    if not sep or scheme not in ("tcp", "tls", "ws", "wss"):
+        raise argparse.ArgumentTypeError(f"{text!r} is not 'local' or tcp://HOST:PORT")
+    host, colon, port = rest.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):  # [::1]:8786
+        host = host[1:-1]
+    if not colon or not host or any(c in host for c in "/ ?#@"):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected {scheme}://HOST:PORT (e.g. "
+                                         f"{scheme}://127.0.0.1:8786)")
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: port {port!r} is not a number in 1..65535")
+    return text
+
+
+cluster_address.__name__ = "address"
 
 
 def read_mask(path: str, option: str = "--mask"):

@@ -492,7 +492,11 @@ class Runner:
         """Run the tasks not yet stored; key -> stored row of every task."""
         specs = make_specs(tasks, self.version)
         paths = {s.key: t[3] for s, t in zip(specs, tasks)}
+        stream = self.progress_stream or sys.stderr
         with self.store:
+            for q in self.store.check():  # damaged parts aside: their runs are missing, so run
+                stream.write(f"store {self.store.path}: {q['file']} is {q['reason']}; moved to "
+                             f"{q['moved_to']}, its runs are run again\n")
             self.store.add_experiment(self.experiment, [s.key for s in specs], label)
             done = self.store.keys("ok" if self.retry_failed else None)
             todo, seen = [], set()
@@ -502,7 +506,6 @@ class Runner:
                     todo.append(s)
             self.stats = {"tasks": len(specs), "stored_before": len({s.key for s in specs} & done),
                           "to_run": len(todo), "ran": 0, "failed": 0}
-            stream = self.progress_stream or sys.stderr
             stream.write(f"{label}: {len(specs)} runs, {self.stats['stored_before']} already in "
                          f"{self.store.path}, {len(todo)} to run (code {self.version})\n")
             if todo:
@@ -562,7 +565,9 @@ class Runner:
 
     # -- process pool -------------------------------------------------------------------------
     def _run_pool(self, todo: list[RunSpec], paths: dict, prog: Progress) -> None:
-        n = self.workers or os.cpu_count() or 1
+        from .experiments import cap_workers
+
+        n = cap_workers(self.workers, len(todo), self.progress_stream)
         self.stats["workers"] = n
         self.stats["t_first_submit"] = time.perf_counter()
         prog.start()

@@ -19,7 +19,8 @@ import numpy as np
 from .scenario import Scenario
 from . import signals, system
 
-__all__ = ["LAW_ORDER", "Stats", "default_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table"]
+__all__ = ["LAW_ORDER", "Stats", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table",
+           "format_table", "num"]
 
 LAW_ORDER = ("wave", "distributed", "funnel")
 
@@ -76,6 +77,18 @@ def default_workers() -> int:
     return os.cpu_count() or 1
 
 
+def cap_workers(asked: int | None, runs: int, stream=None) -> int:
+    """Worker processes for ``runs`` runs: ``asked`` (default every core), but never more than
+    the cores or the runs, which would only add processes that wait; says so when it caps."""
+    cores = default_workers()
+    n = max(1, min(asked or cores, cores, runs))
+    if asked is not None and asked > n:
+        (stream or sys.stderr).write(f"--workers {asked}: using {n} (no more than the {runs} "
+                                     f"run{'s' if runs != 1 else ''} to do and the {cores} "
+                                     f"core{'s' if cores != 1 else ''} here)\n")
+    return n
+
+
 def run_many(tasks, workers: int | None = None, label: str = "runs"):
     """Run ``(scenario, seed, mode, fmu_paths)`` tasks in a process pool of ``workers``
     processes (default every core); returns the results in task order (see :func:`_task`).
@@ -86,11 +99,11 @@ def run_many(tasks, workers: int | None = None, label: str = "runs"):
     (None for the others) as ``partial``. This is the in-process pool behind ``compare`` and
     ``lag_sweep``; orchestrator/distributed.py plugs in as their ``runner`` instead.
     """
-    workers = workers or default_workers()
+    workers = cap_workers(workers, len(tasks))
     out = [None] * len(tasks)
     t0 = time.perf_counter()
     show = sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS")
-    pool = ProcessPoolExecutor(min(workers, max(1, len(tasks))), initializer=signals.worker_init)
+    pool = ProcessPoolExecutor(workers, initializer=signals.worker_init)
     try:
         futs = {pool.submit(_task, t): i for i, t in enumerate(tasks)}
         done = 0
@@ -192,14 +205,24 @@ def write_table(rows: list[dict], path: Path) -> None:
         w.writerows(rows)
 
 
+def num(v, width: int, fmt: str = ".1f") -> str:
+    """``v`` formatted right-aligned in ``width``; a missing value (None, NaN) is '-'."""
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return f"{'-':>{width}}"
+    return f"{v:>{width}{fmt}}"
+
+
 def format_table(rows: list[dict], title: str) -> str:
-    """A text table of :meth:`Stats.row` rows; times are over the settled runs only."""
+    """A text table of :meth:`Stats.row` rows; times are over the settled runs only, '-'
+    where no run settled; the ratio column only when the wave law is in the table."""
+    wave = any(r["law"] == "wave" for r in rows)
     head = (f"{'law':<12}{'runs':>5}{'settled':>8}{'mean s':>9}{'std s':>8}{'min s':>8}{'max s':>8}"
-            f"{'/wave':>7}")
-    lines = [title, "convergence times over the settled runs only (docs/metrics.md)", head,
+            + (f"{'/wave':>7}" if wave else ""))
+    lines = [title, "convergence times over the settled runs only (docs/metrics.md)"
+             + ("; '-': none settled" if any(not r["settled"] for r in rows) else ""), head,
              "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['law']:<12}{r['runs']:>5}{r['settled']:>8}{r['mean_settled_s']:>9.1f}"
-                     f"{r['std_settled_s']:>8.1f}{r['min_settled_s']:>8.1f}{r['max_settled_s']:>8.1f}"
-                     f"{r['ratio_to_wave']:>7.2f}")
+        lines.append(f"{r['law']:<12}{r['runs']:>5}{r['settled']:>8}{num(r['mean_settled_s'], 9)}"
+                     f"{num(r['std_settled_s'], 8)}{num(r['min_settled_s'], 8)}{num(r['max_settled_s'], 8)}"
+                     + (num(r['ratio_to_wave'], 7, ".2f") if wave else ""))
     return "\n".join(lines)

@@ -88,6 +88,8 @@ class FmuComponent(Component):
         Component name in the co-simulation; default: the model name.
     instance_name : str, optional
         FMI instance name; default: ``name``.
+    label : str, optional
+        How errors name the FMU (default its path; an SSP archive's member for its FMUs).
     log_level : {"debug", "info", "warning", "error"}
         FMU log messages at or above this status go to the Python logger ``morphsurf.fmu``.
         The FMU is always instantiated with logging on (pythonfmu sends even its error
@@ -95,8 +97,9 @@ class FmuComponent(Component):
     """
 
     def __init__(self, path, name: str | None = None, instance_name: str | None = None,
-                 log_level: str = "warning"):
+                 log_level: str = "warning", label: str | None = None):
         self.path = Path(path)
+        self.label = label or str(self.path)
         md = read_model_description(str(self.path))
         if md.fmiVersion != "2.0" or md.coSimulation is None:
             raise ConfigError(f"{self.path} is not an FMI 2.0 co-simulation FMU")
@@ -202,8 +205,12 @@ class FmuComponent(Component):
             self._callbacks.freeMemory = _FREE
             from fmpy.logging import addLoggerProxy  # formats the variadic message in C
             addLoggerProxy(ctypes.byref(self._callbacks))
-            fmu = FMU2Slave(guid=md.guid, modelIdentifier=md.coSimulation.modelIdentifier,
-                            unzipDirectory=self._unzipdir, instanceName=self.instance_name)
+            try:
+                fmu = FMU2Slave(guid=md.guid, modelIdentifier=md.coSimulation.modelIdentifier,
+                                unzipDirectory=self._unzipdir, instanceName=self.instance_name)
+            except (OSError, AttributeError) as e:  # the binary does not load, or lacks a function
+                raise ConfigError(f"{self.label}: cannot load the FMU's binary "
+                                  f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
             self._mark = self._count
             try:
                 # logging on: some FMUs (pythonfmu) send even error messages only then

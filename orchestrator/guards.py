@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["LIMITS", "check_top_level", "check_mask", "check_fields", "min_cover",
+__all__ = ["LIMITS", "MAX_DEPTH", "MAX_INT", "MAX_SEED", "check_depth", "check_top_level", "check_mask", "check_fields", "min_cover",
            "estimate", "check_cost"]
 
 #: ceilings of one run; each error names the field that moves the estimate
@@ -19,6 +19,29 @@ LIMITS = {
 }
 
 TOP_LEVEL = ("name", "description", "units", "length_unit")
+
+#: deepest nesting of tables and lists a scenario may have (the file 1, a section 2, a list
+#: field 3, the mask's rows and an exit's table 4, their values 5); deeper input is refused
+#: before anything recurses into it
+MAX_DEPTH = 8
+#: largest magnitude of an integer field (counts, factors): 2**53, exact as a float too
+MAX_INT = 2**53
+#: largest layout seed: seeds are stored as 64-bit integers (the results store, summary.json)
+MAX_SEED = 2**63 - 1
+
+
+def check_depth(data, fail, limit: int = MAX_DEPTH) -> None:
+    """Refuse tables and lists nested deeper than ``limit`` (walked without recursion)."""
+    stack = [(data, 1)]
+    while stack:
+        v, d = stack.pop()
+        if d > limit:
+            fail(f"nested more than {limit} levels deep (tables and lists); a scenario needs "
+                 "at most 5")
+        if isinstance(v, dict):
+            stack.extend((x, d + 1) for x in v.values())
+        elif isinstance(v, list):
+            stack.extend((x, d + 1) for x in v)
 
 
 def check_top_level(data: dict, sections, fail) -> None:
@@ -62,8 +85,8 @@ def _number(v) -> bool:
 def check_fields(data: dict, fail) -> None:
     """Field values whose check needs more than one field or a list's elements."""
     r, o, c, s = data["run"], data["objects"], data["controller"], data["surface"]
-    if r["seed"] < 0:
-        fail(f"run.seed = {r['seed']!r} must be >= 0")
+    if not 0 <= r["seed"] <= MAX_SEED:
+        fail(f"run.seed = {r['seed']!r} must be >= 0 and <= {MAX_SEED}")
     if not o["margin"] < 0.5:
         fail(f"objects.margin = {o['margin']!r} must be < 0.5 (a fraction of the cell kept free "
              "on each side)")

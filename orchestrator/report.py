@@ -35,11 +35,12 @@ def sweep_rows(sweep: dict, slew: float) -> list[dict]:
 
 def format_sweep(rows: list[dict], title: str) -> str:
     """The lag-sweep table as ``morphsurf sweep`` prints it."""
-    lines = [title, "mean s: convergence time over the settled runs only (docs/metrics.md)",
+    lines = [title, "mean s: convergence time over the settled runs only (docs/metrics.md)"
+             + ("; '-': none settled" if any(not r["settled"] for r in rows) else ""),
              f"{'law':<12}{'tau s':>7}{'runs':>6}{'settled':>8}{'mean s':>9}{'max nonplanarity':>18}"]
     for r in rows:
         lines.append(f"{r['law']:<12}{r['tau_s']:>7g}{r['runs']:>6}{r['settled']:>8}"
-                     f"{r['mean_settled_s']:>9.1f}{r['max_nonplanarity']:>18.3g}")
+                     f"{ex.num(r['mean_settled_s'], 9)}{ex.num(r['max_nonplanarity'], 18, '.3g')}")
     return "\n".join(lines)
 
 
@@ -60,10 +61,22 @@ def report(store, out=None, stream=None) -> list[Path]:
 
     stream = stream or sys.stdout
     store = store if isinstance(store, Store) else Store(store, create=False)
+    try:  # damaged parts are moved aside when no sweep holds the store, else only skipped
+        store.lock()
+    except StoreError:
+        pass
+    try:
+        store.check()
+    finally:
+        store.unlock()
+    skipped = store.quarantine_log() + [{"file": str(f.relative_to(store.path)), "reason": why}
+                                        for f, why in store.unreadable.items()]
     runs = store.rows()
     exps = [e for e in store.experiments() if e["kind"] in _VARIED]
     if not runs or not exps:
-        raise StoreError(f"store {store.path}: no compare or sweep runs stored")
+        gone = f" ({len(skipped)} damaged part(s) skipped, e.g. {skipped[0]['file']}: {skipped[0]['reason']})" \
+            if skipped else ""
+        raise StoreError(f"store {store.path}: no compare or sweep runs stored{gone}")
     out = Path(out) if out is not None else store.path / "report"
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -104,5 +117,9 @@ def report(store, out=None, stream=None) -> list[Path]:
         for r in failed:
             stream.write(f"  failed: law {r['controller.law']} seed {r['seed']}: {r['error']}\n")
         written += [out / f"{stem}.csv", plot]
+    for q in skipped:
+        where = f"moved to {q['moved_to']}" if q.get("moved_to") else "left in place: the store is in use"
+        stream.write(f"skipped {q['file']}: {q['reason']} ({where}; a compare or sweep into this "
+                     f"store runs the runs it held again)\n")
     stream.write(f"wrote {', '.join(str(p) for p in written)}\n")
     return written

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from fmus.common.geometry import GeometryError, Grid
+from fmus.common.inputs import read_text_input
 from fmus.controller.core import LAWS
 from hardware.prototype import PrototypeError, fill_scenario
 
@@ -185,16 +186,18 @@ def _mask(s: dict):
 
 def validate(data: dict, source: str = "scenario") -> Scenario:
     """Fill defaults and check every field; ScenarioError names field and value."""
-    data = copy.deepcopy(data)
-
     def fail(msg):
         raise ScenarioError(f"{source}: {msg}")
 
+    if not isinstance(data, dict):
+        fail(f"a scenario must be a table of sections, got {type(data).__name__}")
+    guards.check_depth(data, fail)  # before anything recurses into it
+    data = copy.deepcopy(data)
+    guards.check_top_level(data, _SECTIONS, fail)
     try:  # the prototype's fields first, so the checks below see them
         fill_scenario(data, source)
     except PrototypeError as e:
         raise ScenarioError(str(e)) from None
-    guards.check_top_level(data, _SECTIONS, fail)
     for sec in _SECTIONS:
         for key in data.get(sec, {}):
             if f"{sec}.{key}" not in _SCHEMA:
@@ -219,6 +222,9 @@ def validate(data: dict, source: str = "scenario") -> Scenario:
             raise ScenarioError(f"{source}: {field} = {v!r} must be of type {typ.__name__}")
         if typ is float and not math.isfinite(v):
             raise ScenarioError(f"{source}: {field} = {v!r} must be finite")
+        lim = guards.MAX_SEED if field == "run.seed" else guards.MAX_INT
+        if typ is int and not -lim <= v <= lim:
+            raise ScenarioError(f"{source}: {field} = {v!r} is out of range (|value| <= {lim})")
         if check is not None:
             msg = check(v)
             if msg:
@@ -284,13 +290,23 @@ def _exit_side(data) -> int:
     return 0
 
 
+#: the largest scenario file read (the shipped ones are 1-3 kB)
+SCENARIO_BYTES = 1 * 2**20
+
+
 def load(path: str | Path) -> Scenario:
-    """Read and validate a scenario file (a name in ``scenarios/`` or a path)."""
+    """Read and validate a scenario file (a name in ``scenarios/`` or a path): a regular file
+    of at most :data:`SCENARIO_BYTES`, UTF-8 text, valid TOML nested at most
+    :data:`~orchestrator.guards.MAX_DEPTH` deep."""
     p = find(path)
+    text = read_text_input(p, str(p), SCENARIO_BYTES, ScenarioError)
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{p}: not valid TOML: {e}") from None
+    except RecursionError:
+        raise ScenarioError(f"{p}: nested too deeply for a scenario (at most "
+                            f"{guards.MAX_DEPTH} levels)") from None
     data.setdefault("name", p.stem)
     sc = validate(data, str(p))
     sc.path = p
@@ -313,6 +329,8 @@ def _parse_value(text: str):
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
+    except RecursionError:
+        raise ScenarioError(f"--set value {text[:40]!r}...: nested too deeply") from None
 
 
 def apply_overrides(sc: Scenario, assignments) -> Scenario:

@@ -12,12 +12,13 @@ import json
 import math
 import shutil
 import tempfile
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from .archive import LIMITS, ArchiveError, SafeZip, check_fmu, check_xml, member_path
 from .component import ConfigError
+from .guards import MAX_SEED
 from .master import Connection
 from .ssp import NS, OSP_ANNOTATION, PARAMETER_SET, SCENARIO_RESOURCE
 
@@ -121,7 +122,13 @@ def _value(p: ET.Element, where: str):
 
 
 def open_ssp(path, parameter_set: str | None = PARAMETER_SET) -> SspSystem:
-    """Extract and parse an SSP archive.
+    """Check, read and parse an SSP archive; use it as a context manager (``with open_ssp(p)
+    as ssp:``), which removes the extracted FMUs on every path.
+
+    The central directory is checked first (:mod:`orchestrator.archive`: member count, sizes,
+    compression ratio, names, links, encryption, methods); then the SSD is read and parsed in
+    memory and only the members it references are written (the components' FMUs, each checked
+    as an FMU before a host loads it) into a fresh folder under TMPDIR.
 
     Parameters
     ----------
@@ -134,81 +141,129 @@ def open_ssp(path, parameter_set: str | None = PARAMETER_SET) -> SspSystem:
     Raises
     ------
     SspError
-        Naming the archive and what is missing or malformed.
+        Naming the archive and the member (or SSD element) that is missing or malformed.
     """
     path = Path(path)
     if not path.is_file():
-        raise SspError(f"{path}: no such SSP file")
-    work = Path(tempfile.mkdtemp(prefix="morphsurf_ssp_"))
+        raise SspError(f"{path}: no such SSP file" if not path.exists() else
+                       f"{path}: not a regular file")
     try:
-        try:
-            with zipfile.ZipFile(path) as z:
-                z.extractall(work)
-        except zipfile.BadZipFile:
-            raise SspError(f"{path}: not an SSP archive (not a zip file)") from None
-        ssd = work / "SystemStructure.ssd"
-        if not ssd.is_file():
-            raise SspError(f"{path}: the archive has no SystemStructure.ssd")
-        try:
-            root = ET.parse(ssd).getroot()
-        except ET.ParseError as e:
-            raise SspError(f"{path}: SystemStructure.ssd is not valid XML ({e})") from None
-        system = root.find(_tag("ssd", "System"))
-        if system is None:
-            raise SspError(f"{path}: SystemStructure.ssd has no ssd:System")
-        fmus, params, steps = {}, {}, {}
-        elements = system.find(_tag("ssd", "Elements"))
-        for comp in (elements if elements is not None else []):
-            if comp.tag != _tag("ssd", "Component"):
-                continue
-            name, source = comp.get("name"), comp.get("source")
-            where = f"{path}: component {name!r}"
-            if not name or not source:
-                raise SspError(f"{path}: a component lacks its name or source")
-            fmu = (work / source).resolve()
-            if not fmu.is_file() or work.resolve() not in fmu.parents:
-                raise SspError(f"{where}: source {source!r} is not in the archive")
-            fmus[name] = fmu
-            sets = []
-            for binding in comp.iter(_tag("ssd", "ParameterBinding")):
-                if binding.get("source"):
-                    raise SspError(f"{where}: external parameter files are not supported "
-                                   f"(source={binding.get('source')!r})")
-                for ps in binding.iter(_tag("ssv", "ParameterSet")):
-                    sets.append(ps)
-            chosen = next((s for s in sets if s.get("name") == parameter_set), sets[0] if sets else None)
-            params[name] = ({p.get("name"): _value(p, where)
-                             for p in chosen.iter(_tag("ssv", "Parameter"))} if chosen is not None else {})
-            hint = _osp(comp, "StepSizeHint")
-            if hint is not None:
-                steps[name] = _positive(hint.get("value"), f"{where}: osp:StepSizeHint")
-        if not fmus:
-            raise SspError(f"{path}: SystemStructure.ssd lists no components")
-        conns = []
-        cons = system.find(_tag("ssd", "Connections"))
-        for c in (cons if cons is not None else []):
-            se, sv, de, dv = (c.get(k) for k in ("startElement", "startConnector", "endElement",
-                                                 "endConnector"))
-            for e in (se, de):
-                if e not in fmus:
-                    raise SspError(f"{path}: a connection names component {e!r}, which is not "
-                                   f"in ssd:Elements ({', '.join(fmus)})")
-            conns.append(Connection(f"{se}.{sv}", f"{de}.{dv}"))
-        base, start, stop = None, 0.0, None
-        de = root.find(_tag("ssd", "DefaultExperiment"))
-        if de is not None:
-            start = float(de.get("startTime", 0.0))
-            stop = float(de.get("stopTime")) if de.get("stopTime") is not None else None
-            alg = _osp(de, "Algorithm")
-            fixed = alg.find(_tag("osp", "FixedStepAlgorithm")) if alg is not None else None
-            if fixed is not None:
-                base = _positive(fixed.get("baseStepSize"), f"{path}: osp:FixedStepAlgorithm/@baseStepSize")
-        meta_file = work / SCENARIO_RESOURCE
-        meta = json.loads(meta_file.read_text()) if meta_file.is_file() else None
+        with SafeZip(path, kind="an SSP archive") as z:
+            return _open(z, path, parameter_set)
+    except ArchiveError as e:
+        raise SspError(str(e)) from None
+
+
+def _open(z: SafeZip, path: Path, parameter_set) -> SspSystem:
+    if z.info("SystemStructure.ssd") is None:
+        raise SspError(f"{path}: the archive has no SystemStructure.ssd")
+    root = check_xml(z.read("SystemStructure.ssd", LIMITS.xml_bytes), f"{path}: SystemStructure.ssd")
+    system = root.find(_tag("ssd", "System"))
+    if system is None:
+        raise SspError(f"{path}: SystemStructure.ssd has no ssd:System")
+    sources, params, steps = {}, {}, {}
+    elements = system.find(_tag("ssd", "Elements"))
+    for comp in (elements if elements is not None else []):
+        if comp.tag != _tag("ssd", "Component"):
+            continue
+        name, source = comp.get("name"), comp.get("source")
+        where = f"{path}: component {name!r}"
+        if not name or not source:
+            raise SspError(f"{path}: a component lacks its name or source")
+        if name in sources:
+            raise SspError(f"{where} is listed twice in ssd:Elements")
+        member = member_path(source, where)
+        if z.info(member) is None:
+            raise SspError(f"{where}: source {source!r} is not in the archive")
+        if not member.lower().endswith(".fmu"):
+            raise SspError(f"{where}: source {source!r} is not an FMU (.fmu)")
+        sources[name] = member
+        sets = []
+        for binding in comp.iter(_tag("ssd", "ParameterBinding")):
+            if binding.get("source"):
+                raise SspError(f"{where}: external parameter files are not supported "
+                               f"(source={binding.get('source')!r})")
+            for ps in binding.iter(_tag("ssv", "ParameterSet")):
+                sets.append(ps)
+        chosen = next((s for s in sets if s.get("name") == parameter_set), sets[0] if sets else None)
+        params[name] = ({p.get("name"): _value(p, where)
+                         for p in chosen.iter(_tag("ssv", "Parameter"))} if chosen is not None else {})
+        hint = _osp(comp, "StepSizeHint")
+        if hint is not None:
+            steps[name] = _positive(hint.get("value"), f"{where}: osp:StepSizeHint")
+    if not sources:
+        raise SspError(f"{path}: SystemStructure.ssd lists no components")
+    conns = []
+    cons = system.find(_tag("ssd", "Connections"))
+    for c in (cons if cons is not None else []):
+        se, sv, de, dv = (c.get(k) for k in ("startElement", "startConnector", "endElement",
+                                             "endConnector"))
+        for e in (se, de):
+            if e not in sources:
+                raise SspError(f"{path}: a connection names component {e!r}, which is not "
+                               f"in ssd:Elements ({', '.join(sources)})")
+        if not sv or not dv:
+            raise SspError(f"{path}: the connection {se}.{sv} -> {de}.{dv} lacks a connector")
+        conns.append(Connection(f"{se}.{sv}", f"{de}.{dv}"))
+    base, start, stop = None, 0.0, None
+    de = root.find(_tag("ssd", "DefaultExperiment"))
+    if de is not None:
+        where = f"{path}: ssd:DefaultExperiment"
+        start = _number(de.get("startTime", "0"), f"{where}/@startTime")
+        stop = _number(de.get("stopTime"), f"{where}/@stopTime") if de.get("stopTime") is not None else None
+        if stop is not None and stop <= start:
+            raise SspError(f"{where}: stopTime = {stop!r} is not after startTime = {start!r}")
+        alg = _osp(de, "Algorithm")
+        fixed = alg.find(_tag("osp", "FixedStepAlgorithm")) if alg is not None else None
+        if fixed is not None:
+            base = _positive(fixed.get("baseStepSize"), f"{path}: osp:FixedStepAlgorithm/@baseStepSize")
+    meta = _meta(z, path)
+    work = Path(tempfile.mkdtemp(prefix="morphsurf_ssp_"))
+    try:  # only now is anything written: the referenced FMUs, each checked as an FMU
+        fmus = {}
+        for name, member in sources.items():
+            fmus[name] = z.extract(member, work) if member not in fmus.values() else fmus[name]
+            check_fmu(fmus[name], f"{path}: member {member}")
         return SspSystem(path, work, fmus, conns, params, steps, base, start, stop, meta)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
+
+
+def _meta(z: SafeZip, path: Path) -> dict | None:
+    """``resources/morphsurf.json``: an object with a ``scenario`` object and a ``seed`` >= 0."""
+    if z.info(SCENARIO_RESOURCE) is None:
+        return None
+    where = f"{path}: member {SCENARIO_RESOURCE}"
+    raw = z.read(SCENARIO_RESOURCE, LIMITS.xml_bytes)
+    try:
+        meta = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise SspError(f"{where} is not UTF-8 text") from None
+    except (ValueError, RecursionError) as e:
+        raise SspError(f"{where} is not valid JSON ({str(e)[:120]})") from None
+    if not isinstance(meta, dict):
+        raise SspError(f"{where} must be a JSON object, got {type(meta).__name__}")
+    if "scenario" in meta and not isinstance(meta["scenario"], dict):
+        raise SspError(f"{where}: 'scenario' must be an object, got {type(meta['scenario']).__name__}")
+    if "scenario" in meta:
+        seed = meta.get("seed")
+        if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= MAX_SEED:
+            raise SspError(f"{where}: 'seed' = {seed!r} must be an integer in [0, {MAX_SEED}]")
+    order = meta.get("order", [])
+    if not isinstance(order, list) or not all(isinstance(n, str) for n in order):
+        raise SspError(f"{where}: 'order' = {order!r} must be a list of component names")
+    return meta
+
+
+def _number(text, where: str) -> float:
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        raise SspError(f"{where} = {text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise SspError(f"{where} = {text!r} must be finite")
+    return v
 
 
 def _positive(text, where: str) -> float:
@@ -228,5 +283,5 @@ def scenario_of(ssp: SspSystem):
     if ssp.meta is None or "scenario" not in ssp.meta:
         raise SspError(f"{ssp.path}: no {SCENARIO_RESOURCE} in the archive, so no scenario to "
                        "compute metrics from (archives from 'morphsurf ssp' carry one)")
-    sc = validate(json.loads(json.dumps(ssp.meta["scenario"])), f"{ssp.path}:{SCENARIO_RESOURCE}")
-    return sc.with_overrides([f"run.seed={int(ssp.meta['seed'])}"])
+    sc = validate(ssp.meta["scenario"], f"{ssp.path}: member {SCENARIO_RESOURCE}")
+    return sc.with_overrides([f"run.seed={ssp.meta['seed']}"])

@@ -10,6 +10,7 @@ import fcntl
 import hashlib
 import json
 import os
+import re
 import subprocess
 import time
 import uuid
@@ -125,6 +126,37 @@ def _table(rows: list[dict]) -> pa.Table:
     return pa.Table.from_arrays(cols, schema=pa.schema(fields))
 
 
+#: columns a part file must have to be a table of runs, or of an experiment's runs
+_RUN_COLUMNS = {"key": pa.string(), "status": pa.string()}
+_EXPERIMENT_COLUMNS = {"experiment_id": pa.string(), "kind": pa.string(), "key": pa.string(),
+                       "created_at": pa.string(), "position": pa.int64(), "label": pa.string()}
+#: folder inside the store where damaged or foreign parts are moved
+QUARANTINE = "quarantine"
+
+
+def _unreadable(f: Path, need: dict) -> str | None:
+    """Why part file ``f`` cannot be used (damaged, not Parquet, lacking a column), else None."""
+    try:
+        t = pq.read_table(f)
+    except (pa.ArrowException, OSError, ValueError) as e:
+        text = re.sub(r"(Could not open Parquet input source )?'[^']*'(: )?", "",
+                      str(e).splitlines()[0] if str(e) else type(e).__name__)
+        return f"damaged, not a readable Parquet file ({text[:100].rstrip('. ')})"
+    for name, typ in need.items():
+        if name not in t.column_names:
+            return f"not a part of a results store (no {name!r} column)"
+        if t.schema.field(name).type != typ and not (t.num_rows == 0 and
+                                                        t.schema.field(name).type == pa.null()):
+            return f"column {name!r} is {t.schema.field(name).type}, not {typ}"
+    if t.column("key").null_count:
+        return "rows without a key"
+    return None
+
+
+def _sql_list(files) -> str:
+    return "[" + ", ".join("'" + str(f).replace("'", "''") + "'" for f in files) + "]"
+
+
 class Store:
     """A directory of Parquet files, one row per run, appended as runs finish.
 
@@ -144,13 +176,25 @@ class Store:
         if self.path.exists() and not self.path.is_dir():
             raise StoreError(f"store {self.path}: exists and is not a directory")
         if not create and not self.runs.is_dir():
-            raise StoreError(f"store {self.path}: not a results store (no runs/ directory)")
-        self.runs.mkdir(parents=True, exist_ok=True)
+            inner = self.path / "store"
+            hint = (f"; compare and sweep keep theirs in OUT/store: morphsurf report {inner}"
+                    if (inner / "runs").is_dir() else "")
+            raise StoreError(f"store {self.path}: not a results store (no runs/ directory){hint}")
+        try:
+            self.runs.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise StoreError(f"store {self.path}: cannot create it ({e.strerror or e})") from None
         self._lock = None
+        self._bad: dict[Path, str] = {}  # parts found unreadable but not moved (no lock)
+        self.quarantined: list[dict] = []  # what check() moved aside in this process
 
     # -- locking: one sweep writes a store at a time (two would run the same missing keys) ----
     def lock(self) -> "Store":
-        f = open(self.path / ".lock", "a+")
+        try:
+            f = open(self.path / ".lock", "a+")
+        except OSError as e:
+            raise StoreError(f"store {self.path}: cannot open its lock file "
+                             f"({e.strerror or e})") from None
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -189,7 +233,69 @@ class Store:
         return self.runs / name
 
     def files(self) -> list[Path]:
-        return sorted(self.runs.glob("*.parquet"))
+        return sorted(f for f in self.runs.glob("*.parquet") if f not in self._bad)
+
+    @property
+    def unreadable(self) -> dict:
+        """Parts found bad by :meth:`check` but left in place (the store was not locked)."""
+        return dict(self._bad)
+
+    def _experiment_files(self) -> list[Path]:
+        return sorted(f for f in (self.path / "experiments").glob("*.parquet") if f not in self._bad)
+
+    # -- checking: a part that cannot be read is moved aside, and its runs are run again -------
+    def check(self) -> list[dict]:
+        """Read every part file whole; move each one that is damaged or foreign (not a table
+        of runs with ``key`` and ``status`` columns, or of experiments) into ``quarantine/``
+        with the reason in ``quarantine/log.jsonl``. Without the store's lock (:meth:`lock`)
+        the parts are only skipped, not moved. Returns the parts found bad in this call."""
+        found = []
+        for f, need in ([(f, _RUN_COLUMNS) for f in sorted(self.runs.glob("*.parquet"))] +
+                        [(f, _EXPERIMENT_COLUMNS)
+                         for f in sorted((self.path / "experiments").glob("*.parquet"))]):
+            why = _unreadable(f, need)
+            if why is None:
+                continue
+            entry = {"file": str(f.relative_to(self.path)), "reason": why,
+                     "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            if self._lock is not None:
+                entry["moved_to"] = str(self._quarantine(f, entry).relative_to(self.path))
+            else:
+                self._bad[f] = why
+            found.append(entry)
+        self.quarantined += [e for e in found if "moved_to" in e]
+        return found
+
+    def _quarantine(self, f: Path, entry: dict) -> Path:
+        q = self.path / QUARANTINE
+        q.mkdir(exist_ok=True)
+        dest = q / f.name
+        k = 1
+        while dest.exists():
+            dest = q / f"{f.stem}.{k}{f.suffix}"
+            k += 1
+        os.replace(f, dest)
+        entry = {**entry, "moved_to": str(dest.relative_to(self.path))}
+        with open(q / "log.jsonl", "a", encoding="utf-8") as log:
+            log.write(json.dumps(entry) + "\n")
+        return dest
+
+    def quarantine_log(self) -> list[dict]:
+        """Every part moved aside so far (``quarantine/log.jsonl``), oldest first."""
+        p = self.path / QUARANTINE / "log.jsonl"
+        out = []
+        try:
+            lines = p.read_text(encoding="utf-8", errors="replace").splitlines()
+        except OSError:
+            return out
+        for line in lines:
+            try:
+                e = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(e, dict):
+                out.append(e)
+        return out
 
     def compact(self) -> None:
         """Merge the part files into one (one row per key: the ok row, else the latest)."""
@@ -232,7 +338,7 @@ class Store:
     def experiments(self) -> list[dict]:
         """One entry per recorded experiment: id, kind, label, created_at and its keys in order."""
         out = []
-        for p in sorted((self.path / "experiments").glob("*.parquet")):
+        for p in self._experiment_files():
             t = pq.read_table(p).to_pydict()
             if t["key"]:
                 out.append({"id": t["experiment_id"][0], "kind": t["kind"][0], "label": t["label"][0],
@@ -246,16 +352,16 @@ class Store:
         import duckdb
 
         con = duckdb.connect()
-        if self.files():
-            glob = str(self.runs / "*.parquet").replace("'", "''")
-            con.execute(f"CREATE VIEW runs AS SELECT * FROM read_parquet('{glob}', union_by_name = true)")
+        files = self.files()
+        if files:
+            con.execute(f"CREATE VIEW runs AS SELECT * FROM read_parquet({_sql_list(files)}, "
+                        "union_by_name = true)")
         else:
             con.execute("CREATE VIEW runs AS SELECT NULL::VARCHAR AS key, NULL::VARCHAR AS status "
                         "WHERE false")
-        exp = self.path / "experiments"
-        if list(exp.glob("*.parquet")):
-            glob = str(exp / "*.parquet").replace("'", "''")
-            con.execute(f"CREATE VIEW experiments AS SELECT * FROM read_parquet('{glob}')")
+        exp = self._experiment_files()
+        if exp:
+            con.execute(f"CREATE VIEW experiments AS SELECT * FROM read_parquet({_sql_list(exp)})")
         return con
 
     def query(self, sql: str, params=None) -> list[dict]:

@@ -190,7 +190,9 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
             dec["camera"] = tm.dec_camera
     else:
         mode = "ssp"
-        comps = {n: FmuComponent(p, name=n) for n, p in ssp.fmus.items()}
+        comps = {n: FmuComponent(p, name=n, label=f"{ssp.path}: member "
+                                 f"{Path(p).relative_to(ssp.workdir).as_posix()}")
+                 for n, p in ssp.fmus.items()}
         conns, params, dec = ssp.connections, ssp.parameters, ssp.decimation(tm.base_step)
         order = [n for n in ssp.meta.get("order", []) if n in comps] or list(comps)
     for name, p in params.items():

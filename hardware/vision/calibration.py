@@ -11,13 +11,30 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from fmus.common.inputs import read_input
+
 from .camera_model import CameraIntrinsics, CameraPose
 from .geometry import VisionError
 
-__all__ = ["BoardSpec", "board_texture", "find_board", "calibrate", "images_from_folder",
+__all__ = ["CHECKS", "BoardSpec", "board_texture", "find_board", "calibrate", "images_from_folder",
+           "read_image",
            "images_from_device", "render_board_view", "distortion_map"]
 
 _IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
+
+#: What a calibration accepts (docs/hil.md, "Calibration"). An image is refused before it is
+#: decoded when its file or its pixel count is over the limit (a 4K webcam frame is 8.3 MP).
+#: A view set is refused when it is degenerate: views whose corners lie within
+#: ``same_view_px`` (mean) of an earlier view's are the same view and count once; fewer than
+#: ``min_orientations`` board orientations that differ pairwise by ``orientation_deg`` leave
+#: the focal length undetermined (Zhang's method needs three); the corners of all views
+#: together must span ``coverage`` of the image's width and of its height. The result is
+#: refused when its intrinsics are not a physical camera: a horizontal field of view outside
+#: ``fov_deg``, pixels whose aspect fy/fx is outside ``aspect``, a principal point farther
+#: than ``centre`` of the image size from the centre, or an RMS error over ``rms_px``.
+CHECKS = {"image_bytes": 64 * 2**20, "image_pixels": 40_000_000, "same_view_px": 1.0,
+          "min_orientations": 3, "orientation_deg": 5.0, "coverage": 0.5,
+          "fov_deg": (10.0, 160.0), "aspect": (0.8, 1.25), "centre": 0.25, "rms_px": 2.0}
 
 
 @dataclass(frozen=True)
@@ -49,10 +66,11 @@ class BoardSpec:
     def __post_init__(self):
         if self.kind not in ("chessboard", "charuco"):
             raise VisionError(f"--board must be 'chessboard' or 'charuco', got {self.kind!r}")
-        if self.cols < 3 or self.rows < 3:
-            raise VisionError(f"a board needs at least 3 x 3 squares, got --cols {self.cols} --rows {self.rows}")
-        if not self.square > 0:
-            raise VisionError(f"--square must be > 0 mm, got {self.square}")
+        if not (3 <= self.cols <= 64 and 3 <= self.rows <= 64):
+            raise VisionError(f"a board needs 3 to 64 squares each way, got --cols {self.cols} "
+                              f"--rows {self.rows}")
+        if not 0 < self.square < 1e4:
+            raise VisionError(f"--square must be > 0 mm and < 10 m, got {self.square}")
         if self.kind == "charuco" and not 0 < self.marker < self.square:
             raise VisionError(f"--marker must be in (0, --square) for ChArUco, got {self.marker}")
 
@@ -135,7 +153,7 @@ def calibrate(images, spec: BoardSpec, min_views: int = 5,
     report : dict
         ``views`` (images given), ``used`` (board found), ``rms_px``, ``per_view_rms_px``.
     """
-    img_pts, obj_pts, size, n = [], [], None, 0
+    img_pts, obj_pts, size, n, same = [], [], None, 0, 0
     for im in images:
         n += 1
         s = (im.shape[1], im.shape[0])
@@ -145,18 +163,85 @@ def calibrate(images, spec: BoardSpec, min_views: int = 5,
             raise VisionError(f"image {n} is {s[0]}x{s[1]}, the first was {size[0]}x{size[1]}: one resolution per calibration")
         found = find_board(im, spec)
         if found is not None:
+            if any(_same_view(found, (i, o)) for i, o in zip(img_pts, obj_pts)):
+                same += 1
+                continue
             img_pts.append(found[0])
             obj_pts.append(found[1])
     if len(img_pts) < min_views:
-        raise VisionError(f"board ({spec.kind} {spec.cols}x{spec.rows} squares) found in {len(img_pts)} of {n} "
-                          f"images, need at least {min_views}")
+        dup = f" ({same} more were the same view again)" if same else ""
+        raise VisionError(f"board ({spec.kind} {spec.cols}x{spec.rows} squares) found in "
+                          f"{len(img_pts) + same} of {n} images, {len(img_pts)} distinct{dup}; "
+                          f"need at least {min_views} distinct views (move or tilt the board "
+                          "between them)")
+    _check_coverage(img_pts, size)
     rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj_pts, img_pts, size, None, None, flags=flags)
+    _check_orientations(rvecs)
     per_view = []
     for o, i, r, t in zip(obj_pts, img_pts, rvecs, tvecs):
         p, _ = cv2.projectPoints(o, r, t, K, dist)
         per_view.append(float(np.sqrt(np.mean(np.sum((p.reshape(-1, 2) - i) ** 2, axis=1)))))
     intr = CameraIntrinsics(K, dist.ravel(), size, float(rms))
-    return intr, {"views": n, "used": len(img_pts), "rms_px": float(rms), "per_view_rms_px": per_view}
+    _check_intrinsics(intr)
+    return intr, {"views": n, "used": len(img_pts), "same_views": same, "rms_px": float(rms),
+                  "per_view_rms_px": per_view}
+
+
+def _same_view(a, b) -> bool:
+    """The same board corners within CHECKS['same_view_px'] (mean): one view seen twice."""
+    (ia, oa), (ib, ob) = a, b
+    if len(ia) != len(ib) or not np.array_equal(oa, ob):
+        return False
+    return float(np.mean(np.linalg.norm(ia - ib, axis=1))) < CHECKS["same_view_px"]
+
+
+def _check_coverage(img_pts, size) -> None:
+    pts = np.concatenate(img_pts)
+    span = (pts.max(axis=0) - pts.min(axis=0)) / np.asarray(size, float)
+    if span.min() < CHECKS["coverage"]:
+        raise VisionError(f"the board's corners span {100 * span[0]:.0f} % of the image width and "
+                          f"{100 * span[1]:.0f} % of its height over all views, need "
+                          f"{100 * CHECKS['coverage']:.0f} % of both: show the board in every "
+                          "part of the image")
+
+
+def _check_orientations(rvecs) -> None:
+    Rs = [cv2.Rodrigues(np.asarray(r, float))[0] for r in rvecs]
+    kept = []
+    for R in Rs:  # greedy: orientations at least orientation_deg from every one kept
+        if all(_angle_deg(R, Q) >= CHECKS["orientation_deg"] for Q in kept):
+            kept.append(R)
+    if len(kept) < CHECKS["min_orientations"]:
+        raise VisionError(f"the views show the board in {len(kept)} orientation(s) at least "
+                          f"{CHECKS['orientation_deg']:g} degrees apart, need "
+                          f"{CHECKS['min_orientations']}: tilt the board between views (with one "
+                          "orientation the focal length is not determined)")
+
+
+def _angle_deg(R, Q) -> float:
+    c = (np.trace(R @ Q.T) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _check_intrinsics(intr: CameraIntrinsics) -> None:
+    w, h = intr.size
+    fx, fy, cx, cy = intr.K[0, 0], intr.K[1, 1], intr.K[0, 2], intr.K[1, 2]
+    fov = 2 * np.degrees(np.arctan(w / (2 * fx))) if fx > 0 else 180.0
+    lo, hi = CHECKS["fov_deg"]
+    what = None
+    if not lo <= fov <= hi:
+        what = (f"fx = {fx:.1f} px for a {w} px wide image is a {fov:.1f} degree field of view, "
+                f"outside {lo:g}-{hi:g}")
+    elif not CHECKS["aspect"][0] <= fy / fx <= CHECKS["aspect"][1]:
+        what = f"fy / fx = {fy / fx:.3f}, outside {CHECKS['aspect'][0]:g}-{CHECKS['aspect'][1]:g}"
+    elif max(abs(cx - w / 2) / w, abs(cy - h / 2) / h) > CHECKS["centre"]:
+        what = (f"the principal point ({cx:.1f}, {cy:.1f}) px is more than "
+                f"{100 * CHECKS['centre']:.0f} % of the image from its centre")
+    elif intr.rms is not None and intr.rms > CHECKS["rms_px"]:
+        what = f"the RMS reprojection error is {intr.rms:.2f} px, over {CHECKS['rms_px']:g} px"
+    if what:
+        raise VisionError(f"calibration refused: {what} (not a physical camera; check the board "
+                          "size options and use more varied views)")
 
 
 def images_from_folder(folder):
@@ -168,10 +253,35 @@ def images_from_folder(folder):
     if not files:
         raise VisionError(f"--images {folder}: no image files (png, jpg, bmp, tif)")
     for f in files:
-        im = cv2.imread(str(f), cv2.IMREAD_COLOR)
-        if im is None:
-            raise VisionError(f"--images {folder}: cannot read {f.name}")
-        yield im
+        yield read_image(f, f"--images {folder}: {f.name}")
+
+
+def read_image(path, what: str) -> np.ndarray:
+    """An image file decoded (BGR) after its checks: a regular file of at most
+    CHECKS['image_bytes'], whose header (read without decoding) gives at most
+    CHECKS['image_pixels'] pixels; VisionError naming ``what`` otherwise."""
+    import io
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+
+    data = read_input(path, what, CHECKS["image_bytes"], VisionError)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as im:  # reads the header only
+                w, h = im.size
+    except Image.DecompressionBombError as e:
+        raise VisionError(f"{what}: {e} (over the limit of {CHECKS['image_pixels']} pixels)") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError):
+        raise VisionError(f"{what}: not an image file this reader knows (png, jpg, bmp, tif)") from None
+    if w * h > CHECKS["image_pixels"]:
+        raise VisionError(f"{what}: {w} x {h} pixels, over the limit of "
+                          f"{CHECKS['image_pixels']} pixels")
+    im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if im is None:
+        raise VisionError(f"{what}: cannot decode the image (damaged or unsupported)")
+    return im
 
 
 def images_from_device(capture, spec: BoardSpec, views: int = 20, interval_s: float = 1.0,

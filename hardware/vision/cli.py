@@ -4,10 +4,38 @@ OpenCV) so the main CLI can register the sub-command without slowing the others.
 """
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import sys
 
 __all__ = ["add_calibrate_parser", "cmd_calibrate"]
+
+
+def _int(lo: int, hi: int):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            v = None
+        if v is None or not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer >= {lo} and <= {hi}")
+        return v
+    parse.__name__ = "int"
+    return parse
+
+
+def _seconds(text):
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and 0 <= v <= 86400):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds in [0, 86400]")
+    return v
+
+
+_seconds.__name__ = "seconds"
 
 
 def add_calibrate_parser(sub) -> None:
@@ -20,15 +48,16 @@ def add_calibrate_parser(sub) -> None:
     src.add_argument("--images", metavar="DIR", help="folder of board images (png, jpg, bmp, tif)")
     src.add_argument("--device", metavar="DEV", help="capture device: index (0) or path/URL")
     c.add_argument("--board", choices=["chessboard", "charuco"], default="chessboard")
-    c.add_argument("--cols", type=int, default=10, help="squares across (default 10: 9 inner corners)")
-    c.add_argument("--rows", type=int, default=7, help="squares down (default 7: 6 inner corners)")
+    c.add_argument("--cols", type=_int(3, 64), default=10, help="squares across (default 10: 9 inner corners)")
+    c.add_argument("--rows", type=_int(3, 64), default=7, help="squares down (default 7: 6 inner corners)")
     c.add_argument("--square", type=float, default=25.0, help="square side [mm] (default 25)")
     c.add_argument("--marker", type=float, default=18.0, help="ChArUco marker side [mm] (default 18)")
-    c.add_argument("--views", type=int, default=20, help="--device: views to collect (default 20)")
-    c.add_argument("--interval", type=float, default=1.0, help="--device: seconds between views (default 1)")
-    c.add_argument("--timeout", type=float, default=120.0, help="--device: give up after this many s")
+    c.add_argument("--views", type=_int(1, 1000), default=20, help="--device: views to collect (default 20)")
+    c.add_argument("--interval", type=_seconds, default=1.0, help="--device: seconds between views (default 1)")
+    c.add_argument("--timeout", type=_seconds, default=120.0, help="--device: give up after this many s")
     c.add_argument("--save-views", metavar="DIR", help="--device: also write the views used here")
-    c.add_argument("--min-views", type=int, default=5, help="fewest views with the board found (default 5)")
+    c.add_argument("--min-views", type=_int(3, 1000), default=5,
+                   help="fewest distinct views with the board found (default 5, at least 3)")
     c.add_argument("--print-board", metavar="PNG", help="write the board image to print, then exit")
     c.add_argument("--out", help="calibration file to write (.json, .yaml or .yml)")
 
@@ -50,7 +79,15 @@ def cmd_calibrate(a) -> int:
         spec = BoardSpec(a.board, a.cols, a.rows, a.square, a.marker)
         if a.print_board:
             img, _ = board_texture(spec, 100)
-            cv2.imwrite(a.print_board, img)
+            if not str(a.print_board).lower().endswith(".png"):
+                raise VisionError(f"--print-board {a.print_board}: give a .png file")
+            try:
+                ok = cv2.imwrite(a.print_board, img)
+            except cv2.error:
+                ok = False
+            if not ok:
+                raise VisionError(f"--print-board {a.print_board}: cannot write it (does its "
+                                  "folder exist?)")
             print(f"wrote {a.print_board}: {spec.kind} {spec.cols}x{spec.rows} squares; print it so "
                   f"a square measures {spec.square} mm")
             return 0
