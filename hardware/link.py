@@ -18,9 +18,10 @@ import numpy as np
 import serial
 
 from . import protocol as P
+from .status_check import check_status
 
-__all__ = ["LinkError", "LinkTimeout", "HandshakeError", "BoardRejected", "BoardReset", "InvalidCommand",
-           "LinkCounters", "SerialLink"]
+__all__ = ["LinkError", "LinkTimeout", "HandshakeError", "BoardRejected", "BoardReset", "BoardFault",
+           "InvalidCommand", "LinkCounters", "SerialLink", "check_status"]
 
 # Rejections that mean "the frame was damaged on the way": worth sending again.
 _TRANSIT = {P.SPEC.reject[r] for r in ("COBS", "OVERFLOW", "LENGTH", "CRC")}
@@ -68,6 +69,16 @@ class BoardRejected(LinkError):
         self.reject = reject
         detail = f", cell {reject.detail}" if reject.detail != 0xFF else ""
         super().__init__(f"board rejected the frame: {reject.reason_name}{detail}")
+
+
+class BoardFault(LinkError):
+    """The board sent a STATUS that no working board can send (heights beyond the stroke, an
+    actuator clamped low and high at once, a counter that went back or jumped): its state is not
+    to be trusted. ``reply`` is the STATUS as received, ``why`` what is impossible about it."""
+
+    def __init__(self, why: str, reply):
+        self.why, self.reply = why, reply
+        super().__init__(f"board fault: impossible STATUS ({why})")
 
 
 @dataclass
@@ -125,6 +136,8 @@ class SerialLink:
         self.counters = LinkCounters()
         self.pong: P.Pong | None = None
         self.boot_id: int | None = None
+        self.check_replies = True    # STATUS replies checked by check_status (BoardFault)
+        self._last_status = None     # the last STATUS of this boot (counters only grow)
 
     # ------------------------------------------------------------------ open / close
     @property
@@ -186,6 +199,8 @@ class SerialLink:
                         f"this side 0x{P.SPEC.hash:08X} with {P.SPEC.n_actuators}: reflash the board")
                 self.pong = reply
                 old, self.boot_id = self.boot_id, reply.boot_id
+                if old != reply.boot_id:
+                    self._last_status = None  # a new boot counts from zero
                 if old is not None and old != reply.boot_id:
                     self.counters.board_resets += 1
                     raise BoardReset(old, reply.boot_id, reply)
@@ -276,15 +291,30 @@ class SerialLink:
                 raise BoardRejected(reply)
             if isinstance(reply, expect):
                 self._check_boot(reply)
+                if isinstance(reply, P.Status):
+                    self._check_status(reply)
                 return reply
             self.counters.stale += 1
             last = LinkError(f"expected {expect.__name__}, got {type(reply).__name__}")
         raise LinkTimeout(f"{type(msg).__name__}: no valid reply after {self.retries + 1} attempts ({last})")
 
+    def _check_status(self, st) -> None:
+        prev = self._last_status
+        if self.pong is not None and (st.fw_major, st.fw_minor) != (self.pong.fw_major, self.pong.fw_minor):
+            why = (f"firmware {st.fw_major}.{st.fw_minor}, the handshake said "
+                   f"{self.pong.fw_major}.{self.pong.fw_minor}")
+        else:
+            why = check_status(st, prev)
+        if why is not None and self.check_replies:
+            raise BoardFault(why, st)
+        if why is None:
+            self._last_status = st
+
     def _check_boot(self, reply) -> None:
         boot = getattr(reply, "boot_id", None)
         if boot is not None and self.boot_id is not None and boot != self.boot_id:
             old, self.boot_id = self.boot_id, boot
+            self._last_status = None
             self.counters.board_resets += 1
             raise BoardReset(old, boot, reply)
 

@@ -167,21 +167,23 @@ class SafeZip:
             raise self._fail(name, f"is {info.file_size} bytes, over the limit of {limit}")
         n = 0
         try:
-            with self.zip.open(info) as f:
-                while True:
+            f = self.zip.open(info)
+        except (zipfile.BadZipFile, EOFError, ValueError, struct.error, NotImplementedError,
+                OSError, RuntimeError) as e:
+            raise self._fail(name, f"cannot be read ({e})") from None
+        with f:
+            while True:
+                try:
                     b = f.read(_CHUNK)
-                    if not b:
-                        break
-                    n += len(b)
-                    if n > info.file_size or n > limit:  # the data says more than the directory
-                        raise self._fail(name, "holds more data than its directory entry says")
-                    sink(b)
-        except (zipfile.BadZipFile, EOFError, ValueError, struct.error, NotImplementedError) as e:
-            raise self._fail(name, f"cannot be read ({e})") from None
-        except (OSError, RuntimeError) as e:  # zlib/bz2/lzma errors of damaged data
-            if isinstance(e, ArchiveError):
-                raise
-            raise self._fail(name, f"cannot be read ({e})") from None
+                except (zipfile.BadZipFile, EOFError, ValueError, struct.error, NotImplementedError,
+                        OSError, RuntimeError) as e:  # damaged data: CRC, zlib, bz2, lzma errors
+                    raise self._fail(name, f"cannot be read ({e})") from None
+                if not b:
+                    break
+                n += len(b)
+                if n > info.file_size or n > limit:  # the data says more than the directory
+                    raise self._fail(name, "holds more data than its directory entry says")
+                sink(b)  # errors of the sink are the sink's, not the archive's
         if n != info.file_size:
             raise self._fail(name, f"holds {n} bytes, its directory entry says {info.file_size}")
         return n
@@ -201,6 +203,10 @@ class SafeZip:
         try:
             with open(target, "xb") as f:
                 self._stream(name, f.write, self.limits.member_bytes)
+        except OSError as e:
+            target.unlink(missing_ok=True)
+            raise ArchiveError(f"{self.label}: cannot extract member {name!r} into {dest} "
+                               f"({e.strerror or e})") from None
         except BaseException:
             target.unlink(missing_ok=True)
             raise

@@ -19,8 +19,8 @@ from hardware.vision import cli as vision_cli
 
 from .component import MorphsurfError
 from . import experiments as ex
-from .cli_support import (Parser, cell_ref, cluster_address, flat_sets, float_at_least, float_list,
-                          int_at_least, read_mask, run_command)
+from .cli_support import (OUT_HELP, SET_HELP, Parser, cell_ref, cluster_address, flat_sets,
+                          float_at_least, float_list, int_at_least, read_mask, run_command)
 from .guards import MAX_SEED
 from .outputs import OutputDir
 from .scenario import SCENARIO_DIR, initial_positions, load
@@ -286,11 +286,7 @@ def _scenarios() -> str:
     return ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
 
 
-_SET_HELP = ("override scenario fields, e.g. --set actuators.tau=0.3 run.stop_time=120.0 "
-             "(values in TOML: strings quoted, lists in []); repeatable; fields, units and "
-             "defaults in docs/scenarios.md")
-_OUT_HELP = ("output folder (made if missing; locked while the command runs; the files of an "
-             "earlier command there are replaced)")
+_SET_HELP, _OUT_HELP = SET_HELP, OUT_HELP
 
 
 def _scenario_parser(sub, name: str, help: str, description: str):

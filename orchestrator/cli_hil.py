@@ -3,7 +3,6 @@ or simulated (``--simulated [--realtime]``). Writes what ``run`` writes (results
 summary.json, plots) plus camera.avi and hil_events.json."""
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -14,12 +13,37 @@ from .observers import Observer
 __all__ = ["add_parser", "cmd_hil"]
 
 
+DESCRIPTION = """\
+Run a scenario in the loop with the prototype: the controller (its FMU, or --inprocess) drives
+the actuators over the serial link and sees the objects through a camera and a tracker.
+
+Real prototype: --port DEVICE --camera INDEX|PATH --calibration FILE (morphsurf calibrate).
+Simulated rig: --simulated (the firmware in simavr, the plant core, a rendered camera), stepped
+in simulated time, or paced to the wall clock with --realtime.
+
+The run ends when every object is delivered or at rest on a still surface for run.hold_time
+(--full-time: run to run.stop_time). Any end, error or Ctrl-C levels the surface and stops it.
+Writes what 'run' writes (results.csv, summary.json, plots) plus camera.avi and hil_events.json
+(docs/hil.md).
+"""
+
+
 def add_parser(sub) -> None:
     """Register the ``hil`` sub-command on an argparse sub-parsers object."""
+    import argparse
+
     from fmus.controller.core import LAWS
+
+    from .cli_support import OUT_HELP, SET_HELP, int_at_least
+    from .guards import MAX_SEED
+    from .scenario import SCENARIO_DIR
+
+    names = ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
     q = sub.add_parser("hil", help="run a scenario in the loop with the prototype (real or simulated)",
-                       description=__doc__)
-    q.add_argument("scenario")
+                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    q.add_argument("scenario", metavar="SCENARIO",
+                   help=f"a scenario name ({names}) or a .toml file whose surface is the "
+                        "prototype's (prototype_t)")
     q.add_argument("--simulated", action="store_true",
                    help="the simulated rig: firmware in simavr, plant core, rendered camera")
     q.add_argument("--realtime", action="store_true",
@@ -27,12 +51,17 @@ def add_parser(sub) -> None:
     q.add_argument("--port", help="serial port of a real prototype (e.g. /dev/ttyACM0)")
     q.add_argument("--camera", help="capture device of a real prototype (index or path)")
     q.add_argument("--calibration", help="camera calibration file (from morphsurf calibrate)")
-    q.add_argument("--controller", choices=sorted(LAWS))
-    q.add_argument("--seed", type=int)
-    q.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario field")
+    q.add_argument("--controller", choices=sorted(LAWS), metavar="LAW",
+                   help=f"control law, one of {', '.join(sorted(LAWS))} (default: the scenario's "
+                        "controller.law)")
+    q.add_argument("--seed", type=int_at_least(0, MAX_SEED),
+                   help="layout seed >= 0 for random object positions (default: the scenario's run.seed)")
+    q.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=SET_HELP)
     q.add_argument("--inprocess", action="store_true", help="controller without its FMU")
     q.add_argument("--no-video", action="store_true", help="do not write camera.avi")
-    q.add_argument("--out", required=True)
+    q.add_argument("--full-time", action="store_true",
+                   help="run to run.stop_time even when every object is delivered or at rest")
+    q.add_argument("--out", required=True, help=OUT_HELP)
 
 
 class _Live(Observer):
@@ -66,9 +95,16 @@ class _Live(Observer):
         self.stream.flush()
 
 
+#: files of a HIL run, registered in the output folder's manifest before they are written
+_FILES = ("results.csv", "summary.json", "hil_events.json", "camera.avi", "positions.png",
+          "velocities.png", "surface.png")
+
+
 def cmd_hil(a) -> int:
     from . import system
+    from .cli_support import flat_sets
     from .hil_system import HilOptions, run_hil
+    from .outputs import OutputDir
     from .plots import plot_run
     from .scenario import load
 
@@ -81,34 +117,37 @@ def cmd_hil(a) -> int:
     if a.calibration and not Path(a.calibration).is_file():
         raise ConfigError(f"--calibration {a.calibration}: no such file")
     sc = load(a.scenario)
-    over = list(a.set or [])
+    over = flat_sets(a.set)
     if a.controller:
         over.append(f"controller.law='{a.controller}'")
     if over:
         sc = sc.with_overrides(over)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = None if a.inprocess else system.build_fmus(sc, out / "fmus")
-    opts = HilOptions(simulated=a.simulated, realtime=a.realtime, port=a.port,
-                      camera=int(a.camera) if a.camera and a.camera.isdigit() else a.camera,
-                      calibration=a.calibration, controller="inprocess" if a.inprocess else "fmu",
-                      fmu_paths=paths, video=not a.no_video, progress=False)
-    live = _Live(sc["objects.count"])
-    opts.observers = [live]
-    try:
+    with OutputDir(a.out) as od:
+        out = od.path
+        for f in _FILES:
+            od.file(f)
+        paths = None
+        if not a.inprocess:
+            od.file("fmus")
+            paths = system.build_fmus(sc, out / "fmus")
+        opts = HilOptions(simulated=a.simulated, realtime=a.realtime, port=a.port,
+                          camera=int(a.camera) if a.camera and a.camera.isdigit() else a.camera,
+                          calibration=a.calibration, controller="inprocess" if a.inprocess else "fmu",
+                          fmu_paths=paths, video=not a.no_video, progress=False,
+                          stop_when_done=not a.full_time)
+        opts.observers = [_Live(sc["objects.count"])]
+        # Ctrl-C and SIGTERM stop the run between ticks; the surface is levelled and stopped,
+        # and the files written so far are kept (run_command prints the one line)
         r = run_hil(sc, opts, seed=a.seed, out_dir=out)
-    except KeyboardInterrupt:
-        print(f"interrupted: surface levelled and stopped; partial results in {out / 'results.csv'}, "
-              f"{out / 'summary.json'}", file=sys.stderr)
-        return 130
-    summary = r.summary()
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    figs = plot_run(r, sc.grid(), sc["controller.reference"], out, sc["run.snapshots"], sc["length_unit"])
+        od.write_json("summary.json", r.summary())
+        figs = plot_run(r, sc.grid(), sc["controller.reference"], out, sc["run.snapshots"],
+                        sc["length_unit"])
     ct = r.metrics.convergence_time_s
     where = "simulated rig" + (" (real time)" if a.realtime else " (stepped)") if a.simulated else a.port
     print(f"{sc.name} on the {where}: law={sc['controller.law']}: "
           + (f"converged in {ct:.2f} s" if ct is not None else "did not converge")
-          + f"; {r.metrics.delivered} delivered; status {r.status}; wall {r.wall_time:.1f} s")
+          + f"; {r.metrics.delivered} delivered; status {r.status}"
+          + (f"; {r.extra['ended']}" if r.extra.get("ended") else "") + f"; wall {r.wall_time:.1f} s")
     pacing = r.extra.get("pacing")
     if pacing:
         print(f"real time: {pacing['overruns']} overruns in {pacing['ticks']} ticks "
@@ -117,8 +156,12 @@ def cmd_hil(a) -> int:
     files = [out / "results.csv", out / "summary.json", out / "hil_events.json", *figs]
     if r.extra.get("video"):
         files.append(Path(r.extra["video"]))
-    print("wrote " + ", ".join(str(f) for f in files))
-    if r.status == "error":
-        print(f"morphsurf: error: {r.extra['error']}", file=sys.stderr)
-        return 1
+    print("wrote " + ", ".join(str(f) for f in files if Path(f).exists()))
+    if r.status == "error":  # the board or the link failed: the surface was levelled and stopped
+        raise HilRunError(f"{r.extra['error']} (surface levelled and stopped; the events are in "
+                          f"{out / 'hil_events.json'})")
     return 0
+
+
+class HilRunError(ConfigError):
+    """A HIL run that ended with an error of the board or the link."""

@@ -18,9 +18,16 @@ from .component import MorphsurfError
 from .outputs import describe_oserror
 from . import signals
 
-__all__ = ["Parser", "int_at_least", "float_at_least", "float_list", "cell_ref", "cluster_address",
+__all__ = ["SET_HELP", "OUT_HELP", "Parser", "int_at_least", "float_at_least", "float_list", "cell_ref", "cluster_address",
            "read_mask",
            "flat_sets", "run_command"]
+
+
+SET_HELP = ("override scenario fields, e.g. --set actuators.tau=0.3 run.stop_time=120.0 "
+            "(values in TOML: strings quoted, lists in []); repeatable; fields, units and "
+            "defaults in docs/scenarios.md")
+OUT_HELP = ("output folder (made if missing; locked while the command runs; the files of an "
+            "earlier command there are replaced)")
 
 
 class Parser(argparse.ArgumentParser):
@@ -181,8 +188,7 @@ def _oserror_line(e: OSError, a) -> str:
             return f"--out {out}: {what} (writing {rel}; files already written are whole)"
         except (ValueError, OSError):
             pass
-    if out is not None and name is None:
-        return f"--out {out}: {what}"
+    # no file named (a link's error, a write's EFBIG): the message as it is, no folder blamed
     return f"{name}: {what}" if name else what
 
 
@@ -210,6 +216,53 @@ def run_command(func, a) -> int:
                 return signals.exit_code()
             _line(f"morphsurf: error: {_oserror_line(e, a)}")
             return 2
+        except Exception as e:  # noqa: BLE001 - the last net: a bug, never an input's fault
+            if signals.requested():
+                _interrupted(a)
+                return signals.exit_code()
+            where = _save_traceback(a)
+            text = str(e).splitlines()[0] if str(e) else ""
+            _line(f"morphsurf: internal error: {type(e).__name__}{': ' + text if text else ''}; "
+                  f"the traceback is in {where}, please report it")
+            return INTERNAL_ERROR
+
+
+#: exit code of an unexpected exception (a bug): EX_SOFTWARE of sysexits.h
+INTERNAL_ERROR = 70
+TRACEBACK = "traceback.txt"
+
+
+def _save_traceback(a) -> str:
+    """Write the current exception's traceback to OUT/traceback.txt (the command's output
+    folder), or to a file in the temporary folder when the command has none; returns where."""
+    import os
+    import tempfile
+    import traceback
+
+    text = (f"morphsurf {' '.join(sys.argv[1:])}\n" + traceback.format_exc())
+    out = _out_of(a)
+    candidates = []
+    if out is not None and Path(out).is_dir():
+        candidates.append(Path(out) / TRACEBACK)
+    candidates.append(Path(tempfile.gettempdir()) / f"morphsurf-traceback-{os.getpid()}.txt")
+    for p in candidates:
+        try:
+            p.write_text(text, encoding="utf-8")
+            return str(p)
+        except OSError:
+            continue
+    sys.stderr.write(text)  # nowhere to write it: better on the terminal than lost
+    return "the lines above"
+
+def _written(out: Path) -> list[str]:
+    """The files a command has written in its output folder (its own lock and manifest not)."""
+    from .outputs import LOCK, MANIFEST
+
+    try:
+        return sorted(p.name for p in out.iterdir()
+                      if p.name not in (LOCK, MANIFEST) and not p.name.startswith("."))
+    except OSError:
+        return []
 
 
 def _line(text: str) -> None:
@@ -218,7 +271,9 @@ def _line(text: str) -> None:
 
 def _interrupted(a, detail: str | None = None) -> None:
     out = _out_of(a)
-    where = f"partial results in {out}" if out else "nothing written"
+    where = "nothing written"
+    if out:  # claimed only when the folder holds files of this command
+        where = f"partial results in {out}" if _written(Path(out)) else f"nothing written to {out}"
     extra = ""
     if detail:
         extra = " (" + detail.removeprefix("interrupted: ") + ")"

@@ -20,7 +20,7 @@ import numpy as np
 
 from fmus.common.geometry import Grid, non_planarity
 from hardware import protocol as P
-from hardware.link import BoardRejected, BoardReset, LinkError, SerialLink
+from hardware.link import BoardFault, BoardRejected, BoardReset, LinkError, SerialLink
 from hardware.prototype import MM_PER_UNIT, PrototypeError, load_prototype
 
 from .component import ArrayComponent, ConfigError, StepError
@@ -159,6 +159,7 @@ class HilActuators(ArrayComponent):
         self.events: list[dict] = []
         self._worker: _LinkWorker | None = None
         self._closed = False
+        self._fault: BoardFault | None = None
 
     # -- helpers -------------------------------------------------------------------------
     def event(self, t: float, kind: str, **detail) -> None:
@@ -245,7 +246,12 @@ class HilActuators(ArrayComponent):
         self.link.open()
         self.event(start_time, "link_open", url=self.link.url,
                    firmware=f"{self.link.pong.fw_major}.{self.link.pong.fw_minor}")
-        st = self._request("status")
+        try:
+            st = self._request("status")
+        except BoardFault as e:
+            self._fault = e
+            self.event(start_time, "board_fault", message=str(e), reply=_as_dict(e.reply))
+            raise StepError(self.name, start_time, f"{e} from {self.link.url}") from None
         self._trips = st.watchdog_trips  # trips before this run are not this run's events
         self._apply_status(st)
         if self.asynchronous:
@@ -290,9 +296,28 @@ class HilActuators(ArrayComponent):
             self._reset_from_mm = self.y[: self.N] * self.scale
             self._trips = None
             raise StepError(self.name, t, f"board reset: {e}") from None
+        except BoardFault as e:  # its state cannot be trusted: the end levels and stops it blind
+            self._fault = e
+            self.event(t, "board_fault", message=str(e), reply=_as_dict(e.reply))
+            raise StepError(self.name, t, f"{e} from {self.link.url}") from None
         except LinkError as e:
             self.event(t, "link_lost", message=str(e))
             raise StepError(self.name, t, f"link lost: {e}") from None
+
+    def _blind_stop(self) -> None:
+        """After a board fault: LEVEL, wait the longest level move can take (the whole stroke at
+        the firmware's slew, then a few pulse frames), STOP; the replies are not read."""
+        self.link.check_replies = False
+        self.link.level()
+        self.event(self._t, "level_at_end", replies="not trusted (board fault)")
+        lag = self.proto.stroke_mm / self.proto.slew_mm_s + 3 * self.proto.update_period_s
+        if self._reset_from_mm is not None:
+            lag = max(lag, self.proto.stroke_mm / self.proto.speed_mm_s)
+        self.wait(lag)
+        self.link.stop()
+        self._mode = "stopped"
+        self.y[self.N] = MODES["stopped"]
+        self.event(self._t + lag, "stopped", replies="not trusted (board fault)")
 
     def terminate(self) -> None:
         """Level the surface, wait until it stops moving, then STOP; close the link. Idempotent;
@@ -305,6 +330,9 @@ class HilActuators(ArrayComponent):
             self._worker = None
         try:
             if not self.link.is_open and self._mode == "stopped":
+                return
+            if self._fault is not None:
+                self._blind_stop()
                 return
             st = self._request("level")
             self._apply_status(st)
@@ -331,6 +359,14 @@ class HilActuators(ArrayComponent):
             self._mode = "stopped"
             self.y[self.N] = MODES["stopped"]
             self.event(self._t + waited, "stopped", heights_mm=[round(float(v), 1) for v in st.output_mm])
+        except BoardFault as e:  # a fault seen only now, while levelling
+            self._fault = e
+            self.event(self._t, "board_fault", message=str(e), reply=_as_dict(e.reply))
+            try:
+                self._blind_stop()
+            except (LinkError, OSError) as e2:
+                self.event(self._t, "end_without_link", message=str(e2))
+                self.wait(self.unreachable_wait)
         except (LinkError, BoardReset, OSError) as e:
             self.event(self._t, "end_without_link", message=str(e))
             # the board's watchdog levels the surface (0.5 s without frames, then at most
@@ -338,6 +374,14 @@ class HilActuators(ArrayComponent):
             self.wait(self.unreachable_wait)
         finally:
             self.link.close()
+
+
+def _as_dict(reply) -> dict:
+    """A protocol message as JSON-ready fields (the STATUS kept in hil_events.json)."""
+    import dataclasses
+
+    return {"message": type(reply).__name__, **{k: list(v) if isinstance(v, tuple) else v
+                                                for k, v in dataclasses.asdict(reply).items()}}
 
 
 class HilVision(ArrayComponent):

@@ -20,10 +20,10 @@ import numpy as np
 from fmus.controller.block import ControllerBlock
 from hardware.link import SerialLink
 
-from . import registry
+from . import registry, signals
 from .component import ConfigError, MorphsurfError, StepError
 from .hil_camera import BlobTracker
-from .hil_components import HilActuators, HilVision
+from .hil_components import UNIT_MM, HilActuators, HilVision
 from .hil_rig import RigClock, SimulatedRig
 from .inprocess import BlockComponent
 from .master import Connection, CosimConfig, Cosimulation
@@ -52,6 +52,9 @@ class HilOptions:
     ``observers``: more observers of the master (live progress).
     ``vision``: on the simulated rig, ``"perspective"`` (hardware.vision's webcam view with ArUco
     markers and its tracker) or ``"overhead"`` (an orthographic view and a colour-blob tracker).
+    ``stop_when_done``: end the run once every object is delivered, or every object is at rest
+    (tracked speed within run.speed_bound) on a still surface (no actuator moved more than
+    :data:`STILL_MM`) for run.hold_time (``morphsurf hil`` does, unless --full-time).
     """
     simulated: bool = True
     realtime: bool = False
@@ -68,6 +71,7 @@ class HilOptions:
     interpose: Callable | None = None
     interrupt_at: float | None = None
     vision: str = "perspective"
+    stop_when_done: bool = False
     link_timeout: float = 0.5
     link_retries: int = 3
     open_timeout: float = 5.0
@@ -135,6 +139,52 @@ class QuotedCsvRecorder(CsvRecorder):
         self._file.flush()
         self._last_flush = time.monotonic()
         self._sample(cosim.time)
+
+
+#: an actuator that moved less than this over run.hold_time counts as still, mm
+STILL_MM = 0.5
+
+
+class _EndWatch(Observer):
+    """Watches, at the control instants, whether anything can still happen: every object
+    delivered, or every object at rest on a still surface for ``hold`` s (``done`` is then
+    the time, and ``why`` says which)."""
+
+    def __init__(self, K: int, nodes, every: int, hold: float, vbound: float, still: float):
+        self.K, self.nodes, self.every = K, nodes, every
+        self.hold, self.vbound, self.still = hold, vbound, still
+        self.done: float | None = None
+        self.why = ""
+        self._since = None
+        self._z0 = None
+
+    def on_start(self, cosim) -> None:
+        K = self.K
+        self.read = cosim.reader([f"vision.obj[{k}].{f}" for f in ("vx", "vy", "delivered")
+                                  for k in range(1, K + 1)] +
+                                 [f"actuators.z[{i},{j}]" for i, j in self.nodes])
+
+    def on_tick(self, k, t) -> None:
+        if k % self.every or self.done is not None:
+            return
+        v = self.read()
+        K = self.K
+        vx, vy, dl = v[:K], v[K:2 * K], v[2 * K:3 * K] > 0.5
+        z = v[3 * K:]
+        rest = dl | (np.hypot(vx, vy) <= self.vbound)  # a delivered object is done (metrics.py)
+        moved = (self._z0 is not None and not dl.all() and np.abs(z - self._z0).max() > self.still)
+        if not rest.all() or moved:
+            self._since, self._z0 = None, None
+            if not rest.all():
+                return
+        if self._since is None:
+            self._since, self._z0 = t, z.copy()
+        elif t - self._since >= self.hold - 1e-9:  # held long enough for the verdict to count
+            self.done = t
+            self.why = (f"every object delivered, ended {self.hold:g} s (run.hold_time) later"
+                        if dl.all() else
+                        f"every object delivered or at rest on a still surface from "
+                        f"{self._since:.2f} s to {t:.2f} s (run.hold_time)")
 
 
 class _Interrupt(Observer):
@@ -219,7 +269,6 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         if o.simulated:
             rig = SimulatedRig(st, params["plant"], sc["length_unit"], sc["actuators.z_start"],
                                realtime=realtime).start()
-            port = rig.port
             if o.vision == "perspective":
                 from .hil_vision_adapter import perspective_rig_vision
                 capture, tracker = perspective_rig_vision(rig, sc, x0, y0, seed=seed, realtime=realtime)
@@ -231,6 +280,7 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
             rig.camera = capture  # the one the faults act on
             if o.faults is not None:
                 o.faults(rig)
+            port = rig.port  # after the faults, which may put a man in the middle of the link
             frame_time, wait = rig.now, rig.wait
         else:
             if o.port is None or o.camera is None:
@@ -282,14 +332,28 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         observers += list(o.observers)
         if o.interrupt_at is not None:
             observers.append(_Interrupt(o.interrupt_at))
+        vbound = sc["run.speed_bound"] or default_speed_bound(g.W, g.L)
+        watch = _EndWatch(K, g.nodes, tm.dec_controller, sc["run.hold_time"], vbound,
+                          STILL_MM / UNIT_MM[sc["length_unit"]]) if o.stop_when_done else None
+        if watch is not None:
+            observers.append(watch)
+        # a signal stops the run between ticks, never inside a link request (signals.py)
+        observers.append(signals.StopObserver())
         pacer = RealTimePacer(tm.base_step) if realtime else None
         cosim = Cosimulation([comps[n] for n in order], conns, cfg, observers, pacer=pacer)
         status, error, interrupted = None, None, None
         t1 = time.perf_counter()
         try:
-            cosim.setup()
-            t1 = time.perf_counter()
-            status = cosim.run()
+            with signals.deferred():
+                cosim.setup()
+                t1 = time.perf_counter()
+                if watch is None:
+                    status = cosim.run()
+                else:  # one control period at a time, until nothing can happen any more
+                    while cosim.tick < cosim.stop_tick and watch.done is None:
+                        cosim.step_ticks(tm.dec_controller)
+                    cosim.close("completed")
+                    status = cosim.status
         except StepError as e:
             status, error = "error", str(e)
         except KeyboardInterrupt as e:
@@ -297,6 +361,12 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         wall = time.perf_counter() - t1
         status = cosim.status or status
         act = comps["actuators"]
+        if status == "error" and not len(rec.time):  # failed in set-up: no sample to report
+            cosim.close("error")  # levels and stops the surface (components terminated)
+            if out is not None:
+                (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
+            raise MorphsurfError(f"{error} (nothing run; the events are in "
+                                 f"{out / 'hil_events.json' if out is not None else 'the log'})")
         rig_final = None
         if rig is not None and rig.board is not None:
             try:
@@ -307,6 +377,8 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
             sink.close()  # all queued frames written before the summary counts them
         result = _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime)
         result.extra.update({
+            "ended": (watch.why if watch is not None and watch.done is not None else
+                      f"ran to the stop time, {tm.stop_time:g} s" if status == "completed" else None),
             "error": error, "events": act.events, "link": act.link.counters.as_dict(),
             "pacing": pacer.report.as_dict() if pacer else None,
             "rig": {"log": rig.log, "final_positions_mm": rig_final, "vision": o.vision,

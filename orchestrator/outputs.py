@@ -116,6 +116,7 @@ class OutputDir:
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
             self._remove_previous()
+            (p / "traceback.txt").unlink(missing_ok=True)  # of an earlier command's crash
             self._write_manifest()
         except OSError as e:
             self.close()
