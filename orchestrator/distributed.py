@@ -34,7 +34,8 @@ from .scenario import Scenario, timing
 from .store import Store, code_version, flatten, run_key
 
 __all__ = ["SweepError", "RunSpec", "make_specs", "execute_run", "execute_in_run_process", "execute_runs",
-           "FmuBundle", "ShipFmus", "Runner", "Progress", "DASK_SETTINGS", "dask_env"]
+           "FmuBundle", "ShipFmus", "Runner", "Progress", "DASK_SETTINGS", "dask_env", "LocalDask",
+           "NO_WORKER_TIMEOUT"]
 
 
 class SweepError(MorphsurfError):
@@ -205,6 +206,7 @@ def _run_process_main() -> None:
     # Ctrl-C on a terminal reaches the whole process group: the sweep's own process handles
     # it; here it would only turn a run that is fine into a crash
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _exit_when_orphaned()
     results = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # anything a run prints goes to stderr, never into the result stream
     requests = sys.stdin.buffer
@@ -218,10 +220,27 @@ def _run_process_main() -> None:
         except EOFError:
             return
         except Exception as e:  # e.g. a hook the run process cannot import
-            _send(results, {"status": "failed", "error": f"run process: cannot read the run: "
-                                                         f"{type(e).__name__}: {e}".splitlines()[0]})
-            continue
-        _send(results, execute_run(*msg))
+            out = {"status": "failed", "error": f"run process: cannot read the run: "
+                                                f"{type(e).__name__}: {e}".splitlines()[0]}
+        else:
+            out = execute_run(*msg)
+        try:
+            _send(results, out)
+        except (BrokenPipeError, OSError):  # the worker is gone: nobody waits for the result
+            return
+
+
+def _exit_when_orphaned(every: float = 0.5) -> None:
+    """A thread that ends this run process once its worker process is gone (its parent
+    changes), so that a run in flight never outlives the sweep's cluster."""
+    parent = os.getppid()
+
+    def watch():
+        while True:
+            time.sleep(every)
+            if os.getppid() != parent:
+                os._exit(0)
+    threading.Thread(target=watch, name="orphan-watch", daemon=True).start()
 
 
 class RunProcess:
@@ -370,6 +389,8 @@ class Progress:
 # -- the runner -----------------------------------------------------------------------------------
 #: address schemes of a Dask scheduler
 _SCHEMES = ("tcp://", "tls://", "ws://", "wss://", "inproc://")
+#: s a Dask sweep waits with no worker on its scheduler before it ends, saying so
+NO_WORKER_TIMEOUT = 30.0
 
 #: Dask settings of our LocalCluster (its scheduler, nannies and workers), recommended for a
 #: `dask scheduler` and `dask worker` processes started by hand (:func:`dask_env`). Dask's
@@ -395,6 +416,110 @@ def dask_env(settings: dict = DASK_SETTINGS) -> dict:
     """``settings`` as the environment variables that `dask scheduler` / `dask worker` read
     (``distributed.admin.tick.interval`` -> ``DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL``)."""
     return {"DASK_" + k.upper().replace(".", "__").replace("-", "_"): str(v) for k, v in settings.items()}
+
+
+class LocalDask:
+    """A Dask scheduler and ``n`` single-threaded worker processes (with their nannies) on this
+    machine, for ``--cluster local``.
+
+    Each is a ``dask`` process in a session of its own, configured by :func:`dask_env`: a
+    Ctrl-C on the terminal reaches only the sweep's process (not the workers, whose logs, tasks
+    and run processes would otherwise end in a burst of tracebacks), and :meth:`close` ends them
+    all, run processes included: SIGTERM to each process group, SIGKILL after ``grace`` s. Their
+    logs go to a temporary folder, removed at close (and quoted when they fail to start).
+    """
+
+    def __init__(self, n: int, settings: dict, grace: float = 2.0, start_timeout: float = 90.0):
+        self.n, self.settings, self.grace, self.start_timeout = n, settings, grace, start_timeout
+        self.procs: list[subprocess.Popen] = []
+        self.dir: Path | None = None
+        self.client = None
+
+    def _spawn(self, args: list[str], log: str) -> subprocess.Popen:
+        env = {**os.environ, **dask_env(self.settings),
+               "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+        with open(self.dir / log, "wb") as f:
+            p = subprocess.Popen([sys.executable, "-m", "dask", *args], stdin=subprocess.DEVNULL,
+                                 stdout=f, stderr=subprocess.STDOUT, env=env, cwd=self.dir,
+                                 start_new_session=True, close_fds=True)
+        self.procs.append(p)
+        return p
+
+    def _failed(self, what: str) -> SweepError:
+        tail = ""
+        for log in ("scheduler.log", "workers.log"):
+            try:
+                lines = (self.dir / log).read_text(errors="replace").strip().splitlines()
+            except OSError:
+                continue
+            if lines:
+                tail = f"; {log}: {lines[-1][:200]}"
+        return SweepError(f"--cluster local: {what}{tail}")
+
+    def start(self):
+        """Start the scheduler and the workers; return a connected Client."""
+        import tempfile
+
+        from distributed import Client
+
+        self.dir = Path(tempfile.mkdtemp(prefix="morphsurf-dask-"))
+        try:
+            sched = self.dir / "scheduler.json"
+            self._spawn(["scheduler", "--host", "127.0.0.1", "--port", "0", "--scheduler-file",
+                         str(sched), "--dashboard-address", "127.0.0.1:0"], "scheduler.log")
+            deadline = time.monotonic() + self.start_timeout
+            while not sched.is_file() or not sched.stat().st_size:
+                if self.procs[0].poll() is not None or time.monotonic() > deadline:
+                    raise self._failed("the scheduler did not start")
+                time.sleep(0.05)
+            address = json.loads(sched.read_text())["address"]
+            self._spawn(["worker", "--scheduler-file", str(sched), "--host", "127.0.0.1",
+                         "--nworkers", str(self.n), "--nthreads", "1", "--no-dashboard",
+                         "--local-directory", str(self.dir / "workers")], "workers.log")
+            self.client = Client(address, timeout="30s")
+            try:
+                self.client.wait_for_workers(self.n, timeout=max(1.0, deadline - time.monotonic()))
+            except TimeoutError:
+                raise self._failed(f"{self.n} workers did not start within "
+                                   f"{self.start_timeout:g} s") from None
+            return self.client
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """End every process of the cluster (idempotent): SIGTERM to their groups, SIGKILL to
+        what is left after ``grace`` s; remove the folder of logs and worker files."""
+        if self.client is not None:
+            try:
+                self.client.close(timeout=2)
+            except Exception:  # noqa: BLE001 - closing a client whose scheduler is gone
+                pass
+            self.client = None
+        for sig, wait in ((signal.SIGTERM, self.grace), (signal.SIGKILL, 5.0)):
+            alive = [p for p in self.procs if p.poll() is None]
+            for p in alive:
+                try:
+                    os.killpg(p.pid, sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + wait
+            for p in alive:
+                try:
+                    p.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+        for p in self.procs:  # the groups too: run processes outlive a killed nanny otherwise
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+        self.procs = []
+        if self.dir is not None:
+            import shutil
+
+            shutil.rmtree(self.dir, ignore_errors=True)
+            self.dir = None
 
 
 def _allowed_failures(n=None, dask_scheduler=None):
@@ -447,6 +572,9 @@ class Runner:
         Finished runs are written to the store as one Parquet file at most this often (and at
         the end, or when the sweep is interrupted): a file per run costs the sweep's process
         ~10 ms, a real share of short runs. 0 writes each batch as it comes.
+    no_worker_timeout : float
+        Dask only: a sweep whose scheduler has had no worker for this long (all died, none
+        joined) ends with a SweepError saying so; the runs finished are stored.
     """
 
     store: Store | str | Path
@@ -462,6 +590,7 @@ class Runner:
     run_process: bool = True
     task_seconds: float = 1.0
     flush_seconds: float = 1.0
+    no_worker_timeout: float = NO_WORKER_TIMEOUT
     stats: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -626,21 +755,19 @@ class Runner:
                                              f"{tries} attempts (a crash such as a segfault)"}
 
     # -- Dask ---------------------------------------------------------------------------------
-    def _client(self):
-        import dask
-        from distributed import Client, LocalCluster
+    def _client(self, runs: int):
+        from distributed import Client
+
+        from .experiments import cap_workers
 
         stream = self.progress_stream or sys.stderr
         if self.cluster == "local":
-            n = self.workers or os.cpu_count() or 1
-            # the nannies pass this configuration on to the worker processes they start
-            with dask.config.set({**DASK_SETTINGS,
-                                  "distributed.scheduler.worker-saturation": self.saturation,
-                                  "distributed.scheduler.allowed-failures": self.retries
-                                  if self.retries is not None else 2}):
-                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                       host="127.0.0.1", dashboard_address="127.0.0.1:8787")
-            client = Client(cluster)
+            n = cap_workers(self.workers, runs, stream)
+            cluster = LocalDask(n, {**DASK_SETTINGS,
+                                    "distributed.scheduler.worker-saturation": self.saturation,
+                                    "distributed.scheduler.allowed-failures": self.retries
+                                    if self.retries is not None else 2})
+            client = cluster.start()
         elif self.cluster.startswith(_SCHEMES):
             cluster = None
             try:
@@ -649,10 +776,20 @@ class Runner:
                 raise SweepError(f"--cluster {self.cluster}: no Dask scheduler answered ({e})") from None
         else:
             raise SweepError(f"--cluster {self.cluster!r}: expected 'local' or tcp://HOST:PORT")
-        self.retries = client.run_on_scheduler(_allowed_failures, self.retries)
-        nw = len(client.scheduler_info(n_workers=-1)["workers"]) if cluster is None else n
-        stream.write(f"dask: scheduler {client.scheduler.address}, {nw} workers, dashboard "
-                     f"{client.dashboard_link}, a run is retried {self.retries} times if its "
+        try:
+            self.retries = client.run_on_scheduler(_allowed_failures, self.retries)
+            info = client.scheduler_info(n_workers=-1)
+        except BaseException:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+            raise
+        nw = len(info["workers"])
+        port = (info.get("services") or {}).get("dashboard")
+        host = client.scheduler.address.split("://", 1)[-1].rsplit(":", 1)[0]
+        dash = f"dashboard http://{host}:{port}/status" if port else "no dashboard"
+        stream.write(f"dask: scheduler {client.scheduler.address}, {nw} workers, {dash}, a run is "
+                     f"retried {self.retries} times if its "
                      f"{'run process' if self.run_process else 'worker'} dies\n")
         return client, cluster
 
@@ -660,7 +797,7 @@ class Runner:
         from distributed import as_completed
         from distributed.scheduler import KilledWorker
 
-        client, cluster = self._client()
+        client, cluster = self._client(len(todo))
         try:
             refs = {}
             for s in todo:
@@ -698,7 +835,7 @@ class Runner:
                                      self.retries, self.run_process, key=key)
 
             ac = as_completed([submit() for _ in range(min(2 * threads + 2, len(pending)))])
-            for batch in ac.batches():
+            for batch in self._batches(ac, client):
                 rows = []
                 for f in batch:
                     chunk = by_key.pop(f.key)
@@ -729,6 +866,39 @@ class Runner:
                     if pending:
                         ac.add(submit())
         finally:
-            client.close()
+            try:
+                client.close(timeout=2)
+            except Exception:  # noqa: BLE001 - closing a client whose scheduler is gone
+                pass
             if cluster is not None:
                 cluster.close()
+
+    def _batches(self, ac, client):
+        """The finished futures of ``ac`` as they come; a SweepError once the scheduler has had
+        no worker for ``no_worker_timeout`` s (every worker dead, or none joined)."""
+        alone, checked = None, 0.0
+        while not ac.is_empty():
+            batch = ac.next_batch(block=False)
+            if batch:
+                alone = None
+                yield batch
+                continue
+            now = time.monotonic()
+            if now - checked >= 1.0:
+                checked = now
+                try:
+                    workers = len(client.nthreads())
+                except (OSError, TimeoutError) as e:
+                    raise SweepError(f"--cluster {self.cluster}: the scheduler is gone ({e}); "
+                                     f"{self.stats['ran'] + len(self._buffer)} runs stored, rerun "
+                                     "to do the rest") from None
+                if workers:
+                    alone = None
+                elif alone is None:
+                    alone = now
+                elif now - alone >= self.no_worker_timeout:
+                    raise SweepError(f"--cluster {self.cluster}: no Dask worker for "
+                                     f"{self.no_worker_timeout:g} s (every worker died or left); "
+                                     f"{self.stats['ran'] + len(self._buffer)} runs stored, rerun "
+                                     "to do the rest when workers are back")
+            time.sleep(0.05)

@@ -330,8 +330,11 @@ def test_report_reproduces_the_compare_table_of_scenario_a(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("args, fragment", [
-    (["--cluster", "udp://x:1"], "--cluster 'udp://x:1': expected 'local' or tcp://HOST:PORT"),
-    (["--retries", "-1"], "--retries -1: must be >= 0"),
+    # refused by the option parser, before anything starts (issue 18)
+    (["--cluster", "udp://x:1"], "argument --cluster: 'udp://x:1' is not 'local' or tcp://HOST:PORT"),
+    (["--cluster", "tcp://127.0.0.1:notaport"],
+     "argument --cluster: 'tcp://127.0.0.1:notaport': port 'notaport' is not a number in 1..65535"),
+    (["--retries", "-1"], "argument --retries: '-1' is not an integer >= 0"),
     (["--cluster", "tcp://127.0.0.1:9"], "--cluster tcp://127.0.0.1:9: no Dask scheduler answered"),
 ])
 def test_bad_sweep_options_are_one_line_errors(tmp_path, capsys, args, fragment):
