@@ -216,7 +216,7 @@ class BlobTracker:
             u, v = self.cam.to_px(m.x[k], m.y[k])
             colour = (0, 200, 255) if m.lost[k] else (0, 255, 0)
             cv2.circle(img, (int(u), int(v)), 10, colour, 2)
-            cv2.putText(img, f"{k + 1}{' lost' if m.lost[k] else ''}", (int(u) + 12, int(v) - 8),
+            cv2.putText(img, f"#{k + 1}{' lost' if m.lost[k] else ''}", (int(u) + 12, int(v) - 8),
                         cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1)
         return img
 

@@ -709,7 +709,7 @@ class Tracker:
             p, q = tuple(int(round(c)) for c in a), tuple(int(round(c)) for c in b)
             cv2.circle(out, p, 12, colour[o.status], 2, cv2.LINE_AA)
             cv2.arrowedLine(out, p, q, colour[o.status], 1, cv2.LINE_AA)
-            cv2.putText(out, f"{o.id} {o.status}", (p[0] + 14, p[1] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+            cv2.putText(out, f"#{o.id + 1} {o.status}", (p[0] + 14, p[1] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                         colour[o.status], 1, cv2.LINE_AA)
         return out
 
