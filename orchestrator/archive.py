@@ -8,17 +8,20 @@ The limits are in :data:`LIMITS` (docs/hosts.md, "Archives from outside"); every
 """
 from __future__ import annotations
 
+import lzma
 import os
 import posixpath
 import stat
 import struct
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 from .component import ConfigError
 
-__all__ = ["ArchiveError", "Limits", "LIMITS", "SafeZip", "check_fmu", "check_xml", "member_path"]
+__all__ = ["ArchiveError", "Limits", "LIMITS", "SafeZip", "check_fmu", "check_xml", "member_path",
+           "elf_problem"]
 
 
 class ArchiveError(ConfigError):
@@ -171,12 +174,14 @@ class SafeZip:
         except (zipfile.BadZipFile, EOFError, ValueError, struct.error, NotImplementedError,
                 OSError, RuntimeError) as e:
             raise self._fail(name, f"cannot be read ({e})") from None
+        except (zlib.error, lzma.LZMAError) as e:
+            raise self._fail(name, f"cannot be read ({e})") from None
         with f:
             while True:
                 try:
                     b = f.read(_CHUNK)
                 except (zipfile.BadZipFile, EOFError, ValueError, struct.error, NotImplementedError,
-                        OSError, RuntimeError) as e:  # damaged data: CRC, zlib, bz2, lzma errors
+                        OSError, RuntimeError, zlib.error, lzma.LZMAError) as e:  # damaged data
                     raise self._fail(name, f"cannot be read ({e})") from None
                 if not b:
                     break
@@ -281,24 +286,43 @@ def check_fmu(path, label: str, limits: Limits = LIMITS):
         for name in z.names():  # every member's data and CRC, before a host extracts it
             if not name.endswith("/"):
                 z._stream(name, lambda b: None, limits.member_bytes)
-        head = _head(z, binary)
-        if head[:4] != b"\x7fELF" and sharedLibraryExtension == ".so":
-            raise ArchiveError(f"{label}: {binary} is not a shared library (no ELF header)")
         if sharedLibraryExtension == ".so":
-            machine = _ELF_MACHINE.get(os.uname().machine)
-            got = struct.unpack_from("<H", head, 18)[0] if len(head) >= 20 else None
-            if len(head) < 20 or head[4] != 2 or (machine is not None and got != machine):
-                raise ArchiveError(f"{label}: {binary} is built for another machine (ELF class "
-                                   f"{head[4]}, machine {got}; this one is {os.uname().machine})")
+            why = elf_problem(z.read(binary), os.uname().machine)
+            if why:
+                raise ArchiveError(f"{label}: {binary} {why}")
         return md
 
 
-def _head(z: SafeZip, name: str, n: int = 64) -> bytes:
-    try:
-        with z.zip.open(name) as f:
-            return f.read(n)
-    except (zipfile.BadZipFile, OSError, RuntimeError, EOFError, ValueError) as e:
-        raise z._fail(name, f"cannot be read ({e})") from None
+def elf_problem(data: bytes, machine: str) -> str | None:
+    """Why ``data`` is not a shared library the loader here can map (None when it is): the ELF
+    header (64-bit, little-endian, a shared object for this machine), and every program header
+    and loadable segment inside the file. A truncated library would otherwise be mapped past its
+    end, and the process that loads it killed by SIGBUS."""
+    if data[:4] != b"\x7fELF":
+        return "is not a shared library (no ELF header)"
+    if len(data) < 64:
+        return f"is not a shared library (an ELF header of {len(data)} bytes)"
+    if data[4] != 2 or data[5] != 1:
+        return f"is built for another machine (ELF class {data[4]}, data {data[5]}; this one is {machine})"
+    e_type, e_machine = struct.unpack_from("<HH", data, 16)
+    want = _ELF_MACHINE.get(machine)
+    if want is not None and e_machine != want:
+        return f"is built for another machine (ELF machine {e_machine}; this one is {machine})"
+    if e_type != 3:
+        return f"is not a shared library (ELF type {e_type})"
+    phoff, shoff = struct.unpack_from("<QQ", data, 32)
+    phentsize, phnum, shentsize, shnum = struct.unpack_from("<HHHH", data, 54)
+    if phentsize < 56 or phoff + phnum * phentsize > len(data):
+        return f"is damaged (its program headers end past its {len(data)} bytes)"
+    if shoff and shoff + shnum * shentsize > len(data):
+        return f"is damaged or truncated (its section headers end past its {len(data)} bytes)"
+    for k in range(phnum):
+        p_type, _, p_offset = struct.unpack_from("<IIQ", data, phoff + k * phentsize)
+        p_filesz, p_memsz = struct.unpack_from("<QQ", data, phoff + k * phentsize + 32)
+        if p_type in (1, 2) and (p_offset + p_filesz > len(data) or p_filesz > p_memsz > 0 and p_type == 1):
+            return (f"is damaged or truncated (segment {k} ends at byte {p_offset + p_filesz}, "
+                    f"the file has {len(data)})")
+    return None
 
 
 def member_path(source: str, where: str) -> str:

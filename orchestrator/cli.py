@@ -87,8 +87,16 @@ def cmd_run(a) -> int:
     ssp = _ssp_argument(a)  # an SSP archive runs as its SSD says (docs/hosts.md)
     if ssp is None:
         return _run(a, None)
+    from .outputs import OutputError
+    from .ssp_run import SspError
+
     with ssp:  # the extracted FMUs are removed on every path
-        return _run(a, ssp)
+        try:
+            return _run(a, ssp)
+        except (SspError, OutputError):
+            raise
+        except MorphsurfError as e:  # from the archive's FMUs or bindings: name the archive
+            raise SspError(f"{ssp.path}: {e}") from None
 
 
 def _run(a, ssp) -> int:
@@ -392,8 +400,14 @@ def build_parser() -> Parser:
     s.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
     s.add_argument("--out", required=True, help=_OUT_HELP)
     _sweep_args(s)
-    rp = sub.add_parser("report", help="print the compare/sweep tables and draw their plots from a results store")
-    rp.add_argument("store")
+    rp = sub.add_parser("report", help="print the compare/sweep tables and draw their plots from a results store",
+                        description="Rebuild the tables and plots of every compare and sweep held by "
+                                    "a results store (OUT/store of those commands), from the stored "
+                                    "runs alone. Damaged or foreign part files are moved to "
+                                    "STORE/quarantine and named; the next compare or sweep into the "
+                                    "store runs their runs again.")
+    rp.add_argument("store", metavar="STORE", help="the results store: the store/ folder inside a "
+                                                   "compare or sweep output folder (or its --store)")
     rp.add_argument("--out", help="directory for the plots and CSV tables (default STORE/report)")
     x = _scenario_parser(sub, "ssp", "export a scenario as an SSP 1.0 archive for other engines",
                          "Write the three FMUs, their connections and the run's parameters as an "

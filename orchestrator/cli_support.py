@@ -120,19 +120,17 @@ def cluster_address(text: str) -> str:
 cluster_address.__name__ = "address"
 
 
+#: the largest mask file read (a 1000 x 1000 grid is 1 MB)
+MASK_BYTES = 4 * 2**20
+
+
 def read_mask(path: str, option: str = "--mask"):
     """Mask file: one line per row from north to south, ``1``/``#`` present, ``0``/``.`` absent
     (one notation per file); blank lines and lines starting with ``# `` followed by text are
     comments. Returns the mask indexed [I-1, J-1]."""
-    p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise BuildError(f"{option} {path}: no such file") from None
-    except IsADirectoryError:
-        raise BuildError(f"{option} {path}: is a folder, not a mask file") from None
-    except OSError as e:
-        raise BuildError(f"{option} {path}: {describe_oserror(e)}") from None
+    from fmus.common.inputs import read_input
+
+    raw = read_input(path, f"{option} {path}", MASK_BYTES, BuildError)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:

@@ -220,14 +220,40 @@ def _open(z: SafeZip, path: Path, parameter_set) -> SspSystem:
     meta = _meta(z, path)
     work = Path(tempfile.mkdtemp(prefix="morphsurf_ssp_"))
     try:  # only now is anything written: the referenced FMUs, each checked as an FMU
-        fmus = {}
+        fmus, mds = {}, {}
         for name, member in sources.items():
             fmus[name] = z.extract(member, work) if member not in fmus.values() else fmus[name]
-            check_fmu(fmus[name], f"{path}: member {member}")
+            mds[name] = check_fmu(fmus[name], f"{path}: member {member}")
+        _check_variables(path, sources, mds, conns, params)
         return SspSystem(path, work, fmus, conns, params, steps, base, start, stop, meta)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
+
+
+def _check_variables(path, sources, mds, conns, params) -> None:
+    """Every connector and every bound parameter names a variable of its FMU that can be used
+    so (a connection from an output to an input, a parameter that can be set)."""
+    var = {n: {v.name: v for v in md.modelVariables} for n, md in mds.items()}
+    for c in conns:
+        for end, want in ((c.src, ("output",)), (c.dst, ("input",))):
+            comp, _, name = end.partition(".")
+            v = var[comp].get(name)
+            if v is None:
+                raise SspError(f"{path}: connection {c.src} -> {c.dst}: {sources[comp]} has no "
+                               f"variable {name!r}")
+            if v.causality not in want:
+                raise SspError(f"{path}: connection {c.src} -> {c.dst}: {comp}.{name} is "
+                               f"{v.causality!r}, not {want[0]!r}")
+    for comp, values in params.items():
+        for name, value in values.items():
+            v = var[comp].get(name)
+            if v is None:
+                raise SspError(f"{path}: component {comp!r}: parameter {name!r} is not a variable "
+                               f"of {sources[comp]}")
+            if v.variability == "constant" or v.causality not in ("parameter", "input"):
+                raise SspError(f"{path}: component {comp!r}: {name!r} ({v.causality}, "
+                               f"{v.variability}) cannot be set by a parameter binding")
 
 
 def _meta(z: SafeZip, path: Path) -> dict | None:

@@ -17,6 +17,7 @@ import numpy as np
 
 from . import control_design as cd
 from . import system
+from .component import ConfigError
 from .scenario import Scenario
 
 __all__ = ["MapPoint", "nominal_gains", "predict_point", "simulate_point", "stability_map",
@@ -157,36 +158,54 @@ def plot_map(gmap, rmap, path: Path, title: str) -> Path:
 
 def add_parser(sub) -> None:
     """Register ``morphsurf stability`` (called from the CLI)."""
-    s = sub.add_parser("stability", help="stability map of the single_cell/track law: model vs simulation")
-    s.add_argument("scenario")
-    s.add_argument("--controller", choices=["track", "single_cell"])
-    s.add_argument("--scales", default="0.5,1,2,4,8")
-    s.add_argument("--taus", default="0,0.1,0.3,1")
-    s.add_argument("--rates", default="2,4,11,22")
-    s.add_argument("--seeds", type=int, default=2, help="layouts simulated per point (0: prediction only)")
-    s.add_argument("--workers", type=int)
-    s.add_argument("--set", action="append", metavar="KEY=VALUE")
-    s.add_argument("--out", required=True)
+    from .cli_support import OUT_HELP, SET_HELP, float_list, int_at_least
+
+    s = sub.add_parser("stability", help="stability map of the single_cell/track law: model vs simulation",
+                       description="Predict from the sampled, lagged model where the designed law "
+                                   "(track, or single_cell) is stable over gain scale x actuator lag "
+                                   "and control rate x lag (spectral radius < 1), and check the "
+                                   "prediction with --seeds simulated layouts per point; writes "
+                                   "gain_tau.csv, rate_tau.csv and stability.png (docs/control.md).")
+    s.add_argument("scenario", metavar="SCENARIO", help="a scenario name or a .toml file")
+    s.add_argument("--controller", choices=["track", "single_cell"],
+                   help="the law mapped (default: the scenario's)")
+    s.add_argument("--scales", type=float_list(0.0), default=[0.5, 1, 2, 4, 8],
+                   help="gain scales, comma-separated (default 0.5,1,2,4,8)")
+    s.add_argument("--taus", type=float_list(0.0), default=[0, 0.1, 0.3, 1],
+                   help="actuator time constants [s], comma-separated (default 0,0.1,0.3,1)")
+    s.add_argument("--rates", type=float_list(0.0), default=[2, 4, 11, 22],
+                   help="control rates [Hz], comma-separated (default 2,4,11,22)")
+    s.add_argument("--seeds", type=int_at_least(0, 1000), default=2,
+                   help="layouts simulated per point (default 2; 0: prediction only)")
+    s.add_argument("--workers", type=int_at_least(1, 4096), help="worker processes (default 2)")
+    s.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=SET_HELP)
+    s.add_argument("--out", required=True, help=OUT_HELP)
     s.set_defaults(func=cmd_stability)
 
 
 def cmd_stability(a) -> int:
     from .scenario import load
 
+    from .cli_support import flat_sets
+    from .outputs import OutputDir
+
     sc = load(a.scenario)
-    over = list(a.set or [])
+    over = flat_sets(a.set)
     if a.controller:
         over.append(f"controller.law='{a.controller}'")
     sc = sc.with_overrides(over) if over else sc
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    fl = lambda s: [float(v) for v in s.split(",")]  # noqa: E731
-    gains, gmap, rmap = stability_map(sc, fl(a.scales), fl(a.taus), fl(a.rates), list(range(a.seeds)), a.workers)
-    write_map(gmap, out / "gain_tau.csv")
-    write_map(rmap, out / "rate_tau.csv")
-    png = plot_map(gmap, rmap, out / "stability.png",
-                   f"{sc.name} [{sc['units']}], law {sc['controller.law']}, gains designed at "
-                   f"tau = {sc['actuators.tau']:g} s, {sc['controller.rate_hz']:g} Hz")
+    if any(r <= 0 for r in a.rates):
+        raise ConfigError(f"--rates {','.join(f'{r:g}' for r in a.rates)}: every rate must be > 0 Hz")
+    with OutputDir(a.out) as od:
+        out = od.path
+        for f in ("gain_tau.csv", "rate_tau.csv", "stability.png"):
+            od.file(f)
+        gains, gmap, rmap = stability_map(sc, a.scales, a.taus, a.rates, list(range(a.seeds)), a.workers)
+        write_map(gmap, out / "gain_tau.csv")
+        write_map(rmap, out / "rate_tau.csv")
+        png = plot_map(gmap, rmap, out / "stability.png",
+                       f"{sc.name} [{sc['units']}], law {sc['controller.law']}, gains designed at "
+                       f"tau = {sc['actuators.tau']:g} s, {sc['controller.rate_hz']:g} Hz")
     print(f"{sc.name} [{sc['units']} units] law {sc['controller.law']}: designed gains "
           + ", ".join(f"{k} {v:.3g}" for k, v in gains.items()))
     for name, pts in (("gain scale x tau", gmap), ("rate x tau", rmap)):
