@@ -436,7 +436,7 @@ class LocalDask:
         self.client = None
 
     def _spawn(self, args: list[str], log: str) -> subprocess.Popen:
-        env = {**os.environ, **dask_env(self.settings),
+        env = {**os.environ, **dask_env(self.settings), "TMPDIR": str(self.dir),  # scratch space too
                "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
         with open(self.dir / log, "wb") as f:
             p = subprocess.Popen([sys.executable, "-m", "dask", *args], stdin=subprocess.DEVNULL,
@@ -886,9 +886,11 @@ class Runner:
             now = time.monotonic()
             if now - checked >= 1.0:
                 checked = now
-                try:
-                    workers = len(client.nthreads())
-                except (OSError, TimeoutError) as e:
+                try:  # a scheduler that does not answer in 5 s counts as one without workers
+                    workers = len(client.nthreads(callback_timeout=5))
+                except (TimeoutError, asyncio.TimeoutError):
+                    workers = 0
+                except OSError as e:
                     raise SweepError(f"--cluster {self.cluster}: the scheduler is gone ({e}); "
                                      f"{self.stats['ran'] + len(self._buffer)} runs stored, rerun "
                                      "to do the rest") from None
