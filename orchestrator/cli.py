@@ -326,14 +326,20 @@ Scenarios: {scenarios} (scenarios/*.toml; docs/scenarios.md).
 Control laws: {laws}; the default is the scenario's controller.law, 'wave' in scenario A.
 Times are in s, lengths in the scenario's length unit (m in SI scenarios, cm in the paper's).
 A run converges when every object is in the reference cell at rest for run.hold_time (5 s)
-(docs/metrics.md). Start with: morphsurf main (about a minute) or morphsurf run paper_grid_si.
+(docs/metrics.md). Start with: morphsurf run paper_grid_si, or morphsurf main ({main_time}).
 """
+
+
+def _main_time() -> str:
+    from .mainjob import measured
+    return measured()
 
 
 def build_parser() -> Parser:
     """The ``morphsurf`` argument parser (sub-commands register here)."""
     p = Parser(prog="morphsurf", formatter_class=argparse.RawDescriptionHelpFormatter,
-               description=DESCRIPTION.format(scenarios=_scenarios(), laws=", ".join(sorted(LAWS))))
+               description=DESCRIPTION.format(scenarios=_scenarios(), laws=", ".join(sorted(LAWS)),
+                                              main_time=_main_time()))
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     b = sub.add_parser("build", help="build the plant, actuator and controller FMUs",
                        description="Build the three FMUs from a SCENARIO (its structure, with its "

@@ -575,6 +575,9 @@ class Runner:
     no_worker_timeout : float
         Dask only: a sweep whose scheduler has had no worker for this long (all died, none
         joined) ends with a SweepError saying so; the runs finished are stored.
+    estimate : bool
+        Before the runs start, time a 5 s probe of the first one here and print the sweep's
+        expected duration from it (:func:`orchestrator.experiments.probe`).
     """
 
     store: Store | str | Path
@@ -591,6 +594,7 @@ class Runner:
     task_seconds: float = 1.0
     flush_seconds: float = 1.0
     no_worker_timeout: float = NO_WORKER_TIMEOUT
+    estimate: bool = True
     stats: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -692,12 +696,37 @@ class Runner:
         if self.on_stored is not None:
             self.on_stored(rows)
 
+    def _expect(self, todo: list[RunSpec], paths: dict, workers: int, what: str) -> None:
+        """Print the expected duration of ``todo`` from a probe of its first run, timed here."""
+        from .experiments import duration, probe
+
+        if not self.estimate or not todo:
+            return
+        stream = self.progress_stream or sys.stderr
+        first = todo[0]
+        try:
+            p = probe(Scenario(first.scenario), first.mode, paths[first.key])
+        except Exception as e:  # noqa: BLE001 - only the estimate is lost; the run reports it
+            stream.write(f"no estimate of the duration: the probe run failed "
+                         f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})\n")
+            return
+        stops = [timing(Scenario(s.scenario)).stop_time for s in todo]
+        w = max(1, min(workers, len(todo)))
+        local = self.cluster in (None, "local")  # this machine's cores, shared with its load
+        total = sum(p.run_s(t) for t in stops) / w * (p.contention(w) if local else 1.0)
+        self.stats["expected_s"] = total
+        stream.write(f"expected about {duration(total)} for {len(todo)} runs on {workers} {what} "
+                     f"(a {p.seconds:g} s probe of the first took {p.wall_s:.2f} s here at load "
+                     f"{p.load:.1f}; the ETA below follows the runs)\n")
+        stream.flush()
+
     # -- process pool -------------------------------------------------------------------------
     def _run_pool(self, todo: list[RunSpec], paths: dict, prog: Progress) -> None:
         from .experiments import cap_workers
 
         n = cap_workers(self.workers, len(todo), self.progress_stream)
         self.stats["workers"] = n
+        self._expect(todo, paths, n, "processes")
         self.stats["t_first_submit"] = time.perf_counter()
         prog.start()
         queue = deque(todo)
@@ -813,6 +842,7 @@ class Runner:
                 refs[s.key] = refs[pk]
             threads = sum(client.nthreads().values()) or 1
             self.stats["workers"] = threads
+            self._expect(todo, paths, threads, "Dask worker threads")
             self.stats["tasks_sent"] = 0
             self.stats["t_first_submit"] = time.perf_counter()
             prog.start()

@@ -19,7 +19,7 @@ import numpy as np
 from .scenario import Scenario
 from . import signals, system
 
-__all__ = ["LAW_ORDER", "Stats", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table",
+__all__ = ["LAW_ORDER", "Stats", "Probe", "probe", "duration", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table",
            "format_table", "num"]
 
 LAW_ORDER = ("wave", "distributed", "funnel")
@@ -87,6 +87,57 @@ def cap_workers(asked: int | None, runs: int, stream=None) -> int:
                                      f"run{'s' if runs != 1 else ''} to do and the {cores} "
                                      f"core{'s' if cores != 1 else ''} here)\n")
     return n
+
+
+@dataclass
+class Probe:
+    """What one short run of a scenario cost on this machine, now: ``setup_s`` (instantiation)
+    and ``per_sim_s`` (wall seconds per simulated second), from ``seconds`` s simulated."""
+
+    setup_s: float
+    per_sim_s: float
+    seconds: float
+    wall_s: float
+    load: float = 0.0
+
+    def run_s(self, stop_time: float) -> float:
+        """Expected wall time of one run to ``stop_time``."""
+        return self.setup_s + self.per_sim_s * stop_time
+
+    def contention(self, workers: int) -> float:
+        """How much slower each of ``workers`` processes runs than the probe did: the cores
+        shared with the load the probe saw (its 1-minute load average, other programs)."""
+        cores = os.cpu_count() or 1
+        return max(1.0, (workers + self.load) / cores) / max(1.0, (1 + self.load) / cores)
+
+    def expected_s(self, stop_time: float, runs: int, workers: int) -> float:
+        """Expected wall time of ``runs`` runs on ``workers`` processes (whole waves)."""
+        return self.run_s(stop_time) * math.ceil(runs / max(1, workers)) * self.contention(workers)
+
+
+def probe(sc, mode: str, fmu_paths=None, seconds: float = 5.0) -> Probe:
+    """Time a run of ``sc`` cut to about ``seconds`` s of simulated time (whole base steps) in
+    this process: the measurement behind the expected durations printed before a sweep."""
+    from .scenario import timing
+
+    tm = timing(sc)
+    load = os.getloadavg()[0]
+    n = min(max(tm.dec_controller, round(seconds / tm.base_step)), round(tm.stop_time / tm.base_step))
+    short = sc.with_overrides({"run.stop_time": n * tm.base_step, "run.snapshots": [0.0]})
+    t0 = time.perf_counter()
+    r = system.run(short, mode=mode, fmu_paths=fmu_paths, record_z=False)
+    wall = time.perf_counter() - t0
+    setup = r.extra.get("setup_time_s", 0.0)
+    return Probe(setup, r.wall_time / max(r.simulated_time, 1e-9), r.simulated_time, wall, load)
+
+
+def duration(seconds: float) -> str:
+    """'40 s', '3.2 min', '1.4 h'."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def run_many(tasks, workers: int | None = None, label: str = "runs"):

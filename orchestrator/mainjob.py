@@ -5,6 +5,7 @@ computed from what was measured.
 """
 from __future__ import annotations
 
+import io
 import time
 
 import numpy as np
@@ -15,12 +16,24 @@ from .outputs import OutputDir
 from .scenario import load
 from . import system
 
-__all__ = ["add_parser", "cmd_main", "TABLE_STOP", "PAPER"]
+__all__ = ["add_parser", "cmd_main", "TABLE_STOP", "PAPER", "SLOWEST_S", "MEASURED_S", "measured"]
 
-#: stop times of the table runs, s: the slowest of the 20 layouts settles by about 220 s in the
-#: paper's units and 100 s in SI (docs/findings.md); a layout that needs longer shows up as
-#: "not settled" in the table, never as a shorter time (docs/metrics.md)
+#: stop times of the table runs, s: a layout that needs longer shows up as "not settled" in the
+#: table, never as a shorter time (docs/metrics.md); the job prints how long before them its
+#: slowest settled layout settled
 TABLE_STOP = {"paper_grid": 330.0, "paper_grid_si": 160.0}
+#: the slowest settled layout of the tables as measured (20 layouts, issue 18's run at commit
+#: 56b624b): paper units funnel 214.5 s, SI wave 121.5 s (README quotes them)
+SLOWEST_S = {"paper_grid": 214.5, "paper_grid_si": 121.5}
+#: the main job's wall time as measured, s, set-up done, 2 cores: 179 on a quiet machine (issue
+#: 18's report) and 266 at load 3.0-4.0 (21 Dec, commit 56b624b); --help and README quote it
+MEASURED_S = (179, 266)
+
+
+def measured() -> str:
+    """The main job's measured time as help and README state it."""
+    lo, hi = MEASURED_S
+    return f"{lo / 60:.0f}-{hi / 60:.1f} min on 2 cores ({lo}-{hi} s measured)"
 #: the paper's convergence times of scenario A, s
 PAPER = {"wave": 70.0, "distributed": 130.0, "funnel": 200.0}
 #: the laws the main job runs: the paper's three, then the designed law (docs/control.md)
@@ -29,7 +42,8 @@ LAWS = ex.LAW_ORDER + ("track",)
 
 def add_parser(sub, workers) -> None:
     m = sub.add_parser(
-        "main", help="the main job: scenario A, the paper's three controllers and track, tables and plots (~2 min)",
+        "main", help="the main job: scenario A, the paper's three controllers and track, tables and "
+                     f"plots ({measured()})",
         description="Scenario A (5 x 6 cells, 20 objects, reference C(3,1)) in the paper's units "
                     "and in SI: layout 0 co-simulated through the three FMUs for the wave, "
                     "distributed and funnel laws and the designed law track (results.csv, "
@@ -38,7 +52,8 @@ def add_parser(sub, workers) -> None:
                     f"tables; every run stops at {TABLE_STOP['paper_grid']:g} s (paper units) or "
                     f"{TABLE_STOP['paper_grid_si']:g} s (SI). Prints both tables, the deviation from "
                     "the paper's 70 / 130 / 200 s, a reading of the difference, and track against the "
-                    "fastest of the paper's laws.")
+                    f"fastest of the paper's laws. Takes {measured()}; it prints its expected duration "
+                    "from probe runs when it starts.")
     m.add_argument("--seeds", type=_int1, default=20, help="layouts per law for the tables (default 20)")
     workers(m)
     m.add_argument("--out", default="results/main", help="output folder (default results/main)")
@@ -77,10 +92,14 @@ def cmd_main(a) -> int:
     tables, report, show = {}, {}, {}
     with OutputDir(a.out) as od:
         out = od.path
+        built = {}
+        for name in ("paper_grid", "paper_grid_si"):
+            od.file(f"{name}/fmus")
+            built[name] = system.build_fmus(load(name), out / name / "fmus")
+        _expect(built, len(seeds), a.workers)
         for name in ("paper_grid", "paper_grid_si"):
             sc = load(name)
-            od.file(f"{name}/fmus")
-            paths = system.build_fmus(sc, out / name / "fmus")
+            paths = built[name]
             show[name] = {}
             for law in LAWS:
                 s2 = sc.with_overrides({"controller.law": law, "run.stop_time": TABLE_STOP[name]})
@@ -99,6 +118,10 @@ def cmd_main(a) -> int:
             rows, text = _table(st, stats, f"\n{name} [{sc['units']} units]: {len(seeds)} random layouts, "
                                            f"in-process, stop time {TABLE_STOP[name]:g} s")
             print(text)
+            slow = max(((t, s.law) for s in stats for t in s.converged), default=None)
+            if slow is not None:
+                print(f"slowest settled layout: {slow[1]} at {slow[0]:.1f} s, "
+                      f"{TABLE_STOP[name] - slow[0]:.0f} s before the stop time")
             ex.write_table(rows, od.file(f"{name}_table.csv"))
             tables[f"{name} ({sc['units']})"] = stats
             report[name] = rows
@@ -111,6 +134,25 @@ def cmd_main(a) -> int:
     print(f"wrote {out}/ (per-run results.csv, summary.json, plots; tables; convergence.png; "
           f"report.json) in {time.perf_counter() - t0:.0f} s")
     return 0
+
+
+def _expect(built: dict, seeds: int, workers) -> None:
+    """Print the job's expected duration from probes timed here now: a 5 s run of each
+    scenario through its FMUs (the showcase runs, one after the other) and in-process (the
+    tables, on the pool); the plots and the FMU builds come on top."""
+    parts, total = [], 0.0
+    n = ex.cap_workers(workers, len(LAWS) * seeds, io.StringIO())  # the pool says it again
+    for name, paths in built.items():
+        sc = load(name)
+        fmu = ex.probe(sc, "fmu", paths)
+        inproc = ex.probe(sc, "inprocess")
+        show = len(LAWS) * fmu.run_s(TABLE_STOP[name])
+        table = inproc.expected_s(TABLE_STOP[name], len(LAWS) * seeds, n)
+        total += show + table
+        parts.append(f"{name} {ex.duration(show)} + {ex.duration(table)}")
+    print(f"expected about {ex.duration(total)} of runs ({'; '.join(parts)}: layout 0 through the "
+          f"FMUs + the tables on {n} processes), from 5 s probes timed here at load "
+          f"{inproc.load:.1f}; FMU builds and plots on top")
 
 
 def _order(rows) -> list[str]:

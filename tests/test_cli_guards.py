@@ -5,8 +5,10 @@ runs into one folder (one line, rc 2, one lock); Ctrl-C of a Dask sweep against 
 with a note; the last net (rc 70, the traceback kept in OUT/traceback.txt)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -262,6 +264,25 @@ def test_workers_are_capped_at_the_runs_and_cores_with_a_note(tmp_path, capsys):
                 "--workers", "40", "--set", "run.stop_time=2.0", "run.snapshots=[0.0]", "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "--workers 40: using 1 (no more than the 1 run to do and the " in err
+    # the expected duration, from a probe run timed before the runs start
+    assert re.search(r"^expected about \d+ s for 1 runs on 1 processes \(a 2 s probe of the first took "
+                     r"\d+\.\d\d s here at load \d+\.\d; the ETA below follows the runs\)$", err, re.M), err
+
+
+def test_expected_duration_arithmetic():
+    """Probe.expected_s: one run's cost times the waves of runs, times the contention of the load
+    (references computed by hand)."""
+    from orchestrator.experiments import Probe
+
+    p = Probe(setup_s=0.5, per_sim_s=0.01, seconds=5.0, wall_s=0.55, load=0.0)
+    assert p.run_s(300.0) == pytest.approx(3.5, abs=1e-12)
+    cores = os.cpu_count()
+    assert p.expected_s(300.0, 10, 1) == pytest.approx(35.0, abs=1e-9)
+    if cores >= 2:
+        assert p.expected_s(300.0, 10, 2) == pytest.approx(17.5, abs=1e-9)        # no load: 2 cores, 2 runs at once
+    q = dataclasses.replace(p, load=float(cores))                                  # the cores already busy
+    w = min(2, cores)
+    assert q.contention(w) == pytest.approx((w + cores) / (1 + cores), abs=1e-12)
 
 
 def test_an_unexpected_exception_is_one_line_rc_70_and_the_traceback_is_kept(tmp_path, capsys, monkeypatch):

@@ -44,3 +44,26 @@ def test_readme_scripts_exist():
     text = README.read_text()
     for script in ("./scripts/main.sh", "./scripts/test.sh"):
         assert script in text and (README.parent / script).is_file()
+
+
+def test_readme_and_help_state_the_measured_times():
+    """The main job's time, its stop-time margins and the big compare's duration: README,
+    `morphsurf --help` and `main --help` all state the figures measured (orchestrator/mainjob.py,
+    where each is recorded with the load it was measured at)."""
+    import contextlib
+    import io
+
+    from orchestrator import mainjob
+    from orchestrator.cli import main
+
+    text = " ".join(README.read_text().split())
+    assert mainjob.measured() in text
+    for name, units in (("paper_grid", "paper units"), ("paper_grid_si", "SI")):
+        margin = mainjob.TABLE_STOP[name] - mainjob.SLOWEST_S[name]
+        assert f"{margin:.0f} s" in text and f"{mainjob.SLOWEST_S[name]} s" in text, (name, margin)
+    for argv in (["--help"], ["main", "--help"]):
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            assert main(argv) == 0
+        assert mainjob.measured() in " ".join(buf.getvalue().split()), argv
+    assert "about a minute" not in text and "about two minutes" not in text
