@@ -20,7 +20,7 @@ from .archive import LIMITS, ArchiveError, SafeZip, check_fmu, check_xml, member
 from .component import ConfigError
 from .guards import MAX_SEED
 from .master import Connection
-from .ssp import NS, OSP_ANNOTATION, PARAMETER_SET, SCENARIO_RESOURCE
+from .ssp import MORPHSURF_ANNOTATION, NS, OSP_ANNOTATION, PARAMETER_SET, SCENARIO_RESOURCE
 
 __all__ = ["SspError", "SspSystem", "open_ssp", "scenario_of"]
 
@@ -50,7 +50,11 @@ class SspSystem:
     base_step : float or None
         ``osp:FixedStepAlgorithm/@baseStepSize`` of the DefaultExperiment.
     start_time, stop_time : float or None
-        From the DefaultExperiment.
+        From the DefaultExperiment; ``morphsurf run`` runs from the one to the other.
+    method, transfer : str
+        The coupling the SSD declares (``morphsurf:Coupling`` in the DefaultExperiment's
+        annotations; Jacobi with every-tick transfer, the other engines' only coupling, when
+        it declares none).
     meta : dict or None
         ``resources/morphsurf.json`` (resolved scenario, seed, layout) when present.
     """
@@ -65,6 +69,8 @@ class SspSystem:
     start_time: float = 0.0
     stop_time: float | None = None
     meta: dict | None = None
+    method: str = "jacobi"
+    transfer: str = "every-tick"
 
     def decimation(self, base_step: float | None = None) -> dict[str, int]:
         """Integer decimation per component: step size / base step (refused if not integral)."""
@@ -96,14 +102,14 @@ def _tag(prefix: str, name: str) -> str:
     return f"{{{NS[prefix]}}}{name}"
 
 
-def _osp(el: ET.Element, tag: str) -> ET.Element | None:
+def _osp(el: ET.Element, tag: str, kind: str = OSP_ANNOTATION, prefix: str = "osp") -> ET.Element | None:
     """The first ``osp:TAG`` under ``el``'s ``ssd:Annotations`` of the OSP type, else None."""
     anns = el.find(_tag("ssd", "Annotations"))
     if anns is None:
         return None
     for ann in anns.findall(_tag("ssc", "Annotation")):
-        if ann.get("type") == OSP_ANNOTATION:
-            hit = ann.find(_tag("osp", tag))
+        if ann.get("type") == kind:
+            hit = ann.find(_tag(prefix, tag))
             if hit is not None:
                 return hit
     return None
@@ -206,13 +212,22 @@ def _open(z: SafeZip, path: Path, parameter_set) -> SspSystem:
             raise SspError(f"{path}: the connection {se}.{sv} -> {de}.{dv} lacks a connector")
         conns.append(Connection(f"{se}.{sv}", f"{de}.{dv}"))
     base, start, stop = None, 0.0, None
+    coupling = {"method": "jacobi", "transfer": "every-tick"}
     de = root.find(_tag("ssd", "DefaultExperiment"))
     if de is not None:
         where = f"{path}: ssd:DefaultExperiment"
-        start = _number(de.get("startTime", "0"), f"{where}/@startTime")
-        stop = _number(de.get("stopTime"), f"{where}/@stopTime") if de.get("stopTime") is not None else None
-        if stop is not None and stop <= start:
-            raise SspError(f"{where}: stopTime = {stop!r} is not after startTime = {start!r}")
+        start = _time(de.get("startTime", "0.0"), f"{where}/@startTime")
+        stop = _time(de.get("stopTime"), f"{where}/@stopTime") if de.get("stopTime") is not None else None
+        if stop is not None and not stop > start:
+            raise SspError(f"{where}: stopTime {stop!r} is not after startTime {start!r}")
+        cp = _osp(de, "Coupling", MORPHSURF_ANNOTATION, "morphsurf")
+        if cp is not None:
+            coupling = {k: cp.get(k, v) for k, v in coupling.items()}
+            if coupling["method"] not in ("jacobi", "gauss-seidel") or \
+                    coupling["transfer"] not in ("every-tick", "common-ticks"):
+                raise SspError(f"{path}: morphsurf:Coupling {coupling} is not a coupling our "
+                               "master runs (method jacobi or gauss-seidel, transfer every-tick "
+                               "or common-ticks)")
         alg = _osp(de, "Algorithm")
         fixed = alg.find(_tag("osp", "FixedStepAlgorithm")) if alg is not None else None
         if fixed is not None:
@@ -225,7 +240,8 @@ def _open(z: SafeZip, path: Path, parameter_set) -> SspSystem:
             fmus[name] = z.extract(member, work) if member not in fmus.values() else fmus[name]
             mds[name] = check_fmu(fmus[name], f"{path}: member {member}")
         _check_variables(path, sources, mds, conns, params)
-        return SspSystem(path, work, fmus, conns, params, steps, base, start, stop, meta)
+        return SspSystem(path, work, fmus, conns, params, steps, base, start, stop, meta,
+                         coupling["method"], coupling["transfer"])
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
@@ -282,13 +298,13 @@ def _meta(z: SafeZip, path: Path) -> dict | None:
     return meta
 
 
-def _number(text, where: str) -> float:
+def _time(text, where: str) -> float:
     try:
         v = float(text)
     except (TypeError, ValueError):
         raise SspError(f"{where} = {text!r} is not a number") from None
     if not math.isfinite(v):
-        raise SspError(f"{where} = {text!r} must be finite")
+        raise SspError(f"{where} = {text!r} is not finite")
     return v
 
 
@@ -303,11 +319,15 @@ def _positive(text, where: str) -> float:
 
 
 def scenario_of(ssp: SspSystem):
-    """The scenario bundled by ``morphsurf ssp`` (validated again), with the archive's seed."""
+    """The scenario bundled by ``morphsurf ssp`` (validated again), with the archive's seed,
+    its SSD's coupling method and its duration (stopTime - startTime)."""
     from .scenario import validate
 
     if ssp.meta is None or "scenario" not in ssp.meta:
         raise SspError(f"{ssp.path}: no {SCENARIO_RESOURCE} in the archive, so no scenario to "
                        "compute metrics from (archives from 'morphsurf ssp' carry one)")
     sc = validate(ssp.meta["scenario"], f"{ssp.path}: member {SCENARIO_RESOURCE}")
-    return sc.with_overrides([f"run.seed={ssp.meta['seed']}"])
+    over = [f"run.seed={ssp.meta['seed']}", f"run.method='{ssp.method}'"]
+    if ssp.stop_time is not None:
+        over.append(f"run.stop_time={ssp.stop_time - ssp.start_time!r}")
+    return sc.with_overrides(over)
