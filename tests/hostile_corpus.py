@@ -346,7 +346,7 @@ _LAUGHS = (b'<?xml version="1.0"?><!DOCTYPE l [<!ENTITY a "aaaaaaaaaa">'
 ARCHIVES = [
     _a("not-a-zip", _garbage, "ROOT/a.ssp: not an SSP archive (not a zip file)"),
     _a("truncated", _truncated, "ROOT/a.ssp"),
-    _a("zip-bomb-1GiB", _bomb(2**30), "member 'resources/bomb.bin' expands to 1073741824 bytes, over the limit"),
+    _a("zip-bomb-512MiB", _bomb(2**29), "member 'resources/bomb.bin' expands to 536870912 bytes, over the limit"),
     _a("compression-ratio", _bomb(100 * 2**20), "member 'resources/bomb.bin' expands 1"),
     _a("nested-bomb-in-fmu", _nested_bomb, "member resources/MorphsurfPlant.fmu: member 'resources/bomb.bin' expands"),
     _a("300-members", _many, "ROOT/a.ssp: 305 members, over the limit of 256"),

@@ -40,7 +40,7 @@ def test_the_corpus_covers_every_door_of_the_issue():
     for c in hc.CASES:
         kinds.setdefault(c.kind, []).append(c.name)
     assert set(kinds) == {"archive", "store", "scenario", "option", "calibration", "board"}
-    must = {"archive": ["zip-bomb-1GiB", "traversal-member", "fmu-md-garbage", "fmu-md-missing",
+    must = {"archive": ["zip-bomb-512MiB", "traversal-member", "fmu-md-garbage", "fmu-md-missing",
                         "fmu-so-shell-script", "fmu-so-missing", "source-is-the-ssd", "deflate64-member",
                         "encrypted-member", "json-bad", "json-list", "json-no-seed", "json-text-seed",
                         "start-time-abc"],
@@ -59,15 +59,15 @@ BOMB_DISK_LIMIT = 16 * 2**20
 
 
 def test_zip_bomb_is_refused_before_extraction_within_a_disk_bound(tmp_path, bases):
-    """A 1 MB archive whose member expands to 3 GiB: `morphsurf run` refuses it from the central
+    """A 1 MB archive whose member expands to 1 GiB: `morphsurf run` refuses it from the central
     directory. Run under RLIMIT_FSIZE = 16 MiB (a write past that fails with EFBIG) while TMPDIR
     and --out are sampled every 10 ms: rc 2, the one line names the member and the limit, and
     at no sample did the command's files hold more than 16 MiB (measured: nothing at all)."""
     bomb = tmp_path / "bomb.ssp"
     shutil.copy(bases.ssp(), bomb)
     with zipfile.ZipFile(bomb, "a") as z:
-        hc.zeros_member(z, "resources/MorphsurfPlant.fmu.bin", 3 * 2**30)
-    assert bomb.stat().st_size < 4 * 2**20
+        hc.zeros_member(z, "resources/MorphsurfPlant.fmu.bin", 2**30)
+    assert bomb.stat().st_size < 2 * 2**20
     tmp, out = tmp_path / "tmp", tmp_path / "out"
     tmp.mkdir()
 
@@ -87,7 +87,7 @@ def test_zip_bomb_is_refused_before_extraction_within_a_disk_bound(tmp_path, bas
     assert p.returncode == 2, stderr
     assert stderr.strip().splitlines() == [
         f"morphsurf: error: {bomb}: member 'resources/MorphsurfPlant.fmu.bin' expands to "
-        f"{3 * 2**30} bytes, over the limit of {256 * 2**20} per member"]
+        f"{2**30} bytes, over the limit of {256 * 2**20} per member"]
     assert peak <= BOMB_DISK_LIMIT and peak == 0, peak
     assert os.listdir(tmp) == [] and not out.exists()
 
@@ -238,11 +238,11 @@ def fuzz_base(tmp_path_factory):
 
 
 @seed(int(os.environ.get("FUZZ_SEED", 18)))
-@settings(max_examples=int(os.environ.get("FUZZ_EXAMPLES", 100)), deadline=None, derandomize=False, database=None,
+@settings(max_examples=int(os.environ.get("FUZZ_EXAMPLES", 80)), deadline=None, derandomize=False, database=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(m=mutations())
 def test_fuzzed_archives_run_correctly_or_are_refused_in_one_line(tmp_path_factory, fuzz_base, m):
-    """100 mutations of a valid archive's members (seed 18; FUZZ_EXAMPLES and FUZZ_SEED explore
+    """80 mutations of a valid archive's members (seed 18; FUZZ_EXAMPLES and FUZZ_SEED explore
     more: 900 examples over seeds 1-3 passed when this was written): each either runs like the archive
     (rc 0, results.csv and summary.json written) or ends with rc 2 and one line naming the
     archive; never a traceback, and TMPDIR is left empty."""

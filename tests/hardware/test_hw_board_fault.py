@@ -1,37 +1,20 @@
-"""A board that answers STATUS with what no working board can send: the real firmware in simavr
-behind the simulated rig, with a pty man in the middle (hw_proxy.FrameProxy) that rewrites its
-STATUS replies from the 12th on. `morphsurf hil` must call it a board fault, level and stop the
-surface (the rig's own actuator positions, not the board's word), end with rc 2 and one line, and
-keep the impossible reply in hil_events.json."""
+"""A board that answers STATUS with what no working board can send: the check of each reply
+against the prototype, on the real firmware's replies (simavr) and on variants of them, and the
+link raising BoardFault through a pty man in the middle (hw_proxy.FrameProxy) that rewrites
+them. The whole `morphsurf hil` run against such a board (board fault, surface levelled, rc 2,
+the reply kept in hil_events.json) is in the hostile-input corpus (tests/hostile_corpus.py,
+kind "board"), with the same man in the middle behind the simulated rig."""
 from __future__ import annotations
 
 import dataclasses
-import json
-
-import numpy as np
 import pytest
 
 from hardware import protocol as P
 from hardware.link import BoardFault, SerialLink
 from hardware.status_check import check_status
 from hw_proxy import FrameProxy
-from orchestrator.cli import main
-from orchestrator.hil_rig import SimulatedRig
 
-SAFE_MM = 50.0
 STROKE = P.STROKE  # 0.1 mm
-
-#: impossible replies: (name, rewrite of a real STATUS, fragment of the message, check on the kept reply)
-BAD = [
-    ("height beyond the stroke", lambda st: dataclasses.replace(st, output=(65535,) + st.output[1:]),
-     "output height 6553.5 mm of channel 0 is beyond the stroke of 100 mm",
-     lambda r: r["output"][0] == 65535),
-    ("clamped low and high", lambda st: dataclasses.replace(st, clamped_low=0x3, clamped_high=0x2),
-     "channel 1 clamped low and high at once", lambda r: r["clamped_low"] & r["clamped_high"] == 2),
-    ("watchdog trips 65535", lambda st: dataclasses.replace(st, watchdog_trips=(st.watchdog_trips - 1) % 2**16),
-     "watchdog_trips went back from 0 to 65535", lambda r: r["watchdog_trips"] == 65535),
-]
-
 
 class _Rewriter:
     """The proxy's hook: STATUS replies to the host from the ``after``-th on are rewritten."""
@@ -54,47 +37,6 @@ class _Rewriter:
                     continue
             out += frame
         return out
-
-
-@pytest.mark.parametrize("name, rewrite, fragment, kept", BAD, ids=[b[0] for b in BAD])
-def test_impossible_status_is_a_board_fault_the_surface_is_levelled_rc_2(tmp_path, capsys, monkeypatch,
-                                                                       name, rewrite, fragment, kept):
-    hook = _Rewriter(rewrite)
-    proxies = []
-    start = SimulatedRig.start
-
-    def start_behind_a_proxy(rig):
-        start(rig)
-        proxy = FrameProxy(rig.port, hook).__enter__()
-        proxies.append(proxy)
-        rig.port = proxy.port          # the link reaches the board only through the proxy
-        close = rig.close
-
-        def close_both():
-            proxy.__exit__(None, None, None)
-            close()
-        rig.close = close_both
-        return rig
-
-    monkeypatch.setattr(SimulatedRig, "start", start_behind_a_proxy)
-    out = tmp_path / "o"
-    rc = main(["hil", "prototype_t", "--simulated", "--inprocess", "--no-video", "--full-time",
-               "--set", "run.stop_time=4.0", "--out", str(out)])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 2, err
-    assert len(err) == 1 and err[0].startswith("morphsurf: error: "), err
-    assert f"board fault: impossible STATUS ({fragment})" in err[0], err[0]
-    assert proxies[0].port in err[0]                                 # names the port
-    assert hook.faked >= 1
-    ev = json.loads((out / "hil_events.json").read_text())
-    kinds = [e["event"] for e in ev]
-    fault = ev[kinds.index("board_fault")]
-    assert fault["reply"]["message"] == "Status" and kept(fault["reply"])   # the reply as received
-    assert kinds[-2:] == ["level_at_end", "stopped"]
-    s = json.loads((out / "summary.json").read_text())
-    assert s["status"] == "error"
-    # levelled: simavr's actuators (the rig's truth, not the faulty replies) at the safe level
-    assert np.allclose(s["rig"]["final_positions_mm"], SAFE_MM, atol=0.3), s["rig"]["final_positions_mm"]
 
 
 def test_check_status_accepts_the_real_boards_replies_and_names_each_impossibility(board):
