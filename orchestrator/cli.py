@@ -20,7 +20,8 @@ from hardware.vision import cli as vision_cli
 from .component import MorphsurfError
 from . import experiments as ex
 from .cli_support import (OUT_HELP, SET_HELP, Parser, cell_ref, cluster_address, flat_sets,
-                          float_at_least, float_list, int_at_least, read_mask, run_command)
+                          float_at_least, float_list, int_at_least, read_mask, run_command,
+                          run_options)
 from .guards import MAX_SEED
 from .outputs import OutputDir
 from .scenario import SCENARIO_DIR, initial_positions, load
@@ -306,12 +307,7 @@ def _scenario_parser(sub, name: str, help: str, description: str):
     q = sub.add_parser(name, help=help, description=description)
     q.add_argument("scenario", metavar="SCENARIO",
                    help=f"a scenario name ({_scenarios()}) or a .toml file")
-    q.add_argument("--controller", choices=sorted(LAWS), metavar="LAW",
-                   help=f"control law, one of {', '.join(sorted(LAWS))} (default: the scenario's "
-                        "controller.law; wave in scenario A)")
-    q.add_argument("--seed", type=int_at_least(0, MAX_SEED),
-                   help="layout seed >= 0 for random object positions (default: the scenario's run.seed, 0)")
-    q.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
+    run_options(q)
     return q
 
 

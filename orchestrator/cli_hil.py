@@ -32,10 +32,7 @@ def add_parser(sub) -> None:
     """Register the ``hil`` sub-command on an argparse sub-parsers object."""
     import argparse
 
-    from fmus.controller.core import LAWS
-
-    from .cli_support import OUT_HELP, SET_HELP, int_at_least
-    from .guards import MAX_SEED
+    from .cli_support import OUT_HELP, run_options
     from .scenario import SCENARIO_DIR
 
     names = ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
@@ -51,12 +48,7 @@ def add_parser(sub) -> None:
     q.add_argument("--port", help="serial port of a real prototype (e.g. /dev/ttyACM0)")
     q.add_argument("--camera", help="capture device of a real prototype (index or path)")
     q.add_argument("--calibration", help="camera calibration file (from morphsurf calibrate)")
-    q.add_argument("--controller", choices=sorted(LAWS), metavar="LAW",
-                   help=f"control law, one of {', '.join(sorted(LAWS))} (default: the scenario's "
-                        "controller.law)")
-    q.add_argument("--seed", type=int_at_least(0, MAX_SEED),
-                   help="layout seed >= 0 for random object positions (default: the scenario's run.seed)")
-    q.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=SET_HELP)
+    run_options(q)
     q.add_argument("--inprocess", action="store_true", help="controller without its FMU")
     q.add_argument("--no-video", action="store_true", help="do not write camera.avi")
     q.add_argument("--full-time", action="store_true",

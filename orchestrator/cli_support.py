@@ -18,7 +18,7 @@ from .component import MorphsurfError
 from .outputs import describe_oserror
 from . import signals
 
-__all__ = ["SET_HELP", "OUT_HELP", "Parser", "int_at_least", "float_at_least", "float_list", "cell_ref", "cluster_address",
+__all__ = ["SET_HELP", "OUT_HELP", "run_options", "Parser", "int_at_least", "float_at_least", "float_list", "cell_ref", "cluster_address",
            "read_mask",
            "flat_sets", "run_command"]
 
@@ -28,6 +28,20 @@ SET_HELP = ("override scenario fields, e.g. --set actuators.tau=0.3 run.stop_tim
             "defaults in docs/scenarios.md")
 OUT_HELP = ("output folder (made if missing; locked while the command runs; the files of an "
             "earlier command there are replaced)")
+
+
+def run_options(q) -> None:
+    """--controller, --seed and --set of a command that runs one scenario (run, ssp, hil)."""
+    from fmus.controller.core import LAWS
+
+    from .guards import MAX_SEED
+
+    q.add_argument("--controller", choices=sorted(LAWS), metavar="LAW",
+                   help=f"control law, one of {', '.join(sorted(LAWS))} (default: the scenario's "
+                        "controller.law; wave in scenario A)")
+    q.add_argument("--seed", type=int_at_least(0, MAX_SEED),
+                   help="layout seed >= 0 for random object positions (default: the scenario's run.seed, 0)")
+    q.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=SET_HELP)
 
 
 class Parser(argparse.ArgumentParser):

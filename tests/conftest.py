@@ -117,3 +117,58 @@ def instantiate_slave(fmu_path: Path, tmp_dir: Path):
     return fmu, md
 
 
+
+
+# --- a real Dask cluster: `dask scheduler` and two `dask worker` processes -------------------------
+@pytest.fixture
+def dask_processes(tmp_path):
+    """`dask scheduler` and two single-threaded `dask worker` processes on 127.0.0.1 with
+    ephemeral ports, each in a session of its own (so a signal to a test's sweep does not reach
+    them); returns (address, worker processes); every group is killed whatever the test does."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from distributed import Client
+
+    tests = Path(__file__).resolve().parent
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(tests.parent), str(tests)] +
+                                        [p for p in [env.get("PYTHONPATH")] if p])
+    env["DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION"] = "1.0"  # one task per worker thread
+    dask = str(Path(sys.executable).parent / "dask")
+    sched_file = tmp_path / "scheduler.json"
+    procs = []
+    log = open(tmp_path / "dask.log", "w")
+    common = dict(env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=log,
+                  stdin=subprocess.DEVNULL)
+    try:
+        procs.append(subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                       "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
+                                       str(sched_file)], **common))
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() or not sched_file.stat().st_size:
+            assert time.monotonic() < deadline, "dask scheduler did not start"
+            time.sleep(0.1)
+        workers = []
+        for i in range(2):
+            workers.append(subprocess.Popen(
+                [dask, "worker", "--scheduler-file", str(sched_file), "--host", "127.0.0.1",
+                 "--nthreads", "1", "--nworkers", "1", "--no-dashboard", "--name", f"w{i}",
+                 "--local-directory", str(tmp_path / f"w{i}")], **common))
+            procs.append(workers[-1])
+        address = json.loads(sched_file.read_text())["address"]
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=90)
+        yield address, workers
+    finally:
+        for p in procs:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait()
+        log.close()

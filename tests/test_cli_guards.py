@@ -21,7 +21,6 @@ from orchestrator.cli import main as cli
 
 TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
-BIN = Path(sys.executable).parent
 #: a short in-process compare: 2 laws x 16 layouts of single_track_si cut to 40 s (~0.3 s each)
 SWEEP = ["compare", "single_track_si", "--mode", "inprocess", "--seeds", "16", "--laws", "funnel,wave",
          "--set", "run.stop_time=40.0", "run.snapshots=[0.0]"]
@@ -99,43 +98,6 @@ def test_hil_ends_when_every_object_is_delivered_and_keeps_going_with_full_time(
 
 
 # -- Dask: Ctrl-C, dead workers -----------------------------------------------------------------------
-@pytest.fixture
-def scheduler(tmp_path):
-    """A `dask scheduler` and two single-threaded `dask worker` processes, each in a session of
-    its own; returns (address, worker processes); every group is killed at the end."""
-    from distributed import Client
-
-    sched_file = tmp_path / "scheduler.json"
-    procs = []
-    log = open(tmp_path / "dask.log", "w")
-    common = dict(env=_env(), start_new_session=True, stdout=log, stderr=log, stdin=subprocess.DEVNULL)
-    try:
-        procs.append(subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", "0",
-                                       "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
-                                       str(sched_file)], **common))
-        deadline = time.monotonic() + 60
-        while not sched_file.exists() or not sched_file.stat().st_size:
-            assert time.monotonic() < deadline, "dask scheduler did not start"
-            time.sleep(0.1)
-        workers = [subprocess.Popen([str(BIN / "dask"), "worker", "--scheduler-file", str(sched_file),
-                                     "--host", "127.0.0.1", "--nthreads", "1", "--nworkers", "1",
-                                     "--no-dashboard", "--local-directory", str(tmp_path / f"w{i}")], **common)
-                   for i in range(2)]
-        procs += workers
-        address = json.loads(sched_file.read_text())["address"]
-        with Client(address, timeout="30s") as c:
-            c.wait_for_workers(2, timeout=90)
-        yield address, workers
-    finally:
-        for p in procs:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait()
-        log.close()
-
-
 def _session(sid: int) -> list[int]:
     """Processes of session ``sid`` still alive (zombies not counted)."""
     out = []
@@ -201,13 +163,13 @@ def _check_interrupted(rc, err, dt, out):
     assert lines[0].startswith(f"interrupted: partial results in {out} (") and "runs stored in" in lines[0]
 
 
-def test_sigint_to_a_compare_on_a_real_dask_scheduler(tmp_path, scheduler):
+def test_sigint_to_a_compare_on_a_real_dask_scheduler(tmp_path, dask_processes):
     """SIGINT to `compare --cluster tcp://...` (the sweep's process only; the scheduler and its
     workers are not ours): rc 130 within 5 s, the one line last, no traceback, no process of the
     sweep left, and the scheduler still serves its two workers."""
     from distributed import Client
 
-    address, _ = scheduler
+    address, _ = dask_processes
     rc, err, dt, out, pid, tmp = _interrupt(SWEEP + ["--cluster", address], tmp_path, group=False)
     _check_interrupted(rc, err, dt, out)
     assert _session(pid) == []
@@ -226,7 +188,7 @@ def test_ctrl_c_of_a_localcluster_sweep(tmp_path):
     assert os.listdir(tmp) == []
 
 
-def test_a_sweep_with_no_worker_left_says_so(tmp_path, scheduler):
+def test_a_sweep_with_no_worker_left_says_so(tmp_path, dask_processes):
     """Both workers killed mid-sweep: the sweep ends with a SweepError naming the cluster and
     the time it waited (3 s here; 30 s by default), the runs done so far stored."""
     import sweep_hooks
@@ -235,7 +197,7 @@ def test_a_sweep_with_no_worker_left_says_so(tmp_path, scheduler):
     from orchestrator.distributed import Runner, SweepError
     from orchestrator.scenario import load
 
-    address, workers = scheduler
+    address, workers = dask_processes
     sc = load("single_track_si").with_overrides({"run.stop_time": 20.0})
     tasks = [(sc.with_overrides({"controller.law": "funnel"}), s, "inprocess", None) for s in range(40)]
     state = {}

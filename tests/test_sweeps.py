@@ -131,51 +131,6 @@ def test_interrupted_sweep_resumes_with_exactly_the_missing_runs(tiny, tmp_path)
 
 
 # -- a real scheduler and two workers ------------------------------------------------------------------
-def _env():
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(TESTS)] + [p for p in [env.get("PYTHONPATH")] if p])
-    env["DASK_DISTRIBUTED__SCHEDULER__WORKER_SATURATION"] = "1.0"  # one task per worker thread
-    return env
-
-
-@pytest.fixture
-def dask_processes(tmp_path):
-    """`dask scheduler` and two `dask worker` processes on 127.0.0.1 with ephemeral ports, each
-    in its own process group; every group is killed whatever the test does."""
-    from distributed import Client
-
-    sched_file = tmp_path / "scheduler.json"
-    procs = []
-    common = dict(env=_env(), start_new_session=True, stdout=subprocess.DEVNULL,
-                  stderr=open(tmp_path / "dask.log", "w"))
-    try:
-        procs.append(subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", "0",
-                                       "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
-                                       str(sched_file)], **common))
-        deadline = time.monotonic() + 60
-        while not sched_file.exists():
-            assert time.monotonic() < deadline, "dask scheduler did not start"
-            time.sleep(0.1)
-        workers = []
-        for i in range(2):
-            workers.append(subprocess.Popen(
-                [str(BIN / "dask"), "worker", "--scheduler-file", str(sched_file), "--host", "127.0.0.1",
-                 "--nthreads", "1", "--nworkers", "1", "--no-dashboard", "--name", f"w{i}",
-                 "--local-directory", str(tmp_path / f"w{i}")], **common))
-            procs.append(workers[-1])
-        address = json.loads(sched_file.read_text())["address"]
-        with Client(address, timeout="30s") as c:
-            c.wait_for_workers(2, timeout=90)
-        yield address, workers
-    finally:
-        for p in procs:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait()
-
-
 def _worker_group_of(pid: int, workers) -> subprocess.Popen:
     pgid = os.getpgid(pid)
     return next(w for w in workers if w.pid == pgid)
