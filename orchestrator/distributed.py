@@ -865,18 +865,21 @@ class Runner:
                                      self.retries, self.run_process, key=key)
 
             ac = as_completed([submit() for _ in range(min(2 * threads + 2, len(pending)))])
-            for batch in self._batches(ac, client):
+            watch = _WorkerWatch(self, client)
+            for batch in self._batches(ac, watch):
                 rows = []
                 for f in batch:
                     chunk = by_key.pop(f.key)
                     try:
-                        results = f.result()
+                        results = watch.result(f)
                     except (CancelledError, asyncio.CancelledError):
                         # the scheduler lost the task (a closed connection, a restart): not a
                         # result of the runs, so they are not stored and a rerun does them
                         raise SweepError(f"--cluster {self.cluster}: the scheduler cancelled runs "
                                          f"{chunk[0].key}... ({self.stats['ran'] + len(self._buffer)} "
                                          f"runs stored); rerun to do the rest") from None
+                    except SweepError:  # the watch: no worker left, the scheduler gone
+                        raise
                     except KilledWorker as e:
                         results = [{"status": "failed",
                                     "error": f"the worker process died while running it, {self.retries + 1} "
@@ -903,34 +906,57 @@ class Runner:
             if cluster is not None:
                 cluster.close()
 
-    def _batches(self, ac, client):
-        """The finished futures of ``ac`` as they come; a SweepError once the scheduler has had
-        no worker for ``no_worker_timeout`` s (every worker dead, or none joined)."""
-        alone, checked = None, 0.0
+    def _batches(self, ac, watch: "_WorkerWatch"):
+        """The finished futures of ``ac`` as they come, while ``watch`` sees workers."""
         while not ac.is_empty():
             batch = ac.next_batch(block=False)
             if batch:
-                alone = None
                 yield batch
                 continue
-            now = time.monotonic()
-            if now - checked >= 1.0:
-                checked = now
-                try:  # a scheduler that does not answer in 5 s counts as one without workers
-                    workers = len(client.nthreads(callback_timeout=5))
-                except (TimeoutError, asyncio.TimeoutError):
-                    workers = 0
-                except OSError as e:
-                    raise SweepError(f"--cluster {self.cluster}: the scheduler is gone ({e}); "
-                                     f"{self.stats['ran'] + len(self._buffer)} runs stored, rerun "
-                                     "to do the rest") from None
-                if workers:
-                    alone = None
-                elif alone is None:
-                    alone = now
-                elif now - alone >= self.no_worker_timeout:
-                    raise SweepError(f"--cluster {self.cluster}: no Dask worker for "
-                                     f"{self.no_worker_timeout:g} s (every worker died or left); "
-                                     f"{self.stats['ran'] + len(self._buffer)} runs stored, rerun "
-                                     "to do the rest when workers are back")
+            watch.check()
             time.sleep(0.05)
+
+
+class _WorkerWatch:
+    """Whether a Dask sweep's scheduler still has workers: :meth:`check` (at most once a
+    second) raises a SweepError once it has had none for the runner's ``no_worker_timeout``;
+    :meth:`result` waits for a future's result with the same watch (a finished task whose
+    worker died is recomputed, and with no worker left would be waited for forever)."""
+
+    def __init__(self, runner: "Runner", client):
+        self.runner, self.client = runner, client
+        self.alone: float | None = None
+        self.checked = 0.0
+
+    def _stored(self) -> int:
+        r = self.runner
+        return r.stats["ran"] + len(r._buffer)
+
+    def check(self) -> None:
+        now = time.monotonic()
+        if now - self.checked < 1.0:
+            return
+        self.checked = now
+        r = self.runner
+        try:  # a scheduler that does not answer in 5 s counts as one without workers
+            workers = len(self.client.nthreads(callback_timeout=5))
+        except (TimeoutError, asyncio.TimeoutError):
+            workers = 0
+        except OSError as e:
+            raise SweepError(f"--cluster {r.cluster}: the scheduler is gone ({e}); "
+                             f"{self._stored()} runs stored, rerun to do the rest") from None
+        if workers:
+            self.alone = None
+        elif self.alone is None:
+            self.alone = now
+        elif now - self.alone >= r.no_worker_timeout:
+            raise SweepError(f"--cluster {r.cluster}: no Dask worker for {r.no_worker_timeout:g} s "
+                             f"(every worker died or left); {self._stored()} runs stored, rerun "
+                             "to do the rest when workers are back")
+
+    def result(self, future):
+        while True:
+            try:
+                return future.result(timeout=1.0)
+            except (TimeoutError, asyncio.TimeoutError):
+                self.check()

@@ -60,6 +60,7 @@ def install():
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        _state["signum"] = None  # a later co-simulation in this process starts unstopped
 
 
 def _worker_handler(signum, frame):

@@ -216,7 +216,8 @@ def test_a_sweep_with_no_worker_left_says_so(tmp_path, dask_processes):
         runner(tasks, "dead workers")
     waited = time.monotonic() - state["t"]
     assert 3.0 <= waited <= 15.0, waited
-    assert 0 < len(runner.store.rows()) < 40
+    rows = runner.store.rows()
+    assert 0 < len(rows) < 40 and {r["status"] for r in rows.values()} == {"ok"}  # none failed for it
 
 
 # -- --workers, the last net ----------------------------------------------------------------------
