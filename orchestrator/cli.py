@@ -19,8 +19,10 @@ from hardware.vision import cli as vision_cli
 
 from .component import MorphsurfError
 from . import experiments as ex
-from .cli_support import (Parser, cell_ref, flat_sets, float_at_least, float_list, int_at_least,
-                          read_mask, run_command)
+from .cli_support import (OUT_HELP, SET_HELP, Parser, cell_ref, cluster_address, flat_sets,
+                          float_at_least, float_list, int_at_least, read_mask, run_command,
+                          run_options)
+from .guards import MAX_SEED
 from .outputs import OutputDir
 from .scenario import SCENARIO_DIR, initial_positions, load
 from . import system
@@ -83,11 +85,26 @@ def _scenario(a):
 
 
 def cmd_run(a) -> int:
+    ssp = _ssp_argument(a)  # an SSP archive runs as its SSD says (docs/hosts.md)
+    if ssp is None:
+        return _run(a, None)
+    from .outputs import OutputError
+    from .ssp_run import SspError
+
+    with ssp:  # the extracted FMUs are removed on every path
+        try:
+            return _run(a, ssp)
+        except (SspError, OutputError):
+            raise
+        except MorphsurfError as e:  # from the archive's FMUs or bindings: name the archive
+            raise SspError(f"{ssp.path}: {e}") from None
+
+
+def _run(a, ssp) -> int:
     from .plots import plot_run
 
     from .ssp_run import scenario_of
 
-    ssp = _ssp_argument(a)  # an SSP archive runs as its SSD says (docs/hosts.md)
     sc = scenario_of(ssp) if ssp else _scenario(a)
     t_start = time.perf_counter()
     with OutputDir(a.out) as od:
@@ -106,9 +123,6 @@ def cmd_run(a) -> int:
             if getattr(e, "partial", None) is not None:  # what was done, marked interrupted
                 od.write_json("summary.json", e.partial.summary())
             raise
-        finally:
-            if ssp is not None:
-                ssp.close()
         summary = r.summary()
         od.write_json("summary.json", summary)
         for f in ("positions.png", "velocities.png", "surface.png"):
@@ -152,6 +166,10 @@ def _ssp_argument(a):
     return open_ssp(a.scenario)
 
 
+#: most layouts one compare or sweep takes (each is a run per law and lag)
+MAX_SEEDS = 100_000
+
+
 def _table(sc, stats, title):
     wave = next((s.mean() for s in stats if s.law == "wave"), None)
     rows = [s.row(wave) for s in stats]
@@ -161,6 +179,9 @@ def _table(sc, stats, title):
 def cmd_compare(a) -> int:
     from .plots import plot_distributions
 
+    if a.first_seed + a.seeds - 1 > MAX_SEED:
+        raise MorphsurfError(f"--first-seed {a.first_seed} --seeds {a.seeds}: the last seed "
+                             f"would be over {MAX_SEED}")
     sc = _scenario(a)
     with OutputDir(a.out) as od:
         out = od.path
@@ -227,12 +248,13 @@ def cmd_report(a) -> int:
 def _sweep_args(q) -> None:
     """Options of the stored, resumable experiments (compare, sweep)."""
     q.add_argument("--cluster", nargs="?", const="local", metavar="local|tcp://HOST:PORT",
+                   type=cluster_address,
                    help="run on Dask: 'local' (the default of a bare --cluster) starts a LocalCluster "
                         "over this machine's cores, tcp://HOST:PORT uses an existing scheduler; "
                         "without it a process pool")
     q.add_argument("--store", help="results store directory (default OUT/store); runs already "
                                    "in it are not run again")
-    q.add_argument("--retries", type=int, help="times a run whose worker process dies is tried "
+    q.add_argument("--retries", type=int_at_least(0, 100), help="times a run whose worker process dies is tried "
                                                "again (default 2; on an existing scheduler, its own)")
     q.add_argument("--retry-failed", action="store_true",
                    help="run again the runs the store holds as failed (the new row replaces the failed one)")
@@ -277,11 +299,7 @@ def _scenarios() -> str:
     return ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
 
 
-_SET_HELP = ("override scenario fields, e.g. --set actuators.tau=0.3 run.stop_time=120.0 "
-             "(values in TOML: strings quoted, lists in []); repeatable; fields, units and "
-             "defaults in docs/scenarios.md")
-_OUT_HELP = ("output folder (made if missing; locked while the command runs; the files of an "
-             "earlier command there are replaced)")
+_SET_HELP, _OUT_HELP = SET_HELP, OUT_HELP
 
 
 def _scenario_parser(sub, name: str, help: str, description: str):
@@ -289,18 +307,14 @@ def _scenario_parser(sub, name: str, help: str, description: str):
     q = sub.add_parser(name, help=help, description=description)
     q.add_argument("scenario", metavar="SCENARIO",
                    help=f"a scenario name ({_scenarios()}) or a .toml file")
-    q.add_argument("--controller", choices=sorted(LAWS), metavar="LAW",
-                   help=f"control law, one of {', '.join(sorted(LAWS))} (default: the scenario's "
-                        "controller.law; wave in scenario A)")
-    q.add_argument("--seed", type=int_at_least(0),
-                   help="layout seed >= 0 for random object positions (default: the scenario's run.seed, 0)")
-    q.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
+    run_options(q)
     return q
 
 
 def _workers(q) -> None:
-    q.add_argument("--workers", type=int_at_least(1),
-                   help=f"worker processes (default: every core, {os.cpu_count()} here)")
+    q.add_argument("--workers", type=int_at_least(1, 4096),
+                   help=f"worker processes (default and most: every core, {os.cpu_count()} here, "
+                        "and no more than the runs)")
 
 
 DESCRIPTION = """\
@@ -312,14 +326,20 @@ Scenarios: {scenarios} (scenarios/*.toml; docs/scenarios.md).
 Control laws: {laws}; the default is the scenario's controller.law, 'wave' in scenario A.
 Times are in s, lengths in the scenario's length unit (m in SI scenarios, cm in the paper's).
 A run converges when every object is in the reference cell at rest for run.hold_time (5 s)
-(docs/metrics.md). Start with: morphsurf main (about a minute) or morphsurf run paper_grid_si.
+(docs/metrics.md). Start with: morphsurf run paper_grid_si, or morphsurf main ({main_time}).
 """
+
+
+def _main_time() -> str:
+    from .mainjob import measured
+    return measured()
 
 
 def build_parser() -> Parser:
     """The ``morphsurf`` argument parser (sub-commands register here)."""
     p = Parser(prog="morphsurf", formatter_class=argparse.RawDescriptionHelpFormatter,
-               description=DESCRIPTION.format(scenarios=_scenarios(), laws=", ".join(sorted(LAWS))))
+               description=DESCRIPTION.format(scenarios=_scenarios(), laws=", ".join(sorted(LAWS)),
+                                              main_time=_main_time()))
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     b = sub.add_parser("build", help="build the plant, actuator and controller FMUs",
                        description="Build the three FMUs from a SCENARIO (its structure, with its "
@@ -338,7 +358,7 @@ def build_parser() -> Parser:
     b.add_argument("--tau", type=float_at_least(0), help="actuator time constant [s]")
     b.add_argument("--W", type=float_at_least(0, strict=True), help="cell width along x [length unit]")
     b.add_argument("--L", type=float_at_least(0, strict=True), help="cell length along y [length unit]")
-    b.add_argument("--seed", type=int_at_least(0), default=0,
+    b.add_argument("--seed", type=int_at_least(0, MAX_SEED), default=0,
                    help="layout seed of the start values (default 0)")
     b.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
     b.add_argument("--out", required=True, help="folder for the three .fmu files")
@@ -353,8 +373,10 @@ def build_parser() -> Parser:
                                    "layouts; prints the table (settled runs counted, means over "
                                    "them only) and writes compare.csv, compare.json, compare.png.")
     c.add_argument("scenario", metavar="SCENARIO", help=f"a scenario name ({_scenarios()}) or a .toml file")
-    c.add_argument("--seeds", type=int_at_least(1), default=20, help="number of layouts (default 20)")
-    c.add_argument("--first-seed", type=int_at_least(0), default=0, help="first layout seed (default 0)")
+    c.add_argument("--seeds", type=int_at_least(1, MAX_SEEDS), default=20,
+                   help="number of layouts (default 20)")
+    c.add_argument("--first-seed", type=int_at_least(0, MAX_SEED), default=0,
+                   help="first layout seed (default 0)")
     c.add_argument("--mode", choices=["fmu", "inprocess"], default="fmu",
                    help="FMU co-simulation or in-process models (default fmu)")
     _workers(c)
@@ -372,7 +394,8 @@ def build_parser() -> Parser:
     s.add_argument("--laws", default="wave,distributed,funnel,blend,track",
                    help=f"laws, comma-separated, of {', '.join(sorted(LAWS))} (default "
                         "wave,distributed,funnel,blend,track)")
-    s.add_argument("--seeds", type=int_at_least(1), default=10, help="number of layouts (default 10)")
+    s.add_argument("--seeds", type=int_at_least(1, MAX_SEEDS), default=10,
+                   help="number of layouts (default 10)")
     s.add_argument("--slew", type=float_at_least(0, strict=True),
                    help="actuator slew limit [length unit/s] (default: the scenario's actuators.v_max; 0 = none); "
                         "brings controller.shape=1 and, for wave/distributed/blend, controller.predict=0.5 "
@@ -383,8 +406,14 @@ def build_parser() -> Parser:
     s.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
     s.add_argument("--out", required=True, help=_OUT_HELP)
     _sweep_args(s)
-    rp = sub.add_parser("report", help="print the compare/sweep tables and draw their plots from a results store")
-    rp.add_argument("store")
+    rp = sub.add_parser("report", help="print the compare/sweep tables and draw their plots from a results store",
+                        description="Rebuild the tables and plots of every compare and sweep held by "
+                                    "a results store (OUT/store of those commands), from the stored "
+                                    "runs alone. Damaged or foreign part files are moved to "
+                                    "STORE/quarantine and named; the next compare or sweep into the "
+                                    "store runs their runs again.")
+    rp.add_argument("store", metavar="STORE", help="the results store: the store/ folder inside a "
+                                                   "compare or sweep output folder (or its --store)")
     rp.add_argument("--out", help="directory for the plots and CSV tables (default STORE/report)")
     x = _scenario_parser(sub, "ssp", "export a scenario as an SSP 1.0 archive for other engines",
                          "Write the three FMUs, their connections and the run's parameters as an "

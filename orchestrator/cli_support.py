@@ -18,8 +18,30 @@ from .component import MorphsurfError
 from .outputs import describe_oserror
 from . import signals
 
-__all__ = ["Parser", "int_at_least", "float_at_least", "float_list", "cell_ref", "read_mask",
+__all__ = ["SET_HELP", "OUT_HELP", "run_options", "Parser", "int_at_least", "float_at_least", "float_list", "cell_ref", "cluster_address",
+           "read_mask",
            "flat_sets", "run_command"]
+
+
+SET_HELP = ("override scenario fields, e.g. --set actuators.tau=0.3 run.stop_time=120.0 "
+            "(values in TOML: strings quoted, lists in []); repeatable; fields, units and "
+            "defaults in docs/scenarios.md")
+OUT_HELP = ("output folder (made if missing; locked while the command runs; the files of an "
+            "earlier command there are replaced)")
+
+
+def run_options(q) -> None:
+    """--controller, --seed and --set of a command that runs one scenario (run, ssp, hil)."""
+    from fmus.controller.core import LAWS
+
+    from .guards import MAX_SEED
+
+    q.add_argument("--controller", choices=sorted(LAWS), metavar="LAW",
+                   help=f"control law, one of {', '.join(sorted(LAWS))} (default: the scenario's "
+                        "controller.law; wave in scenario A)")
+    q.add_argument("--seed", type=int_at_least(0, MAX_SEED),
+                   help="layout seed >= 0 for random object positions (default: the scenario's run.seed, 0)")
+    q.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=SET_HELP)
 
 
 class Parser(argparse.ArgumentParser):
@@ -42,9 +64,12 @@ def _type(name: str, conv, check, want: str):
     return parse
 
 
-def int_at_least(lo: int):
-    """An integer option >= ``lo``."""
-    return _type(f"int>={lo}", int, lambda v: v >= lo, f"an integer >= {lo}")
+def int_at_least(lo: int, hi: int | None = None):
+    """An integer option >= ``lo`` (and <= ``hi`` when given)."""
+    if hi is None:
+        return _type(f"int>={lo}", int, lambda v: v >= lo, f"an integer >= {lo}")
+    return _type(f"int in [{lo}, {hi}]", int, lambda v: lo <= v <= hi,
+                 f"an integer >= {lo} and <= {hi}")
 
 
 def float_at_least(lo: float, strict: bool = False):
@@ -87,19 +112,39 @@ def cell_ref(text: str):
 cell_ref.__name__ = "I,J"
 
 
+def cluster_address(text: str) -> str:
+    """``--cluster``: ``local``, or a scheduler address ``tcp://HOST:PORT`` (also tls://, ws://,
+    wss://) with a port in 1..65535."""
+    if text == "local":
+        return text
+    scheme, sep, rest = text.partition("://")
+    if not sep or scheme not in ("tcp", "tls", "ws", "wss"):
+        raise argparse.ArgumentTypeError(f"{text!r} is not 'local' or tcp://HOST:PORT")
+    host, colon, port = rest.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):  # [::1]:8786
+        host = host[1:-1]
+    if not colon or not host or any(c in host for c in "/ ?#@"):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected {scheme}://HOST:PORT (e.g. "
+                                         f"{scheme}://127.0.0.1:8786)")
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: port {port!r} is not a number in 1..65535")
+    return text
+
+
+cluster_address.__name__ = "address"
+
+
+#: the largest mask file read (a 1000 x 1000 grid is 1 MB)
+MASK_BYTES = 4 * 2**20
+
+
 def read_mask(path: str, option: str = "--mask"):
     """Mask file: one line per row from north to south, ``1``/``#`` present, ``0``/``.`` absent
     (one notation per file); blank lines and lines starting with ``# `` followed by text are
     comments. Returns the mask indexed [I-1, J-1]."""
-    p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise BuildError(f"{option} {path}: no such file") from None
-    except IsADirectoryError:
-        raise BuildError(f"{option} {path}: is a folder, not a mask file") from None
-    except OSError as e:
-        raise BuildError(f"{option} {path}: {describe_oserror(e)}") from None
+    from fmus.common.inputs import read_input
+
+    raw = read_input(path, f"{option} {path}", MASK_BYTES, BuildError)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
@@ -155,8 +200,7 @@ def _oserror_line(e: OSError, a) -> str:
             return f"--out {out}: {what} (writing {rel}; files already written are whole)"
         except (ValueError, OSError):
             pass
-    if out is not None and name is None:
-        return f"--out {out}: {what}"
+    # no file named (a link's error, a write's EFBIG): the message as it is, no folder blamed
     return f"{name}: {what}" if name else what
 
 
@@ -184,6 +228,53 @@ def run_command(func, a) -> int:
                 return signals.exit_code()
             _line(f"morphsurf: error: {_oserror_line(e, a)}")
             return 2
+        except Exception as e:  # noqa: BLE001 - the last net: a bug, never an input's fault
+            if signals.requested():
+                _interrupted(a)
+                return signals.exit_code()
+            where = _save_traceback(a)
+            text = str(e).splitlines()[0] if str(e) else ""
+            _line(f"morphsurf: internal error: {type(e).__name__}{': ' + text if text else ''}; "
+                  f"the traceback is in {where}, please report it")
+            return INTERNAL_ERROR
+
+
+#: exit code of an unexpected exception (a bug): EX_SOFTWARE of sysexits.h
+INTERNAL_ERROR = 70
+TRACEBACK = "traceback.txt"
+
+
+def _save_traceback(a) -> str:
+    """Write the current exception's traceback to OUT/traceback.txt (the command's output
+    folder), or to a file in the temporary folder when the command has none; returns where."""
+    import os
+    import tempfile
+    import traceback
+
+    text = (f"morphsurf {' '.join(sys.argv[1:])}\n" + traceback.format_exc())
+    out = _out_of(a)
+    candidates = []
+    if out is not None and Path(out).is_dir():
+        candidates.append(Path(out) / TRACEBACK)
+    candidates.append(Path(tempfile.gettempdir()) / f"morphsurf-traceback-{os.getpid()}.txt")
+    for p in candidates:
+        try:
+            p.write_text(text, encoding="utf-8")
+            return str(p)
+        except OSError:
+            continue
+    sys.stderr.write(text)  # nowhere to write it: better on the terminal than lost
+    return "the lines above"
+
+def _written(out: Path) -> list[str]:
+    """The files a command has written in its output folder (its own lock and manifest not)."""
+    from .outputs import LOCK, MANIFEST
+
+    try:
+        return sorted(p.name for p in out.iterdir()
+                      if p.name not in (LOCK, MANIFEST) and not p.name.startswith("."))
+    except OSError:
+        return []
 
 
 def _line(text: str) -> None:
@@ -192,7 +283,9 @@ def _line(text: str) -> None:
 
 def _interrupted(a, detail: str | None = None) -> None:
     out = _out_of(a)
-    where = f"partial results in {out}" if out else "nothing written"
+    where = "nothing written"
+    if out:  # claimed only when the folder holds files of this command
+        where = f"partial results in {out}" if _written(Path(out)) else f"nothing written to {out}"
     extra = ""
     if detail:
         extra = " (" + detail.removeprefix("interrupted: ") + ")"

@@ -19,7 +19,8 @@ import numpy as np
 from .scenario import Scenario
 from . import signals, system
 
-__all__ = ["LAW_ORDER", "Stats", "default_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table"]
+__all__ = ["LAW_ORDER", "Stats", "Probe", "probe", "duration", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table",
+           "format_table", "num"]
 
 LAW_ORDER = ("wave", "distributed", "funnel")
 
@@ -76,6 +77,69 @@ def default_workers() -> int:
     return os.cpu_count() or 1
 
 
+def cap_workers(asked: int | None, runs: int, stream=None) -> int:
+    """Worker processes for ``runs`` runs: ``asked`` (default every core), but never more than
+    the cores or the runs, which would only add processes that wait; says so when it caps."""
+    cores = default_workers()
+    n = max(1, min(asked or cores, cores, runs))
+    if asked is not None and asked > n:
+        (stream or sys.stderr).write(f"--workers {asked}: using {n} (no more than the {runs} "
+                                     f"run{'s' if runs != 1 else ''} to do and the {cores} "
+                                     f"core{'s' if cores != 1 else ''} here)\n")
+    return n
+
+
+@dataclass
+class Probe:
+    """What one short run of a scenario cost on this machine, now: ``setup_s`` (instantiation)
+    and ``per_sim_s`` (wall seconds per simulated second), from ``seconds`` s simulated."""
+
+    setup_s: float
+    per_sim_s: float
+    seconds: float
+    wall_s: float
+    load: float = 0.0
+
+    def run_s(self, stop_time: float) -> float:
+        """Expected wall time of one run to ``stop_time``."""
+        return self.setup_s + self.per_sim_s * stop_time
+
+    def contention(self, workers: int) -> float:
+        """How much slower each of ``workers`` processes runs than the probe did: the cores
+        shared with the load the probe saw (its 1-minute load average, other programs)."""
+        cores = os.cpu_count() or 1
+        return max(1.0, (workers + self.load) / cores) / max(1.0, (1 + self.load) / cores)
+
+    def expected_s(self, stop_time: float, runs: int, workers: int) -> float:
+        """Expected wall time of ``runs`` runs on ``workers`` processes (whole waves)."""
+        return self.run_s(stop_time) * math.ceil(runs / max(1, workers)) * self.contention(workers)
+
+
+def probe(sc, mode: str, fmu_paths=None, seconds: float = 5.0) -> Probe:
+    """Time a run of ``sc`` cut to about ``seconds`` s of simulated time (whole base steps) in
+    this process: the measurement behind the expected durations printed before a sweep."""
+    from .scenario import timing
+
+    tm = timing(sc)
+    load = os.getloadavg()[0]
+    n = min(max(tm.dec_controller, round(seconds / tm.base_step)), round(tm.stop_time / tm.base_step))
+    short = sc.with_overrides({"run.stop_time": n * tm.base_step, "run.snapshots": [0.0]})
+    t0 = time.perf_counter()
+    r = system.run(short, mode=mode, fmu_paths=fmu_paths, record_z=False)
+    wall = time.perf_counter() - t0
+    setup = r.extra.get("setup_time_s", 0.0)
+    return Probe(setup, r.wall_time / max(r.simulated_time, 1e-9), r.simulated_time, wall, load)
+
+
+def duration(seconds: float) -> str:
+    """'40 s', '3.2 min', '1.4 h'."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
 def run_many(tasks, workers: int | None = None, label: str = "runs"):
     """Run ``(scenario, seed, mode, fmu_paths)`` tasks in a process pool of ``workers``
     processes (default every core); returns the results in task order (see :func:`_task`).
@@ -86,11 +150,11 @@ def run_many(tasks, workers: int | None = None, label: str = "runs"):
     (None for the others) as ``partial``. This is the in-process pool behind ``compare`` and
     ``lag_sweep``; orchestrator/distributed.py plugs in as their ``runner`` instead.
     """
-    workers = workers or default_workers()
+    workers = cap_workers(workers, len(tasks))
     out = [None] * len(tasks)
     t0 = time.perf_counter()
     show = sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS")
-    pool = ProcessPoolExecutor(min(workers, max(1, len(tasks))), initializer=signals.worker_init)
+    pool = ProcessPoolExecutor(workers, initializer=signals.worker_init)
     try:
         futs = {pool.submit(_task, t): i for i, t in enumerate(tasks)}
         done = 0
@@ -192,14 +256,24 @@ def write_table(rows: list[dict], path: Path) -> None:
         w.writerows(rows)
 
 
+def num(v, width: int, fmt: str = ".1f") -> str:
+    """``v`` formatted right-aligned in ``width``; a missing value (None, NaN) is '-'."""
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return f"{'-':>{width}}"
+    return f"{v:>{width}{fmt}}"
+
+
 def format_table(rows: list[dict], title: str) -> str:
-    """A text table of :meth:`Stats.row` rows; times are over the settled runs only."""
+    """A text table of :meth:`Stats.row` rows; times are over the settled runs only, '-'
+    where no run settled; the ratio column only when the wave law is in the table."""
+    wave = any(r["law"] == "wave" for r in rows)
     head = (f"{'law':<12}{'runs':>5}{'settled':>8}{'mean s':>9}{'std s':>8}{'min s':>8}{'max s':>8}"
-            f"{'/wave':>7}")
-    lines = [title, "convergence times over the settled runs only (docs/metrics.md)", head,
+            + (f"{'/wave':>7}" if wave else ""))
+    lines = [title, "convergence times over the settled runs only (docs/metrics.md)"
+             + ("; '-': none settled" if any(not r["settled"] for r in rows) else ""), head,
              "-" * len(head)]
     for r in rows:
-        lines.append(f"{r['law']:<12}{r['runs']:>5}{r['settled']:>8}{r['mean_settled_s']:>9.1f}"
-                     f"{r['std_settled_s']:>8.1f}{r['min_settled_s']:>8.1f}{r['max_settled_s']:>8.1f}"
-                     f"{r['ratio_to_wave']:>7.2f}")
+        lines.append(f"{r['law']:<12}{r['runs']:>5}{r['settled']:>8}{num(r['mean_settled_s'], 9)}"
+                     f"{num(r['std_settled_s'], 8)}{num(r['min_settled_s'], 8)}{num(r['max_settled_s'], 8)}"
+                     + (num(r['ratio_to_wave'], 7, ".2f") if wave else ""))
     return "\n".join(lines)
