@@ -98,10 +98,15 @@ class PlantBlock(Block):
         except ValueError as e:
             raise BlockError(str(e)) from None
         g = self.model.grid
+        self.cache = core.StepCache(self.model)
         self.Z = np.zeros((g.n + 1, g.m + 1))
         self._zs = self.group("z")
         self._out = {k: self.group("out_" + k) for k in
                      ("x", "y", "vx", "vy", "z", "delivered", "t_delivered")}
+        # the outputs x, y (and vx, vy) are adjacent: the state's packed P = [x; y] and
+        # V = [vx; vy] are views of the buffer, so the core writes the outputs itself
+        self._P = slice(self._out["x"].start, self._out["y"].stop)
+        self._V = slice(self._out["vx"].start, self._out["vy"].stop)
         self._np = self.group("np")
         self._imax = self.index("max_nonplanarity")
         self._iimp = self.index("impacts")
@@ -112,7 +117,16 @@ class PlantBlock(Block):
         # actuators' initial heights only after it): the first step holds its heights, the
         # surface moves from the second step on
         self._first = True
+        self._zkey = None   # the heights the non-planarity outputs were written for
+        self._nact = -1     # the number of objects not delivered when those outputs were
+        self._bind(buf)
         self._write(buf)
+
+    def _bind(self, buf: np.ndarray) -> None:
+        """Keep the objects' positions and velocities in ``buf``'s outputs (a host's buffer
+        may be another than the one initialised, e.g. after a copy or a restored state)."""
+        self.state.bind(buf[self._P], buf[self._V])
+        self._bound = (buf, self.state, self.state.P, self.state.V)
 
     def initial_dependencies(self) -> dict[int, list[int] | None]:
         # object k's initial state comes from its own start values and the scalar parameters;
@@ -140,6 +154,9 @@ class PlantBlock(Block):
         return deps
 
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
+        b, st = self._bound, self.state
+        if b[0] is not buf or b[1] is not st or b[2] is not st.P or b[3] is not st.V:
+            self._bind(buf)
         # the heights given are those at t + h (the actuators stepped first); with a moving
         # surface the plant interpolates from the heights it had at t
         if self._moving:
@@ -147,21 +164,24 @@ class PlantBlock(Block):
         self.Z[self._ia, self._ja] = buf[self._zs]
         moving = self._moving and not self._first
         self._first = False
-        core.step(self.model, self.state, self.Z, t, h, self.Z0 if moving else None)
+        core.step(self.model, st, self.Z, t, h, self.Z0 if moving else None, cache=self.cache)
         self._write(buf)
 
     def _write(self, buf: np.ndarray) -> None:
+        # x, y, vx, vy are in buf already (views); the rest is written when it changes
         s, o = self.state, self._out
-        buf[o["x"]] = s.x
-        buf[o["y"]] = s.y
-        buf[o["vx"]] = s.vx
-        buf[o["vy"]] = s.vy
-        buf[o["z"]] = np.where(s.fly, s.z, core.surface_height(self.model, self.Z, s.x, s.y, s.ci, s.cj))
-        buf[o["delivered"]] = ~s.active
-        buf[o["t_delivered"]] = np.where(s.active, -1.0, s.t_delivered)
-        npl = non_planarity(self.Z)[self._ci, self._cj]
-        buf[self._np] = npl
-        buf[self._imax] = npl.max()
+        core.heights(self.model, self.Z, s, self.cache, buf[o["z"]])
+        nact = int(np.count_nonzero(s.active))
+        if nact != self._nact:
+            buf[o["delivered"]] = ~s.active
+            buf[o["t_delivered"]] = np.where(s.active, -1.0, s.t_delivered)
+            self._nact = nact
+        zkey = self.Z.tobytes()
+        if zkey != self._zkey:
+            npl = non_planarity(self.Z)[self._ci, self._cj]
+            buf[self._np] = npl
+            buf[self._imax] = npl.max()
+            self._zkey = zkey
         buf[self._iimp] = s.impacts
 
 

@@ -15,7 +15,8 @@ import numpy as np
 
 from ..common.geometry import GeometryError, Grid, patch_gradient, patch_height
 
-__all__ = ["SimulationError", "PlantParams", "Exit", "PlantModel", "PlantState", "initial_state", "step",
+__all__ = ["SimulationError", "PlantParams", "Exit", "PlantModel", "PlantState", "StepCache",
+           "initial_state", "step", "heights",
            "accelerations", "surface_height", "energy", "MODELS", "CREASES"]
 
 _SIDES = {"W": (0, -1), "E": (0, +1), "S": (1, -1), "N": (1, +1)}
@@ -226,6 +227,25 @@ class PlantState:
             self.z = np.zeros(self.x.shape)
         if self.vz is None:
             self.vz = np.zeros(self.x.shape)
+        # positions and velocities live in two packed arrays, P = [x; y] and V = [vx; vy]:
+        # the closed form steps both axes at once, and a block binds them to its outputs
+        self.bind(np.concatenate((self.x, self.y)).astype(float, copy=False),
+                  np.concatenate((self.vx, self.vy)).astype(float, copy=False), copy=False)
+
+    def bind(self, P: np.ndarray, V: np.ndarray, copy: bool = True) -> None:
+        """Keep positions in ``P`` = [x; y] and velocities in ``V`` = [vx; vy] (arrays of
+        2K, e.g. views of a block's output buffer), copying the current values there first."""
+        K = self.x.shape[0]
+        if copy:
+            P[:K], P[K:] = self.x, self.y
+            V[:K], V[K:] = self.vx, self.vy
+        self.P, self.V = P, V
+        self.x, self.y, self.vx, self.vy = P[:K], P[K:], V[:K], V[K:]
+
+    def __setstate__(self, d):
+        # pickled views come back as copies: x, y, vx, vy are views of P and V again
+        self.__dict__.update(d)
+        self.bind(self.P, self.V, copy=False)
 
     def copy(self) -> "PlantState":
         return PlantState(*(getattr(self, f).copy() for f in
@@ -419,6 +439,59 @@ def surface_height(model: PlantModel, Z: np.ndarray, x, y, ci, cj) -> np.ndarray
     """Surface height under floor points in cells (ci, cj), bilinear patch."""
     u, v = _uv(model, x, y, ci, cj)
     return patch_height(Z[ci, cj], Z[ci + 1, cj], Z[ci + 1, cj + 1], Z[ci, cj + 1], u, v)
+
+
+def heights(model: PlantModel, Z: np.ndarray, state: PlantState, cache: "StepCache | None" = None,
+            out: np.ndarray | None = None) -> np.ndarray:
+    """The height of every object: its own while it flies, else the surface's under it
+    (:func:`surface_height`), into ``out``.
+
+    With a ``cache`` whose table is that of ``Z``, objects on cells whose corners are all
+    zeros get the table's value without the patch arithmetic: there every term of the patch
+    is a zero with the corner's sign (the weights are >= +0 for a point inside its cell and
+    not at -0), so the sum is -0 when all four corners are -0 and +0 otherwise."""
+    s = state
+    if out is None:
+        out = np.empty(s.x.shape)
+    if cache is None:
+        out[:] = np.where(s.fly, s.z, surface_height(model, Z, s.x, s.y, s.ci, s.cj))
+        return out
+    zkey = Z.tobytes()
+    if cache.clean is not None and cache.clean == (zkey, cache.ckey) and cache.lkey == cache.clean \
+            and cache.all_zero:
+        # right after a _level_step: every object inside its cell, none at -0, none flying
+        out[:] = cache.zval_c
+        return out
+    # the heights are a function of these: the same bytes, the same heights
+    key = zkey + s.P.tobytes() + s.ci.tobytes() + s.cj.tobytes() + s.fly.tobytes() + s.z.tobytes()
+    if key == cache.hkey:
+        out[:] = cache.hval
+        return out
+    fly = bool(np.count_nonzero(s.fly))
+    done = False
+    if cache.zkey == zkey:
+        c = cache.cells(s)
+        P = s.P
+        K = P.size // 2
+        odd = (P < cache.lo) | (P > cache.hi) | (P.view(np.int64) == _NEG_ZERO)
+        zc = cache.zero[c] & ~(odd[:K] | odd[K:])
+        if fly:
+            zc &= ~s.fly
+        n = np.count_nonzero(zc)
+        if n == K:
+            out[:] = cache.zval[c]
+            done = True
+        elif n:
+            q = np.flatnonzero(~zc)
+            out[zc] = cache.zval[c[zc]]
+            out[q] = surface_height(model, Z, s.x[q], s.y[q], s.ci[q], s.cj[q])
+            done = True
+    if not done:
+        out[:] = surface_height(model, Z, s.x, s.y, s.ci, s.cj)
+    if fly:
+        out[s.fly] = s.z[s.fly]
+    cache.hkey, cache.hval = key, out.copy()
+    return out
 
 
 def accelerations(model: PlantModel, Z: np.ndarray, state: PlantState):
@@ -660,23 +733,119 @@ def _hermite_root(p0, v0, p1, v1, dt, bound):
 
 
 # --- the step ---------------------------------------------------------------------------------
+_NEG_ZERO = np.int64(-2 ** 63)  # the bits of -0.0 read as an int64 (no other float has them)
+
+
+class StepCache:
+    """What a plant keeps from one step to the next so as not to redo it (issue 21).
+
+    :func:`step` gives the same results, to the bit, with or without one (without, each call
+    makes its own). It holds the per-cell table of a held surface (keyed by the heights' bytes,
+    so that a change of any bit, the sign of a zero included, rebuilds it), each object's cell
+    bounds (keyed by the cells), and the objects found at rest (:func:`_rest_after`).
+    """
+
+    def __init__(self, model: PlantModel):
+        g = model.grid
+        self.m = g.m
+        lo_x, hi_x, lo_y, hi_y = model.bounds
+        self.lo_x, self.hi_x = lo_x.ravel(), hi_x.ravel()
+        self.lo_y, self.hi_y = lo_y.ravel(), hi_y.ravel()
+        i = np.repeat(np.arange(g.n), g.m)
+        j = np.tile(np.arange(g.m), g.n)
+        # on cells where u = (x - i·W)/W stays <= 1 (so 1 - u >= 0, v likewise) the patch
+        # weights all have the sign +: a cell whose corners are zeros has the height +0
+        # unless all four are -0 (see heights())
+        self.unit = ((self.hi_x - i * g.W) / g.W <= 1.0) & ((self.hi_y - j * g.L) / g.L <= 1.0)
+        self.closed_form = not model.params.coulomb
+        self.zkey = None
+        self.ckey = None
+        self.quiet = None
+        self.quiet_key = None
+        self.lkey = None     # (zkey, ckey) that ``all_level`` is for
+        self.clean = None    # (zkey, ckey) after a :func:`_level_step` (see heights())
+        self.hkey = None     # what the last heights() result was computed from
+        self.decay = {}      # h -> (E(h), 1 - c·E(h)) of the viscous decay
+
+    def surface(self, Z: np.ndarray) -> None:
+        """Per-cell table of the held heights Z: ``level`` (four equal corners: the gradient
+        is a zero, the motion the viscous decay alone) and ``zero`` / ``zval`` (every corner a
+        zero on a cell of :attr:`unit`: the surface height there, for every object, is
+        ``zval``)."""
+        key = Z.tobytes()
+        if key == self.zkey:
+            return
+        z1, z2 = Z[:-1, :-1].ravel(), Z[1:, :-1].ravel()
+        z3, z4 = Z[1:, 1:].ravel(), Z[:-1, 1:].ravel()
+        self.level = (z1 == z2) & (z1 == z3) & (z1 == z4)
+        self.zero = self.level & (z1 == 0.0) & self.unit
+        neg = np.signbit(z1) & np.signbit(z2) & np.signbit(z3) & np.signbit(z4)
+        self.zval = np.where(neg, -0.0, 0.0)
+        self.zkey = key
+
+    def level_cells(self, s: "PlantState") -> bool:
+        """True when every object is on a level cell of the table (and, memoised with it, the
+        zero-cell heights of the objects' cells)."""
+        c = self.cells(s)
+        if self.lkey != (self.zkey, self.ckey):
+            self.all_level = bool(self.level[c].all())
+            self.all_zero = bool(self.zero[c].all())
+            self.zval_c = self.zval[c]
+            self.lkey = (self.zkey, self.ckey)
+        return self.all_level
+
+    def decay_of(self, c: float, h: float):
+        """(E(h), 1 - c·E(h)) as :func:`_EG` and :func:`_advance` compute them."""
+        d = self.decay.get(h)
+        if d is None:
+            if c == 0.0:
+                d = (h, 1.0)
+            else:
+                E = -np.expm1(-(c * h)) / c
+                d = (E, 1.0 - c * E)
+            if len(self.decay) > 8:
+                self.decay.clear()
+            self.decay[h] = d
+        return d
+
+    def cells(self, s: "PlantState") -> np.ndarray:
+        """Flat cell index i·m + j of every object; keeps their bounds [x; y] in lo, hi."""
+        c = s.ci * self.m + s.cj
+        key = c.tobytes()
+        if key != self.ckey:
+            self.lo = np.concatenate((self.lo_x[c], self.lo_y[c]))
+            self.hi = np.concatenate((self.hi_x[c], self.hi_y[c]))
+            self.ckey = key
+        return c
+
+
 def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: float,
-         Z0: np.ndarray | None = None, max_events: int = 100000) -> PlantState:
+         Z0: np.ndarray | None = None, max_events: int = 100000,
+         cache: StepCache | None = None) -> PlantState:
     """Advance all objects from t0 to t0 + h; ``Z`` are the node heights at t0 + h.
 
     With ``Z0`` (the heights at t0) and ``moving_surface`` the heights move linearly from Z0
     to Z over the step (physical model); otherwise ``Z`` is held over the whole step. Modifies
     ``state`` in place and returns it. Heights have shape (n+1, m+1); values of nodes that do
-    not exist are never read.
+    not exist are never read. ``cache`` (a :class:`StepCache` of this model, passed at every
+    step) saves work from step to step; the results are the same without it.
     """
     if not h > 0:
         raise ValueError(f"step size must be > 0, got {h!r}")
     p = model.params
     h = float(h)
+    if cache is None:
+        cache = StepCache(model)
+    cache.clean = None
+    held = Z0 is None or not p.moving_surface or p.paper
+    if held and cache.closed_form and (p.radius == 0.0 or state.x.size == 1) \
+            and _level_step(model, state, np.asarray(Z, float), h, cache):
+        return state
     with np.errstate(all="ignore"):
-        if Z0 is not None and p.moving_surface and not p.paper:
+        impulse = False
+        if not held:
             surf = _Surface(np.asarray(Z0, float), (np.asarray(Z, float) - Z0) / h, t0)
-            _surface_impulse(model, state, surf, t0, h)
+            impulse = _surface_impulse(model, state, surf, t0, h)
             state.zdot = surf.Zd
             if not surf.cell_moving.any():
                 surf = _Surface(np.asarray(Z, float), None, t0)
@@ -684,11 +853,16 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             surf = _Surface(np.asarray(Z, float), None, t0)
             state.zdot = None
         K = state.x.size
-        if p.radius > 0 and K > 1:
+        collide = p.radius > 0 and K > 1
+        static = not surf.moving and not impulse
+        if static:
+            cache.surface(surf.Z0)
+        if collide:
             # collisions are resolved at the end of chunks of at most h_max/10 (the error
             # of that, ~2·a·chunk in velocity a collision, drives the chatter of queued
             # disks: at h_max the sized scenario A means moved by ~20 %); a stretch in which
             # no two disks can reach each other (_free_time) is one chunk
+            cache.quiet = None
             hc = h / max(1, int(np.ceil(h / (_COLLIDE_CHUNK * p.h_max) - 1e-9)))
             smax = None if surf.moving else _steepest_slope(model, surf)
             t, end = t0, t0 + h
@@ -696,20 +870,97 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
                 tau = max(_free_time(model, state, smax, end - t), hc)
                 last = tau >= end - t - 1e-9 * hc
                 tb = end if last else t + tau
-                _run(model, state, surf, t, tb - t, max_events)
+                _run(model, state, surf, t, tb - t, max_events, cache if static else None)
                 _collide(model, state, surf, tb, tb - t)
                 if last:
                     break
                 t = tb
+        elif static:
+            key = (cache.zkey, h)
+            skip = cache.quiet if cache.quiet_key == key else None
+            before = _rest_before(state, skip)
+            _run(model, state, surf, t0, h, max_events, cache, skip)
+            cache.quiet = _rest_after(state, skip, before)
+            cache.quiet_key = key
         else:
+            cache.quiet = None
             _run(model, state, surf, t0, h, max_events)
     return state
 
 
-def _run(model, state, surf, t0, h, max_events):
-    """The event loop: each pass advances every live object to its next event or cap."""
-    rem = np.where(state.active, h, 0.0)
+def _level_step(model, s, Z, h, cache) -> bool:
+    """The whole step when every object slides on a level cell of held heights Z and stays
+    inside it, viscous friction only: :func:`_level_pass` for all of them at once (objects at
+    rest included: a zero velocity stays a zero there). False, with nothing changed, when that
+    is not the case; the event loop then steps them."""
+    cache.surface(Z)
+    K = s.x.size
+    if np.count_nonzero(s.active) != K or np.count_nonzero(s.fly) or not cache.level_cells(s):
+        return False
+    E, k = cache.decay_of(model.params.c, h)
+    P, V = s.P, s.V
+    Pn = V * E
+    Pn += P
+    Vn = V * k
+    # outside the cell, or a -0 (whose sign the zero acceleration would decide): not here
+    if np.count_nonzero(Pn < cache.lo) or np.count_nonzero(Pn > cache.hi) \
+            or np.count_nonzero(Pn.view(np.int64) == _NEG_ZERO) \
+            or np.count_nonzero(Vn.view(np.int64) == _NEG_ZERO):
+        return False
+    P[:] = Pn
+    V[:] = Vn
+    s.zdot = None
+    cache.quiet = None
+    cache.clean = (cache.zkey, cache.ckey)
+    return True
+
+
+def _rest_before(s, skip):
+    """Objects that may be at rest (sliding, both velocities 0) and their state before a step
+    on a held surface: (indices, state, event counters), None if there are none."""
+    cand = s.active & ~s.fly & (s.vx == 0.0) & (s.vy == 0.0)
+    if skip is not None:
+        cand &= ~skip
+    k = np.flatnonzero(cand)
+    if k.size == 0:
+        return None
+    K = s.x.size
+    k2 = np.concatenate((k, k + K))
+    return (k, s.P[k2].view(np.int64), s.V[k2].view(np.int64), s.ci[k], s.cj[k],
+            (s.events, s.impacts, s.flights, s.collisions))
+
+
+def _rest_after(s, skip, before):
+    """The objects at rest after a step on a held surface (the exact rest test).
+
+    An object is at rest when its velocity was 0 and a whole step, with no event anywhere,
+    left every bit of its state as it was: its acceleration is then exactly 0 (the closed form
+    gave v = a·E(h) = 0, Runge-Kutta v = h·Σa/6 = 0) and every later step with the same
+    heights and step size, and no collisions, leaves it so again; such steps skip it. The
+    surface's heights (by bytes) and the step size are the cache's key for this."""
+    quiet = skip
+    if before is not None and before[5] == (s.events, s.impacts, s.flights, s.collisions):
+        k, P0, V0, ci, cj, _ = before
+        K = s.x.size
+        k2 = np.concatenate((k, k + K))
+        same = (s.P[k2].view(np.int64) == P0) & (s.V[k2].view(np.int64) == V0)
+        same = same[:k.size] & same[k.size:] & (s.ci[k] == ci) & (s.cj[k] == cj) & s.active[k]
+        if same.any():
+            quiet = np.zeros(K, bool) if skip is None else skip.copy()
+            quiet[k[same]] = True
+    return quiet
+
+
+def _run(model, state, surf, t0, h, max_events, cache=None, skip=None):
+    """The event loop: each pass advances every live object to its next event or cap.
+
+    With a ``cache`` (a held surface) objects on level cells take their step in closed form
+    first (:func:`_level_pass`); ``skip`` marks objects at rest, which are not stepped."""
+    act = state.active if skip is None else state.active & ~skip
+    rem = np.where(act, h, 0.0)
     el = np.zeros_like(rem)
+    if cache is not None and cache.closed_form:
+        _level_pass(model, state, cache, act, h, el, rem)
     for it in range(max_events):
         live = np.flatnonzero(rem > 0.0)
         if live.size == 0:
@@ -734,6 +985,55 @@ def _run(model, state, surf, t0, h, max_events):
         f"more than {max_events} events in one step of {h} s at t = {t0} (crossings and "
         f"walls {state.events}, impacts {state.impacts}, flights {state.flights}, collisions "
         f"{state.collisions} so far); plant.surface = 'held' or more run.plant_substeps may help")
+
+
+def _level_pass(model, s, cache, act, h, el, rem):
+    """The whole step of the sliding objects on level cells of a held surface, viscous
+    friction only, that stay inside their cell: the pass :func:`_slide` gives them, in fewer
+    operations.
+
+    On a level cell the gradient is a zero, so the acceleration a is +0 or -0 (in both models;
+    no hold, no lift-off, no cap) and :func:`_closed` advances p + v·E(h) + a·G(h),
+    v·(1 - c·E(h)) + a·E(h) with no crossing when that end point is inside the cell. Adding a
+    zero changes no bit of a sum except when the sum is -0: objects whose new position or
+    velocity is -0 are left to :func:`_slide`, which knows a's sign."""
+    c = cache.cells(s)
+    lev = cache.level[c] & act & ~s.fly
+    if not lev.any():
+        return
+    E, k = cache.decay_of(model.params.c, h)
+    K = s.x.size
+    P, V = s.P, s.V
+    if lev.all():
+        Pn = P + V * E
+        Vn = V * k
+        bad = (Pn < cache.lo) | (Pn > cache.hi) | (np.minimum(Pn.view(np.int64), Vn.view(np.int64)) == _NEG_ZERO)
+        if not bad.any():
+            P[:] = Pn
+            V[:] = Vn
+            el += h
+            rem -= h
+            return
+        ok = ~(bad[:K] | bad[K:])
+        q = np.flatnonzero(ok)
+        q2 = np.concatenate((q, q + K))
+        P[q2] = Pn[q2]
+        V[q2] = Vn[q2]
+    else:
+        q = np.flatnonzero(lev)
+        q2 = np.concatenate((q, q + K))
+        Pn = P[q2] + V[q2] * E
+        Vn = V[q2] * k
+        bad = (Pn < cache.lo[q2]) | (Pn > cache.hi[q2]) | (np.minimum(Pn.view(np.int64), Vn.view(np.int64)) == _NEG_ZERO)
+        ok = ~(bad[:q.size] | bad[q.size:])
+        if not ok.all():
+            q = q[ok]
+            ok2 = np.concatenate((ok, ok))
+            q2, Pn, Vn = q2[ok2], Pn[ok2], Vn[ok2]
+        P[q2] = Pn
+        V[q2] = Vn
+    el[q] += h
+    rem[q] -= h
 
 
 def _slide(model, s, surf, live, t0, el, rem):
@@ -1230,19 +1530,20 @@ def _land(model, s, surf, k, t):
 
 
 # --- the surface's motion between steps -------------------------------------------------------
-def _surface_impulse(model, s, surf, t0, h):
+def _surface_impulse(model, s, surf, t0, h) -> bool:
     """A change Δ of the surface's vertical velocity f_t at a step boundary (the heights are
     linear within a step, so their acceleration acts here): where the surface can carry the
     object (Δ/h > -g) the normal impulse changes its horizontal velocity by
-    -Δ·∇f/(1 + |∇f|²) and Coulomb friction takes μ_k of it; a faster drop starts a flight."""
+    -Δ·∇f/(1 + |∇f|²) and Coulomb friction takes μ_k of it; a faster drop starts a flight.
+    Returns False when there was none to apply."""
     p = model.params
     prev = s.zdot if s.zdot is not None else np.zeros_like(surf.Zd)
     dR = surf.Zd - prev
     if not np.any(dR) or not s.active.any():
-        return
+        return False
     k = np.flatnonzero(s.active & ~s.fly)
     if k.size == 0:
-        return
+        return False
     x, y, i, j = s.x[k], s.y[k], s.ci[k], s.cj[k]
     u, v = _uv(model, x, y, i, j)
     d = patch_height(dR[i, j], dR[i + 1, j], dR[i + 1, j + 1], dR[i, j + 1], u, v)
@@ -1276,6 +1577,7 @@ def _surface_impulse(model, s, surf, t0, h):
                                 s.cj[q:q + 1])[0]
         s.fly[q] = True
         s.flights += 1
+    return True
 
 
 # --- collisions between disks -----------------------------------------------------------------
