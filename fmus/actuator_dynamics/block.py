@@ -92,6 +92,12 @@ class ActuatorBlock(Block):
                 k = self.group(grp).start + int(bad[0])
                 rng = "finite" if lo == -np.inf else "finite and >= 0"
                 raise BlockError(f"parameter {self.vars[k].name} must be {rng}, got {buf[k]!r}")
+        # a step with the same command and step size as one that moved no node moves none
+        # (the laws are functions of (z, command, h), the firmware's once a tick was in
+        # it, and every fault acts already): (command bytes, h) of that step, or None
+        self._rest = None
+        faulty = self.fault_mode != 0
+        self._faults_from = float(self.fault_time[faulty].max()) if faulty.any() else -np.inf
         self._cmd, self._z, self._v = self.group("cmd"), self.group("z"), self.group("v")
         self._itr, self._ierr = self.index("travel"), self.index("max_error")
         buf[self._z] = self.param(buf, "z_start")
@@ -107,15 +113,22 @@ class ActuatorBlock(Block):
                 if v.causality == "output"}
 
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
-        z = buf[self._z]
         cmd = buf[self._cmd]
+        key = cmd.tobytes()
+        if self._rest is not None and self._rest == (key, h):
+            return  # at rest: the outputs stay as they are (speeds 0)
+        z = buf[self._z]
         modes = np.where(self.fault_time <= t + 1e-12, self.fault_mode, 0) if self.fault_mode.any() else None
         if self.motion is not None:
             znew = core.firmware_step(z, cmd, t, h, self.motion, modes, self.fault_z)
+            ticked = core.ticks_in(t, h, self.motion.period) > 0
         else:
             znew = core.step(z, cmd, h, self.params, modes, self.fault_z)
+            ticked = True
+        rest = ticked and t + 1e-12 >= self._faults_from and znew.tobytes() == z.tobytes()
         dz = znew - z
         buf[self._v] = dz / h
         buf[self._itr] += np.abs(dz).sum()
         buf[self._z] = znew
         buf[self._ierr] = np.abs(np.clip(cmd, 0.0, self.params.stroke) - znew).max()
+        self._rest = (key, h) if rest else None

@@ -112,6 +112,9 @@ class ControllerBlock(Block):
         self.gap = self.v_max * max(self.tau, 0.5 * self.sampler.period)
         self.z_hat = np.full((g0.n + 1, g0.m + 1), self.param(buf, "z_start", lo=0.0, hi=p.stroke))
         self._last = None  # (time, command) of the previous sample
+        # the actuator model's estimate is read by the lag feedback and the shaping only
+        self._estimate = self.shape or p.law not in core.OCCUPANCY_LAWS
+        self._key = None   # occupancy the outputs were written for (occupancy laws)
         self._in = {k: self.group("in_" + k) for k in ("x", "y", "vx", "vy", "delivered")}
         self._cmd, self._d1, self._d2 = self.group("cmd"), self.group("dz1"), self.group("dz2")
         self._is = self.index("samples")
@@ -127,14 +130,32 @@ class ControllerBlock(Block):
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
         if not self.sampler.due(t):
             return
-        i = self._in
-        if self._last is not None:
+        i, p = self._in, self.params
+        if self._estimate and self._last is not None:
             self.z_hat = core.actuator_model_step(self.z_hat, self._last[1], t - self._last[0],
-                                                  self.tau, self.v_max, self.params.stroke)
-        Z, d1, d2 = core.command(self.grid, self.params, buf[i["x"]], buf[i["y"]],
-                                 buf[i["vx"]], buf[i["vy"]], buf[i["delivered"]] < 0.5, self.z_hat)
+                                                  self.tau, self.v_max, p.stroke)
+        if p.law == "funnel":
+            cols = rows = None  # the funnel reads no input
+            key = b""
+        elif p.law in core.OCCUPANCY_LAWS:
+            cols, rows = core.occupancy(self.grid, p, buf[i["x"]], buf[i["y"]], buf[i["vx"]],
+                                        buf[i["vy"]], buf[i["delivered"]] < 0.5)
+            key = cols.tobytes() + rows.tobytes()
+        else:
+            key = None
+        if key is not None:
+            # the command is a function of the occupancy: unchanged occupancy, unchanged outputs
+            if key == self._key and not self.shape:
+                self._last = (t, self._last[1])
+                buf[self._is] += 1
+                return
+            Z, d1, d2 = core.occupancy_command(self.grid, p, cols, rows)
+            self._key = key
+        else:
+            Z, d1, d2 = core.command(self.grid, p, buf[i["x"]], buf[i["y"]], buf[i["vx"]],
+                                     buf[i["vy"]], buf[i["delivered"]] < 0.5, self.z_hat)
         if self.shape and self.v_max > 0:
-            Z = core.shape_command(Z, self.z_hat, self.gap, self.params.stroke, self.grid.node_mask)
+            Z = core.shape_command(Z, self.z_hat, self.gap, p.stroke, self.grid.node_mask)
             d1, d2 = Z[:-1, 0] - Z[1:, 0], Z[0, :-1] - Z[0, 1:]
         self._last = (t, Z)
         buf[self._cmd] = Z[self._ia, self._ja]

@@ -14,7 +14,8 @@ import numpy as np
 from ..common.geometry import Grid, separable_heights
 
 __all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave", "blend",
-           "single_cell", "track", "command", "Sampler", "actuator_model_step", "shape_command"]
+           "single_cell", "track", "command", "OCCUPANCY_LAWS", "occupancy", "occupancy_command",
+           "Sampler", "actuator_model_step", "shape_command"]
 
 #: law name -> integer code used by the FMU parameter ``law``
 LAWS = {"funnel": 0, "distributed": 1, "wave": 2, "single_cell": 3, "blend": 4, "track": 5}
@@ -262,18 +263,36 @@ def command(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None, z
             Z = single_cell(p, x, y, vx, vy, active, (h1[0], h2[0]))
             return Z, np.array([Z[0, 0] - Z[1, 0]]), np.array([Z[0, 0] - Z[0, 1]])
         return track(grid, p, x, y, vx, vy, active, h1, h2)
+    cols, rows = occupancy(grid, p, x, y, vx, vy, active)
+    return occupancy_command(grid, p, cols, rows)
+
+
+#: the laws whose command depends on the objects only through the occupied columns and rows
+#: (the funnel on nothing): :func:`command` is :func:`occupancy_command` of :func:`occupancy`
+OCCUPANCY_LAWS = ("funnel", "distributed", "wave", "blend")
+
+
+def occupancy(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None):
+    """The columns and rows law ``p.law`` (one of :data:`OCCUPANCY_LAWS`) counts as occupied:
+    by the active objects, or where they will be ``p.predict`` ahead; (None, None) for the
+    funnel, which reads none."""
+    if p.law == "funnel":
+        return None, None
+    if p.predict > 0 and vx is not None and vy is not None:
+        # occupancy where the objects will be one actuator lag ahead
+        xs = np.clip(np.asarray(x) + p.predict * np.asarray(vx), 0.0, grid.n * grid.W)
+        ys = np.clip(np.asarray(y) + p.predict * np.asarray(vy), 0.0, grid.m * grid.L)
+        return occupied(grid, xs, ys, active)
+    return occupied(grid, x, y, active)
+
+
+def occupancy_command(grid: Grid, p: ControlParams, cols, rows):
+    """(Z, dz1, dz2) of an occupancy law (:data:`OCCUPANCY_LAWS`) for that occupancy."""
     scale = 1.0 - (p.exit_tilt if p.exit_side else 0.0)
     q = p if scale == 1.0 else _scaled(p, scale)
     if p.law == "funnel":
         dz1, dz2 = funnel(grid, q)
     else:
-        if p.predict > 0 and vx is not None and vy is not None:
-            # occupancy where the objects will be one actuator lag ahead
-            xs = np.clip(np.asarray(x) + p.predict * np.asarray(vx), 0.0, grid.n * grid.W)
-            ys = np.clip(np.asarray(y) + p.predict * np.asarray(vy), 0.0, grid.m * grid.L)
-            cols, rows = occupied(grid, xs, ys, active)
-        else:
-            cols, rows = occupied(grid, x, y, active)
         law = {"distributed": distributed, "wave": wave, "blend": blend}[p.law]
         dz1, dz2 = law(grid, q, cols, rows)
     side = _SIDES[int(p.exit_side)]
