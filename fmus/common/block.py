@@ -120,10 +120,22 @@ class Block:
         raise NotImplementedError
 
     def check_inputs(self, buf: np.ndarray) -> None:
-        """BlockError naming the first non-finite input or one beyond :attr:`input_limit`."""
-        idx = self.indices("input") if not hasattr(self, "_inputs") else self._inputs
-        self._inputs = idx
-        vals = buf[idx]
+        """BlockError naming the first non-finite input or one beyond :attr:`input_limit`.
+
+        Each set of values is checked once: inputs with the same bytes as the last ones that
+        passed are not checked again (a host that sets them anew each step pays one compare)."""
+        sel = getattr(self, "_inputs", None)
+        if sel is None:
+            idx = self.indices("input")
+            # the blocks declare each component's inputs together: a slice reads them as a view
+            sel = (slice(int(idx[0]), int(idx[-1]) + 1)
+                   if idx.size and np.array_equal(idx, np.arange(idx[0], idx[-1] + 1)) else idx)
+            self._inputs = sel
+        vals = buf[sel]
+        key = vals.tobytes()
+        if key == getattr(self, "_checked", None):
+            return
+        idx = self.indices("input")
         if not np.all(np.isfinite(vals)):
             k = idx[int(np.flatnonzero(~np.isfinite(vals))[0])]
             raise BlockError(f"input {self.vars[k].name} is not finite ({buf[k]!r})")
@@ -132,6 +144,7 @@ class Block:
             k = idx[int(np.flatnonzero(big)[0])]
             raise BlockError(f"input {self.vars[k].name} = {buf[k]!r} is outside "
                              f"[-{self.input_limit:g}, {self.input_limit:g}]")
+        self._checked = key
 
     def initial_dependencies(self) -> dict[int, list[int] | None] | None:
         """For the model description: output index -> indices of the parameters and inputs
