@@ -135,7 +135,7 @@ class Block:
         key = vals.tobytes()
         if key == getattr(self, "_checked", None):
             return
-        idx = self.indices("input")
+        idx = np.arange(sel.start, sel.stop) if isinstance(sel, slice) else sel
         if not np.all(np.isfinite(vals)):
             k = idx[int(np.flatnonzero(~np.isfinite(vals))[0])]
             raise BlockError(f"input {self.vars[k].name} is not finite ({buf[k]!r})")

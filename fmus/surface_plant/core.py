@@ -321,10 +321,83 @@ def _turn_time(v0, a, c):
     return np.where(opposite & np.isfinite(t) & (t > 0), t, np.inf)
 
 
+# Scalar twins of the closed form, for the few objects an event concerns: numpy's per-call
+# cost (~1 µs) makes a size-1 array expression dearer than the same Python float arithmetic.
+# They perform the same IEEE operations in the same order, take numpy's expm1 (libm's
+# differs in the last bit), and reproduce numpy's choices where operations tie: they give
+# the vectorised functions' results to the bit (tests/test_plant_fast.py).
+def _eg1(c: float, t: float):
+    """:func:`_EG` of one finite time."""
+    if c == 0.0:
+        return t, 0.5 * t * t
+    ct = c * t
+    E = -float(np.expm1(-ct)) / c
+    if ct < _SERIES:
+        return E, t * t * (0.5 - ct * (1 / 6 - ct * (1 / 24 - ct * (1 / 120 - ct / 720))))
+    return E, (t - E) / c
+
+
+def _advance1(p0: float, v0: float, a: float, c: float, t: float):
+    """:func:`_advance` of one finite time."""
+    E, G = _eg1(c, t)
+    return p0 + v0 * E + a * G, v0 * (1.0 - c * E) + a * E
+
+
+def _root1(p0: float, v0: float, a: float, c: float, bound: float, ta: float, tb: float):
+    """:func:`_root` of one object, on Python floats; None where it needs the vectorised
+    one (a value that is not finite)."""
+    lo, hi = ta, tb
+    fa = _advance1(p0, v0, a, c, lo)[0] - bound
+    fb = _advance1(p0, v0, a, c, hi)[0] - bound
+    if not math.isfinite(fa + fb + lo + hi):
+        return None
+    sgn = 1.0 if fb > 0 else (-1.0 if fb < 0 else 0.0)
+    done = fa * sgn >= 0
+    denom = fb - fa
+    t = lo if (done or denom == 0) else lo - fa * (hi - lo) / denom
+    # np.clip with array bounds: a tie takes the bound
+    t = t if t > lo else lo
+    t = t if t < hi else hi
+    for _ in range(60):
+        if done:
+            break
+        p, v = _advance1(p0, v0, a, c, t)
+        f = (p - bound) * sgn
+        if f >= 0:   # at or past the bound -> root <= t
+            hi = t
+        else:
+            lo = t
+        tn = t - (p - bound) / v if v != 0.0 else math.inf
+        if not (math.isfinite(tn) and lo < tn < hi):
+            tn = 0.5 * (lo + hi)
+        scale = abs(t) if abs(t) > 1.0 else 1.0
+        if not math.isfinite(scale + tn):
+            return None
+        exact = f == 0
+        done = exact or abs(tn - t) <= 1e-15 * scale or hi - lo <= 1e-15 * scale
+        if not exact:
+            t = tn
+    return t
+
+
 def _root(p0, v0, a, c, bound, ta, tb):
     """First time in [ta, tb] where p(t) = bound, p monotone on [ta, tb] (vectorised).
 
-    Safeguarded Newton on the closed form, started from the secant of the bracket."""
+    Safeguarded Newton on the closed form, started from the secant of the bracket. A few
+    objects are solved one by one (:func:`_root1`, the same result)."""
+    if p0.size <= 8 and not SPEC_ONLY:
+        out = np.empty(p0.size)
+        for q in range(p0.size):
+            r = _root1(float(p0[q]), float(v0[q]), float(a[q]), c, float(bound[q]), float(ta[q]),
+                       float(tb[q]))
+            out[q] = r if r is not None else _root_v(p0[q:q + 1], v0[q:q + 1], a[q:q + 1], c,
+                                                      bound[q:q + 1], ta[q:q + 1], tb[q:q + 1])[0]
+        return out
+    return _root_v(p0, v0, a, c, bound, ta, tb)
+
+
+def _root_v(p0, v0, a, c, bound, ta, tb):
+    """:func:`_root` on arrays."""
     lo = ta.copy()
     hi = tb.copy()
     fa = _advance(p0, v0, a, c, lo)[0] - bound
@@ -453,7 +526,7 @@ def heights(model: PlantModel, Z: np.ndarray, state: PlantState, cache: "StepCac
     s = state
     if out is None:
         out = np.empty(s.x.shape)
-    if cache is None:
+    if cache is None or SPEC_ONLY:
         out[:] = np.where(s.fly, s.z, surface_height(model, Z, s.x, s.y, s.ci, s.cj))
         return out
     zkey = Z.tobytes()
@@ -733,6 +806,9 @@ def _hermite_root(p0, v0, p1, v1, dt, bound):
 
 
 # --- the step ---------------------------------------------------------------------------------
+#: True: step with the vectorised event loop alone (no step cache, no closed-form shortcuts,
+#: no one-object passes), the code the shortcuts are held to bit for bit (tests/test_plant_fast.py)
+SPEC_ONLY = False
 _NEG_ZERO = np.int64(-2 ** 63)  # the bits of -0.0 read as an int64 (no other float has them)
 
 
@@ -757,7 +833,16 @@ class StepCache:
         # weights all have the sign +: a cell whose corners are zeros has the height +0
         # unless all four are -0 (see heights())
         self.unit = ((self.hi_x - i * g.W) / g.W <= 1.0) & ((self.hi_y - j * g.L) / g.L <= 1.0)
+        self.ncell = g.n * g.m
+        self.org = np.concatenate((i * g.W, j * g.L))  # cell origins [x0; y0], as _uv has them
+        self.W, self.L = g.W, g.L
+        self.wl = {}  # n -> [W]*n + [L]*n
+        self.bnd_l = list(zip(self.lo_x.tolist(), self.hi_x.tolist(), self.lo_y.tolist(),
+                              self.hi_y.tolist()))
+        self.pad_l = model.pad.tolist()
+        self.eg = {}  # t -> (E(t), G(t)) on floats (_eg1)
         self.closed_form = not model.params.coulomb
+        self.flat_tol = model.flat_tol
         self.zkey = None
         self.ckey = None
         self.quiet = None
@@ -778,6 +863,13 @@ class StepCache:
         z1, z2 = Z[:-1, :-1].ravel(), Z[1:, :-1].ravel()
         z3, z4 = Z[1:, 1:].ravel(), Z[:-1, 1:].ravel()
         self.level = (z1 == z2) & (z1 == z3) & (z1 == z4)
+        # the patch gradient's factors, as _grad forms them per object: gx from (z2 - z1,
+        # z3 - z4) and v, gy from (z4 - z1, z3 - z2) and u
+        self.ac = np.concatenate((z2 - z1, z4 - z1))
+        self.bd = np.concatenate((z3 - z4, z3 - z2))
+        self.nonflat = np.abs(z1 - z2 + z3 - z4) > self.flat_tol
+        # the same tables as Python floats, for the one-object pass (_paper1)
+        self.ac_l, self.bd_l, self.nonflat_l = self.ac.tolist(), self.bd.tolist(), self.nonflat.tolist()
         self.zero = self.level & (z1 == 0.0) & self.unit
         neg = np.signbit(z1) & np.signbit(z2) & np.signbit(z3) & np.signbit(z4)
         self.zval = np.where(neg, -0.0, 0.0)
@@ -834,11 +926,14 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
         raise ValueError(f"step size must be > 0, got {h!r}")
     p = model.params
     h = float(h)
-    if cache is None:
+    if SPEC_ONLY:
+        cache = None
+    elif cache is None:
         cache = StepCache(model)
-    cache.clean = None
+    else:
+        cache.clean = None
     held = Z0 is None or not p.moving_surface or p.paper
-    if held and cache.closed_form and (p.radius == 0.0 or state.x.size == 1) \
+    if cache is not None and held and cache.closed_form and (p.radius == 0.0 or state.x.size == 1) \
             and _level_step(model, state, np.asarray(Z, float), h, cache):
         return state
     with np.errstate(all="ignore"):
@@ -854,7 +949,7 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             state.zdot = None
         K = state.x.size
         collide = p.radius > 0 and K > 1
-        static = not surf.moving and not impulse
+        static = cache is not None and not surf.moving and not impulse
         if static:
             cache.surface(surf.Z0)
         if collide:
@@ -862,7 +957,8 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             # of that, ~2·a·chunk in velocity a collision, drives the chatter of queued
             # disks: at h_max the sized scenario A means moved by ~20 %); a stretch in which
             # no two disks can reach each other (_free_time) is one chunk
-            cache.quiet = None
+            if cache is not None:
+                cache.quiet = None
             hc = h / max(1, int(np.ceil(h / (_COLLIDE_CHUNK * p.h_max) - 1e-9)))
             smax = None if surf.moving else _steepest_slope(model, surf)
             t, end = t0, t0 + h
@@ -875,7 +971,10 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
                 if last:
                     break
                 t = tb
-        elif static:
+        elif static and (p.paper or not (p.coulomb or cache.nonflat.any())):
+            # objects at rest are left out only where every pass treats each object on its
+            # own: the 3-D model's Runge-Kutta pass (Coulomb friction, warped cells) chooses
+            # its method by the number of objects it steps (_rough: up to _SCALAR one by one)
             key = (cache.zkey, h)
             skip = cache.quiet if cache.quiet_key == key else None
             before = _rest_before(state, skip)
@@ -883,8 +982,9 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             cache.quiet = _rest_after(state, skip, before)
             cache.quiet_key = key
         else:
-            cache.quiet = None
-            _run(model, state, surf, t0, h, max_events)
+            if cache is not None:
+                cache.quiet = None
+            _run(model, state, surf, t0, h, max_events, cache if static else None)
     return state
 
 
@@ -959,7 +1059,7 @@ def _run(model, state, surf, t0, h, max_events, cache=None, skip=None):
     act = state.active if skip is None else state.active & ~skip
     rem = np.where(act, h, 0.0)
     el = np.zeros_like(rem)
-    if cache is not None and cache.closed_form:
+    if cache is not None and cache.closed_form and not (model.params.paper and state.x.size <= _ONE_BY_ONE):
         _level_pass(model, state, cache, act, h, el, rem)
     for it in range(max_events):
         live = np.flatnonzero(rem > 0.0)
@@ -980,7 +1080,7 @@ def _run(model, state, surf, t0, h, max_events, cache=None, skip=None):
             live = live[~fly]
             if live.size == 0:
                 continue
-        _slide(model, state, surf, live, t0, el, rem)
+        _slide(model, state, surf, live, t0, el, rem, cache)
     raise SimulationError(
         f"more than {max_events} events in one step of {h} s at t = {t0} (crossings and "
         f"walls {state.events}, impacts {state.impacts}, flights {state.flights}, collisions "
@@ -1036,10 +1136,16 @@ def _level_pass(model, s, cache, act, h, el, rem):
     rem[q] -= h
 
 
-def _slide(model, s, surf, live, t0, el, rem):
+def _slide(model, s, surf, live, t0, el, rem, cache=None):
     """Advance sliding objects to their next event: closed form on flat static cells with
-    viscous friction, otherwise capped Runge-Kutta (physical) or frozen accelerations (paper)."""
+    viscous friction, otherwise capped Runge-Kutta (physical) or frozen accelerations (paper).
+
+    With a ``cache`` of the held surface, the paper model with viscous friction takes
+    :func:`_paper_pass` (the same arithmetic)."""
     p = model.params
+    if cache is not None and p.paper and cache.closed_form:
+        _paper_pass(model, s, surf, live, t0, el, rem, cache)
+        return
     x, y = s.x[live], s.y[live]
     vx, vy = s.vx[live], s.vy[live]
     i, j = s.ci[live], s.cj[live]
@@ -1091,6 +1197,247 @@ def _slide(model, s, surf, live, t0, el, rem):
         q = np.flatnonzero(rough)
         _rough(model, s, surf, P.take(q), live[q], x[q], y[q], vx[q], vy[q], i[q], j[q],
                None if hold is None else hold[q], t[q], el, rem, t0)
+
+
+def _paper_pass(model, s, surf, live, t0, el, rem, cache):
+    """:func:`_slide`'s paper-model pass on a held surface with viscous friction, with the
+    per-cell table of the cache and both axes at once: the gradient, the resting contacts,
+    the closed form at the end of the pass and at a turn, computed once each. Objects that
+    leave their cell in the pass go on to :func:`_closed` (which finds the crossing)."""
+    p = model.params
+    c = p.c
+    n = live.size
+    K = s.x.size
+    if n <= _ONE_BY_ONE:
+        keep = _paper_scalar(model, s, surf, cache, live, t0, el, rem)
+        if not keep:
+            return
+        live = np.array(keep, dtype=np.intp)
+        n = live.size
+    call = cache.cells(s)
+    if n == K:
+        cl, q2 = call, None
+        P0, V0 = s.P.copy(), s.V.copy()
+        LO, HI = cache.lo, cache.hi
+    else:
+        cl = call[live]
+        q2 = np.concatenate((live, live + K))
+        P0, V0 = s.P[q2], s.V[q2]
+        LO, HI = cache.lo[q2], cache.hi[q2]
+    c2 = np.concatenate((cl, cl + cache.ncell))
+    wl = cache.wl.get(n)
+    if wl is None:
+        wl = cache.wl[n] = np.concatenate((np.full(n, cache.W), np.full(n, cache.L)))
+    uv = (P0 - cache.org[c2]) / wl                      # [u; v]
+    vu = np.concatenate((uv[n:], uv[:n]))              # [v; u]
+    G = (cache.ac[c2] * (1 - vu) + cache.bd[c2] * vu) / wl   # [gx; gy] (patch_gradient)
+    GG = G * G
+    den = 1.0 + GG[:n] + GG[n:]
+    A = -p.g * G / np.concatenate((den, den))
+    # resting contacts (:func:`_rest`) of the objects on a cell line
+    rl = model.rest_length
+    on = (np.abs(P0 - LO) <= rl) | (np.abs(P0 - HI) <= rl)
+    if np.count_nonzero(on):
+        k = np.flatnonzero(on[:n] | on[n:])
+        x, y, vx, vy = P0[k], P0[k + n], V0[k], V0[k + n]
+        ax, ay = A[k], A[k + n]
+        hold = _rest(model, surf, x, y, s.ci[live[k]], s.cj[live[k]], vx, vy, ax, ay,
+                     t0 + el[live[k]])
+        P0[k], P0[k + n], V0[k], V0[k + n] = x, y, vx, vy
+        if np.count_nonzero(hold):
+            A[k] = np.where(hold & 1, 0.0, ax)
+            A[k + n] = np.where(hold & 2, 0.0, ay)
+    capped = cache.nonflat[cl]
+    tau = rem[live]
+    if np.count_nonzero(capped):
+        tau = np.where(capped, np.minimum(tau, p.h_max), tau)
+    TAU = np.concatenate((tau, tau))
+    # _crossing's tests, with the closed form at the end of the pass kept for the step
+    E, Gc = _EG(c, TAU)
+    Pe = P0 + V0 * E + A * Gc
+    Ve = V0 * (1.0 - c * E) + A * E
+    out = (Pe < LO) | (Pe > HI)
+    ts = _turn_time(V0, A, c)
+    turn = ts < TAU
+    if np.count_nonzero(turn):
+        tsc = np.where(turn, ts, TAU)
+        Ps = np.where(turn, _advance(P0, V0, A, c, tsc)[0], Pe)
+        out |= (Ps < LO) | (Ps > HI)
+    leave = out[:n] | out[n:]
+    if np.count_nonzero(leave):
+        stay = ~leave
+        q = np.flatnonzero(leave)
+        _closed(model, s, surf, live[q], P0[q], P0[q + n], V0[q], V0[q + n], s.ci[live[q]],
+                s.cj[live[q]], A[q], A[q + n], capped[q], t0, el, rem)
+        if not np.count_nonzero(stay):
+            return
+        st2 = np.concatenate((stay, stay))
+        ls = live[stay]
+        q2 = np.concatenate((ls, ls + K))
+        Pe, Ve, LO, HI = Pe[st2], Ve[st2], LO[st2], HI[st2]
+        tau, capped = tau[stay], capped[stay]
+    else:
+        ls = live
+    Pn = np.minimum(np.maximum(Pe, LO), HI)  # keep inside the cell against round-off
+    if q2 is None:
+        s.P[:] = Pn
+        s.V[:] = Ve
+    else:
+        s.P[q2] = Pn
+        s.V[q2] = Ve
+    el[ls] += tau
+    rem[ls] -= tau
+    rem[ls[~capped]] = 0.0
+
+
+#: up to this many objects a pass of the paper model runs object by object (_paper1): a numpy
+#: operation costs 1-2 µs whatever its size, Python float arithmetic ~50 ns
+_ONE_BY_ONE = 32
+
+
+def _turn1(v0: float, a: float, c: float) -> float:
+    """:func:`_turn_time` of one velocity component."""
+    if not v0 * a < 0:
+        return math.inf
+    t = -v0 / a if c == 0.0 else float(np.log1p(-c * v0 / a)) / c
+    return t if (math.isfinite(t) and t > 0) else math.inf
+
+
+def _crossing1(cache, p0, v0, a, c, lo, hi, tau):
+    """:func:`_crossing` of one axis of one object: (time, side), None where it needs the
+    vectorised one."""
+    ts = _turn1(v0, a, c)
+    turn = ts < tau
+    tsc = ts if turn else tau
+    pe = p0 + v0 * _eg(cache, c, tau)[0] + a * _eg(cache, c, tau)[1]
+    if turn:
+        E, G = _eg(cache, c, tsc)
+        ps = p0 + v0 * E + a * G
+    else:
+        ps = pe
+    if ps < lo or ps > hi:
+        sd = 1 if ps > hi else -1
+        r = _root1(p0, v0, a, c, hi if sd > 0 else lo, 0.0, tsc)
+    elif turn and (pe < lo or pe > hi):
+        sd = 1 if pe > hi else -1
+        r = _root1(p0, v0, a, c, hi if sd > 0 else lo, tsc, tau)
+    else:
+        return math.inf, 0
+    return (None, 0) if r is None else (r, sd)
+
+
+def _eg(cache, c: float, t: float):
+    """:func:`_eg1`, remembered per time (most passes use the whole step)."""
+    r = cache.eg.get(t)
+    if r is None:
+        if len(cache.eg) > 64:
+            cache.eg.clear()
+        r = cache.eg[t] = _eg1(c, t)
+    return r
+
+
+def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
+    """The paper-model pass of :func:`_paper_pass` object by object on Python floats: the
+    same operations in the same order, numpy's choice where two operands tie (np.maximum and
+    np.minimum take the second), numpy's transcendental functions. Returns the objects it
+    leaves to the vectorised pass (a value that is not finite), unchanged."""
+    p = model.params
+    g, c, h_max, rl = p.g, p.c, p.h_max, model.rest_length
+    K = s.x.size
+    W, L, m, nc = cache.W, cache.L, cache.m, cache.ncell
+    ac, bd, nonflat, bnd_l, pad = cache.ac_l, cache.bd_l, cache.nonflat_l, cache.bnd_l, cache.pad_l
+    Pl, Vl = s.P.tolist(), s.V.tolist()
+    cil, cjl = s.ci.tolist(), s.cj.tolist()
+    reml, ell = rem.tolist(), el.tolist()
+    left = []
+    for k in live.tolist():
+        x, y, vx, vy = Pl[k], Pl[k + K], Vl[k], Vl[k + K]
+        if not math.isfinite(x + y + vx + vy):
+            left.append(k)
+            continue
+        i, j = cil[k], cjl[k]
+        cc = i * m + j
+        u = (x - i * W) / W
+        v = (y - j * L) / L
+        gx = (ac[cc] * (1 - v) + bd[cc] * v) / W
+        gy = (ac[cc + nc] * (1 - u) + bd[cc + nc] * u) / L
+        den = 1.0 + gx * gx + gy * gy
+        ax = -g * gx / den
+        ay = -g * gy / den
+        lo_x, hi_x, lo_y, hi_y = bnd_l[cc]
+        if abs(x - lo_x) <= rl or abs(x - hi_x) <= rl or abs(y - lo_y) <= rl or abs(y - hi_y) <= rl:
+            # _rest: held against a wall, or in a crease whose other side pushes back
+            hold = 0
+            for axis in (0, 1):
+                for side in (-1, 1):
+                    if axis == 0:
+                        pos, vel, acc, bnd = x, vx, ax, (hi_x if side > 0 else lo_x)
+                    else:
+                        pos, vel, acc, bnd = y, vy, ay, (hi_y if side > 0 else lo_y)
+                    if not (abs(pos - bnd) <= rl and acc * side > 0 and vel * vel <= 2.0 * abs(acc) * rl):
+                        continue
+                    ni, nj = (i + side, j) if axis == 0 else (i, j + side)
+                    if not pad[ni + 1][nj + 1]:
+                        held = not _open(model, i, j, axis, side, x, y)
+                    elif axis == 0:
+                        cn = ni * m + nj
+                        vn = (y - nj * L) / L
+                        held = (ac[cn] * (1 - vn) + bd[cn] * vn) / W * side > 0
+                    else:
+                        cn = ni * m + nj
+                        un = (x - ni * W) / W
+                        held = (ac[cn + nc] * (1 - un) + bd[cn + nc] * un) / L * side > 0
+                    if held:
+                        if axis == 0:
+                            x, vx = bnd, 0.0
+                        else:
+                            y, vy = bnd, 0.0
+                        hold |= 1 << axis
+            if hold & 1:
+                ax = 0.0
+            if hold & 2:
+                ay = 0.0
+        capped = nonflat[cc]
+        tau = reml[k]
+        if capped:
+            tau = tau if tau < h_max else h_max
+        tx, sx = _crossing1(cache, x, vx, ax, c, lo_x, hi_x, tau)
+        ty, sy = _crossing1(cache, y, vy, ay, c, lo_y, hi_y, tau)
+        if tx is None or ty is None:
+            left.append(k)
+            continue
+        te = tx if tx < ty else ty   # np.minimum: a tie takes the second
+        te = te if te < tau else tau
+        E, G = _eg(cache, c, te)
+        xn, vxn = x + vx * E + ax * G, vx * (1.0 - c * E) + ax * E
+        yn, vyn = y + vy * E + ay * G, vy * (1.0 - c * E) + ay * E
+        if not math.isfinite(xn + yn + vxn + vyn):
+            left.append(k)
+            continue
+        xn = xn if xn > lo_x else lo_x   # np.maximum, then np.minimum: a tie takes the bound
+        xn = xn if xn < hi_x else hi_x
+        yn = yn if yn > lo_y else lo_y
+        yn = yn if yn < hi_y else hi_y
+        Pl[k], Pl[k + K], Vl[k], Vl[k + K] = xn, yn, vxn, vyn
+        e = ell[k] + te
+        ell[k] = e
+        ev_x = tx <= te and tx <= ty
+        ev_y = ty <= te and not ev_x
+        reml[k] = 0.0 if not (ev_x or ev_y) and not capped else reml[k] - te
+        if ev_x or ev_y:
+            # the event functions work on the state's arrays: hand this object over and back
+            s.P[k], s.P[k + K], s.V[k], s.V[k + K] = xn, yn, vxn, vyn
+            _on_line(model, s, surf, k, 0 if ev_x else 1, sx if ev_x else sy, t0 + e)
+            Pl[k], Pl[k + K], Vl[k], Vl[k + K] = (float(s.P[k]), float(s.P[k + K]),
+                                                  float(s.V[k]), float(s.V[k + K]))
+            cil[k], cjl[k] = int(s.ci[k]), int(s.cj[k])
+            if not s.active[k]:
+                reml[k] = 0.0
+    s.P[:] = Pl
+    s.V[:] = Vl
+    rem[:] = reml
+    el[:] = ell
+    return left
 
 
 def _closed(model, s, surf, live, x, y, vx, vy, i, j, ax, ay, capped, t0, el, rem):
