@@ -79,8 +79,10 @@ class BlockRuntime:
         return None
 
     def step(self, t: float, h: float):
-        # inputs were checked when they were set (fmi2SetReal refuses a non-finite value or
-        # one beyond the block's input_limit): each value once, not again at every step
+        try:
+            self.block.check_inputs(self.buf)
+        except ValueError as e:
+            return str(e)
         self.block.step(self.buf, t, h)
         out = self.buf[self._out_view]
         if not np.isfinite(out).all():
