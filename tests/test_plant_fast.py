@@ -104,7 +104,7 @@ def _run(model, init, h, Zs, spec):
         out, Zp = [], None
         for k, Z in enumerate(Zs):
             try:
-                P.step(model, s, Z, k * h, h, Zp if k else None, max_events=20000, cache=cache)
+                P.step(model, s, Z, k * h, h, Zp if k else None, budget=P.StepBudget(passes=20000), cache=cache)
             except P.SimulationError as e:
                 out.append(("error", str(e)))
                 break

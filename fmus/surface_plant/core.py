@@ -9,14 +9,15 @@ paper's horizontal model. One event loop calls a small function per effect.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..common.geometry import GeometryError, Grid, patch_gradient, patch_height
 
-__all__ = ["SimulationError", "PlantParams", "Exit", "PlantModel", "PlantState", "StepCache",
-           "initial_state", "step", "heights",
+__all__ = ["SimulationError", "StepBudgetError", "StepBudget", "DEFAULT_BUDGET", "PlantParams", "Exit",
+           "PlantModel", "PlantState", "StepCache", "initial_state", "step", "heights",
            "accelerations", "surface_height", "energy", "MODELS", "CREASES"]
 
 _SIDES = {"W": (0, -1), "E": (0, +1), "S": (1, -1), "N": (1, +1)}
@@ -29,6 +30,62 @@ CREASES = ("smooth", "inelastic")
 
 class SimulationError(RuntimeError):
     """A step the plant cannot simulate (more events than its limit); the message names why."""
+
+
+class StepBudgetError(SimulationError):
+    """A step that would cost more than its :class:`StepBudget`; names the object and its speed."""
+
+
+# --- the cost of one step ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class StepBudget:
+    """What one call of :func:`step` may cost before it gives up with :class:`StepBudgetError`.
+
+    The event loop takes one pass per event of the busiest object, so a step's cost grows with
+    the cell lines an object crosses: ``|vx| + |vy|`` times the time left, over the smaller
+    cell side. That estimate is checked before the first pass and every 64 passes (the speed
+    may grow within a step), and refused above ``crossings``. ``passes`` caps the passes
+    outright (Zeno-like chatter at one line) and ``seconds`` the wall time of the step, a
+    last resort against anything the other two miss (the only machine-dependent one).
+    """
+
+    crossings: float = 1000.0
+    passes: int = 100000
+    seconds: float = 30.0
+
+
+DEFAULT_BUDGET = StepBudget()
+
+
+def _over_budget(model, state, live, rem, t, budget, started, passes):
+    """Raise StepBudgetError if the live objects' remaining motion exceeds the budget."""
+    speed = np.abs(state.vx[live]) + np.abs(state.vy[live])
+    lines = speed * rem[live] / min(model.grid.W, model.grid.L)
+    q = int(np.argmax(lines))
+    k = int(live[q])
+    over = not lines[q] <= budget.crossings  # NaN too
+    if not over and passes < budget.passes and time.monotonic() - started <= budget.seconds:
+        return
+    what = (f"obj[{k + 1}] at ({state.x[k]:.6g}, {state.y[k]:.6g}) moves at speed "
+            f"({state.vx[k]:.3g}, {state.vy[k]:.3g}) (length unit per s)")
+    if over:
+        raise StepBudgetError(
+            f"{what}: it would cross about {lines[q]:.3g} cell lines in the {rem[k]:.6g} s left "
+            f"of the step at t = {t!r}, more than the step budget of {budget.crossings:g}")
+    raise StepBudgetError(
+        f"{what}: the step at t = {t!r} has taken {passes} event passes and "
+        f"{time.monotonic() - started:.3g} s, past the step budget of {budget.passes} passes "
+        f"or {budget.seconds:g} s (crossings and walls {state.events}, impacts "
+        f"{state.impacts}, flights {state.flights}, collisions {state.collisions} so far)")
+
+
+def _budget_first(model, state, live, h, t, budget, started):
+    """The budget's check before a step's first pass, of objects that all have h to go: a
+    bound on the largest speed settles it in two operations; near the budget the exact one."""
+    V = state.V
+    if 2.0 * float(np.abs(V).max()) * h <= budget.crossings * min(model.grid.W, model.grid.L):
+        return
+    _over_budget(model, state, live, np.full(state.x.size, h), t, budget, started, 0)
 
 
 @dataclass(frozen=True)
@@ -912,15 +969,17 @@ class StepCache:
 
 
 def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: float,
-         Z0: np.ndarray | None = None, max_events: int = 100000,
+         Z0: np.ndarray | None = None, budget: StepBudget = DEFAULT_BUDGET,
          cache: StepCache | None = None) -> PlantState:
     """Advance all objects from t0 to t0 + h; ``Z`` are the node heights at t0 + h.
 
     With ``Z0`` (the heights at t0) and ``moving_surface`` the heights move linearly from Z0
     to Z over the step (physical model); otherwise ``Z`` is held over the whole step. Modifies
     ``state`` in place and returns it. Heights have shape (n+1, m+1); values of nodes that do
-    not exist are never read. ``cache`` (a :class:`StepCache` of this model, passed at every
-    step) saves work from step to step; the results are the same without it.
+    not exist are never read. A step that would cost more than ``budget`` raises
+    :class:`StepBudgetError` (the state is then partly advanced). ``cache`` (a
+    :class:`StepCache` of this model, passed at every step) saves work from step to step; the
+    results are the same without it.
     """
     if not h > 0:
         raise ValueError(f"step size must be > 0, got {h!r}")
@@ -934,7 +993,7 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
         cache.clean = None
     held = Z0 is None or not p.moving_surface or p.paper
     if cache is not None and held and cache.closed_form and (p.radius == 0.0 or state.x.size == 1) \
-            and _level_step(model, state, np.asarray(Z, float), h, cache):
+            and _level_step(model, state, np.asarray(Z, float), h, t0, budget, cache):
         return state
     with np.errstate(all="ignore"):
         impulse = False
@@ -962,11 +1021,12 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             hc = h / max(1, int(np.ceil(h / (_COLLIDE_CHUNK * p.h_max) - 1e-9)))
             smax = None if surf.moving else _steepest_slope(model, surf)
             t, end = t0, t0 + h
+            started = time.monotonic()
             while True:
                 tau = max(_free_time(model, state, smax, end - t), hc)
                 last = tau >= end - t - 1e-9 * hc
                 tb = end if last else t + tau
-                _run(model, state, surf, t, tb - t, max_events, cache if static else None)
+                _run(model, state, surf, t, tb - t, budget, started, cache if static else None)
                 _collide(model, state, surf, tb, tb - t)
                 if last:
                     break
@@ -978,17 +1038,17 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             key = (cache.zkey, h)
             skip = cache.quiet if cache.quiet_key == key else None
             before = _rest_before(state, skip)
-            _run(model, state, surf, t0, h, max_events, cache, skip)
+            _run(model, state, surf, t0, h, budget, time.monotonic(), cache, skip)
             cache.quiet = _rest_after(state, skip, before)
             cache.quiet_key = key
         else:
             if cache is not None:
                 cache.quiet = None
-            _run(model, state, surf, t0, h, max_events, cache if static else None)
+            _run(model, state, surf, t0, h, budget, time.monotonic(), cache if static else None)
     return state
 
 
-def _level_step(model, s, Z, h, cache) -> bool:
+def _level_step(model, s, Z, h, t0, budget, cache) -> bool:
     """The whole step when every object slides on a level cell of held heights Z and stays
     inside it, viscous friction only: :func:`_level_pass` for all of them at once (objects at
     rest included: a zero velocity stays a zero there). False, with nothing changed, when that
@@ -997,6 +1057,7 @@ def _level_step(model, s, Z, h, cache) -> bool:
     K = s.x.size
     if np.count_nonzero(s.active) != K or np.count_nonzero(s.fly) or not cache.level_cells(s):
         return False
+    _budget_first(model, s, np.arange(K), h, t0, budget, time.monotonic())
     E, k = cache.decay_of(model.params.c, h)
     P, V = s.P, s.V
     Pn = V * E
@@ -1051,7 +1112,7 @@ def _rest_after(s, skip, before):
     return quiet
 
 
-def _run(model, state, surf, t0, h, max_events, cache=None, skip=None):
+def _run(model, state, surf, t0, h, budget, started, cache=None, skip=None):
     """The event loop: each pass advances every live object to its next event or cap.
 
     With a ``cache`` (a held surface) objects on level cells take their step in closed form
@@ -1059,12 +1120,18 @@ def _run(model, state, surf, t0, h, max_events, cache=None, skip=None):
     act = state.active if skip is None else state.active & ~skip
     rem = np.where(act, h, 0.0)
     el = np.zeros_like(rem)
+    live0 = np.flatnonzero(rem > 0.0)
+    if live0.size:
+        # the budget's first check, on every object to step (as before the first pass)
+        _budget_first(model, state, live0, h, t0, budget, started)
     if cache is not None and cache.closed_form and not (model.params.paper and state.x.size <= _ONE_BY_ONE):
         _level_pass(model, state, cache, act, h, el, rem)
-    for it in range(max_events):
+    for it in range(budget.passes + 1):
         live = np.flatnonzero(rem > 0.0)
         if live.size == 0:
             return
+        if it % 64 == 0 and it:
+            _over_budget(model, state, live, rem, t0, budget, started, it)
         if it % 64 == 63:
             # a diverged object (overflowing inputs) stops here; its outputs are not finite
             v = np.abs(state.vx[live]) + np.abs(state.vy[live]) + np.abs(state.vz[live])
@@ -1081,10 +1148,9 @@ def _run(model, state, surf, t0, h, max_events, cache=None, skip=None):
             if live.size == 0:
                 continue
         _slide(model, state, surf, live, t0, el, rem, cache)
-    raise SimulationError(
-        f"more than {max_events} events in one step of {h} s at t = {t0} (crossings and "
-        f"walls {state.events}, impacts {state.impacts}, flights {state.flights}, collisions "
-        f"{state.collisions} so far); plant.surface = 'held' or more run.plant_substeps may help")
+    live = np.flatnonzero(rem > 0.0)
+    if live.size:
+        _over_budget(model, state, live, rem, t0, budget, started, budget.passes)
 
 
 def _level_pass(model, s, cache, act, h, el, rem):
