@@ -125,8 +125,9 @@ class PlantBlock(Block):
     def _bind(self, buf: np.ndarray) -> None:
         """Keep the objects' positions and velocities in ``buf``'s outputs (a host's buffer
         may be another than the one initialised, e.g. after a copy or a restored state)."""
-        self.state.bind(buf[self._P], buf[self._V])
-        self._bound = (buf, self.state, self.state.P, self.state.V)
+        s = self.state
+        s.bind(buf[self._P], buf[self._V])
+        self._bound = (buf, s, s.x, s.y, s.vx, s.vy)
 
     def initial_dependencies(self) -> dict[int, list[int] | None]:
         # object k's initial state comes from its own start values and the scalar parameters;
@@ -155,7 +156,9 @@ class PlantBlock(Block):
 
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
         b, st = self._bound, self.state
-        if b[0] is not buf or b[1] is not st or b[2] is not st.P or b[3] is not st.V:
+        # a state restored by assigning new arrays (or a new state) is bound again
+        if b[0] is not buf or b[1] is not st or b[2] is not st.x or b[3] is not st.y \
+                or b[4] is not st.vx or b[5] is not st.vy:
             self._bind(buf)
         # the heights given are those at t + h (the actuators stepped first); with a moving
         # surface the plant interpolates from the heights it had at t

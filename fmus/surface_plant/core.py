@@ -992,6 +992,10 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
     else:
         cache.clean = None
     held = Z0 is None or not p.moving_surface or p.paper
+    if cache is not None and not np.count_nonzero(state.active):
+        # every object delivered: only the surface's rate is still state
+        state.zdot = None if held else (np.asarray(Z, float) - Z0) / h
+        return state
     if cache is not None and held and cache.closed_form and (p.radius == 0.0 or state.x.size == 1) \
             and _level_step(model, state, np.asarray(Z, float), h, t0, budget, cache):
         return state
