@@ -121,8 +121,9 @@ class Grid:
 
     def locate(self, x, y) -> tuple[np.ndarray, np.ndarray]:
         """0-based cell indices (I-1, J-1) of floor points, clipped to the grid."""
-        ci = np.clip(np.floor(np.asarray(x, float) / self.W).astype(np.intp), 0, self.n - 1)
-        cj = np.clip(np.floor(np.asarray(y, float) / self.L).astype(np.intp), 0, self.m - 1)
+        # np.minimum/np.maximum: np.clip on integers checks its bounds' dtype at every call
+        ci = np.minimum(np.maximum(np.floor(np.asarray(x, float) / self.W).astype(np.intp), 0), self.n - 1)
+        cj = np.minimum(np.maximum(np.floor(np.asarray(y, float) / self.L).astype(np.intp), 0), self.m - 1)
         return ci, cj
 
     def locate_present(self, x, y) -> tuple[np.ndarray, np.ndarray]:
@@ -138,8 +139,8 @@ class Grid:
         bad = ~self.mask[ci, cj]
         if bad.any():
             # candidates: the cells whose closure holds the point (floor and ceil - 1 indices)
-            ci2 = np.clip(np.ceil(x / self.W).astype(np.intp) - 1, 0, self.n - 1)
-            cj2 = np.clip(np.ceil(y / self.L).astype(np.intp) - 1, 0, self.m - 1)
+            ci2 = np.minimum(np.maximum(np.ceil(x / self.W).astype(np.intp) - 1, 0), self.n - 1)
+            cj2 = np.minimum(np.maximum(np.ceil(y / self.L).astype(np.intp) - 1, 0), self.m - 1)
             for a, b in ((ci2, cj), (ci, cj2), (ci2, cj2)):
                 fix = bad & self.mask[a, b]
                 ci = np.where(fix, a, ci)

@@ -1233,6 +1233,8 @@ def _slide(model, s, surf, live, t0, el, rem, cache=None):
         capped = nonflat | p.coulomb
         _closed(model, s, surf, live, x, y, vx, vy, i, j, ax, ay, capped, t0, el, rem)
         return
+    if live.size <= _SCALAR and not SPEC_ONLY and _slide_few(model, s, surf, live, t0, el, rem):
+        return
     P = _Patch(model, surf, i, j)
     ax, ay, geff = _accel(model, P, x, y, vx, vy, t, None)
     # the surface curves or accelerates away faster than gravity: a normal force below
@@ -1267,6 +1269,122 @@ def _slide(model, s, surf, live, t0, el, rem, cache=None):
         q = np.flatnonzero(rough)
         _rough(model, s, surf, P.take(q), live[q], x[q], y[q], vx[q], vy[q], i[q], j[q],
                None if hold is None else hold[q], t[q], el, rem, t0)
+
+
+def _slide_few(model, s, surf, live, t0, el, rem) -> bool:
+    """:func:`_slide`'s 3-D pass for up to _SCALAR objects that all lift off or take the
+    Runge-Kutta path (:func:`_rough1`, which reads the state itself): the gradient, normal
+    force, Coulomb friction, resting contacts and the path's choice on Python floats, the same
+    operations as :func:`_accel`, :func:`_coulomb_3d` and :func:`_rest`. False, with nothing
+    changed, when an object would take the closed form (or a value is not finite): the
+    vectorised pass then runs."""
+    p, g = model.params, model.grid
+    W, L = g.W, g.L
+    Z, R = surf.Z0, surf.Zd if surf.moving else None
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    rl = model.rest_length
+    plan = []
+    for k in live.tolist():
+        x, y, vx, vy = float(s.x[k]), float(s.y[k]), float(s.vx[k]), float(s.vy[k])
+        t = t0 + float(el[k])
+        if not math.isfinite(x + y + vx + vy + t):
+            return False
+        i, j = int(s.ci[k]), int(s.cj[k])
+        zs = [float(Z[i, j]), float(Z[i + 1, j]), float(Z[i + 1, j + 1]), float(Z[i, j + 1])]
+        rs = None if R is None else [float(R[i, j]), float(R[i + 1, j]), float(R[i + 1, j + 1]),
+                                     float(R[i, j + 1])]
+        d = t - surf.t0
+        z1, z2, z3, z4 = zs if rs is None else [zc + rc * d for zc, rc in zip(zs, rs)]
+        # _accel (hold None)
+        u = (x - i * W) / W
+        v = (y - j * L) / L
+        w = z1 - z2 + z3 - z4
+        gx = ((z2 - z1) + w * v) / W
+        gy = ((z4 - z1) + w * u) / L
+        geff = p.g + (2.0 / (W * L)) * w * vx * vy
+        if rs is not None:
+            r1, r2, r3, r4 = rs
+            wr = r1 - r2 + r3 - r4
+            geff = geff + 2.0 * (((r2 - r1) + wr * v) / W * vx + ((r4 - r1) + wr * u) / L * vy)
+        den = 1.0 + gx * gx + gy * gy
+        q = geff / den
+        ax, ay = -q * gx, -q * gy
+        if p.coulomb:
+            # _coulomb_3d
+            vz = gx * vx + gy * vy
+            sp = math.sqrt(vx * vx + vy * vy + vz * vz)
+            moving = sp > 0
+            N = geff / math.sqrt(den)
+            f = p.mu_k * N / sp if moving else 0.0
+            slope = math.sqrt(gx * gx + gy * gy)
+            stuck = not moving and slope <= p.mu_s
+            fs = p.mu_k * geff / den / (slope if slope > 0 else 1.0) if (not moving and not stuck) else 0.0
+            if stuck:
+                ax = ay = 0.0
+            else:
+                ax, ay = ax - f * vx + fs * gx, ay - f * vy + fs * gy
+        lift = geff < -1e-6 * p.g
+        rough = abs(w) > model.flat_tol or p.coulomb
+        if R is not None:
+            rough = rough or bool(surf.cell_moving[i, j])
+        if not (lift or rough):
+            return False  # the closed form: the vectorised pass
+        if not math.isfinite(ax + ay + geff):
+            return False
+        hold = 0
+        lx, hx, ly, hy = float(lo_x[i, j]), float(hi_x[i, j]), float(lo_y[i, j]), float(hi_y[i, j])
+        if abs(x - lx) <= rl or abs(x - hx) <= rl or abs(y - ly) <= rl or abs(y - hy) <= rl:
+            # _rest on this object's copies (the Runge-Kutta pass reads the state itself)
+            for axis in (0, 1):
+                for side in (-1, 1):
+                    if axis == 0:
+                        pos, vel, acc, bnd = x, vx, ax, (hx if side > 0 else lx)
+                    else:
+                        pos, vel, acc, bnd = y, vy, ay, (hy if side > 0 else ly)
+                    if not (abs(pos - bnd) <= rl and acc * side > 0 and vel * vel <= 2.0 * abs(acc) * rl):
+                        continue
+                    ni, nj = (i + side, j) if axis == 0 else (i, j + side)
+                    if not model.pad[ni + 1, nj + 1]:
+                        held = not _open(model, i, j, axis, side, x, y)
+                    else:
+                        gn = _grad1_patch(model, surf, x, y, ni, nj, t)
+                        held = gn[axis] * side > 0
+                    if held:
+                        if axis == 0:
+                            x, vx = bnd, 0.0
+                        else:
+                            y, vy = bnd, 0.0
+                        hold |= 1 << axis
+        plan.append((k, lift, hold, t, i, j, zs, rs))
+    for k, lift, hold, t, i, j, zs, rs in plan:
+        if lift:
+            _launch(model, s, surf, k, t)
+    for k, lift, hold, t, i, j, zs, rs in plan:
+        if not lift:
+            P = object.__new__(_Patch)
+            P.W, P.L, P.t0 = W, L, surf.t0
+            P.x0, P.y0 = [i * W], [j * L]
+            P.z = tuple([z] for z in zs)
+            P.r = None if rs is None else tuple([r] for r in rs)
+            _rough1(model, s, surf, P, 0, k, hold, t, el, rem, t0)
+    return True
+
+
+def _grad1_patch(model, surf, x, y, i, j, t):
+    """:func:`_grad` of one point on Python floats: patch_gradient of cell (i, j)'s corners at
+    time t (the same operations; :func:`_grad1` groups them otherwise)."""
+    g = model.grid
+    Z = surf.Z0
+    z = [float(Z[i, j]), float(Z[i + 1, j]), float(Z[i + 1, j + 1]), float(Z[i, j + 1])]
+    if surf.moving:
+        R, d = surf.Zd, t - surf.t0
+        z = [z[0] + float(R[i, j]) * d, z[1] + float(R[i + 1, j]) * d,
+             z[2] + float(R[i + 1, j + 1]) * d, z[3] + float(R[i, j + 1]) * d]
+    z1, z2, z3, z4 = z
+    u = (x - i * g.W) / g.W
+    v = (y - j * g.L) / g.L
+    return (((z2 - z1) * (1 - v) + (z3 - z4) * v) / g.W,
+            ((z4 - z1) * (1 - u) + (z3 - z2) * u) / g.L)
 
 
 def _paper_pass(model, s, surf, live, t0, el, rem, cache):
