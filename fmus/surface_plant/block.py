@@ -103,10 +103,9 @@ class PlantBlock(Block):
         self._zs = self.group("z")
         self._out = {k: self.group("out_" + k) for k in
                      ("x", "y", "vx", "vy", "z", "delivered", "t_delivered")}
-        # the outputs x, y (and vx, vy) are adjacent: the state's packed P = [x; y] and
-        # V = [vx; vy] are views of the buffer, so the core writes the outputs itself
-        self._P = slice(self._out["x"].start, self._out["y"].stop)
-        self._V = slice(self._out["vx"].start, self._out["vy"].stop)
+        # the outputs x, y, vx, vy are adjacent: the state's packed [x; y; vx; vy] is a view of
+        # the buffer, so the core writes these outputs itself
+        self._PV = slice(self._out["x"].start, self._out["vy"].stop)
         self._np = self.group("np")
         self._imax = self.index("max_nonplanarity")
         self._iimp = self.index("impacts")
@@ -119,6 +118,7 @@ class PlantBlock(Block):
         self._first = True
         self._zkey = None   # the heights the non-planarity outputs were written for
         self._nact = -1     # the number of objects not delivered when those outputs were
+        self._zin = None    # (input bytes, array) the held heights Z were set from
         self._bind(buf)
         self._write(buf)
 
@@ -126,7 +126,7 @@ class PlantBlock(Block):
         """Keep the objects' positions and velocities in ``buf``'s outputs (a host's buffer
         may be another than the one initialised, e.g. after a copy or a restored state)."""
         s = self.state
-        s.bind(buf[self._P], buf[self._V])
+        s.bind(buf[self._PV])
         self._bound = (buf, s, s.x, s.y, s.vx, s.vy)
 
     def initial_dependencies(self) -> dict[int, list[int] | None]:
@@ -162,9 +162,15 @@ class PlantBlock(Block):
             self._bind(buf)
         # the heights given are those at t + h (the actuators stepped first); with a moving
         # surface the plant interpolates from the heights it had at t
+        zin = buf[self._zs]
         if self._moving:
             self.Z0, self.Z = self.Z, self.Z0
-        self.Z[self._ia, self._ja] = buf[self._zs]
+            self.Z[self._ia, self._ja] = zin
+        else:
+            key = zin.tobytes()
+            if self._zin is None or self._zin[0] != key or self._zin[1] is not self.Z:
+                self.Z[self._ia, self._ja] = zin
+                self._zin = (key, self.Z)
         moving = self._moving and not self._first
         self._first = False
         core.step(self.model, st, self.Z, t, h, self.Z0 if moving else None, cache=self.cache)

@@ -284,25 +284,25 @@ class PlantState:
             self.z = np.zeros(self.x.shape)
         if self.vz is None:
             self.vz = np.zeros(self.x.shape)
-        # positions and velocities live in two packed arrays, P = [x; y] and V = [vx; vy]:
-        # the closed form steps both axes at once, and a block binds them to its outputs
-        self.bind(np.concatenate((self.x, self.y)).astype(float, copy=False),
-                  np.concatenate((self.vx, self.vy)).astype(float, copy=False), copy=False)
+        # positions and velocities live in one packed array PV = [x; y; vx; vy] (P = [x; y],
+        # V = [vx; vy]): the closed form steps both axes at once, and a block binds it to its
+        # outputs
+        self.bind(np.concatenate((self.x, self.y, self.vx, self.vy)).astype(float, copy=False),
+                  copy=False)
 
-    def bind(self, P: np.ndarray, V: np.ndarray, copy: bool = True) -> None:
-        """Keep positions in ``P`` = [x; y] and velocities in ``V`` = [vx; vy] (arrays of
-        2K, e.g. views of a block's output buffer), copying the current values there first."""
+    def bind(self, PV: np.ndarray, copy: bool = True) -> None:
+        """Keep positions and velocities in ``PV`` = [x; y; vx; vy] (an array of 4K, e.g. a
+        view of a block's output buffer), copying the current values there first."""
         K = self.x.shape[0]
         if copy:
-            P[:K], P[K:] = self.x, self.y
-            V[:K], V[K:] = self.vx, self.vy
-        self.P, self.V = P, V
-        self.x, self.y, self.vx, self.vy = P[:K], P[K:], V[:K], V[K:]
+            PV[:K], PV[K:2 * K], PV[2 * K:3 * K], PV[3 * K:] = self.x, self.y, self.vx, self.vy
+        self.PV, self.P, self.V = PV, PV[:2 * K], PV[2 * K:]
+        self.x, self.y, self.vx, self.vy = PV[:K], PV[K:2 * K], PV[2 * K:3 * K], PV[3 * K:]
 
     def __setstate__(self, d):
-        # pickled views come back as copies: x, y, vx, vy are views of P and V again
+        # pickled views come back as copies: x, y, vx, vy are views of PV again
         self.__dict__.update(d)
-        self.bind(self.P, self.V, copy=False)
+        self.bind(self.PV, copy=False)
 
     def copy(self) -> "PlantState":
         return PlantState(*(getattr(self, f).copy() for f in
@@ -587,8 +587,8 @@ def heights(model: PlantModel, Z: np.ndarray, state: PlantState, cache: "StepCac
         out[:] = np.where(s.fly, s.z, surface_height(model, Z, s.x, s.y, s.ci, s.cj))
         return out
     zkey = Z.tobytes()
-    if cache.clean is not None and cache.clean == (zkey, cache.ckey) and cache.lkey == cache.clean \
-            and cache.all_zero:
+    if cache.clean is not None and cache.clean == cache.lkey and cache.clean[0] == zkey \
+            and cache.clean[1] == s.ci.tobytes() + s.cj.tobytes() and cache.all_zero:
         # right after a _level_step: every object inside its cell, none at -0, none flying
         out[:] = cache.zval_c
         return out
@@ -904,8 +904,10 @@ class StepCache:
         self.ckey = None
         self.quiet = None
         self.quiet_key = None
-        self.lkey = None     # (zkey, ckey) that ``all_level`` is for
-        self.clean = None    # (zkey, ckey) after a :func:`_level_step` (see heights())
+        self.lkey = None     # (zkey, ckey, active, fly) that ``all_level`` is for
+        self.clean = None    # lkey after a :func:`_level_step` (see heights())
+        self.vkey = None     # (V after a _level_step, h, budget): its budget check holds on
+        self.work = None     # [x; y; vx; vy] of the next step
         self.hkey = None     # what the last heights() result was computed from
         self.decay = {}      # h -> (E(h), 1 - c·E(h)) of the viscous decay
 
@@ -933,14 +935,15 @@ class StepCache:
         self.zkey = key
 
     def level_cells(self, s: "PlantState") -> bool:
-        """True when every object is on a level cell of the table (and, memoised with it, the
-        zero-cell heights of the objects' cells)."""
+        """True when every object slides (active, not flying) on a level cell of the table
+        (and, memoised with it, the zero-cell heights of the objects' cells)."""
         c = self.cells(s)
-        if self.lkey != (self.zkey, self.ckey):
-            self.all_level = bool(self.level[c].all())
+        key = (self.zkey, self.ckey, s.active.tobytes(), s.fly.tobytes())
+        if self.lkey != key:
+            self.all_level = bool(self.level[c].all() and s.active.all() and not s.fly.any())
             self.all_zero = bool(self.zero[c].all())
             self.zval_c = self.zval[c]
-            self.lkey = (self.zkey, self.ckey)
+            self.lkey = key
         return self.all_level
 
     def decay_of(self, c: float, h: float):
@@ -959,13 +962,14 @@ class StepCache:
 
     def cells(self, s: "PlantState") -> np.ndarray:
         """Flat cell index i·m + j of every object; keeps their bounds [x; y] in lo, hi."""
-        c = s.ci * self.m + s.cj
-        key = c.tobytes()
+        key = s.ci.tobytes() + s.cj.tobytes()
         if key != self.ckey:
+            c = s.ci * self.m + s.cj
+            self.c = c
             self.lo = np.concatenate((self.lo_x[c], self.lo_y[c]))
             self.hi = np.concatenate((self.hi_x[c], self.hi_y[c]))
             self.ckey = key
-        return c
+        return self.c
 
 
 def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: float,
@@ -1058,25 +1062,30 @@ def _level_step(model, s, Z, h, t0, budget, cache) -> bool:
     rest included: a zero velocity stays a zero there). False, with nothing changed, when that
     is not the case; the event loop then steps them."""
     cache.surface(Z)
+    if not cache.level_cells(s):
+        return False
     K = s.x.size
-    if np.count_nonzero(s.active) != K or np.count_nonzero(s.fly) or not cache.level_cells(s):
-        return False
-    _budget_first(model, s, np.arange(K), h, t0, budget, time.monotonic())
+    PV = s.PV
+    if cache.vkey != (s.V.tobytes(), h, budget):
+        # after a level step |V| only shrank (1 - c·E(h) is in [0, 1]): its check still holds
+        _budget_first(model, s, np.arange(K), h, t0, budget, time.monotonic())
     E, k = cache.decay_of(model.params.c, h)
-    P, V = s.P, s.V
-    Pn = V * E
-    Pn += P
-    Vn = V * k
+    W = cache.work
+    if W is None or W.size != PV.size:
+        W = cache.work = np.empty(PV.size)
+    Pn, Vn = W[:2 * K], W[2 * K:]
+    np.multiply(s.V, E, out=Pn)
+    Pn += s.P
+    np.multiply(s.V, k, out=Vn)
     # outside the cell, or a -0 (whose sign the zero acceleration would decide): not here
-    if np.count_nonzero(Pn < cache.lo) or np.count_nonzero(Pn > cache.hi) \
-            or np.count_nonzero(Pn.view(np.int64) == _NEG_ZERO) \
-            or np.count_nonzero(Vn.view(np.int64) == _NEG_ZERO):
+    if np.count_nonzero((Pn < cache.lo) | (Pn > cache.hi)) \
+            or np.count_nonzero(W.view(np.int64) == _NEG_ZERO):
         return False
-    P[:] = Pn
-    V[:] = Vn
+    PV[:] = W
     s.zdot = None
     cache.quiet = None
-    cache.clean = (cache.zkey, cache.ckey)
+    cache.clean = cache.lkey
+    cache.vkey = (Vn.tobytes(), h, budget)
     return True
 
 
