@@ -576,10 +576,13 @@ def heights(model: PlantModel, Z: np.ndarray, state: PlantState, cache: "StepCac
     """The height of every object: its own while it flies, else the surface's under it
     (:func:`surface_height`), into ``out``.
 
-    With a ``cache`` whose table is that of ``Z``, objects on cells whose corners are all
-    zeros get the table's value without the patch arithmetic: there every term of the patch
-    is a zero with the corner's sign (the weights are >= +0 for a point inside its cell and
-    not at -0), so the sum is -0 when all four corners are -0 and +0 otherwise."""
+    With a ``cache`` whose table is that of ``Z`` the corners come from the table (the same
+    arithmetic), and the result is remembered until Z or an object changes. Right after a
+    :func:`_level_step` that left every object on a cell whose corners are all zeros the
+    table's value is taken without the patch arithmetic: there every term of the patch is a
+    zero with the corner's sign (the weights are >= +0 for a point inside its cell and not at
+    -0, which that step checked), so the sum is -0 when all four corners are -0 and +0
+    otherwise."""
     s = state
     if out is None:
         out = np.empty(s.x.shape)
@@ -598,25 +601,15 @@ def heights(model: PlantModel, Z: np.ndarray, state: PlantState, cache: "StepCac
         out[:] = cache.hval
         return out
     fly = bool(np.count_nonzero(s.fly))
-    done = False
     if cache.zkey == zkey:
+        # surface_height with the table's corners: one gather per corner, the same arithmetic
         c = cache.cells(s)
-        P = s.P
-        K = P.size // 2
-        odd = (P < cache.lo) | (P > cache.hi) | (P.view(np.int64) == _NEG_ZERO)
-        zc = cache.zero[c] & ~(odd[:K] | odd[K:])
-        if fly:
-            zc &= ~s.fly
-        n = np.count_nonzero(zc)
-        if n == K:
-            out[:] = cache.zval[c]
-            done = True
-        elif n:
-            q = np.flatnonzero(~zc)
-            out[zc] = cache.zval[c[zc]]
-            out[q] = surface_height(model, Z, s.x[q], s.y[q], s.ci[q], s.cj[q])
-            done = True
-    if not done:
+        K = s.x.size
+        uv = (s.P - cache.org_c) / cache.wl_c
+        u, v = uv[:K], uv[K:]
+        z1, z2, z3, z4 = (zc[c] for zc in cache.corners)
+        out[:] = z1 * (1 - u) * (1 - v) + z2 * u * (1 - v) + z3 * u * v + z4 * (1 - u) * v
+    else:
         out[:] = surface_height(model, Z, s.x, s.y, s.ci, s.cj)
     if fly:
         out[s.fly] = s.z[s.fly]
@@ -892,10 +885,9 @@ class StepCache:
         self.unit = ((self.hi_x - i * g.W) / g.W <= 1.0) & ((self.hi_y - j * g.L) / g.L <= 1.0)
         self.ncell = g.n * g.m
         self.org = np.concatenate((i * g.W, j * g.L))  # cell origins [x0; y0], as _uv has them
+        self.org_l = self.org.tolist()
         self.W, self.L = g.W, g.L
         self.wl = {}  # n -> [W]*n + [L]*n
-        self.bnd_l = list(zip(self.lo_x.tolist(), self.hi_x.tolist(), self.lo_y.tolist(),
-                              self.hi_y.tolist()))
         self.pad_l = model.pad.tolist()
         self.eg = {}  # t -> (E(t), G(t)) on floats (_eg1)
         self.closed_form = not model.params.coulomb
@@ -922,13 +914,20 @@ class StepCache:
         z1, z2 = Z[:-1, :-1].ravel(), Z[1:, :-1].ravel()
         z3, z4 = Z[1:, 1:].ravel(), Z[:-1, 1:].ravel()
         self.level = (z1 == z2) & (z1 == z3) & (z1 == z4)
+        self.corners = (z1, z2, z3, z4)  # per cell, for heights()
         # the patch gradient's factors, as _grad forms them per object: gx from (z2 - z1,
         # z3 - z4) and v, gy from (z4 - z1, z3 - z2) and u
         self.ac = np.concatenate((z2 - z1, z4 - z1))
         self.bd = np.concatenate((z3 - z4, z3 - z2))
         self.nonflat = np.abs(z1 - z2 + z3 - z4) > self.flat_tol
-        # the same tables as Python floats, for the one-object pass (_paper1)
-        self.ac_l, self.bd_l, self.nonflat_l = self.ac.tolist(), self.bd.tolist(), self.nonflat.tolist()
+        # the same tables as Python floats, for the one-object pass (_paper_scalar): per cell
+        # (gx's factors, gy's factors, bounds, capped, origin)
+        self.ac_l, self.bd_l = self.ac.tolist(), self.bd.tolist()
+        nc = self.ncell
+        self.rec_l = list(zip(self.ac_l[:nc], self.bd_l[:nc], self.ac_l[nc:], self.bd_l[nc:],
+                              self.lo_x.tolist(), self.hi_x.tolist(), self.lo_y.tolist(),
+                              self.hi_y.tolist(), self.nonflat.tolist(), self.org_l[:nc],
+                              self.org_l[nc:]))
         self.zero = self.level & (z1 == 0.0) & self.unit
         neg = np.signbit(z1) & np.signbit(z2) & np.signbit(z3) & np.signbit(z4)
         self.zval = np.where(neg, -0.0, 0.0)
@@ -968,6 +967,9 @@ class StepCache:
             self.c = c
             self.lo = np.concatenate((self.lo_x[c], self.lo_y[c]))
             self.hi = np.concatenate((self.hi_x[c], self.hi_y[c]))
+            self.org_c = self.org[np.concatenate((c, c + self.ncell))]
+            K = c.size
+            self.wl_c = np.concatenate((np.full(K, self.W), np.full(K, self.L)))
             self.ckey = key
         return self.c
 
@@ -1092,13 +1094,15 @@ def _level_step(model, s, Z, h, t0, budget, cache) -> bool:
 def _rest_before(s, skip):
     """Objects that may be at rest (sliding, both velocities 0) and their state before a step
     on a held surface: (indices, state, event counters), None if there are none."""
+    K = s.x.size
+    if np.count_nonzero(s.V) == 2 * K:
+        return None  # no velocity component is 0
     cand = s.active & ~s.fly & (s.vx == 0.0) & (s.vy == 0.0)
     if skip is not None:
         cand &= ~skip
     k = np.flatnonzero(cand)
     if k.size == 0:
         return None
-    K = s.x.size
     k2 = np.concatenate((k, k + K))
     return (k, s.P[k2].view(np.int64), s.V[k2].view(np.int64), s.ci[k], s.cj[k],
             (s.events, s.impacts, s.flights, s.collisions))
@@ -1542,26 +1546,26 @@ def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
     g, c, h_max, rl = p.g, p.c, p.h_max, model.rest_length
     K = s.x.size
     W, L, m, nc = cache.W, cache.L, cache.m, cache.ncell
-    ac, bd, nonflat, bnd_l, pad = cache.ac_l, cache.bd_l, cache.nonflat_l, cache.bnd_l, cache.pad_l
+    ac, bd, rec, pad = cache.ac_l, cache.bd_l, cache.rec_l, cache.pad_l
     Pl, Vl = s.P.tolist(), s.V.tolist()
     cil, cjl = s.ci.tolist(), s.cj.tolist()
     reml, ell = rem.tolist(), el.tolist()
     left = []
+    tau_eg = None
     for k in live.tolist():
         x, y, vx, vy = Pl[k], Pl[k + K], Vl[k], Vl[k + K]
         if not math.isfinite(x + y + vx + vy):
             left.append(k)
             continue
         i, j = cil[k], cjl[k]
-        cc = i * m + j
-        u = (x - i * W) / W
-        v = (y - j * L) / L
-        gx = (ac[cc] * (1 - v) + bd[cc] * v) / W
-        gy = (ac[cc + nc] * (1 - u) + bd[cc + nc] * u) / L
+        a1, b1, a2, b2, lo_x, hi_x, lo_y, hi_y, capped, x0, y0 = rec[i * m + j]
+        u = (x - x0) / W
+        v = (y - y0) / L
+        gx = (a1 * (1 - v) + b1 * v) / W
+        gy = (a2 * (1 - u) + b2 * u) / L
         den = 1.0 + gx * gx + gy * gy
         ax = -g * gx / den
         ay = -g * gy / den
-        lo_x, hi_x, lo_y, hi_y = bnd_l[cc]
         if abs(x - lo_x) <= rl or abs(x - hi_x) <= rl or abs(y - lo_y) <= rl or abs(y - hi_y) <= rl:
             # _rest: held against a wall, or in a crease whose other side pushes back
             hold = 0
@@ -1594,20 +1598,32 @@ def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
                 ax = 0.0
             if hold & 2:
                 ay = 0.0
-        capped = nonflat[cc]
         tau = reml[k]
         if capped:
             tau = tau if tau < h_max else h_max
-        tx, sx = _crossing1(cache, x, vx, ax, c, lo_x, hi_x, tau)
-        ty, sy = _crossing1(cache, y, vy, ay, c, lo_y, hi_y, tau)
-        if tx is None or ty is None:
-            left.append(k)
-            continue
-        te = tx if tx < ty else ty   # np.minimum: a tie takes the second
-        te = te if te < tau else tau
-        E, G = _eg(cache, c, te)
-        xn, vxn = x + vx * E + ax * G, vx * (1.0 - c * E) + ax * E
-        yn, vyn = y + vy * E + ay * G, vy * (1.0 - c * E) + ay * E
+        if tau != tau_eg:
+            tau_eg = tau
+            E_t, G_t = _eg(cache, c, tau)
+        # _crossing1 inline for the common case: no turn within tau and the end inside
+        xe = x + vx * E_t + ax * G_t
+        ye = y + vy * E_t + ay * G_t
+        if (vx * ax < 0 or vy * ay < 0 or xe < lo_x or xe > hi_x or ye < lo_y or ye > hi_y):
+            tx, sx = _crossing1(cache, x, vx, ax, c, lo_x, hi_x, tau)
+            ty, sy = _crossing1(cache, y, vy, ay, c, lo_y, hi_y, tau)
+            if tx is None or ty is None:
+                left.append(k)
+                continue
+            te = tx if tx < ty else ty   # np.minimum: a tie takes the second
+            te = te if te < tau else tau
+        else:
+            te, tx, ty, sx, sy = tau, math.inf, math.inf, 0, 0
+        if te == tau:
+            E, G = E_t, G_t
+            xn, yn = xe, ye
+        else:
+            E, G = _eg(cache, c, te)
+            xn, yn = x + vx * E + ax * G, y + vy * E + ay * G
+        vxn, vyn = vx * (1.0 - c * E) + ax * E, vy * (1.0 - c * E) + ay * E
         if not math.isfinite(xn + yn + vxn + vyn):
             left.append(k)
             continue
