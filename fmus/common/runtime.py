@@ -7,6 +7,7 @@ model failed half-way, and the C layer puts the instance in its error state.
 """
 from __future__ import annotations
 
+import math
 import pickle
 import sys
 
@@ -79,15 +80,16 @@ class BlockRuntime:
         return None
 
     def step(self, t: float, h: float):
-        try:
-            self.block.check_inputs(self.buf)
-        except ValueError as e:
-            return str(e)
+        # the inputs were checked when they were set: fmi2SetReal refuses a value that is not
+        # finite or beyond the block's input_limit, so each value is checked once (issue 21)
         self.block.step(self.buf, t, h)
         out = self.buf[self._out_view]
-        if not np.isfinite(out).all():
-            k = int(self._outputs[np.flatnonzero(~np.isfinite(out))[0]])
-            raise FloatingPointError(f"output {self._names[k]} = {float(self.buf[k])!r} is not finite")
+        # one reduction: the sum of finite outputs is finite unless it overflows (then look)
+        if not math.isfinite(float(np.add.reduce(out))):
+            bad = np.flatnonzero(~np.isfinite(out))
+            if bad.size:
+                k = int(self._outputs[bad[0]])
+                raise FloatingPointError(f"output {self._names[k]} = {float(self.buf[k])!r} is not finite")
         return None
 
     def reset(self):
