@@ -299,6 +299,11 @@ class PlantState:
         self.PV, self.P, self.V = PV, PV[:2 * K], PV[2 * K:]
         self.x, self.y, self.vx, self.vy = PV[:K], PV[K:2 * K], PV[2 * K:3 * K], PV[3 * K:]
 
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d.pop("_cache", None)  # a step cache (see step()) is not state
+        return d
+
     def __setstate__(self, d):
         # pickled views come back as copies: x, y, vx, vy are views of PV again
         self.__dict__.update(d)
@@ -873,6 +878,7 @@ class StepCache:
 
     def __init__(self, model: PlantModel):
         g = model.grid
+        self.model = model
         self.m = g.m
         lo_x, hi_x, lo_y, hi_y = model.bounds
         self.lo_x, self.hi_x = lo_x.ravel(), hi_x.ravel()
@@ -984,8 +990,8 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
     ``state`` in place and returns it. Heights have shape (n+1, m+1); values of nodes that do
     not exist are never read. A step that would cost more than ``budget`` raises
     :class:`StepBudgetError` (the state is then partly advanced). ``cache`` (a
-    :class:`StepCache` of this model, passed at every step) saves work from step to step; the
-    results are the same without it.
+    :class:`StepCache` of this model, passed at every step; default: one the state keeps)
+    saves work from step to step; the results are the same without it.
     """
     if not h > 0:
         raise ValueError(f"step size must be > 0, got {h!r}")
@@ -993,9 +999,11 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
     h = float(h)
     if SPEC_ONLY:
         cache = None
-    elif cache is None:
-        cache = StepCache(model)
     else:
+        if cache is None:  # the state keeps one for callers that pass none
+            cache = state.__dict__.get("_cache")
+            if cache is None or cache.model is not model:
+                cache = state._cache = StepCache(model)
         cache.clean = None
     held = Z0 is None or not p.moving_surface or p.paper
     if cache is not None and not np.count_nonzero(state.active):
@@ -1097,7 +1105,11 @@ def _rest_before(s, skip):
     K = s.x.size
     if np.count_nonzero(s.V) == 2 * K:
         return None  # no velocity component is 0
-    cand = s.active & ~s.fly & (s.vx == 0.0) & (s.vy == 0.0)
+    zero = s.V == 0.0
+    cand = zero[:K] & zero[K:]
+    if not np.count_nonzero(cand):
+        return None
+    cand &= s.active & ~s.fly
     if skip is not None:
         cand &= ~skip
     k = np.flatnonzero(cand)
