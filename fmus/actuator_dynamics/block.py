@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..common.block import Block, BlockError
-from ..common.geometry import Grid
+from ..common.geometry import Grid, clip
 from . import core
 
 __all__ = ["ActuatorBlock"]
@@ -130,5 +130,5 @@ class ActuatorBlock(Block):
         buf[self._v] = dz / h
         buf[self._itr] += np.abs(dz).sum()
         buf[self._z] = znew
-        buf[self._ierr] = np.abs(np.clip(cmd, 0.0, self.params.stroke) - znew).max()
+        buf[self._ierr] = np.abs(clip(cmd, 0.0, self.params.stroke) - znew).max()
         self._rest = (key, h) if rest else None

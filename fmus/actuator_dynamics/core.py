@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..common.geometry import clip
+
 __all__ = ["ActuatorParams", "FAULT_NONE", "FAULT_STUCK", "FAULT_DEAD", "step",
            "MODELS", "MODEL_LAG", "MODEL_FIRMWARE", "FirmwareMotion", "firmware_step", "ticks_in"]
 
@@ -57,10 +59,10 @@ def _with_faults(znew, z, fault_mode, fault_z, stroke: float) -> np.ndarray:
     if fault_mode is not None:
         fm = np.asarray(fault_mode)
         if fm.any():
-            fz = np.clip(np.asarray(fault_z, float), 0.0, stroke) if fault_z is not None else z
+            fz = clip(np.asarray(fault_z, float), 0.0, stroke) if fault_z is not None else z
             znew = np.where(fm == FAULT_STUCK, fz, znew)
             znew = np.where(fm == FAULT_DEAD, 0.0, znew)
-    return np.clip(znew, 0.0, stroke)
+    return clip(znew, 0.0, stroke)
 
 def step(z: np.ndarray, cmd: np.ndarray, h: float, p: ActuatorParams,
          fault_mode: np.ndarray | None = None, fault_z: np.ndarray | None = None) -> np.ndarray:
@@ -74,7 +76,7 @@ def step(z: np.ndarray, cmd: np.ndarray, h: float, p: ActuatorParams,
     if not h > 0:
         raise ValueError(f"step size must be > 0, got {h!r}")
     z = np.asarray(z, float)
-    target = np.clip(np.asarray(cmd, float), 0.0, p.stroke)
+    target = clip(np.asarray(cmd, float), 0.0, p.stroke)
     e = target - z
     if p.v_max > 0:
         ae = np.abs(e)
@@ -164,7 +166,7 @@ def firmware_step(z: np.ndarray, cmd: np.ndarray, t: float, h: float, m: Firmwar
             pos = pos + np.sign(d) * (np.abs(d) * step_q // dmax)   # C division: toward zero
         znew = pos * (res / _Q)
     else:
-        target = np.clip(np.asarray(cmd, float), 0.0, m.stroke)
+        target = clip(np.asarray(cmd, float), 0.0, m.stroke)
         znew = z.copy()
         step = m.slew * m.period
         for _ in range(n):

@@ -20,6 +20,7 @@ __all__ = [
     "non_planarity",
     "patch_gradient",
     "patch_height",
+    "clip",
 ]
 
 
@@ -253,3 +254,9 @@ def patch_gradient(z1, z2, z3, z4, u, v, W: float, L: float):
     gx = ((z2 - z1) * (1 - v) + (z3 - z4) * v) / W
     gy = ((z4 - z1) * (1 - u) + (z3 - z2) * u) / L
     return gx, gy
+
+
+def clip(x, lo: float, hi: float):
+    """np.clip(x, lo, hi) with scalar bounds, bit for bit (a tie keeps x, NaN stays NaN),
+    without np.clip's per-call checks of its bounds (~5 µs a call on this machine)."""
+    return np.minimum(hi, np.maximum(lo, x))

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..common.geometry import Grid, separable_heights
+from ..common.geometry import Grid, clip, separable_heights
 
 __all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave", "blend",
            "single_cell", "track", "command", "OCCUPANCY_LAWS", "occupancy", "occupancy_command",
@@ -218,7 +218,7 @@ def blend(grid: Grid, p: ControlParams, cols, rows):
 
 
 def _sat(e, M):
-    return np.clip(e, -M, M)
+    return clip(e, -M, M)
 
 
 def single_cell(p: ControlParams, x, y, vx, vy, active=None, dz_hat=(0.0, 0.0)) -> np.ndarray:
@@ -352,7 +352,7 @@ def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_
         on = np.isfinite(hi)
         # midrange: the command closest to the most demanding object's own (minimax)
         d[on] = 0.5 * (hi[on] + lo[on]) - F * hat[on]
-    return np.clip(d, -cap, cap)
+    return clip(d, -cap, cap)
 
 
 #: law 'track' with an exit: the exit's line (the reference column for a W/E exit) leans
@@ -435,8 +435,9 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
     ax, ay = p.a * p.stroke, (1.0 - p.a) * p.stroke
     # error to the target box (0 inside it), saturated
     x_lo, x_hi, y_lo, y_hi, px, py = _exit_targets(grid, p, ci, cj)
-    dx = xa - np.clip(xa, x_lo, x_hi)
-    dy = ya - np.clip(ya, y_lo, y_hi)
+    # np.clip with array bounds, bit for bit (a tie takes the bound)
+    dx = xa - np.minimum(np.maximum(xa, x_lo), x_hi)
+    dy = ya - np.minimum(np.maximum(ya, y_lo), y_hi)
     if p.edge_gain != 1.0 and not p.exit_side:
         # inside the reference cell's line and cell, outside the box: a stiffer pull inwards,
         # so that an object on the cell's border is not left creeping there by the midrange
@@ -477,7 +478,7 @@ def actuator_model_step(z, cmd, h: float, tau: float, v_max: float, stroke: floa
     none, clamp to [0, stroke]), restated here because the controller FMU bundles only its
     own code. Used to estimate the actual heights for lag feedback and command shaping."""
     z = np.asarray(z, float)
-    target = np.clip(np.asarray(cmd, float), 0.0, stroke)
+    target = clip(np.asarray(cmd, float), 0.0, stroke)
     e = target - z
     if v_max > 0:
         ae = np.abs(e)
@@ -490,7 +491,7 @@ def actuator_model_step(z, cmd, h: float, tau: float, v_max: float, stroke: floa
         znew = target - e * np.exp(-h / tau)
     else:
         znew = target.copy()
-    return np.clip(znew, 0.0, stroke)
+    return clip(znew, 0.0, stroke)
 
 
 def shape_command(Z, z_hat, gap: float, stroke: float | None = None, nodes=None) -> np.ndarray:

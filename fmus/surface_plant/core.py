@@ -892,6 +892,7 @@ class StepCache:
         self.ncell = g.n * g.m
         self.org = np.concatenate((i * g.W, j * g.L))  # cell origins [x0; y0], as _uv has them
         self.org_l = self.org.tolist()
+        self.bounds_l = (self.lo_x.tolist(), self.hi_x.tolist(), self.lo_y.tolist(), self.hi_y.tolist())
         self.W, self.L = g.W, g.L
         self.wl = {}  # n -> [W]*n + [L]*n
         self.pad_l = model.pad.tolist()
@@ -910,34 +911,54 @@ class StepCache:
         self.decay = {}      # h -> (E(h), 1 - c·E(h)) of the viscous decay
 
     def surface(self, Z: np.ndarray) -> None:
-        """Per-cell table of the held heights Z: ``level`` (four equal corners: the gradient
-        is a zero, the motion the viscous decay alone) and ``zero`` / ``zval`` (every corner a
-        zero on a cell of :attr:`unit`: the surface height there, for every object, is
-        ``zval``)."""
+        """Keep the held heights Z (by their bytes: a change of any bit, the sign of a zero
+        included, is a new table); the per-cell table below is made on first use."""
         key = Z.tobytes()
         if key == self.zkey:
             return
-        z1, z2 = Z[:-1, :-1].ravel(), Z[1:, :-1].ravel()
-        z3, z4 = Z[1:, 1:].ravel(), Z[:-1, 1:].ravel()
-        self.level = (z1 == z2) & (z1 == z3) & (z1 == z4)
-        self.corners = (z1, z2, z3, z4)  # per cell, for heights()
-        # the patch gradient's factors, as _grad forms them per object: gx from (z2 - z1,
-        # z3 - z4) and v, gy from (z4 - z1, z3 - z2) and u
-        self.ac = np.concatenate((z2 - z1, z4 - z1))
-        self.bd = np.concatenate((z3 - z4, z3 - z2))
-        self.nonflat = np.abs(z1 - z2 + z3 - z4) > self.flat_tol
-        # the same tables as Python floats, for the one-object pass (_paper_scalar): per cell
-        # (gx's factors, gy's factors, bounds, capped, origin)
-        self.ac_l, self.bd_l = self.ac.tolist(), self.bd.tolist()
-        nc = self.ncell
-        self.rec_l = list(zip(self.ac_l[:nc], self.bd_l[:nc], self.ac_l[nc:], self.bd_l[nc:],
-                              self.lo_x.tolist(), self.hi_x.tolist(), self.lo_y.tolist(),
-                              self.hi_y.tolist(), self.nonflat.tolist(), self.org_l[:nc],
-                              self.org_l[nc:]))
-        self.zero = self.level & (z1 == 0.0) & self.unit
-        neg = np.signbit(z1) & np.signbit(z2) & np.signbit(z3) & np.signbit(z4)
-        self.zval = np.where(neg, -0.0, 0.0)
         self.zkey = key
+        self._Z = Z.copy()
+        self._tab = {}
+
+    def _table(self, name):
+        t = self._tab
+        if name in t:
+            return t[name]
+        Z = self._Z
+        if "corners" not in t:
+            t["corners"] = (Z[:-1, :-1].ravel(), Z[1:, :-1].ravel(), Z[1:, 1:].ravel(),
+                            Z[:-1, 1:].ravel())
+        z1, z2, z3, z4 = t["corners"]
+        if name == "level":     # four equal corners: the gradient is a zero
+            t[name] = (z1 == z2) & (z1 == z3) & (z1 == z4)
+        elif name in ("ac", "bd"):
+            # the patch gradient's factors, as _grad forms them per object: gx from (z2 - z1,
+            # z3 - z4) and v, gy from (z4 - z1, z3 - z2) and u
+            t["ac"] = np.concatenate((z2 - z1, z4 - z1))
+            t["bd"] = np.concatenate((z3 - z4, z3 - z2))
+        elif name == "nonflat":
+            t[name] = np.abs(z1 - z2 + z3 - z4) > self.flat_tol
+        elif name == "rec":
+            # the same as Python floats, for the one-object pass (_paper_scalar): per cell
+            # (gx's factors, gy's factors, bounds, capped, origin)
+            ac, bd, nc = self._table("ac").tolist(), self._table("bd").tolist(), self.ncell
+            t[name] = list(zip(ac[:nc], bd[:nc], ac[nc:], bd[nc:], *self.bounds_l,
+                               self._table("nonflat").tolist(), self.org_l[:nc], self.org_l[nc:]))
+        elif name == "zero":    # every corner a zero, on a cell of unit
+            t[name] = self._table("level") & (z1 == 0.0) & self.unit
+        elif name == "zval":    # the height there: -0 when all four corners are -0
+            neg = np.signbit(z1) & np.signbit(z2) & np.signbit(z3) & np.signbit(z4)
+            t[name] = np.where(neg, -0.0, 0.0)
+        return t[name]
+
+    level = property(lambda self: self._table("level"))
+    corners = property(lambda self: self._table("corners"))
+    ac = property(lambda self: self._table("ac"))
+    bd = property(lambda self: self._table("bd"))
+    nonflat = property(lambda self: self._table("nonflat"))
+    rec_l = property(lambda self: self._table("rec"))
+    zero = property(lambda self: self._table("zero"))
+    zval = property(lambda self: self._table("zval"))
 
     def level_cells(self, s: "PlantState") -> bool:
         """True when every object slides (active, not flying) on a level cell of the table
@@ -946,8 +967,9 @@ class StepCache:
         key = (self.zkey, self.ckey, s.active.tobytes(), s.fly.tobytes())
         if self.lkey != key:
             self.all_level = bool(self.level[c].all() and s.active.all() and not s.fly.any())
-            self.all_zero = bool(self.zero[c].all())
-            self.zval_c = self.zval[c]
+            # what heights() reads after a level step
+            self.all_zero = self.all_level and bool(self.zero[c].all())
+            self.zval_c = self.zval[c] if self.all_zero else None
             self.lkey = key
         return self.all_level
 
@@ -1558,7 +1580,7 @@ def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
     g, c, h_max, rl = p.g, p.c, p.h_max, model.rest_length
     K = s.x.size
     W, L, m, nc = cache.W, cache.L, cache.m, cache.ncell
-    ac, bd, rec, pad = cache.ac_l, cache.bd_l, cache.rec_l, cache.pad_l
+    rec, pad = cache.rec_l, cache.pad_l
     Pl, Vl = s.P.tolist(), s.V.tolist()
     cil, cjl = s.ci.tolist(), s.cj.tolist()
     reml, ell = rem.tolist(), el.tolist()
@@ -1593,13 +1615,13 @@ def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
                     if not pad[ni + 1][nj + 1]:
                         held = not _open(model, i, j, axis, side, x, y)
                     elif axis == 0:
-                        cn = ni * m + nj
+                        rn = rec[ni * m + nj]
                         vn = (y - nj * L) / L
-                        held = (ac[cn] * (1 - vn) + bd[cn] * vn) / W * side > 0
+                        held = (rn[0] * (1 - vn) + rn[1] * vn) / W * side > 0
                     else:
-                        cn = ni * m + nj
+                        rn = rec[ni * m + nj]
                         un = (x - ni * W) / W
-                        held = (ac[cn + nc] * (1 - un) + bd[cn + nc] * un) / L * side > 0
+                        held = (rn[2] * (1 - un) + rn[3] * un) / L * side > 0
                     if held:
                         if axis == 0:
                             x, vx = bnd, 0.0
