@@ -895,7 +895,6 @@ class StepCache:
         self.bounds_l = (self.lo_x.tolist(), self.hi_x.tolist(), self.lo_y.tolist(), self.hi_y.tolist())
         self.W, self.L = g.W, g.L
         self.wl = {}  # n -> [W]*n + [L]*n
-        self.pad_l = model.pad.tolist()
         self.eg = {}  # t -> (E(t), G(t)) on floats (_eg1)
         self.closed_form = not model.params.coulomb
         self.flat_tol = model.flat_tol
@@ -1381,27 +1380,8 @@ def _slide_few(model, s, surf, live, t0, el, rem) -> bool:
         hold = 0
         lx, hx, ly, hy = float(lo_x[i, j]), float(hi_x[i, j]), float(lo_y[i, j]), float(hi_y[i, j])
         if abs(x - lx) <= rl or abs(x - hx) <= rl or abs(y - ly) <= rl or abs(y - hy) <= rl:
-            # _rest on this object's copies (the Runge-Kutta pass reads the state itself)
-            for axis in (0, 1):
-                for side in (-1, 1):
-                    if axis == 0:
-                        pos, vel, acc, bnd = x, vx, ax, (hx if side > 0 else lx)
-                    else:
-                        pos, vel, acc, bnd = y, vy, ay, (hy if side > 0 else ly)
-                    if not (abs(pos - bnd) <= rl and acc * side > 0 and vel * vel <= 2.0 * abs(acc) * rl):
-                        continue
-                    ni, nj = (i + side, j) if axis == 0 else (i, j + side)
-                    if not model.pad[ni + 1, nj + 1]:
-                        held = not _open(model, i, j, axis, side, x, y)
-                    else:
-                        gn = _grad1_patch(model, surf, x, y, ni, nj, t)
-                        held = gn[axis] * side > 0
-                    if held:
-                        if axis == 0:
-                            x, vx = bnd, 0.0
-                        else:
-                            y, vy = bnd, 0.0
-                        hold |= 1 << axis
+            # on this object's copies (the Runge-Kutta pass reads the state itself)
+            hold = _rest1(model, surf, x, y, vx, vy, ax, ay, i, j, lx, hx, ly, hy, t)[0]
         plan.append((k, lift, hold, t, i, j, zs, rs))
     for k, lift, hold, t, i, j, zs, rs in plan:
         if lift:
@@ -1415,6 +1395,33 @@ def _slide_few(model, s, surf, live, t0, el, rem) -> bool:
             P.r = None if rs is None else tuple([r] for r in rs)
             _rough1(model, s, surf, P, 0, k, hold, t, el, rem, t0)
     return True
+
+
+def _rest1(model, surf, x, y, vx, vy, ax, ay, i, j, lo_x, hi_x, lo_y, hi_y, t):
+    """:func:`_rest` of one object on Python floats (the same tests in the same order, each
+    side's snap seen by the next): (hold bits, x, y, vx, vy)."""
+    rl = model.rest_length
+    hold = 0
+    for axis in (0, 1):
+        for side in (-1, 1):
+            if axis == 0:
+                pos, vel, acc, bnd = x, vx, ax, (hi_x if side > 0 else lo_x)
+            else:
+                pos, vel, acc, bnd = y, vy, ay, (hi_y if side > 0 else lo_y)
+            if not (abs(pos - bnd) <= rl and acc * side > 0 and vel * vel <= 2.0 * abs(acc) * rl):
+                continue
+            ni, nj = (i + side, j) if axis == 0 else (i, j + side)
+            if not model.pad[ni + 1, nj + 1]:   # a wall (not an exit): rest against it
+                held = not _open(model, i, j, axis, side, x, y)
+            else:                                # a neighbour pushing back: rest in the crease
+                held = _grad1_patch(model, surf, x, y, ni, nj, t)[axis] * side > 0
+            if held:
+                if axis == 0:
+                    x, vx = bnd, 0.0
+                else:
+                    y, vy = bnd, 0.0
+                hold |= 1 << axis
+    return hold, x, y, vx, vy
 
 
 def _grad1_patch(model, surf, x, y, i, j, t):
@@ -1579,8 +1586,8 @@ def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
     p = model.params
     g, c, h_max, rl = p.g, p.c, p.h_max, model.rest_length
     K = s.x.size
-    W, L, m, nc = cache.W, cache.L, cache.m, cache.ncell
-    rec, pad = cache.rec_l, cache.pad_l
+    W, L, m = cache.W, cache.L, cache.m
+    rec = cache.rec_l
     Pl, Vl = s.P.tolist(), s.V.tolist()
     cil, cjl = s.ci.tolist(), s.cj.tolist()
     reml, ell = rem.tolist(), el.tolist()
@@ -1601,33 +1608,8 @@ def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
         ax = -g * gx / den
         ay = -g * gy / den
         if abs(x - lo_x) <= rl or abs(x - hi_x) <= rl or abs(y - lo_y) <= rl or abs(y - hi_y) <= rl:
-            # _rest: held against a wall, or in a crease whose other side pushes back
-            hold = 0
-            for axis in (0, 1):
-                for side in (-1, 1):
-                    if axis == 0:
-                        pos, vel, acc, bnd = x, vx, ax, (hi_x if side > 0 else lo_x)
-                    else:
-                        pos, vel, acc, bnd = y, vy, ay, (hi_y if side > 0 else lo_y)
-                    if not (abs(pos - bnd) <= rl and acc * side > 0 and vel * vel <= 2.0 * abs(acc) * rl):
-                        continue
-                    ni, nj = (i + side, j) if axis == 0 else (i, j + side)
-                    if not pad[ni + 1][nj + 1]:
-                        held = not _open(model, i, j, axis, side, x, y)
-                    elif axis == 0:
-                        rn = rec[ni * m + nj]
-                        vn = (y - nj * L) / L
-                        held = (rn[0] * (1 - vn) + rn[1] * vn) / W * side > 0
-                    else:
-                        rn = rec[ni * m + nj]
-                        un = (x - ni * W) / W
-                        held = (rn[2] * (1 - un) + rn[3] * un) / L * side > 0
-                    if held:
-                        if axis == 0:
-                            x, vx = bnd, 0.0
-                        else:
-                            y, vy = bnd, 0.0
-                        hold |= 1 << axis
+            hold, x, y, vx, vy = _rest1(model, surf, x, y, vx, vy, ax, ay, i, j, lo_x, hi_x, lo_y,
+                                        hi_y, t0 + ell[k])
             if hold & 1:
                 ax = 0.0
             if hold & 2:
