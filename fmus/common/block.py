@@ -138,6 +138,9 @@ class Block:
         key = vals.tobytes()
         if key == getattr(self, "_checked", None):
             return
+        if float(np.max(np.abs(vals), initial=0.0)) <= self.input_limit:
+            self._checked = key  # finite and within the limit (NaN fails the comparison)
+            return
         idx = np.arange(sel.start, sel.stop) if isinstance(sel, slice) else sel
         if not np.all(np.isfinite(vals)):
             k = idx[int(np.flatnonzero(~np.isfinite(vals))[0])]

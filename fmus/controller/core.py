@@ -217,6 +217,13 @@ def blend(grid: Grid, p: ControlParams, cols, rows):
     return p.blend * f1 + (1.0 - p.blend) * w1, p.blend * f2 + (1.0 - p.blend) * w2
 
 
+def _filled(n: int, value: float) -> np.ndarray:
+    """np.full(n, value) without its Python-level dispatch (~2 us)."""
+    a = np.empty(n)
+    a.fill(value)
+    return a
+
+
 def _sat(e, M):
     return clip(e, -M, M)
 
@@ -345,8 +352,8 @@ def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_
             u = np.where(stuck, -np.sign(err) * np.maximum(np.abs(u), floor), u)
         if push is not None:
             u = np.where(push & (err != 0), -np.sign(err) * (1.0 + F) * cap, u)
-        hi = np.full(count, -np.inf)
-        lo = np.full(count, np.inf)
+        hi = _filled(count, -np.inf)
+        lo = _filled(count, np.inf)
         np.maximum.at(hi, idx, u)
         np.minimum.at(lo, idx, u)
         on = np.isfinite(hi)
@@ -377,8 +384,8 @@ def _exit_targets(grid: Grid, p: ControlParams, ci, cj):
     Returns (x_lo, x_hi, y_lo, y_hi, push_x, push_y)."""
     k = ci.shape[0]
     side = _SIDES[int(p.exit_side)]
-    x_lo, x_hi = np.full(k, p.xr - p.band), np.full(k, p.xr + p.band)
-    y_lo, y_hi = np.full(k, p.yr - p.band), np.full(k, p.yr + p.band)
+    x_lo, x_hi = _filled(k, p.xr - p.band), _filled(k, p.xr + p.band)
+    y_lo, y_hi = _filled(k, p.yr - p.band), _filled(k, p.yr + p.band)
     px, py = np.zeros(k, bool), np.zeros(k, bool)
     if side is None:
         return x_lo, x_hi, y_lo, y_hi, px, py

@@ -896,6 +896,7 @@ class StepCache:
         self.W, self.L = g.W, g.L
         self.wl = {}  # n -> [W]*n + [L]*n
         self.eg = {}  # t -> (E(t), G(t)) on floats (_eg1)
+        self.far = {}  # tau -> a bound on the turn times beyond tau (_far_turn)
         self.closed_form = not model.params.coulomb
         self.flat_tol = model.flat_tol
         self.zkey = None
@@ -1545,10 +1546,24 @@ def _turn1(v0: float, a: float, c: float) -> float:
     return t if (math.isfinite(t) and t > 0) else math.inf
 
 
+def _far_turn(cache, c: float, tau: float) -> float:
+    """A bound above which log1p(z)/c, computed, exceeds tau: expm1(c·tau)·(1 + 1e-9) (the
+    turn time's rounding is some 1e-16 of it), remembered per tau."""
+    b = cache.far.get(tau)
+    if b is None:
+        if len(cache.far) > 64:
+            cache.far.clear()
+        b = cache.far[tau] = math.expm1(c * tau) * (1.0 + 1e-9)
+    return b
+
+
 def _crossing1(cache, p0, v0, a, c, lo, hi, tau):
     """:func:`_crossing` of one axis of one object: (time, side), None where it needs the
     vectorised one."""
-    ts = _turn1(v0, a, c)
+    if c != 0.0 and v0 * a < 0 and -c * v0 / a > _far_turn(cache, c, tau):
+        ts = math.inf  # the velocity turns after tau: no need of the turn time itself
+    else:
+        ts = _turn1(v0, a, c)
     turn = ts < tau
     tsc = ts if turn else tau
     pe = p0 + v0 * _eg(cache, c, tau)[0] + a * _eg(cache, c, tau)[1]
