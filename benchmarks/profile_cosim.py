@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def _where(filename: str, name: str) -> str:
     f = filename.replace("\\", "/")
-    m = re.search(r"msurf_(?:plant|actuators|controller)_lib/(.*)$", f)
+    m = re.search(r"msurf_(?:plant|actuators|controller)(?:_[0-9a-f]+)?_lib/(.*)$", f)
     if m:
         f = "fmus/" + m.group(1)
     elif "site-packages/" in f:
