@@ -11,10 +11,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..common.geometry import Grid, separable_heights
+from ..common.geometry import Grid, clip, separable_heights
 
 __all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave", "blend",
-           "single_cell", "track", "command", "Sampler", "actuator_model_step", "shape_command"]
+           "single_cell", "track", "command", "OCCUPANCY_LAWS", "occupancy", "occupancy_command",
+           "Sampler", "actuator_model_step", "shape_command"]
 
 #: law name -> integer code used by the FMU parameter ``law``
 LAWS = {"funnel": 0, "distributed": 1, "wave": 2, "single_cell": 3, "blend": 4, "track": 5}
@@ -216,8 +217,15 @@ def blend(grid: Grid, p: ControlParams, cols, rows):
     return p.blend * f1 + (1.0 - p.blend) * w1, p.blend * f2 + (1.0 - p.blend) * w2
 
 
+def _filled(n: int, value: float) -> np.ndarray:
+    """np.full(n, value) without its Python-level dispatch (~2 us)."""
+    a = np.empty(n)
+    a.fill(value)
+    return a
+
+
 def _sat(e, M):
-    return np.clip(e, -M, M)
+    return clip(e, -M, M)
 
 
 def single_cell(p: ControlParams, x, y, vx, vy, active=None, dz_hat=(0.0, 0.0)) -> np.ndarray:
@@ -262,18 +270,36 @@ def command(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None, z
             Z = single_cell(p, x, y, vx, vy, active, (h1[0], h2[0]))
             return Z, np.array([Z[0, 0] - Z[1, 0]]), np.array([Z[0, 0] - Z[0, 1]])
         return track(grid, p, x, y, vx, vy, active, h1, h2)
+    cols, rows = occupancy(grid, p, x, y, vx, vy, active)
+    return occupancy_command(grid, p, cols, rows)
+
+
+#: the laws whose command depends on the objects only through the occupied columns and rows
+#: (the funnel on nothing): :func:`command` is :func:`occupancy_command` of :func:`occupancy`
+OCCUPANCY_LAWS = ("funnel", "distributed", "wave", "blend")
+
+
+def occupancy(grid: Grid, p: ControlParams, x, y, vx=None, vy=None, active=None):
+    """The columns and rows law ``p.law`` (one of :data:`OCCUPANCY_LAWS`) counts as occupied:
+    by the active objects, or where they will be ``p.predict`` ahead; (None, None) for the
+    funnel, which reads none."""
+    if p.law == "funnel":
+        return None, None
+    if p.predict > 0 and vx is not None and vy is not None:
+        # occupancy where the objects will be one actuator lag ahead
+        xs = np.clip(np.asarray(x) + p.predict * np.asarray(vx), 0.0, grid.n * grid.W)
+        ys = np.clip(np.asarray(y) + p.predict * np.asarray(vy), 0.0, grid.m * grid.L)
+        return occupied(grid, xs, ys, active)
+    return occupied(grid, x, y, active)
+
+
+def occupancy_command(grid: Grid, p: ControlParams, cols, rows):
+    """(Z, dz1, dz2) of an occupancy law (:data:`OCCUPANCY_LAWS`) for that occupancy."""
     scale = 1.0 - (p.exit_tilt if p.exit_side else 0.0)
     q = p if scale == 1.0 else _scaled(p, scale)
     if p.law == "funnel":
         dz1, dz2 = funnel(grid, q)
     else:
-        if p.predict > 0 and vx is not None and vy is not None:
-            # occupancy where the objects will be one actuator lag ahead
-            xs = np.clip(np.asarray(x) + p.predict * np.asarray(vx), 0.0, grid.n * grid.W)
-            ys = np.clip(np.asarray(y) + p.predict * np.asarray(vy), 0.0, grid.m * grid.L)
-            cols, rows = occupied(grid, xs, ys, active)
-        else:
-            cols, rows = occupied(grid, x, y, active)
         law = {"distributed": distributed, "wave": wave, "blend": blend}[p.law]
         dz1, dz2 = law(grid, q, cols, rows)
     side = _SIDES[int(p.exit_side)]
@@ -326,14 +352,14 @@ def _axis_track(err, vel, idx, count, K, D, F, hat, cap, size=1.0, mu_s=0.0, mu_
             u = np.where(stuck, -np.sign(err) * np.maximum(np.abs(u), floor), u)
         if push is not None:
             u = np.where(push & (err != 0), -np.sign(err) * (1.0 + F) * cap, u)
-        hi = np.full(count, -np.inf)
-        lo = np.full(count, np.inf)
+        hi = _filled(count, -np.inf)
+        lo = _filled(count, np.inf)
         np.maximum.at(hi, idx, u)
         np.minimum.at(lo, idx, u)
         on = np.isfinite(hi)
         # midrange: the command closest to the most demanding object's own (minimax)
         d[on] = 0.5 * (hi[on] + lo[on]) - F * hat[on]
-    return np.clip(d, -cap, cap)
+    return clip(d, -cap, cap)
 
 
 #: law 'track' with an exit: the exit's line (the reference column for a W/E exit) leans
@@ -358,8 +384,8 @@ def _exit_targets(grid: Grid, p: ControlParams, ci, cj):
     Returns (x_lo, x_hi, y_lo, y_hi, push_x, push_y)."""
     k = ci.shape[0]
     side = _SIDES[int(p.exit_side)]
-    x_lo, x_hi = np.full(k, p.xr - p.band), np.full(k, p.xr + p.band)
-    y_lo, y_hi = np.full(k, p.yr - p.band), np.full(k, p.yr + p.band)
+    x_lo, x_hi = _filled(k, p.xr - p.band), _filled(k, p.xr + p.band)
+    y_lo, y_hi = _filled(k, p.yr - p.band), _filled(k, p.yr + p.band)
     px, py = np.zeros(k, bool), np.zeros(k, bool)
     if side is None:
         return x_lo, x_hi, y_lo, y_hi, px, py
@@ -416,8 +442,9 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
     ax, ay = p.a * p.stroke, (1.0 - p.a) * p.stroke
     # error to the target box (0 inside it), saturated
     x_lo, x_hi, y_lo, y_hi, px, py = _exit_targets(grid, p, ci, cj)
-    dx = xa - np.clip(xa, x_lo, x_hi)
-    dy = ya - np.clip(ya, y_lo, y_hi)
+    # np.clip with array bounds, bit for bit (a tie takes the bound)
+    dx = xa - np.minimum(np.maximum(xa, x_lo), x_hi)
+    dy = ya - np.minimum(np.maximum(ya, y_lo), y_hi)
     if p.edge_gain != 1.0 and not p.exit_side:
         # inside the reference cell's line and cell, outside the box: a stiffer pull inwards,
         # so that an object on the cell's border is not left creeping there by the midrange
@@ -458,7 +485,7 @@ def actuator_model_step(z, cmd, h: float, tau: float, v_max: float, stroke: floa
     none, clamp to [0, stroke]), restated here because the controller FMU bundles only its
     own code. Used to estimate the actual heights for lag feedback and command shaping."""
     z = np.asarray(z, float)
-    target = np.clip(np.asarray(cmd, float), 0.0, stroke)
+    target = clip(np.asarray(cmd, float), 0.0, stroke)
     e = target - z
     if v_max > 0:
         ae = np.abs(e)
@@ -471,7 +498,7 @@ def actuator_model_step(z, cmd, h: float, tau: float, v_max: float, stroke: floa
         znew = target - e * np.exp(-h / tau)
     else:
         znew = target.copy()
-    return np.clip(znew, 0.0, stroke)
+    return clip(znew, 0.0, stroke)
 
 
 def shape_command(Z, z_hat, gap: float, stroke: float | None = None, nodes=None) -> np.ndarray:

@@ -123,10 +123,14 @@ class PlantBlock(Block):
         except ValueError as e:
             raise BlockError(str(e)) from None
         g = self.model.grid
+        self.cache = core.StepCache(self.model)
         self.Z = np.zeros((g.n + 1, g.m + 1))
         self._zs = self.group("z")
         self._out = {k: self.group("out_" + k) for k in
                      ("x", "y", "vx", "vy", "z", "delivered", "t_delivered")}
+        # the outputs x, y, vx, vy are adjacent: the state's packed [x; y; vx; vy] is a view of
+        # the buffer, so the core writes these outputs itself
+        self._PV = slice(self._out["x"].start, self._out["vy"].stop)
         self._np = self.group("np")
         self._imax = self.index("max_nonplanarity")
         self._iimp = self.index("impacts")
@@ -137,7 +141,18 @@ class PlantBlock(Block):
         # actuators' initial heights only after it): the first step holds its heights, the
         # surface moves from the second step on
         self._first = True
+        self._zkey = None   # the heights the non-planarity outputs were written for
+        self._nact = -1     # the number of objects not delivered when those outputs were
+        self._zin = None    # (input bytes, array) the held heights Z were set from
+        self._bind(buf)
         self._write(buf)
+
+    def _bind(self, buf: np.ndarray) -> None:
+        """Keep the objects' positions and velocities in ``buf``'s outputs (a host's buffer
+        may be another than the one initialised, e.g. after a copy or a restored state)."""
+        s = self.state
+        s.bind(buf[self._PV])
+        self._bound = (buf, s, s.x, s.y, s.vx, s.vy)
 
     _FLOATS = ("x", "y", "vx", "vy", "z", "vz", "t_delivered")
 
@@ -174,6 +189,7 @@ class PlantBlock(Block):
         s = self.state
         for f in self._FLOATS:
             setattr(s, f, a[f].copy())
+        s.bind(np.concatenate((s.x, s.y, s.vx, s.vy)), copy=False)  # packed again (step rebinds)
         s.ci, s.cj = a["ci"].astype(np.intp), a["cj"].astype(np.intp)
         s.active, s.fly = a["active"].copy(), a["fly"].copy()
         s.events, s.impacts, s.flights, s.collisions = (int(v) for v in a["counts"])
@@ -207,28 +223,42 @@ class PlantBlock(Block):
         return deps
 
     def step(self, buf: np.ndarray, t: float, h: float) -> None:
+        b, st = self._bound, self.state
+        # a state restored by assigning new arrays (or a new state) is bound again
+        if b[0] is not buf or b[1] is not st or b[2] is not st.x or b[3] is not st.y \
+                or b[4] is not st.vx or b[5] is not st.vy:
+            self._bind(buf)
         # the heights given are those at t + h (the actuators stepped first); with a moving
         # surface the plant interpolates from the heights it had at t
+        zin = buf[self._zs]
         if self._moving:
             self.Z0, self.Z = self.Z, self.Z0
-        self.Z[self._ia, self._ja] = buf[self._zs]
+            self.Z[self._ia, self._ja] = zin
+        else:
+            key = zin.tobytes()
+            if self._zin is None or self._zin[0] != key or self._zin[1] is not self.Z:
+                self.Z[self._ia, self._ja] = zin
+                self._zin = (key, self.Z)
         moving = self._moving and not self._first
         self._first = False
-        core.step(self.model, self.state, self.Z, t, h, self.Z0 if moving else None)
+        core.step(self.model, st, self.Z, t, h, self.Z0 if moving else None, cache=self.cache)
         self._write(buf)
 
     def _write(self, buf: np.ndarray) -> None:
+        # x, y, vx, vy are in buf already (views); the rest is written when it changes
         s, o = self.state, self._out
-        buf[o["x"]] = s.x
-        buf[o["y"]] = s.y
-        buf[o["vx"]] = s.vx
-        buf[o["vy"]] = s.vy
-        buf[o["z"]] = np.where(s.fly, s.z, core.surface_height(self.model, self.Z, s.x, s.y, s.ci, s.cj))
-        buf[o["delivered"]] = ~s.active
-        buf[o["t_delivered"]] = np.where(s.active, -1.0, s.t_delivered)
-        npl = non_planarity(self.Z)[self._ci, self._cj]
-        buf[self._np] = npl
-        buf[self._imax] = npl.max()
+        core.heights(self.model, self.Z, s, self.cache, buf[o["z"]])
+        nact = int(np.count_nonzero(s.active))
+        if nact != self._nact:
+            buf[o["delivered"]] = ~s.active
+            buf[o["t_delivered"]] = np.where(s.active, -1.0, s.t_delivered)
+            self._nact = nact
+        zkey = self.Z.tobytes()
+        if zkey != self._zkey:
+            npl = non_planarity(self.Z)[self._ci, self._cj]
+            buf[self._np] = npl
+            buf[self._imax] = npl.max()
+            self._zkey = zkey
         buf[self._iimp] = s.impacts
 
 

@@ -16,7 +16,8 @@ import numpy as np
 
 from ..common.geometry import GeometryError, Grid, patch_gradient, patch_height
 
-__all__ = ["SimulationError", "StepBudgetError", "StepBudget", "DEFAULT_BUDGET", "PlantParams", "Exit", "PlantModel", "PlantState", "initial_state", "step",
+__all__ = ["SimulationError", "StepBudgetError", "StepBudget", "DEFAULT_BUDGET", "PlantParams", "Exit",
+           "PlantModel", "PlantState", "StepCache", "initial_state", "step", "heights",
            "accelerations", "surface_height", "energy", "MODELS", "CREASES"]
 
 _SIDES = {"W": (0, -1), "E": (0, +1), "S": (1, -1), "N": (1, +1)}
@@ -62,18 +63,29 @@ def _over_budget(model, state, live, rem, t, budget, started, passes):
     lines = speed * rem[live] / min(model.grid.W, model.grid.L)
     q = int(np.argmax(lines))
     k = int(live[q])
+    over = not lines[q] <= budget.crossings  # NaN too
+    if not over and passes < budget.passes and time.monotonic() - started <= budget.seconds:
+        return
     what = (f"obj[{k + 1}] at ({state.x[k]:.6g}, {state.y[k]:.6g}) moves at speed "
             f"({state.vx[k]:.3g}, {state.vy[k]:.3g}) (length unit per s)")
-    if not lines[q] <= budget.crossings:  # NaN too
+    if over:
         raise StepBudgetError(
             f"{what}: it would cross about {lines[q]:.3g} cell lines in the {rem[k]:.6g} s left "
             f"of the step at t = {t!r}, more than the step budget of {budget.crossings:g}")
-    if passes >= budget.passes or time.monotonic() - started > budget.seconds:
-        raise StepBudgetError(
-            f"{what}: the step at t = {t!r} has taken {passes} event passes and "
-            f"{time.monotonic() - started:.3g} s, past the step budget of {budget.passes} passes "
-            f"or {budget.seconds:g} s (crossings and walls {state.events}, impacts "
-            f"{state.impacts}, flights {state.flights}, collisions {state.collisions} so far)")
+    raise StepBudgetError(
+        f"{what}: the step at t = {t!r} has taken {passes} event passes and "
+        f"{time.monotonic() - started:.3g} s, past the step budget of {budget.passes} passes "
+        f"or {budget.seconds:g} s (crossings and walls {state.events}, impacts "
+        f"{state.impacts}, flights {state.flights}, collisions {state.collisions} so far)")
+
+
+def _budget_first(model, state, live, h, t, budget, started):
+    """The budget's check before a step's first pass, of objects that all have h to go: a
+    bound on the largest speed settles it in two operations; near the budget the exact one."""
+    V = state.V
+    if 2.0 * float(np.abs(V).max()) * h <= budget.crossings * min(model.grid.W, model.grid.L):
+        return
+    _over_budget(model, state, live, np.full(state.x.size, h), t, budget, started, 0)
 
 
 @dataclass(frozen=True)
@@ -272,6 +284,30 @@ class PlantState:
             self.z = np.zeros(self.x.shape)
         if self.vz is None:
             self.vz = np.zeros(self.x.shape)
+        # positions and velocities live in one packed array PV = [x; y; vx; vy] (P = [x; y],
+        # V = [vx; vy]): the closed form steps both axes at once, and a block binds it to its
+        # outputs
+        self.bind(np.concatenate((self.x, self.y, self.vx, self.vy)).astype(float, copy=False),
+                  copy=False)
+
+    def bind(self, PV: np.ndarray, copy: bool = True) -> None:
+        """Keep positions and velocities in ``PV`` = [x; y; vx; vy] (an array of 4K, e.g. a
+        view of a block's output buffer), copying the current values there first."""
+        K = self.x.shape[0]
+        if copy:
+            PV[:K], PV[K:2 * K], PV[2 * K:3 * K], PV[3 * K:] = self.x, self.y, self.vx, self.vy
+        self.PV, self.P, self.V = PV, PV[:2 * K], PV[2 * K:]
+        self.x, self.y, self.vx, self.vy = PV[:K], PV[K:2 * K], PV[2 * K:3 * K], PV[3 * K:]
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d.pop("_cache", None)  # a step cache (see step()) is not state
+        return d
+
+    def __setstate__(self, d):
+        # pickled views come back as copies: x, y, vx, vy are views of PV again
+        self.__dict__.update(d)
+        self.bind(self.PV, copy=False)
 
     def copy(self) -> "PlantState":
         return PlantState(*(getattr(self, f).copy() for f in
@@ -347,10 +383,83 @@ def _turn_time(v0, a, c):
     return np.where(opposite & np.isfinite(t) & (t > 0), t, np.inf)
 
 
+# Scalar twins of the closed form, for the few objects an event concerns: numpy's per-call
+# cost (~1 µs) makes a size-1 array expression dearer than the same Python float arithmetic.
+# They perform the same IEEE operations in the same order, take numpy's expm1 (libm's
+# differs in the last bit), and reproduce numpy's choices where operations tie: they give
+# the vectorised functions' results to the bit (tests/test_plant_fast.py).
+def _eg1(c: float, t: float):
+    """:func:`_EG` of one finite time."""
+    if c == 0.0:
+        return t, 0.5 * t * t
+    ct = c * t
+    E = -float(np.expm1(-ct)) / c
+    if ct < _SERIES:
+        return E, t * t * (0.5 - ct * (1 / 6 - ct * (1 / 24 - ct * (1 / 120 - ct / 720))))
+    return E, (t - E) / c
+
+
+def _advance1(p0: float, v0: float, a: float, c: float, t: float):
+    """:func:`_advance` of one finite time."""
+    E, G = _eg1(c, t)
+    return p0 + v0 * E + a * G, v0 * (1.0 - c * E) + a * E
+
+
+def _root1(p0: float, v0: float, a: float, c: float, bound: float, ta: float, tb: float):
+    """:func:`_root` of one object, on Python floats; None where it needs the vectorised
+    one (a value that is not finite)."""
+    lo, hi = ta, tb
+    fa = _advance1(p0, v0, a, c, lo)[0] - bound
+    fb = _advance1(p0, v0, a, c, hi)[0] - bound
+    if not math.isfinite(fa + fb + lo + hi):
+        return None
+    sgn = 1.0 if fb > 0 else (-1.0 if fb < 0 else 0.0)
+    done = fa * sgn >= 0
+    denom = fb - fa
+    t = lo if (done or denom == 0) else lo - fa * (hi - lo) / denom
+    # np.clip with array bounds: a tie takes the bound
+    t = t if t > lo else lo
+    t = t if t < hi else hi
+    for _ in range(60):
+        if done:
+            break
+        p, v = _advance1(p0, v0, a, c, t)
+        f = (p - bound) * sgn
+        if f >= 0:   # at or past the bound -> root <= t
+            hi = t
+        else:
+            lo = t
+        tn = t - (p - bound) / v if v != 0.0 else math.inf
+        if not (math.isfinite(tn) and lo < tn < hi):
+            tn = 0.5 * (lo + hi)
+        scale = abs(t) if abs(t) > 1.0 else 1.0
+        if not math.isfinite(scale + tn):
+            return None
+        exact = f == 0
+        done = exact or abs(tn - t) <= 1e-15 * scale or hi - lo <= 1e-15 * scale
+        if not exact:
+            t = tn
+    return t
+
+
 def _root(p0, v0, a, c, bound, ta, tb):
     """First time in [ta, tb] where p(t) = bound, p monotone on [ta, tb] (vectorised).
 
-    Safeguarded Newton on the closed form, started from the secant of the bracket."""
+    Safeguarded Newton on the closed form, started from the secant of the bracket. A few
+    objects are solved one by one (:func:`_root1`, the same result)."""
+    if p0.size <= 8 and not SPEC_ONLY:
+        out = np.empty(p0.size)
+        for q in range(p0.size):
+            r = _root1(float(p0[q]), float(v0[q]), float(a[q]), c, float(bound[q]), float(ta[q]),
+                       float(tb[q]))
+            out[q] = r if r is not None else _root_v(p0[q:q + 1], v0[q:q + 1], a[q:q + 1], c,
+                                                      bound[q:q + 1], ta[q:q + 1], tb[q:q + 1])[0]
+        return out
+    return _root_v(p0, v0, a, c, bound, ta, tb)
+
+
+def _root_v(p0, v0, a, c, bound, ta, tb):
+    """:func:`_root` on arrays."""
     lo = ta.copy()
     hi = tb.copy()
     fa = _advance(p0, v0, a, c, lo)[0] - bound
@@ -465,6 +574,52 @@ def surface_height(model: PlantModel, Z: np.ndarray, x, y, ci, cj) -> np.ndarray
     """Surface height under floor points in cells (ci, cj), bilinear patch."""
     u, v = _uv(model, x, y, ci, cj)
     return patch_height(Z[ci, cj], Z[ci + 1, cj], Z[ci + 1, cj + 1], Z[ci, cj + 1], u, v)
+
+
+def heights(model: PlantModel, Z: np.ndarray, state: PlantState, cache: "StepCache | None" = None,
+            out: np.ndarray | None = None) -> np.ndarray:
+    """The height of every object: its own while it flies, else the surface's under it
+    (:func:`surface_height`), into ``out``.
+
+    With a ``cache`` whose table is that of ``Z`` the corners come from the table (the same
+    arithmetic), and the result is remembered until Z or an object changes. Right after a
+    :func:`_level_step` that left every object on a cell whose corners are all zeros the
+    table's value is taken without the patch arithmetic: there every term of the patch is a
+    zero with the corner's sign (the weights are >= +0 for a point inside its cell and not at
+    -0, which that step checked), so the sum is -0 when all four corners are -0 and +0
+    otherwise."""
+    s = state
+    if out is None:
+        out = np.empty(s.x.shape)
+    if cache is None or SPEC_ONLY:
+        out[:] = np.where(s.fly, s.z, surface_height(model, Z, s.x, s.y, s.ci, s.cj))
+        return out
+    zkey = Z.tobytes()
+    if cache.clean is not None and cache.clean == cache.lkey and cache.clean[0] == zkey \
+            and cache.clean[1] == s.ci.tobytes() + s.cj.tobytes() and cache.all_zero:
+        # right after a _level_step: every object inside its cell, none at -0, none flying
+        out[:] = cache.zval_c
+        return out
+    # the heights are a function of these: the same bytes, the same heights
+    key = zkey + s.P.tobytes() + s.ci.tobytes() + s.cj.tobytes() + s.fly.tobytes() + s.z.tobytes()
+    if key == cache.hkey:
+        out[:] = cache.hval
+        return out
+    fly = bool(np.count_nonzero(s.fly))
+    if cache.zkey == zkey:
+        # surface_height with the table's corners: one gather per corner, the same arithmetic
+        c = cache.cells(s)
+        K = s.x.size
+        uv = (s.P - cache.org_c) / cache.wl_c
+        u, v = uv[:K], uv[K:]
+        z1, z2, z3, z4 = (zc[c] for zc in cache.corners)
+        out[:] = z1 * (1 - u) * (1 - v) + z2 * u * (1 - v) + z3 * u * v + z4 * (1 - u) * v
+    else:
+        out[:] = surface_height(model, Z, s.x, s.y, s.ci, s.cj)
+    if fly:
+        out[s.fly] = s.z[s.fly]
+    cache.hkey, cache.hval = key, out.copy()
+    return out
 
 
 def accelerations(model: PlantModel, Z: np.ndarray, state: PlantState):
@@ -706,24 +861,185 @@ def _hermite_root(p0, v0, p1, v1, dt, bound):
 
 
 # --- the step ---------------------------------------------------------------------------------
+#: True: step with the vectorised event loop alone (no step cache, no closed-form shortcuts,
+#: no one-object passes), the code the shortcuts are held to bit for bit (tests/test_plant_fast.py)
+SPEC_ONLY = False
+_NEG_ZERO = np.int64(-2 ** 63)  # the bits of -0.0 read as an int64 (no other float has them)
+
+
+class StepCache:
+    """What a plant keeps from one step to the next so as not to redo it (issue 21).
+
+    :func:`step` gives the same results, to the bit, with or without one (without, each call
+    makes its own). It holds the per-cell table of a held surface (keyed by the heights' bytes,
+    so that a change of any bit, the sign of a zero included, rebuilds it), each object's cell
+    bounds (keyed by the cells), and the objects found at rest (:func:`_rest_after`).
+    """
+
+    def __init__(self, model: PlantModel):
+        g = model.grid
+        self.model = model
+        self.m = g.m
+        lo_x, hi_x, lo_y, hi_y = model.bounds
+        self.lo_x, self.hi_x = lo_x.ravel(), hi_x.ravel()
+        self.lo_y, self.hi_y = lo_y.ravel(), hi_y.ravel()
+        i = np.repeat(np.arange(g.n), g.m)
+        j = np.tile(np.arange(g.m), g.n)
+        # on cells where u = (x - i·W)/W stays <= 1 (so 1 - u >= 0, v likewise) the patch
+        # weights all have the sign +: a cell whose corners are zeros has the height +0
+        # unless all four are -0 (see heights())
+        self.unit = ((self.hi_x - i * g.W) / g.W <= 1.0) & ((self.hi_y - j * g.L) / g.L <= 1.0)
+        self.ncell = g.n * g.m
+        self.org = np.concatenate((i * g.W, j * g.L))  # cell origins [x0; y0], as _uv has them
+        self.org_l = self.org.tolist()
+        self.bounds_l = (self.lo_x.tolist(), self.hi_x.tolist(), self.lo_y.tolist(), self.hi_y.tolist())
+        self.W, self.L = g.W, g.L
+        self.wl = {}  # n -> [W]*n + [L]*n
+        self.eg = {}  # t -> (E(t), G(t)) on floats (_eg1)
+        self.far = {}  # tau -> a bound on the turn times beyond tau (_far_turn)
+        self.closed_form = not model.params.coulomb
+        self.flat_tol = model.flat_tol
+        self.zkey = None
+        self.ckey = None
+        self.quiet = None
+        self.quiet_key = None
+        self.lkey = None     # (zkey, ckey, active, fly) that ``all_level`` is for
+        self.clean = None    # lkey after a :func:`_level_step` (see heights())
+        self.vkey = None     # (V after a _level_step, h, budget): its budget check holds on
+        self.work = None     # [x; y; vx; vy] of the next step
+        self.hkey = None     # what the last heights() result was computed from
+        self.decay = {}      # h -> (E(h), 1 - c·E(h)) of the viscous decay
+
+    def surface(self, Z: np.ndarray) -> None:
+        """Keep the held heights Z (by their bytes: a change of any bit, the sign of a zero
+        included, is a new table); the per-cell table below is made on first use."""
+        key = Z.tobytes()
+        if key == self.zkey:
+            return
+        self.zkey = key
+        self._Z = Z.copy()
+        self._tab = {}
+
+    def _table(self, name):
+        t = self._tab
+        if name in t:
+            return t[name]
+        Z = self._Z
+        if "corners" not in t:
+            t["corners"] = (Z[:-1, :-1].ravel(), Z[1:, :-1].ravel(), Z[1:, 1:].ravel(),
+                            Z[:-1, 1:].ravel())
+        z1, z2, z3, z4 = t["corners"]
+        if name == "level":     # four equal corners: the gradient is a zero
+            t[name] = (z1 == z2) & (z1 == z3) & (z1 == z4)
+        elif name in ("ac", "bd"):
+            # the patch gradient's factors, as _grad forms them per object: gx from (z2 - z1,
+            # z3 - z4) and v, gy from (z4 - z1, z3 - z2) and u
+            t["ac"] = np.concatenate((z2 - z1, z4 - z1))
+            t["bd"] = np.concatenate((z3 - z4, z3 - z2))
+        elif name == "nonflat":
+            t[name] = np.abs(z1 - z2 + z3 - z4) > self.flat_tol
+        elif name == "rec":
+            # the same as Python floats, for the one-object pass (_paper_scalar): per cell
+            # (gx's factors, gy's factors, bounds, capped, origin)
+            ac, bd, nc = self._table("ac").tolist(), self._table("bd").tolist(), self.ncell
+            t[name] = list(zip(ac[:nc], bd[:nc], ac[nc:], bd[nc:], *self.bounds_l,
+                               self._table("nonflat").tolist(), self.org_l[:nc], self.org_l[nc:]))
+        elif name == "zero":    # every corner a zero, on a cell of unit
+            t[name] = self._table("level") & (z1 == 0.0) & self.unit
+        elif name == "zval":    # the height there: -0 when all four corners are -0
+            neg = np.signbit(z1) & np.signbit(z2) & np.signbit(z3) & np.signbit(z4)
+            t[name] = np.where(neg, -0.0, 0.0)
+        return t[name]
+
+    level = property(lambda self: self._table("level"))
+    corners = property(lambda self: self._table("corners"))
+    ac = property(lambda self: self._table("ac"))
+    bd = property(lambda self: self._table("bd"))
+    nonflat = property(lambda self: self._table("nonflat"))
+    rec_l = property(lambda self: self._table("rec"))
+    zero = property(lambda self: self._table("zero"))
+    zval = property(lambda self: self._table("zval"))
+
+    def level_cells(self, s: "PlantState") -> bool:
+        """True when every object slides (active, not flying) on a level cell of the table
+        (and, memoised with it, the zero-cell heights of the objects' cells)."""
+        c = self.cells(s)
+        key = (self.zkey, self.ckey, s.active.tobytes(), s.fly.tobytes())
+        if self.lkey != key:
+            self.all_level = bool(self.level[c].all() and s.active.all() and not s.fly.any())
+            # what heights() reads after a level step
+            self.all_zero = self.all_level and bool(self.zero[c].all())
+            self.zval_c = self.zval[c] if self.all_zero else None
+            self.lkey = key
+        return self.all_level
+
+    def decay_of(self, c: float, h: float):
+        """(E(h), 1 - c·E(h)) as :func:`_EG` and :func:`_advance` compute them."""
+        d = self.decay.get(h)
+        if d is None:
+            if c == 0.0:
+                d = (h, 1.0)
+            else:
+                E = -np.expm1(-(c * h)) / c
+                d = (E, 1.0 - c * E)
+            if len(self.decay) > 8:
+                self.decay.clear()
+            self.decay[h] = d
+        return d
+
+    def cells(self, s: "PlantState") -> np.ndarray:
+        """Flat cell index i·m + j of every object; keeps their bounds [x; y] in lo, hi."""
+        key = s.ci.tobytes() + s.cj.tobytes()
+        if key != self.ckey:
+            c = s.ci * self.m + s.cj
+            self.c = c
+            self.lo = np.concatenate((self.lo_x[c], self.lo_y[c]))
+            self.hi = np.concatenate((self.hi_x[c], self.hi_y[c]))
+            self.org_c = self.org[np.concatenate((c, c + self.ncell))]
+            K = c.size
+            self.wl_c = np.concatenate((np.full(K, self.W), np.full(K, self.L)))
+            self.ckey = key
+        return self.c
+
+
 def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: float,
-         Z0: np.ndarray | None = None, budget: StepBudget = DEFAULT_BUDGET) -> PlantState:
+         Z0: np.ndarray | None = None, budget: StepBudget = DEFAULT_BUDGET,
+         cache: StepCache | None = None) -> PlantState:
     """Advance all objects from t0 to t0 + h; ``Z`` are the node heights at t0 + h.
 
     With ``Z0`` (the heights at t0) and ``moving_surface`` the heights move linearly from Z0
     to Z over the step (physical model); otherwise ``Z`` is held over the whole step. Modifies
     ``state`` in place and returns it. Heights have shape (n+1, m+1); values of nodes that do
     not exist are never read. A step that would cost more than ``budget`` raises
-    :class:`StepBudgetError` (the state is then partly advanced).
+    :class:`StepBudgetError` (the state is then partly advanced). ``cache`` (a
+    :class:`StepCache` of this model, passed at every step; default: one the state keeps)
+    saves work from step to step; the results are the same without it.
     """
     if not h > 0:
         raise ValueError(f"step size must be > 0, got {h!r}")
     p = model.params
     h = float(h)
+    if SPEC_ONLY:
+        cache = None
+    else:
+        if cache is None:  # the state keeps one for callers that pass none
+            cache = state.__dict__.get("_cache")
+            if cache is None or cache.model is not model:
+                cache = state._cache = StepCache(model)
+        cache.clean = None
+    held = Z0 is None or not p.moving_surface or p.paper
+    if cache is not None and not np.count_nonzero(state.active):
+        # every object delivered: only the surface's rate is still state
+        state.zdot = None if held else (np.asarray(Z, float) - Z0) / h
+        return state
+    if cache is not None and held and cache.closed_form and (p.radius == 0.0 or state.x.size == 1) \
+            and _level_step(model, state, np.asarray(Z, float), h, t0, budget, cache):
+        return state
     with np.errstate(all="ignore"):
-        if Z0 is not None and p.moving_surface and not p.paper:
+        impulse = False
+        if not held:
             surf = _Surface(np.asarray(Z0, float), (np.asarray(Z, float) - Z0) / h, t0)
-            _surface_impulse(model, state, surf, t0, h)
+            impulse = _surface_impulse(model, state, surf, t0, h)
             state.zdot = surf.Zd
             if not surf.cell_moving.any():
                 surf = _Surface(np.asarray(Z, float), None, t0)
@@ -731,11 +1047,17 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
             surf = _Surface(np.asarray(Z, float), None, t0)
             state.zdot = None
         K = state.x.size
-        if p.radius > 0 and K > 1:
+        collide = p.radius > 0 and K > 1
+        static = cache is not None and not surf.moving and not impulse
+        if static:
+            cache.surface(surf.Z0)
+        if collide:
             # collisions are resolved at the end of chunks of at most h_max/10 (the error
             # of that, ~2·a·chunk in velocity a collision, drives the chatter of queued
             # disks: at h_max the sized scenario A means moved by ~20 %); a stretch in which
             # no two disks can reach each other (_free_time) is one chunk
+            if cache is not None:
+                cache.quiet = None
             hc = h / max(1, int(np.ceil(h / (_COLLIDE_CHUNK * p.h_max) - 1e-9)))
             smax = None if surf.moving else _steepest_slope(model, surf)
             t, end = t0, t0 + h
@@ -744,25 +1066,122 @@ def step(model: PlantModel, state: PlantState, Z: np.ndarray, t0: float, h: floa
                 tau = max(_free_time(model, state, smax, end - t), hc)
                 last = tau >= end - t - 1e-9 * hc
                 tb = end if last else t + tau
-                _run(model, state, surf, t, tb - t, budget, started)
+                _run(model, state, surf, t, tb - t, budget, started, cache if static else None)
                 _collide(model, state, surf, tb, tb - t)
                 if last:
                     break
                 t = tb
+        elif static and (p.paper or not (p.coulomb or cache.nonflat.any())):
+            # objects at rest are left out only where every pass treats each object on its
+            # own: the 3-D model's Runge-Kutta pass (Coulomb friction, warped cells) chooses
+            # its method by the number of objects it steps (_rough: up to _SCALAR one by one)
+            key = (cache.zkey, h)
+            skip = cache.quiet if cache.quiet_key == key else None
+            before = _rest_before(state, skip)
+            _run(model, state, surf, t0, h, budget, time.monotonic(), cache, skip)
+            cache.quiet = _rest_after(state, skip, before)
+            cache.quiet_key = key
         else:
-            _run(model, state, surf, t0, h, budget, time.monotonic())
+            if cache is not None:
+                cache.quiet = None
+            _run(model, state, surf, t0, h, budget, time.monotonic(), cache if static else None)
     return state
 
 
-def _run(model, state, surf, t0, h, budget, started):
-    """The event loop: each pass advances every live object to its next event or cap."""
-    rem = np.where(state.active, h, 0.0)
+def _level_step(model, s, Z, h, t0, budget, cache) -> bool:
+    """The whole step when every object slides on a level cell of held heights Z and stays
+    inside it, viscous friction only: :func:`_level_pass` for all of them at once (objects at
+    rest included: a zero velocity stays a zero there). False, with nothing changed, when that
+    is not the case; the event loop then steps them."""
+    cache.surface(Z)
+    if not cache.level_cells(s):
+        return False
+    K = s.x.size
+    PV = s.PV
+    if cache.vkey != (s.V.tobytes(), h, budget):
+        # after a level step |V| only shrank (1 - c·E(h) is in [0, 1]): its check still holds
+        _budget_first(model, s, np.arange(K), h, t0, budget, time.monotonic())
+    E, k = cache.decay_of(model.params.c, h)
+    W = cache.work
+    if W is None or W.size != PV.size:
+        W = cache.work = np.empty(PV.size)
+    Pn, Vn = W[:2 * K], W[2 * K:]
+    np.multiply(s.V, E, out=Pn)
+    Pn += s.P
+    np.multiply(s.V, k, out=Vn)
+    # outside the cell, or a -0 (whose sign the zero acceleration would decide): not here
+    if np.count_nonzero((Pn < cache.lo) | (Pn > cache.hi)) \
+            or np.count_nonzero(W.view(np.int64) == _NEG_ZERO):
+        return False
+    PV[:] = W
+    s.zdot = None
+    cache.quiet = None
+    cache.clean = cache.lkey
+    cache.vkey = (Vn.tobytes(), h, budget)
+    return True
+
+
+def _rest_before(s, skip):
+    """Objects that may be at rest (sliding, both velocities 0) and their state before a step
+    on a held surface: (indices, state, event counters), None if there are none."""
+    K = s.x.size
+    if np.count_nonzero(s.V) == 2 * K:
+        return None  # no velocity component is 0
+    zero = s.V == 0.0
+    cand = zero[:K] & zero[K:]
+    if not np.count_nonzero(cand):
+        return None
+    cand &= s.active & ~s.fly
+    if skip is not None:
+        cand &= ~skip
+    k = np.flatnonzero(cand)
+    if k.size == 0:
+        return None
+    k2 = np.concatenate((k, k + K))
+    return (k, s.P[k2].view(np.int64), s.V[k2].view(np.int64), s.ci[k], s.cj[k],
+            (s.events, s.impacts, s.flights, s.collisions))
+
+
+def _rest_after(s, skip, before):
+    """The objects at rest after a step on a held surface (the exact rest test).
+
+    An object is at rest when its velocity was 0 and a whole step, with no event anywhere,
+    left every bit of its state as it was: its acceleration is then exactly 0 (the closed form
+    gave v = a·E(h) = 0, Runge-Kutta v = h·Σa/6 = 0) and every later step with the same
+    heights and step size, and no collisions, leaves it so again; such steps skip it. The
+    surface's heights (by bytes) and the step size are the cache's key for this."""
+    quiet = skip
+    if before is not None and before[5] == (s.events, s.impacts, s.flights, s.collisions):
+        k, P0, V0, ci, cj, _ = before
+        K = s.x.size
+        k2 = np.concatenate((k, k + K))
+        same = (s.P[k2].view(np.int64) == P0) & (s.V[k2].view(np.int64) == V0)
+        same = same[:k.size] & same[k.size:] & (s.ci[k] == ci) & (s.cj[k] == cj) & s.active[k]
+        if same.any():
+            quiet = np.zeros(K, bool) if skip is None else skip.copy()
+            quiet[k[same]] = True
+    return quiet
+
+
+def _run(model, state, surf, t0, h, budget, started, cache=None, skip=None):
+    """The event loop: each pass advances every live object to its next event or cap.
+
+    With a ``cache`` (a held surface) objects on level cells take their step in closed form
+    first (:func:`_level_pass`); ``skip`` marks objects at rest, which are not stepped."""
+    act = state.active if skip is None else state.active & ~skip
+    rem = np.where(act, h, 0.0)
     el = np.zeros_like(rem)
+    live0 = np.flatnonzero(rem > 0.0)
+    if live0.size:
+        # the budget's first check, on every object to step (as before the first pass)
+        _budget_first(model, state, live0, h, t0, budget, started)
+    if cache is not None and cache.closed_form and not (model.params.paper and state.x.size <= _ONE_BY_ONE):
+        _level_pass(model, state, cache, act, h, el, rem)
     for it in range(budget.passes + 1):
         live = np.flatnonzero(rem > 0.0)
         if live.size == 0:
             return
-        if it % 64 == 0:
+        if it % 64 == 0 and it:
             _over_budget(model, state, live, rem, t0, budget, started, it)
         if it % 64 == 63:
             # a diverged object (overflowing inputs) stops here; its outputs are not finite
@@ -779,16 +1198,71 @@ def _run(model, state, surf, t0, h, budget, started):
             live = live[~fly]
             if live.size == 0:
                 continue
-        _slide(model, state, surf, live, t0, el, rem)
+        _slide(model, state, surf, live, t0, el, rem, cache)
     live = np.flatnonzero(rem > 0.0)
     if live.size:
         _over_budget(model, state, live, rem, t0, budget, started, budget.passes)
 
 
-def _slide(model, s, surf, live, t0, el, rem):
+def _level_pass(model, s, cache, act, h, el, rem):
+    """The whole step of the sliding objects on level cells of a held surface, viscous
+    friction only, that stay inside their cell: the pass :func:`_slide` gives them, in fewer
+    operations.
+
+    On a level cell the gradient is a zero, so the acceleration a is +0 or -0 (in both models;
+    no hold, no lift-off, no cap) and :func:`_closed` advances p + v·E(h) + a·G(h),
+    v·(1 - c·E(h)) + a·E(h) with no crossing when that end point is inside the cell. Adding a
+    zero changes no bit of a sum except when the sum is -0: objects whose new position or
+    velocity is -0 are left to :func:`_slide`, which knows a's sign."""
+    c = cache.cells(s)
+    lev = cache.level[c] & act & ~s.fly
+    if not lev.any():
+        return
+    E, k = cache.decay_of(model.params.c, h)
+    K = s.x.size
+    P, V = s.P, s.V
+    if lev.all():
+        Pn = P + V * E
+        Vn = V * k
+        bad = (Pn < cache.lo) | (Pn > cache.hi) | (np.minimum(Pn.view(np.int64), Vn.view(np.int64)) == _NEG_ZERO)
+        if not bad.any():
+            P[:] = Pn
+            V[:] = Vn
+            el += h
+            rem -= h
+            return
+        ok = ~(bad[:K] | bad[K:])
+        q = np.flatnonzero(ok)
+        q2 = np.concatenate((q, q + K))
+        P[q2] = Pn[q2]
+        V[q2] = Vn[q2]
+    else:
+        q = np.flatnonzero(lev)
+        q2 = np.concatenate((q, q + K))
+        Pn = P[q2] + V[q2] * E
+        Vn = V[q2] * k
+        bad = (Pn < cache.lo[q2]) | (Pn > cache.hi[q2]) | (np.minimum(Pn.view(np.int64), Vn.view(np.int64)) == _NEG_ZERO)
+        ok = ~(bad[:q.size] | bad[q.size:])
+        if not ok.all():
+            q = q[ok]
+            ok2 = np.concatenate((ok, ok))
+            q2, Pn, Vn = q2[ok2], Pn[ok2], Vn[ok2]
+        P[q2] = Pn
+        V[q2] = Vn
+    el[q] += h
+    rem[q] -= h
+
+
+def _slide(model, s, surf, live, t0, el, rem, cache=None):
     """Advance sliding objects to their next event: closed form on flat static cells with
-    viscous friction, otherwise capped Runge-Kutta (physical) or frozen accelerations (paper)."""
+    viscous friction, otherwise capped Runge-Kutta (physical) or frozen accelerations (paper).
+
+    With a ``cache`` of the held surface, the paper model with viscous friction takes
+    :func:`_paper_pass` (the same arithmetic)."""
     p = model.params
+    if cache is not None and p.paper and cache.closed_form:
+        _paper_pass(model, s, surf, live, t0, el, rem, cache)
+        return
     x, y = s.x[live], s.y[live]
     vx, vy = s.vx[live], s.vy[live]
     i, j = s.ci[live], s.cj[live]
@@ -805,6 +1279,8 @@ def _slide(model, s, surf, live, t0, el, rem):
             ay = np.where(hold & 2, 0.0, ay)
         capped = nonflat | p.coulomb
         _closed(model, s, surf, live, x, y, vx, vy, i, j, ax, ay, capped, t0, el, rem)
+        return
+    if live.size <= _SCALAR and not SPEC_ONLY and _slide_few(model, s, surf, live, t0, el, rem):
         return
     P = _Patch(model, surf, i, j)
     ax, ay, geff = _accel(model, P, x, y, vx, vy, t, None)
@@ -840,6 +1316,372 @@ def _slide(model, s, surf, live, t0, el, rem):
         q = np.flatnonzero(rough)
         _rough(model, s, surf, P.take(q), live[q], x[q], y[q], vx[q], vy[q], i[q], j[q],
                None if hold is None else hold[q], t[q], el, rem, t0)
+
+
+def _slide_few(model, s, surf, live, t0, el, rem) -> bool:
+    """:func:`_slide`'s 3-D pass for up to _SCALAR objects that all lift off or take the
+    Runge-Kutta path (:func:`_rough1`, which reads the state itself): the gradient, normal
+    force, Coulomb friction, resting contacts and the path's choice on Python floats, the same
+    operations as :func:`_accel`, :func:`_coulomb_3d` and :func:`_rest`. False, with nothing
+    changed, when an object would take the closed form (or a value is not finite): the
+    vectorised pass then runs."""
+    p, g = model.params, model.grid
+    W, L = g.W, g.L
+    Z, R = surf.Z0, surf.Zd if surf.moving else None
+    lo_x, hi_x, lo_y, hi_y = model.bounds
+    rl = model.rest_length
+    plan = []
+    for k in live.tolist():
+        x, y, vx, vy = float(s.x[k]), float(s.y[k]), float(s.vx[k]), float(s.vy[k])
+        t = t0 + float(el[k])
+        if not math.isfinite(x + y + vx + vy + t):
+            return False
+        i, j = int(s.ci[k]), int(s.cj[k])
+        zs = [float(Z[i, j]), float(Z[i + 1, j]), float(Z[i + 1, j + 1]), float(Z[i, j + 1])]
+        rs = None if R is None else [float(R[i, j]), float(R[i + 1, j]), float(R[i + 1, j + 1]),
+                                     float(R[i, j + 1])]
+        d = t - surf.t0
+        z1, z2, z3, z4 = zs if rs is None else [zc + rc * d for zc, rc in zip(zs, rs)]
+        # _accel (hold None)
+        u = (x - i * W) / W
+        v = (y - j * L) / L
+        w = z1 - z2 + z3 - z4
+        gx = ((z2 - z1) + w * v) / W
+        gy = ((z4 - z1) + w * u) / L
+        geff = p.g + (2.0 / (W * L)) * w * vx * vy
+        if rs is not None:
+            r1, r2, r3, r4 = rs
+            wr = r1 - r2 + r3 - r4
+            geff = geff + 2.0 * (((r2 - r1) + wr * v) / W * vx + ((r4 - r1) + wr * u) / L * vy)
+        den = 1.0 + gx * gx + gy * gy
+        q = geff / den
+        ax, ay = -q * gx, -q * gy
+        if p.coulomb:
+            # _coulomb_3d
+            vz = gx * vx + gy * vy
+            sp = math.sqrt(vx * vx + vy * vy + vz * vz)
+            moving = sp > 0
+            N = geff / math.sqrt(den)
+            f = p.mu_k * N / sp if moving else 0.0
+            slope = math.sqrt(gx * gx + gy * gy)
+            stuck = not moving and slope <= p.mu_s
+            fs = p.mu_k * geff / den / (slope if slope > 0 else 1.0) if (not moving and not stuck) else 0.0
+            if stuck:
+                ax = ay = 0.0
+            else:
+                ax, ay = ax - f * vx + fs * gx, ay - f * vy + fs * gy
+        lift = geff < -1e-6 * p.g
+        rough = abs(w) > model.flat_tol or p.coulomb
+        if R is not None:
+            rough = rough or bool(surf.cell_moving[i, j])
+        if not (lift or rough):
+            return False  # the closed form: the vectorised pass
+        if not math.isfinite(ax + ay + geff):
+            return False
+        hold = 0
+        lx, hx, ly, hy = float(lo_x[i, j]), float(hi_x[i, j]), float(lo_y[i, j]), float(hi_y[i, j])
+        if abs(x - lx) <= rl or abs(x - hx) <= rl or abs(y - ly) <= rl or abs(y - hy) <= rl:
+            # on this object's copies (the Runge-Kutta pass reads the state itself)
+            hold = _rest1(model, surf, x, y, vx, vy, ax, ay, i, j, lx, hx, ly, hy, t)[0]
+        plan.append((k, lift, hold, t, i, j, zs, rs))
+    for k, lift, hold, t, i, j, zs, rs in plan:
+        if lift:
+            _launch(model, s, surf, k, t)
+    for k, lift, hold, t, i, j, zs, rs in plan:
+        if not lift:
+            P = object.__new__(_Patch)
+            P.W, P.L, P.t0 = W, L, surf.t0
+            P.x0, P.y0 = [i * W], [j * L]
+            P.z = tuple([z] for z in zs)
+            P.r = None if rs is None else tuple([r] for r in rs)
+            _rough1(model, s, surf, P, 0, k, hold, t, el, rem, t0)
+    return True
+
+
+def _rest1(model, surf, x, y, vx, vy, ax, ay, i, j, lo_x, hi_x, lo_y, hi_y, t):
+    """:func:`_rest` of one object on Python floats (the same tests in the same order, each
+    side's snap seen by the next): (hold bits, x, y, vx, vy)."""
+    rl = model.rest_length
+    hold = 0
+    for axis in (0, 1):
+        for side in (-1, 1):
+            if axis == 0:
+                pos, vel, acc, bnd = x, vx, ax, (hi_x if side > 0 else lo_x)
+            else:
+                pos, vel, acc, bnd = y, vy, ay, (hi_y if side > 0 else lo_y)
+            if not (abs(pos - bnd) <= rl and acc * side > 0 and vel * vel <= 2.0 * abs(acc) * rl):
+                continue
+            ni, nj = (i + side, j) if axis == 0 else (i, j + side)
+            if not model.pad[ni + 1, nj + 1]:   # a wall (not an exit): rest against it
+                held = not _open(model, i, j, axis, side, x, y)
+            else:                                # a neighbour pushing back: rest in the crease
+                held = _grad1_patch(model, surf, x, y, ni, nj, t)[axis] * side > 0
+            if held:
+                if axis == 0:
+                    x, vx = bnd, 0.0
+                else:
+                    y, vy = bnd, 0.0
+                hold |= 1 << axis
+    return hold, x, y, vx, vy
+
+
+def _grad1_patch(model, surf, x, y, i, j, t):
+    """:func:`_grad` of one point on Python floats: patch_gradient of cell (i, j)'s corners at
+    time t (the same operations; :func:`_grad1` groups them otherwise)."""
+    g = model.grid
+    Z = surf.Z0
+    z = [float(Z[i, j]), float(Z[i + 1, j]), float(Z[i + 1, j + 1]), float(Z[i, j + 1])]
+    if surf.moving:
+        R, d = surf.Zd, t - surf.t0
+        z = [z[0] + float(R[i, j]) * d, z[1] + float(R[i + 1, j]) * d,
+             z[2] + float(R[i + 1, j + 1]) * d, z[3] + float(R[i, j + 1]) * d]
+    z1, z2, z3, z4 = z
+    u = (x - i * g.W) / g.W
+    v = (y - j * g.L) / g.L
+    return (((z2 - z1) * (1 - v) + (z3 - z4) * v) / g.W,
+            ((z4 - z1) * (1 - u) + (z3 - z2) * u) / g.L)
+
+
+def _paper_pass(model, s, surf, live, t0, el, rem, cache):
+    """:func:`_slide`'s paper-model pass on a held surface with viscous friction, with the
+    per-cell table of the cache and both axes at once: the gradient, the resting contacts,
+    the closed form at the end of the pass and at a turn, computed once each. Objects that
+    leave their cell in the pass go on to :func:`_closed` (which finds the crossing)."""
+    p = model.params
+    c = p.c
+    n = live.size
+    K = s.x.size
+    if n <= _ONE_BY_ONE:
+        keep = _paper_scalar(model, s, surf, cache, live, t0, el, rem)
+        if not keep:
+            return
+        live = np.array(keep, dtype=np.intp)
+        n = live.size
+    call = cache.cells(s)
+    if n == K:
+        cl, q2 = call, None
+        P0, V0 = s.P.copy(), s.V.copy()
+        LO, HI = cache.lo, cache.hi
+    else:
+        cl = call[live]
+        q2 = np.concatenate((live, live + K))
+        P0, V0 = s.P[q2], s.V[q2]
+        LO, HI = cache.lo[q2], cache.hi[q2]
+    c2 = np.concatenate((cl, cl + cache.ncell))
+    wl = cache.wl.get(n)
+    if wl is None:
+        wl = cache.wl[n] = np.concatenate((np.full(n, cache.W), np.full(n, cache.L)))
+    uv = (P0 - cache.org[c2]) / wl                      # [u; v]
+    vu = np.concatenate((uv[n:], uv[:n]))              # [v; u]
+    G = (cache.ac[c2] * (1 - vu) + cache.bd[c2] * vu) / wl   # [gx; gy] (patch_gradient)
+    GG = G * G
+    den = 1.0 + GG[:n] + GG[n:]
+    A = -p.g * G / np.concatenate((den, den))
+    # resting contacts (:func:`_rest`) of the objects on a cell line
+    rl = model.rest_length
+    on = (np.abs(P0 - LO) <= rl) | (np.abs(P0 - HI) <= rl)
+    if np.count_nonzero(on):
+        k = np.flatnonzero(on[:n] | on[n:])
+        x, y, vx, vy = P0[k], P0[k + n], V0[k], V0[k + n]
+        ax, ay = A[k], A[k + n]
+        hold = _rest(model, surf, x, y, s.ci[live[k]], s.cj[live[k]], vx, vy, ax, ay,
+                     t0 + el[live[k]])
+        P0[k], P0[k + n], V0[k], V0[k + n] = x, y, vx, vy
+        if np.count_nonzero(hold):
+            A[k] = np.where(hold & 1, 0.0, ax)
+            A[k + n] = np.where(hold & 2, 0.0, ay)
+    capped = cache.nonflat[cl]
+    tau = rem[live]
+    if np.count_nonzero(capped):
+        tau = np.where(capped, np.minimum(tau, p.h_max), tau)
+    TAU = np.concatenate((tau, tau))
+    # _crossing's tests, with the closed form at the end of the pass kept for the step
+    E, Gc = _EG(c, TAU)
+    Pe = P0 + V0 * E + A * Gc
+    Ve = V0 * (1.0 - c * E) + A * E
+    out = (Pe < LO) | (Pe > HI)
+    ts = _turn_time(V0, A, c)
+    turn = ts < TAU
+    if np.count_nonzero(turn):
+        tsc = np.where(turn, ts, TAU)
+        Ps = np.where(turn, _advance(P0, V0, A, c, tsc)[0], Pe)
+        out |= (Ps < LO) | (Ps > HI)
+    leave = out[:n] | out[n:]
+    if np.count_nonzero(leave):
+        stay = ~leave
+        q = np.flatnonzero(leave)
+        _closed(model, s, surf, live[q], P0[q], P0[q + n], V0[q], V0[q + n], s.ci[live[q]],
+                s.cj[live[q]], A[q], A[q + n], capped[q], t0, el, rem)
+        if not np.count_nonzero(stay):
+            return
+        st2 = np.concatenate((stay, stay))
+        ls = live[stay]
+        q2 = np.concatenate((ls, ls + K))
+        Pe, Ve, LO, HI = Pe[st2], Ve[st2], LO[st2], HI[st2]
+        tau, capped = tau[stay], capped[stay]
+    else:
+        ls = live
+    Pn = np.minimum(np.maximum(Pe, LO), HI)  # keep inside the cell against round-off
+    if q2 is None:
+        s.P[:] = Pn
+        s.V[:] = Ve
+    else:
+        s.P[q2] = Pn
+        s.V[q2] = Ve
+    el[ls] += tau
+    rem[ls] -= tau
+    rem[ls[~capped]] = 0.0
+
+
+#: up to this many objects a pass of the paper model runs object by object (_paper1): a numpy
+#: operation costs 1-2 µs whatever its size, Python float arithmetic ~50 ns
+_ONE_BY_ONE = 32
+
+
+def _turn1(v0: float, a: float, c: float) -> float:
+    """:func:`_turn_time` of one velocity component."""
+    if not v0 * a < 0:
+        return math.inf
+    t = -v0 / a if c == 0.0 else float(np.log1p(-c * v0 / a)) / c
+    return t if (math.isfinite(t) and t > 0) else math.inf
+
+
+def _far_turn(cache, c: float, tau: float) -> float:
+    """A bound above which log1p(z)/c, computed, exceeds tau: expm1(c·tau)·(1 + 1e-9) (the
+    turn time's rounding is some 1e-16 of it), remembered per tau."""
+    b = cache.far.get(tau)
+    if b is None:
+        if len(cache.far) > 64:
+            cache.far.clear()
+        b = cache.far[tau] = math.expm1(c * tau) * (1.0 + 1e-9)
+    return b
+
+
+def _crossing1(cache, p0, v0, a, c, lo, hi, tau):
+    """:func:`_crossing` of one axis of one object: (time, side), None where it needs the
+    vectorised one."""
+    if c != 0.0 and v0 * a < 0 and -c * v0 / a > _far_turn(cache, c, tau):
+        ts = math.inf  # the velocity turns after tau: no need of the turn time itself
+    else:
+        ts = _turn1(v0, a, c)
+    turn = ts < tau
+    tsc = ts if turn else tau
+    pe = p0 + v0 * _eg(cache, c, tau)[0] + a * _eg(cache, c, tau)[1]
+    if turn:
+        E, G = _eg(cache, c, tsc)
+        ps = p0 + v0 * E + a * G
+    else:
+        ps = pe
+    if ps < lo or ps > hi:
+        sd = 1 if ps > hi else -1
+        r = _root1(p0, v0, a, c, hi if sd > 0 else lo, 0.0, tsc)
+    elif turn and (pe < lo or pe > hi):
+        sd = 1 if pe > hi else -1
+        r = _root1(p0, v0, a, c, hi if sd > 0 else lo, tsc, tau)
+    else:
+        return math.inf, 0
+    return (None, 0) if r is None else (r, sd)
+
+
+def _eg(cache, c: float, t: float):
+    """:func:`_eg1`, remembered per time (most passes use the whole step)."""
+    r = cache.eg.get(t)
+    if r is None:
+        if len(cache.eg) > 64:
+            cache.eg.clear()
+        r = cache.eg[t] = _eg1(c, t)
+    return r
+
+
+def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
+    """The paper-model pass of :func:`_paper_pass` object by object on Python floats: the
+    same operations in the same order, numpy's choice where two operands tie (np.maximum and
+    np.minimum take the second), numpy's transcendental functions. Returns the objects it
+    leaves to the vectorised pass (a value that is not finite), unchanged."""
+    p = model.params
+    g, c, h_max, rl = p.g, p.c, p.h_max, model.rest_length
+    K = s.x.size
+    W, L, m = cache.W, cache.L, cache.m
+    rec = cache.rec_l
+    Pl, Vl = s.P.tolist(), s.V.tolist()
+    cil, cjl = s.ci.tolist(), s.cj.tolist()
+    reml, ell = rem.tolist(), el.tolist()
+    left = []
+    tau_eg = None
+    for k in live.tolist():
+        x, y, vx, vy = Pl[k], Pl[k + K], Vl[k], Vl[k + K]
+        if not math.isfinite(x + y + vx + vy):
+            left.append(k)
+            continue
+        i, j = cil[k], cjl[k]
+        a1, b1, a2, b2, lo_x, hi_x, lo_y, hi_y, capped, x0, y0 = rec[i * m + j]
+        u = (x - x0) / W
+        v = (y - y0) / L
+        gx = (a1 * (1 - v) + b1 * v) / W
+        gy = (a2 * (1 - u) + b2 * u) / L
+        den = 1.0 + gx * gx + gy * gy
+        ax = -g * gx / den
+        ay = -g * gy / den
+        if abs(x - lo_x) <= rl or abs(x - hi_x) <= rl or abs(y - lo_y) <= rl or abs(y - hi_y) <= rl:
+            hold, x, y, vx, vy = _rest1(model, surf, x, y, vx, vy, ax, ay, i, j, lo_x, hi_x, lo_y,
+                                        hi_y, t0 + ell[k])
+            if hold & 1:
+                ax = 0.0
+            if hold & 2:
+                ay = 0.0
+        tau = reml[k]
+        if capped:
+            tau = tau if tau < h_max else h_max
+        if tau != tau_eg:
+            tau_eg = tau
+            E_t, G_t = _eg(cache, c, tau)
+        # _crossing1 inline for the common case: no turn within tau and the end inside
+        xe = x + vx * E_t + ax * G_t
+        ye = y + vy * E_t + ay * G_t
+        if (vx * ax < 0 or vy * ay < 0 or xe < lo_x or xe > hi_x or ye < lo_y or ye > hi_y):
+            tx, sx = _crossing1(cache, x, vx, ax, c, lo_x, hi_x, tau)
+            ty, sy = _crossing1(cache, y, vy, ay, c, lo_y, hi_y, tau)
+            if tx is None or ty is None:
+                left.append(k)
+                continue
+            te = tx if tx < ty else ty   # np.minimum: a tie takes the second
+            te = te if te < tau else tau
+        else:
+            te, tx, ty, sx, sy = tau, math.inf, math.inf, 0, 0
+        if te == tau:
+            E, G = E_t, G_t
+            xn, yn = xe, ye
+        else:
+            E, G = _eg(cache, c, te)
+            xn, yn = x + vx * E + ax * G, y + vy * E + ay * G
+        vxn, vyn = vx * (1.0 - c * E) + ax * E, vy * (1.0 - c * E) + ay * E
+        if not math.isfinite(xn + yn + vxn + vyn):
+            left.append(k)
+            continue
+        xn = xn if xn > lo_x else lo_x   # np.maximum, then np.minimum: a tie takes the bound
+        xn = xn if xn < hi_x else hi_x
+        yn = yn if yn > lo_y else lo_y
+        yn = yn if yn < hi_y else hi_y
+        Pl[k], Pl[k + K], Vl[k], Vl[k + K] = xn, yn, vxn, vyn
+        e = ell[k] + te
+        ell[k] = e
+        ev_x = tx <= te and tx <= ty
+        ev_y = ty <= te and not ev_x
+        reml[k] = 0.0 if not (ev_x or ev_y) and not capped else reml[k] - te
+        if ev_x or ev_y:
+            # the event functions work on the state's arrays: hand this object over and back
+            s.P[k], s.P[k + K], s.V[k], s.V[k + K] = xn, yn, vxn, vyn
+            _on_line(model, s, surf, k, 0 if ev_x else 1, sx if ev_x else sy, t0 + e)
+            Pl[k], Pl[k + K], Vl[k], Vl[k + K] = (float(s.P[k]), float(s.P[k + K]),
+                                                  float(s.V[k]), float(s.V[k + K]))
+            cil[k], cjl[k] = int(s.ci[k]), int(s.cj[k])
+            if not s.active[k]:
+                reml[k] = 0.0
+    s.P[:] = Pl
+    s.V[:] = Vl
+    rem[:] = reml
+    el[:] = ell
+    return left
 
 
 def _closed(model, s, surf, live, x, y, vx, vy, i, j, ax, ay, capped, t0, el, rem):
@@ -1279,19 +2121,20 @@ def _land(model, s, surf, k, t):
 
 
 # --- the surface's motion between steps -------------------------------------------------------
-def _surface_impulse(model, s, surf, t0, h):
+def _surface_impulse(model, s, surf, t0, h) -> bool:
     """A change Δ of the surface's vertical velocity f_t at a step boundary (the heights are
     linear within a step, so their acceleration acts here): where the surface can carry the
     object (Δ/h > -g) the normal impulse changes its horizontal velocity by
-    -Δ·∇f/(1 + |∇f|²) and Coulomb friction takes μ_k of it; a faster drop starts a flight."""
+    -Δ·∇f/(1 + |∇f|²) and Coulomb friction takes μ_k of it; a faster drop starts a flight.
+    Returns False when there was none to apply."""
     p = model.params
     prev = s.zdot if s.zdot is not None else np.zeros_like(surf.Zd)
     dR = surf.Zd - prev
     if not np.any(dR) or not s.active.any():
-        return
+        return False
     k = np.flatnonzero(s.active & ~s.fly)
     if k.size == 0:
-        return
+        return False
     x, y, i, j = s.x[k], s.y[k], s.ci[k], s.cj[k]
     u, v = _uv(model, x, y, i, j)
     d = patch_height(dR[i, j], dR[i + 1, j], dR[i + 1, j + 1], dR[i, j + 1], u, v)
@@ -1325,6 +2168,7 @@ def _surface_impulse(model, s, surf, t0, h):
                                 s.cj[q:q + 1])[0]
         s.fly[q] = True
         s.flights += 1
+    return True
 
 
 # --- collisions between disks -----------------------------------------------------------------
