@@ -32,10 +32,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hardware.backtoback import compare, random_inputs, record, replay  # noqa: E402
 from hardware.boardlaw import PilLaw, SilLaw, cycles_budget, link_budget  # noqa: E402
 from hardware.build import MCUS, DoesNotFit, avr_size, build  # noqa: E402
 from hardware.protocol import SPEC  # noqa: E402
+from orchestrator.hil.backtoback import compare, random_inputs, record, replay  # noqa: E402
 
 LAWS = ("funnel", "distributed", "wave", "track")
 #: AVRs by SRAM (the smallest that holds a high water at <= 75 %)

@@ -57,8 +57,8 @@ def _cases(quick: bool) -> dict:
 def worker(tree: Path, quick: bool) -> int:
     """Run the cases named on stdin with the code of ``tree``; one JSON line each on stdout."""
     sys.path.insert(0, str(tree))
-    from orchestrator import system
-    from orchestrator.scenario import load, validate
+    from orchestrator.scenarios import system
+    from orchestrator.scenarios.schema import load, validate
 
     cases = _cases(quick)
     tmp = Path(tempfile.mkdtemp(prefix="msurf_bench_"))
@@ -144,8 +144,8 @@ def _clean() -> bool:
 # --- the older parts: FMUs against in-process, and growth ---------------------------------------
 def cosim_and_growth(quick: bool) -> None:
     sys.path.insert(0, str(ROOT))
-    from orchestrator import system
-    from orchestrator.scenario import load, validate
+    from orchestrator.scenarios import system
+    from orchestrator.scenarios.schema import load, validate
 
     stop = 60.0 if quick else 300.0
     tmp = Path(tempfile.mkdtemp(prefix="msurf_bench_"))

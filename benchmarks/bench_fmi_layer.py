@@ -19,9 +19,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from orchestrator import system  # noqa: E402
-from orchestrator.master import CosimConfig, Cosimulation  # noqa: E402
-from orchestrator.scenario import initial_positions, timing, validate  # noqa: E402
+from orchestrator.cosim.master import CosimConfig, Cosimulation  # noqa: E402
+from orchestrator.scenarios import system  # noqa: E402
+from orchestrator.scenarios.schema import initial_positions, timing, validate  # noqa: E402
 
 SIZES = ((5, 6, 20, 60.0, 1.2), (20, 20, 200, 20.0, 1.3), (100, 100, 1000, 4.0, 1.5))
 

@@ -60,7 +60,7 @@ CHILD = textwrap.dedent("""
 
 def export(checkout: Path, out: Path) -> Path:
     env = dict(os.environ, PYTHONPATH=str(checkout))
-    cmd = [sys.executable, "-m", "orchestrator.cli", "ssp", "paper_grid_si", "--seed", "0",
+    cmd = [sys.executable, "-m", "orchestrator.cli.main", "ssp", "paper_grid_si", "--seed", "0",
            *sum((["--set", o] for o in OVERRIDES), []), "--out", str(out)]
     r = subprocess.run(cmd, cwd=checkout, env=env, capture_output=True, text=True)
     if r.returncode != 0:

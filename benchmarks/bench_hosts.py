@@ -21,10 +21,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from orchestrator import system  # noqa: E402
-from orchestrator.hosts import HostError, run_host  # noqa: E402
-from orchestrator.scenario import load  # noqa: E402
-from orchestrator.ssp import export_ssp  # noqa: E402
+from orchestrator.scenarios import system  # noqa: E402
+from orchestrator.scenarios.schema import load  # noqa: E402
+from orchestrator.ssp.export import export_ssp  # noqa: E402
+from orchestrator.ssp.hosts import HostError, run_host  # noqa: E402
 
 HOSTS = ("morphsurf", "ecospy", "libcosimpy", "ecos", "fmpy")
 

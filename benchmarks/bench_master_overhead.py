@@ -17,9 +17,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from orchestrator.component import ArrayComponent  # noqa: E402
-from orchestrator.fmu_component import FmuComponent  # noqa: E402
-from orchestrator.master import CosimConfig, Cosimulation  # noqa: E402
+from orchestrator.cosim.component import ArrayComponent  # noqa: E402
+from orchestrator.cosim.fmu_component import FmuComponent  # noqa: E402
+from orchestrator.cosim.master import CosimConfig, Cosimulation  # noqa: E402
 
 N = 124
 U = [f"u[{i + 1}]" for i in range(N)]

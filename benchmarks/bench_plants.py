@@ -27,8 +27,8 @@ sys.path.insert(0, str(ROOT))
 
 from fmus.surface_plant import core as P  # noqa: E402
 from fmus.surface_plant.block import PlantBlock  # noqa: E402
-from orchestrator import system  # noqa: E402
-from orchestrator.scenario import initial_positions, load  # noqa: E402
+from orchestrator.scenarios import system  # noqa: E402
+from orchestrator.scenarios.schema import initial_positions, load  # noqa: E402
 
 
 def old_core(commit: str):

@@ -25,9 +25,8 @@ sys.path.insert(0, str(ROOT))
 import cv2  # noqa: E402
 
 from fmus.common.geometry import separable_heights  # noqa: E402
-from orchestrator.scenario import load  # noqa: E402
-from hardware.vision import (CameraIntrinsics, FlatHomography, SurfaceGeometry, Tracker,  # noqa: E402
-                             TrackerConfig, VirtualCamera, default_view)
+from hardware.vision import CameraIntrinsics, FlatHomography, SurfaceGeometry, Tracker, TrackerConfig, VirtualCamera, default_view  # noqa: E402
+from orchestrator.scenarios.schema import load  # noqa: E402
 
 COLORS = ["orange", "green", "blue", "magenta"]
 

@@ -38,14 +38,14 @@ def probe(board: SimBoard, link: SerialLink, phase: float, silence: float) -> tu
 
 def trip_time(board, link, phase: float, lo: float = 0.40, hi: float = 0.60, tol: float = 2.5e-4) -> float:
     """Smallest silence (s) that trips the watchdog for a feed at ``phase``."""
-    lo_meas, hi_meas = None, None
+    hi_meas = None
     while hi - lo > tol:
         mid = 0.5 * (lo + hi)
         meas, tripped = probe(board, link, phase, mid)
         if tripped:
             hi, hi_meas = mid, meas
         else:
-            lo, lo_meas = mid, meas
+            lo = mid
     return hi_meas if hi_meas is not None else float("nan")
 
 

@@ -10,9 +10,9 @@ import os
 import tempfile
 from pathlib import Path
 
-from orchestrator import system
-from orchestrator.hil_system import HilOptions, run_hil
-from orchestrator.scenario import load
+from orchestrator.hil.system import HilOptions, run_hil
+from orchestrator.scenarios import system
+from orchestrator.scenarios.schema import load
 
 
 def main() -> None:

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator import system
-from orchestrator.hil_system import HilOptions, run_hil
-from orchestrator.observers import MemoryRecorder
-from orchestrator.scenario import load
+from orchestrator.hil.system import HilOptions, run_hil
+from orchestrator.scenarios import system
+from orchestrator.scenarios.schema import load
 
 
 def cells(t, x, y, W, L):

@@ -48,8 +48,8 @@ def main() -> int:
     ap.add_argument("--stop", type=float, default=300.0)
     a = ap.parse_args()
     sys.path.insert(0, str(a.tree.resolve()))
-    from orchestrator import system
-    from orchestrator.scenario import load
+    from orchestrator.scenarios import system
+    from orchestrator.scenarios.schema import load
 
     over = {"controller.law": "funnel", "run.stop_time": a.stop}
     if a.tau > 0:

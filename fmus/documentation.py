@@ -53,7 +53,7 @@ def index_html(md, structure: dict, kind: str) -> str:
     example = (f"import fmpy\n"
                f"result = fmpy.simulate_fmu('{ident}.fmu', stop_time=1.0"
                + (f", step_size={step}" if step else "") + ")\n"
-               f"print(result.dtype.names[:5], result[-1])")
+               "print(result.dtype.names[:5], result[-1])")
     return f"""<!DOCTYPE html>
 <html><head><meta charset="utf-8"><title>{e(name)}</title></head><body>
 <h1>{e(name)}</h1>

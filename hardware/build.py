@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .lawspec import LawConfig, LawLayout, default_config, generate_law_header
-from .spec import generate_header, load_spec
+from .spec import generate_header
 
 __all__ = ["BuildError", "DoesNotFit", "Artifacts", "MCUS", "build", "build_sil", "avr_size", "BUILD_DIR"]
 

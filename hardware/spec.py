@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import struct
 import tomllib
 from dataclasses import dataclass
 from functools import lru_cache

@@ -32,7 +32,7 @@ from pathlib import Path
 
 UNITS = ("paper_grid", "paper_grid_si")
 LAWS = ("wave", "distributed", "funnel", "track")
-#: the main job's table stop times (orchestrator/mainjob.py TABLE_STOP at 5e2f983), s
+#: the main job's table stop times (orchestrator/cli/mainjob.py TABLE_STOP at 5e2f983), s
 STOP = {"paper_grid": 330.0, "paper_grid_si": 160.0}
 SEEDS = 20
 CSV_SEEDS = 3
@@ -69,8 +69,8 @@ def one(task):
     """One run: (key, record) with the CSV digest for the first CSV_SEEDS layouts."""
     import numpy as np
 
-    from orchestrator import system
-    from orchestrator.scenario import load
+    from orchestrator.scenarios import system
+    from orchestrator.scenarios.schema import load
 
     name, law, seed = task
     sc = load(name).with_overrides({"controller.law": law, "run.stop_time": STOP[name]})
@@ -90,10 +90,10 @@ def scene(name):
     """(name, record) of one scene of :data:`SCENES`: every output at every tick."""
     import numpy as np
 
-    from orchestrator import system
-    from orchestrator.master import CosimConfig, Cosimulation
-    from orchestrator.observers import MemoryRecorder
-    from orchestrator.scenario import initial_positions, load
+    from orchestrator.cosim.master import CosimConfig, Cosimulation
+    from orchestrator.cosim.observers import MemoryRecorder
+    from orchestrator.scenarios import system
+    from orchestrator.scenarios.schema import initial_positions, load
 
     scn, over = SCENES[name]
     sc = load(scn).with_overrides(over) if over else load(scn)

@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def child_fmpy(fmu_dir: Path, stop: float, misuse: bool) -> int:
-    from fmus.conformance import Fmu, misuse_all, run_chain
+    from orchestrator.validation.conformance import Fmu, misuse_all, run_chain
 
     paths = {k: fmu_dir / f"{m}.fmu" for k, m in
              (("plant", "MorphsurfPlant"), ("actuators", "MorphsurfActuators"),
@@ -63,8 +63,8 @@ def _child_engine(engine: str):
     def child(fmu_dir: Path, stop: float, misuse: bool) -> int:
         import numpy as np
 
-        from fmus.conformance import Fmu, misuse_all
-        from orchestrator.hosts import record
+        from orchestrator.ssp.hosts import record
+        from orchestrator.validation.conformance import Fmu, misuse_all
 
         bad = []
         if misuse:
@@ -93,9 +93,9 @@ HOSTS = {"fmpy": child_fmpy, "ecospy": _child_engine("ecospy"), "libcosimpy": _c
 
 def build(out: Path, stop: float = 20.0) -> Path:
     """Scenario A's three FMUs, and an SSP archive of them for the engines (stop time ``stop``)."""
-    from orchestrator.scenario import load
-    from orchestrator.ssp import export_ssp
-    from orchestrator.system import build_fmus
+    from orchestrator.scenarios.schema import load
+    from orchestrator.scenarios.system import build_fmus
+    from orchestrator.ssp.export import export_ssp
 
     sc = load("paper_grid_si")
     build_fmus(sc, out)

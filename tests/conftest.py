@@ -94,10 +94,14 @@ def instantiate_slave(fmu_path: Path, tmp_dir: Path):
     """A fresh extraction of ``fmu_path`` instantiated as fmpy FMU2Slave with logging on and
     the process-lifetime logger; returns (fmu, model_description)."""
     global _LOGGER_FN, _CALLBACKS
-    from fmpy import extract, read_model_description
-    from fmpy import calloc, free
-    from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                           fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+    from fmpy import calloc, extract, free, read_model_description
+    from fmpy.fmi2 import (
+        FMU2Slave,
+        fmi2CallbackAllocateMemoryTYPE,
+        fmi2CallbackFreeMemoryTYPE,
+        fmi2CallbackFunctions,
+        fmi2CallbackLoggerTYPE,
+    )
     from fmpy.logging import addLoggerProxy
 
     if _CALLBACKS is None:

@@ -111,7 +111,7 @@ COMPARE = ["compare", "single_cell", "--mode", "inprocess", "--seeds", "2", "--l
 
 
 def _cli_checked(argv):
-    from orchestrator.cli import main
+    from orchestrator.cli.main import main
 
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()) as err:
         rc = main(argv)
@@ -425,8 +425,8 @@ def _store_case(name, damage, names):
 
     def then(root, res):
         """The compare completed, its runs are all there, and report says what it skipped."""
-        from orchestrator.cli import main
-        from orchestrator.store import Store
+        from orchestrator.cli.main import main
+        from orchestrator.sweeps.store import Store
 
         bad = []
         rows = Store(res.out / "store").rows()
@@ -630,9 +630,10 @@ def _board(name, rewrite, names):
 def fake_board(rewrite, after: int = 12):
     """The simulated rig's board (the real firmware in simavr) behind a pty man in the middle
     that rewrites its STATUS replies from the ``after``-th on."""
-    from hardware import protocol as P
     from hw_proxy import FrameProxy
-    from orchestrator.hil_rig import SimulatedRig
+
+    from hardware import protocol as P
+    from orchestrator.hil.rig import SimulatedRig
 
     seen = [0]
     parser = P.FrameParser("to_host")
@@ -723,7 +724,7 @@ def run_case(case: Case, root: Path, bases: Bases, in_process: bool = True, time
 
 
 def _in_process(case, argv, work, tmp):
-    from orchestrator.cli import main
+    from orchestrator.cli.main import main
 
     old_cwd, old_tmp, old_env = os.getcwd(), tempfile.tempdir, os.environ.get("TMPDIR")
     os.chdir(work)
@@ -752,7 +753,7 @@ def _in_process(case, argv, work, tmp):
 def _subprocess(argv, work, tmp, timeout):
     env = {**os.environ, "TMPDIR": str(tmp), "PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS / "hardware")])}
     try:
-        p = subprocess.run([sys.executable, "-m", "orchestrator.cli", *argv], cwd=work, env=env,
+        p = subprocess.run([sys.executable, "-m", "orchestrator.cli.main", *argv], cwd=work, env=env,
                            stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=timeout)
         return p.returncode, p.stdout, p.stderr
     except subprocess.TimeoutExpired as e:

@@ -8,8 +8,8 @@ import pytest
 
 from fmus.actuator_dynamics import core
 from hardware.prototype import load_prototype
-from orchestrator import system
-from orchestrator.scenario import load
+from orchestrator.scenarios import system
+from orchestrator.scenarios.schema import load
 
 PROTO = load_prototype()
 FW = core.FirmwareMotion(slew=20.0, period=0.02, resolution=0.1, stroke=100.0)   # mm, s

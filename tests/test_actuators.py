@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fmus.actuator_dynamics.core import FAULT_DEAD, FAULT_NONE, FAULT_STUCK, ActuatorParams, step
 

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.cli import main as cli
-from orchestrator.outputs import OutputDir
+from orchestrator.cli.main import main as cli
+from orchestrator.scenarios.outputs import OutputDir
 
 FAST = ["--inprocess", "--set", "run.stop_time=2.0", "run.snapshots=[0.0]"]
 

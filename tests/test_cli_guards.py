@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.cli import main as cli
+from orchestrator.cli.main import main as cli
 
 TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
@@ -53,7 +53,7 @@ def test_two_hil_runs_into_one_folder_one_lock(tmp_path, capsys):
     """A second `hil` into the folder a first one is writing: rc 2 and one line naming the
     folder and the first one's pid; the first finishes with rc 0 and its files whole."""
     out = tmp_path / "o"
-    first = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "hil", "prototype_t", "--simulated",
+    first = subprocess.Popen([sys.executable, "-m", "orchestrator.cli.main", "hil", "prototype_t", "--simulated",
                               "--inprocess", "--no-video", "--full-time", "--set", "run.stop_time=12.0",
                               "--out", str(out)], cwd=tmp_path, env=_env(), stdin=subprocess.DEVNULL,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -133,7 +133,7 @@ def _interrupt(cmd, tmp_path, group: bool):
     the signal to the exit, out)."""
     out, tmp = tmp_path / "out", tmp_path / "tmp"
     tmp.mkdir()
-    p = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *cmd, "--out", str(out)], cwd=tmp_path,
+    p = subprocess.Popen([sys.executable, "-m", "orchestrator.cli.main", *cmd, "--out", str(out)], cwd=tmp_path,
                          env=_env(tmp), start_new_session=True, stdin=subprocess.DEVNULL,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -191,11 +191,12 @@ def test_ctrl_c_of_a_localcluster_sweep(tmp_path):
 def test_a_sweep_with_no_worker_left_says_so(tmp_path, dask_processes):
     """Both workers killed mid-sweep: the sweep ends with a SweepError naming the cluster and
     the time it waited (3 s here; 30 s by default), the runs done so far stored."""
-    import sweep_hooks
     from functools import partial
 
-    from orchestrator.distributed import Runner, SweepError
-    from orchestrator.scenario import load
+    import sweep_hooks
+
+    from orchestrator.scenarios.schema import load
+    from orchestrator.sweeps.distributed import Runner, SweepError
 
     address, workers = dask_processes
     sc = load("single_track_si").with_overrides({"run.stop_time": 20.0})
@@ -235,7 +236,7 @@ def test_workers_are_capped_at_the_runs_and_cores_with_a_note(tmp_path, capsys):
 def test_expected_duration_arithmetic():
     """Probe.expected_s: one run's cost times the waves of runs, times the contention of the load
     (references computed by hand)."""
-    from orchestrator.experiments import Probe
+    from orchestrator.sweeps.experiments import Probe
 
     p = Probe(setup_s=0.5, per_sim_s=0.01, seconds=5.0, wall_s=0.55, load=0.0)
     assert p.run_s(300.0) == pytest.approx(3.5, abs=1e-12)
@@ -249,7 +250,7 @@ def test_expected_duration_arithmetic():
 
 
 def test_an_unexpected_exception_is_one_line_rc_70_and_the_traceback_is_kept(tmp_path, capsys, monkeypatch):
-    from orchestrator import system
+    from orchestrator.scenarios import system
 
     def boom(*a, **k):
         raise RuntimeError("boom at a place nobody checked")

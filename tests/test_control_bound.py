@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from orchestrator.control_design import axis_accel, bang_bang_time, stroke_bound
-from orchestrator.scenario import load
+from orchestrator.design.control_design import axis_accel, bang_bang_time, stroke_bound
+from orchestrator.scenarios.schema import load
 
 
 def test_bang_bang_time_matches_hand_derived_cases():

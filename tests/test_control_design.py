@@ -16,10 +16,10 @@ import pytest
 from fmus.actuator_dynamics import core as act
 from fmus.common.geometry import Grid, non_planarity, separable_heights
 from fmus.controller import core
-from orchestrator import control_design as cd
-from orchestrator import stability_map as sm
-from orchestrator import system
-from orchestrator.scenario import load
+from orchestrator.design import control_design as cd
+from orchestrator.scenarios import system
+from orchestrator.scenarios.schema import load
+from orchestrator.sweeps import stability_map as sm
 
 
 # --- the model against closed forms -----------------------------------------------------------

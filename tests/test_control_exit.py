@@ -8,9 +8,9 @@ import pytest
 from fmus.common.geometry import Grid
 from fmus.controller import core
 from fmus.controller.core import ControlParams
-from orchestrator import system
-from orchestrator.hil_system import HilOptions, run_hil
-from orchestrator.scenario import load
+from orchestrator.hil.system import HilOptions, run_hil
+from orchestrator.scenarios import system
+from orchestrator.scenarios.schema import load
 
 # the T: three cells in the north row, the stem C(2,1) below the middle, exit on its W side
 T_MASK = np.array([[False, True], [True, True], [False, True]])
@@ -154,7 +154,7 @@ def test_far_field_boost_and_edge_gain_speed_up_scenario_a_on_unseen_layouts():
     # scenario A in SI at tau = 0.3 s, three layouts no tuning saw (seeds 20-22): the designed
     # track law against the same LQR gains without the boost and the edge gain; at least 10 %
     # faster on average (measured 27.1 s against 40.5 s)
-    from orchestrator import control_design as cd
+    from orchestrator.design import control_design as cd
     base = load("paper_grid_si").with_overrides({"controller.law": "track", "actuators.tau": 0.3,
                                                  "run.stop_time": 120.0, "run.plant_substeps": 2})
     g = cd.designed_gains(base)
@@ -176,7 +176,7 @@ def test_track_speeds_in_friction_units_by_hand():
     # Paper units (g = 9.81 cm/s², W = 200 cm, b = 0.1 1/s): sqrt(g·W) = 44.29 cm/s, so the
     # friction terms win: boost 3·0.1·200 = 60 cm/s, rate 0.25 1/s. SI (W = 2 m): 0.1354·4.429
     # = 0.5997 < 0.6 = 3·0.1·2. Prototype T (b = 0, Coulomb friction): the dynamic terms alone
-    from orchestrator import control_design as cd
+    from orchestrator.design import control_design as cd
     paper = load("paper_grid").with_overrides({"controller.law": "track"})
     g = cd.designed_gains(paper)
     assert g["boost"] == pytest.approx(60.0, rel=1e-12)
@@ -197,7 +197,7 @@ def test_track_speeds_in_friction_units_halve_scenario_a_in_paper_units(monkeypa
     # dominates), two layouts no tuning saw (seeds 20, 21): the design with speeds in friction
     # units against the dynamic scale alone (TRACK_FRICTION = 0), which is what the design
     # gave before; at most 0.6 times its time (20 layouts: 133.1 s against about 306 s)
-    from orchestrator import control_design as cd
+    from orchestrator.design import control_design as cd
     base = load("paper_grid").with_overrides({"controller.law": "track", "run.stop_time": 400.0})
     times = {}
     for name, scales in (("friction", cd.TRACK_FRICTION), ("dynamic", (0.0, 0.0, 0.0))):

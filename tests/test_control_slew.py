@@ -6,8 +6,8 @@ import csv
 import subprocess
 import sys
 
-from orchestrator import experiments as ex
-from orchestrator.scenario import load
+from orchestrator.scenarios.schema import load
+from orchestrator.sweeps import experiments as ex
 
 
 def _tasks(slew, keep, base=None):
@@ -46,7 +46,7 @@ def test_sweep_command_passes_the_users_set_fields_through(tmp_path):
     # largest non-planarity of every law stays below 1 % of the 1 m stroke) and --set wins
     def sweep(name, *sets):
         out = tmp_path / name
-        cmd = [sys.executable, "-m", "orchestrator.cli", "sweep", "paper_grid_si", "--laws", "wave,track",
+        cmd = [sys.executable, "-m", "orchestrator.cli.main", "sweep", "paper_grid_si", "--laws", "wave,track",
                "--taus", "0.2", "--seeds", "1", "--slew", "0.23", "--mode", "inprocess",
                "--set", "run.stop_time=3.0", *sets, "--out", str(out)]
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

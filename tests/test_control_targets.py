@@ -9,8 +9,8 @@ from functools import lru_cache
 
 import pytest
 
-from orchestrator import experiments as ex
-from orchestrator.scenario import load
+from orchestrator.scenarios.schema import load
+from orchestrator.sweeps import experiments as ex
 
 SEEDS = range(20)
 
@@ -41,9 +41,9 @@ def test_track_is_twice_as_fast_as_the_funnel_without_lag():
 
 
 def test_main_job_reading_of_track_by_hand():
-    # orchestrator.mainjob._track_line on the main job's table means: 60.4 / 29.2 = 2.068 and
+    # orchestrator.cli.mainjob._track_line on the main job's table means: 60.4 / 29.2 = 2.068 and
     # 133.1 / 72.6 = 1.833; the paper's laws alone decide which is the fastest
-    from orchestrator.mainjob import _track_line
+    from orchestrator.cli.mainjob import _track_line
 
     def row(law, mean, settled=20):
         return {"law": law, "runs": 20, "settled": settled, "mean_settled_s": mean}

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from fmus.common.geometry import Grid, non_planarity
-from fmus.controller.core import (ControlParams, Sampler, command, distributed, funnel,
-                                  occupied, single_cell, wave)
+from fmus.controller.core import ControlParams, Sampler, command, distributed, funnel, occupied, single_cell, wave
 from fmus.surface_plant import core as plant
 from tests.conftest import T_MASK
 

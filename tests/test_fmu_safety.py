@@ -19,14 +19,14 @@ import subprocess
 import sys
 import textwrap
 import time
-import zipfile
 import xml.etree.ElementTree as ET
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from fmus.conformance import ERROR, OK, Fmu
+from orchestrator.validation.conformance import ERROR, OK, Fmu
 
 ROOT = Path(__file__).resolve().parent.parent
 KINDS = ("plant", "actuators", "controller")

@@ -8,9 +8,9 @@ extraction (simulate_fmu extracts by itself; instantiate_slave extracts to a new
 """
 from __future__ import annotations
 
+import fmpy
 import numpy as np
 import pytest
-import fmpy
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import fmi2Error, fmi2OK
 from fmpy.validation import validate_fmu

@@ -8,9 +8,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fmus.common.geometry import (GeometryError, Grid, cell_angles, cell_corners,
-                                  height_differences, non_planarity, patch_gradient,
-                                  patch_height, separable_heights, separable_matrix)
+from fmus.common.geometry import (
+    GeometryError,
+    Grid,
+    cell_angles,
+    cell_corners,
+    height_differences,
+    non_planarity,
+    patch_gradient,
+    patch_height,
+    separable_heights,
+    separable_matrix,
+)
 from tests.conftest import T_MASK
 
 

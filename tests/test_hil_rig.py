@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
-from orchestrator import system
-from orchestrator.component import ArrayComponent
-from orchestrator.hil_system import HilOptions, run_hil
-from orchestrator.pacing import RealTimePacer
-from orchestrator.scenario import load
+from orchestrator.cosim.component import ArrayComponent
+from orchestrator.cosim.pacing import RealTimePacer
+from orchestrator.hil.system import HilOptions, run_hil
+from orchestrator.scenarios import system
+from orchestrator.scenarios.schema import load
 
 SAFE_MM = 50.0
 
@@ -49,7 +49,7 @@ def test_prototype_t_u_turn_through_the_rig_is_deterministic_and_matches_the_cos
     sc = _sc(5.0)
     opts = HilOptions(controller="fmu", fmu_paths=fmus)
     a = run_hil(sc, opts, out_dir=tmp_path / "a")
-    b = run_hil(sc, opts, out_dir=tmp_path / "b")
+    run_hil(sc, opts, out_dir=tmp_path / "b")
     assert a.status == "completed" and a.extra["error"] is None
     # two runs on simulated time give the same file, byte for byte
     assert (tmp_path / "a" / "results.csv").read_bytes() == (tmp_path / "b" / "results.csv").read_bytes()
@@ -126,7 +126,7 @@ def test_frames_dropped_for_one_second_hold_the_surface_then_control_resumes(tmp
 def test_occluded_object_holds_then_levels_the_surface(tmp_path):
     def faults(rig):
         rig.camera.occlude.append((0.5, 9.0, 0))
-    r = run_hil(_sc(424 / 77), HilOptions(faults=faults), out_dir=tmp_path)  # 5.5 s rounded up to the 1/77 s grid, as it always ran
+    run_hil(_sc(424 / 77), HilOptions(faults=faults), out_dir=tmp_path)  # 5.5 s rounded up to the 1/77 s grid, as it always ran
     d = _rows(tmp_path / "results.csv")
     t, mode = d["time"], d["actuators.mode"]
     # the tracker coasts for lost_after = 5 frames, then reports the object lost, on disk
@@ -291,7 +291,7 @@ def test_pacer_sleeps_to_integer_deadlines_counts_overruns_and_skips_without_bur
 
 def test_overhead_tracker_recovers_rendered_positions_to_a_fraction_of_a_pixel():
     from fmus.common.geometry import Grid
-    from orchestrator.hil_camera import BlobTracker, OverheadCamera, SceneState
+    from orchestrator.hil.camera import BlobTracker, OverheadCamera, SceneState
     g = Grid(3, 2, 250.0, 250.0, np.array([[0, 1], [1, 1], [0, 1]], bool))
     rng = np.random.default_rng(1)
     err = []
@@ -317,7 +317,7 @@ def test_realtime_rig_run_paces_every_tick_and_levels_at_the_end(tmp_path):
 
 
 def test_cli_hil_simulated_writes_the_run_files_and_names_bad_options(tmp_path, capsys):
-    from orchestrator.cli import main
+    from orchestrator.cli.main import main
     out = tmp_path / "o"
     assert main(["hil", "prototype_t", "--simulated", "--inprocess", "--set", "run.stop_time=1.0", "--set", "run.hold_time=0.5",
                  "--out", str(out)]) == 0

@@ -16,8 +16,8 @@ import itertools
 import numpy as np
 import pytest
 
-from orchestrator.cli import main as cli
-from orchestrator.hosts import run_host
+from orchestrator.cli.main import main as cli
+from orchestrator.ssp.hosts import run_host
 
 HOSTS = ("morphsurf", "fmpy", "ecospy", "libcosimpy", "ecos")
 L_MASK = "[[1,1,1,0,0],[1,1,1,0,0],[1,1,1,0,0],[1,1,1,1,1],[1,1,1,1,1],[1,1,1,1,1]]"
@@ -86,10 +86,10 @@ def test_the_archive_declares_its_experiment_and_morphsurf_run_follows_the_ssd(t
     the archive follows the SSD: with its stopTime edited to 4 s it stops at 4 s, and with
     its coupling edited to Gauss-Seidel it writes the scenario's Gauss-Seidel run, byte for byte."""
     import json
-    import zipfile
     import xml.etree.ElementTree as ET
+    import zipfile
 
-    from orchestrator.ssp import NS
+    from orchestrator.ssp.export import NS
 
     path = tmp_path / "a.ssp"
     over = ["controller.law='funnel'", "run.stop_time=8.0", "run.plant_substeps=2", "objects.count=6"]

@@ -15,11 +15,10 @@ import time
 import zipfile
 from pathlib import Path
 
+import hostile_corpus as hc
 import pytest
 from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
-
-import hostile_corpus as hc
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -75,7 +74,7 @@ def test_zip_bomb_is_refused_before_extraction_within_a_disk_bound(tmp_path, bas
         resource.setrlimit(resource.RLIMIT_FSIZE, (BOMB_DISK_LIMIT, BOMB_DISK_LIMIT))
 
     env = {**os.environ, "TMPDIR": str(tmp), "PYTHONPATH": str(ROOT)}
-    p = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", "run", str(bomb), "--out", str(out)],
+    p = subprocess.Popen([sys.executable, "-m", "orchestrator.cli.main", "run", str(bomb), "--out", str(out)],
                          env=env, cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, preexec_fn=limit)
     peak = 0
@@ -106,7 +105,7 @@ def _du(d: Path) -> int:
 def test_archive_limits_are_judged_from_the_central_directory(tmp_path):
     """SafeZip with small limits: the total, the count and the ratio are refused before any read
     (the reference: the sizes written here)."""
-    from orchestrator.archive import ArchiveError, Limits, SafeZip
+    from orchestrator.ssp.archive import ArchiveError, Limits, SafeZip
 
     p = tmp_path / "a.zip"
     with zipfile.ZipFile(p, "w", zipfile.ZIP_DEFLATED) as z:

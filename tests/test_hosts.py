@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from fmpy import read_model_description
 
-from orchestrator.cli import main as cli
-from orchestrator.hosts import HostError, run_host
-from orchestrator.ssp import NS, PARAMETER_SET
+from orchestrator.cli.main import main as cli
+from orchestrator.ssp.export import NS, PARAMETER_SET
+from orchestrator.ssp.hosts import HostError, run_host
 
 NAMES = [f"plant.obj[{k}].{f}" for f in "xy" for k in range(1, 21)]
 

@@ -9,14 +9,13 @@ import csv
 import io
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from orchestrator.component import (
-    ArrayComponent, ConfigError, MorphsurfError, StepError, UnknownVariableError)
-from orchestrator.fmu_component import FmuComponent
-from orchestrator.master import Connection, CosimConfig, Cosimulation, split_name
-from orchestrator.observers import CsvRecorder, MemoryRecorder, Observer, ProgressBar
+from orchestrator.cosim.component import ArrayComponent
+from orchestrator.cosim.errors import ConfigError, MorphsurfError, StepError, UnknownVariableError
+from orchestrator.cosim.fmu_component import FmuComponent
+from orchestrator.cosim.master import Connection, CosimConfig, Cosimulation, split_name
+from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, Observer, ProgressBar
 
 ORACLES = Path(__file__).parent / "oracle_fmus"
 H = 0.1

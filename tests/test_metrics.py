@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from orchestrator import system
-from orchestrator.cli import main as cli
-from orchestrator.metrics import convergence
-from orchestrator.scenario import load
+from orchestrator.cli.main import main as cli
+from orchestrator.scenarios import system
+from orchestrator.scenarios.metrics import convergence
+from orchestrator.scenarios.schema import load
 
 
 def _samples(n=11):

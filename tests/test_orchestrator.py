@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 
 import numpy as np
 import pytest
 
-from orchestrator import experiments as ex
-from orchestrator import system
-from orchestrator.cli import main as cli
-from orchestrator.metrics import settle_time
-from orchestrator.scenario import ScenarioError, initial_positions, load, timing
+from orchestrator.cli.main import main as cli
+from orchestrator.scenarios import system
+from orchestrator.scenarios.metrics import settle_time
+from orchestrator.scenarios.schema import ScenarioError, initial_positions, load, timing
+from orchestrator.sweeps import experiments as ex
 
 
 # --- scenarios --------------------------------------------------------------------------------
@@ -249,8 +248,8 @@ def test_ssp_export_runs_in_fmpys_ssp_runner_like_our_jacobi_master(tmp_path):
     own SSP runner (single rate, Jacobi coupling, connectors starting at 0) gives the same
     object trajectories as our master in Jacobi mode, bit for bit. The funnel law is used
     because it does not read the positions, which FMPy's runner feeds as 0 in its first step."""
-    from fmpy.ssp.ssd import read_ssd
     from fmpy.ssp.simulation import simulate_ssp
+    from fmpy.ssp.ssd import read_ssd
 
     over = ["controller.law='funnel'", "run.stop_time=8.0", "run.method='jacobi'"]
     assert cli(["ssp", "paper_grid_si", "--seed", "2", "--set", *over[:1], "--set", over[1],

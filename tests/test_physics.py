@@ -91,7 +91,7 @@ def test_wall_impact_on_a_two_axis_tilt(e):
     W, L, gx, gy = 2.0, 3.0, -0.3, 0.2
     m = P.PlantModel(Grid(1, 1, W, L), P.PlantParams(b=0.0, restitution=e))
     Z = _plane(W, L, gx, gy)
-    x0, y0, v0 = np.array([1.0, 1.5]), None, np.array([0.5, 0.3])
+    x0, v0 = np.array([1.0, 1.5]), np.array([0.5, 0.3])
     a = -G * np.array([gx, gy]) / (1 + gx * gx + gy * gy)
     # x(t) = x0 + v0 t + a t²/2 = W
     ti = max(np.roots([0.5 * a[0], v0[0], x0[0] - W]).real)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fmus.common.geometry import Grid, GeometryError, separable_heights
+from fmus.common.geometry import GeometryError, Grid, separable_heights
 from fmus.surface_plant import core as P
 from tests.conftest import T_MASK
 

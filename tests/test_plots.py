@@ -11,9 +11,9 @@ import itertools
 import numpy as np
 import pytest
 
-from orchestrator import plots, system
-from orchestrator.experiments import Stats
-from orchestrator.scenario import load
+from orchestrator.scenarios import plots, system
+from orchestrator.scenarios.schema import load
+from orchestrator.sweeps.experiments import Stats
 
 
 @pytest.fixture

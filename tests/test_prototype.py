@@ -11,7 +11,7 @@ import pytest
 from fmus.common.geometry import Grid
 from hardware.prototype import PROTOTYPE_PATH, PrototypeError, load_prototype
 from hardware.spec import load_spec
-from orchestrator.scenario import SCENARIO_DIR, ScenarioError, load, validate
+from orchestrator.scenarios.schema import SCENARIO_DIR, ScenarioError, load, validate
 
 # The T written out by hand: three cells in a row on top (J = 2), one below the middle.
 T_CELLS_ROW_MAJOR = [(2, 1), (1, 2), (2, 2), (3, 2)]

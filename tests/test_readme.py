@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.cli import build_parser
-from orchestrator.cli_support import flat_sets
-from orchestrator.scenario import load
+from orchestrator.cli.main import build_parser
+from orchestrator.cli.support import flat_sets
+from orchestrator.scenarios.schema import load
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 
@@ -48,13 +48,13 @@ def test_readme_scripts_exist():
 
 def test_readme_and_help_state_the_measured_times():
     """The main job's time, its stop-time margins and the big compare's duration: README,
-    `morphsurf --help` and `main --help` all state the figures measured (orchestrator/mainjob.py,
+    `morphsurf --help` and `main --help` all state the figures measured (orchestrator/cli/mainjob.py,
     where each is recorded with the load it was measured at)."""
     import contextlib
     import io
 
-    from orchestrator import mainjob
-    from orchestrator.cli import main
+    from orchestrator.cli import mainjob
+    from orchestrator.cli.main import main
 
     text = " ".join(README.read_text().split())
     assert mainjob.measured() in text

@@ -21,15 +21,15 @@ import os
 import shutil
 import subprocess
 import sys
-import zipfile
 import xml.etree.ElementTree as ET
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from orchestrator.cli import main as cli
-from orchestrator.hosts import run_host
+from orchestrator.cli.main import main as cli
+from orchestrator.ssp.hosts import run_host
 
 ROOT = Path(__file__).resolve().parent.parent
 K = 6

@@ -21,7 +21,7 @@ def _start(args, tmp_path):
     tmpdir = tmp_path / "tmp"      # the child's TMPDIR: its extracted FMUs go there
     tmpdir.mkdir()
     env = dict(os.environ, TMPDIR=str(tmpdir), PYTHONUNBUFFERED="1")
-    p = subprocess.Popen([sys.executable, "-m", "orchestrator.cli", *args], cwd=ROOT, env=env,
+    p = subprocess.Popen([sys.executable, "-m", "orchestrator.cli.main", *args], cwd=ROOT, env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
     return p, tmpdir
 

@@ -6,8 +6,8 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
-import re
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -16,15 +16,15 @@ from functools import partial
 from pathlib import Path
 
 import pytest
-
 import sweep_hooks
-from orchestrator import experiments as ex
-from orchestrator import system
-from orchestrator.cli import main as cli
-from orchestrator.metrics import Metrics
-from orchestrator.distributed import DASK_SETTINGS, Runner, SweepError, dask_env, make_specs
-from orchestrator.scenario import load
-from orchestrator.store import Store, code_version, run_key
+
+from orchestrator.cli.main import main as cli
+from orchestrator.scenarios import system
+from orchestrator.scenarios.metrics import Metrics
+from orchestrator.scenarios.schema import load
+from orchestrator.sweeps import experiments as ex
+from orchestrator.sweeps.distributed import DASK_SETTINGS, Runner, SweepError, dask_env, make_specs
+from orchestrator.sweeps.store import Store, code_version, run_key
 
 TESTS = Path(__file__).resolve().parent
 BIN = Path(sys.executable).parent
@@ -198,7 +198,8 @@ def _intervals_ms(dask_scheduler=None, dask_worker=None):
 
 def test_localcluster_runs_with_our_dask_settings_and_the_last_rows_are_written_before_it_closes(
         tiny, tmp_path):
-    from dask.config import collect_env, get as config_get
+    from dask.config import collect_env
+    from dask.config import get as config_get
     from dask.utils import parse_timedelta
     from distributed import default_client
 
@@ -304,7 +305,7 @@ def test_bad_sweep_options_are_one_line_errors(tmp_path, capsys, args, fragment)
 
 # -- the CLI: a real Ctrl-C, --retry-failed ---------------------------------------------------------------
 def _sweep_cmd(out: Path, seeds: int, *extra) -> list[str]:
-    return [sys.executable, "-m", "orchestrator.cli", "sweep", "paper_grid_si", "--taus", "0,0.3",
+    return [sys.executable, "-m", "orchestrator.cli.main", "sweep", "paper_grid_si", "--taus", "0,0.3",
             "--laws", "wave,funnel", "--seeds", str(seeds), "--mode", "inprocess", "--workers", "2",
             "--out", str(out), "--store", str(out / "store"),
             *[f"--set={k}={json.dumps(v)}" for k, v in {**TINY, "run.stop_time": 60.0}.items()], *extra]

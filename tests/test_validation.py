@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from orchestrator.cli import main as cli
-from orchestrator.guards import estimate, min_cover
-from orchestrator.scenario import load, timing
+from orchestrator.cli.main import main as cli
+from orchestrator.scenarios.guards import estimate, min_cover
+from orchestrator.scenarios.schema import load, timing
 
 
 def _refused(tmp_path, capsys, sets, fragment, scenario="single_cell"):

@@ -92,7 +92,7 @@ class BlockSlave(Fmi2Slave):
                 var, init = Fmi2Variability.continuous, None
             else:  # computed by fmi2ExitInitializationMode from parameters and inputs
                 var, init = Fmi2Variability.continuous, Fmi2Initial.calculated
-            getter = (lambda k=k: self.buf[k])
+            getter = (lambda k=k: self.buf[k])  # noqa: E731 (pythonfmu takes a getter callable)
             if v.kind == "integer":
                 sv = Integer(v.name, causality=caus, variability=Fmi2Variability.fixed,
                              initial=init, description=v.description, getter=getter)
@@ -116,7 +116,7 @@ class BlockSlave(Fmi2Slave):
     def get_integer(self, vrs):
         return [int(self.buf[k]) for k in vrs]
 
-    def to_xml(self, model_options=dict()):
+    def to_xml(self, model_options=dict()):  # noqa: B006 (pythonfmu's signature; never mutated)
         root = super().to_xml(model_options)
         block = self.block
         root.set("generationTool", generation_tool())

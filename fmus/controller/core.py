@@ -61,7 +61,7 @@ class ControlParams:
         state, from :func:`actuator_model_step`) in the laws 'single_cell' and 'track':
         dZ1 = -Kx·sat_Mx(x - xr) - Dx·vx - Fx·dZ1_hat (y likewise). Law 'track' (beyond the
         paper, docs/control.md) applies this per column and row; its gains come from a
-        design on the sampled, lagged model (orchestrator/control_design.py).
+        design on the sampled, lagged model (orchestrator/design/control_design.py).
     band : float
         Law 'track': half-width [length] of the target box about (xr, yr) inside which the
         position error is 0 (only velocities are fed back there); 0 targets the point.

@@ -132,7 +132,7 @@ class SurfaceGeometry:
 
     @classmethod
     def from_scenario(cls, sc, **kw) -> "SurfaceGeometry":
-        """Geometry of a loaded scenario (``orchestrator.scenario.load``): its grid, stroke
+        """Geometry of a loaded scenario (``orchestrator.scenarios.schema.load``): its grid, stroke
         and exits, with the default markers unless ``markers=`` is given (the default marker
         size and gap are in mm: give them for a scenario in another length unit)."""
         return cls.from_grid(sc.grid(), sc["surface.stroke"], sc["surface.exits"], **kw)

@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from .assignment import assign
 
+from .assignment import assign
 from .camera_model import CameraIntrinsics, CameraPose
 from .geometry import SurfaceGeometry, VisionError, intersect_surface
 

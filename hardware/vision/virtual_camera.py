@@ -4,8 +4,8 @@ state. Filled anti-aliased polygons at 1/16 px (no ray tracing), lens distortion
 then blur, noise, occluders and dropped frames."""
 from __future__ import annotations
 
-import numpy as np
 import cv2
+import numpy as np
 
 from .camera_model import CameraIntrinsics, CameraPose
 from .geometry import SurfaceGeometry, VisionError

@@ -7,6 +7,7 @@ from hardware.build import build
 from hardware.link import SerialLink
 from hardware.simboard import SimBoard
 
+
 @pytest.fixture(scope="session")
 def artifacts():
     return build()

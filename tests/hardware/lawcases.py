@@ -1,9 +1,9 @@
 """Law configurations that exercise every branch of the board's law; random inputs from
-hardware.backtoback."""
+orchestrator.hil.backtoback."""
 from __future__ import annotations
 
-from hardware.backtoback import random_inputs  # noqa: F401 (the tests' inputs)
 from hardware.lawspec import LawConfig, LawLayout, default_config
+from orchestrator.hil.backtoback import random_inputs  # noqa: F401 (the tests' inputs)
 
 LAWS = ("funnel", "distributed", "wave", "track")
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hardware.backtoback import compare, record, replay
 from hardware.boardlaw import ModelLaw, PilLaw, SilLaw
+from orchestrator.hil.backtoback import compare, record, replay
 
 LAWS = ("funnel", "distributed", "wave", "track")
 STEP_MM = 0.1

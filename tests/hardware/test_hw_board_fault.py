@@ -7,12 +7,13 @@ kind "board"), with the same man in the middle behind the simulated rig."""
 from __future__ import annotations
 
 import dataclasses
+
 import pytest
+from hw_proxy import FrameProxy
 
 from hardware import protocol as P
 from hardware.link import BoardFault, SerialLink
 from hardware.status_check import check_status
-from hw_proxy import FrameProxy
 
 STROKE = P.STROKE  # 0.1 mm
 

@@ -9,7 +9,6 @@ from hardware import protocol as P
 from hardware.link import BoardRejected
 from hardware.protocol import SPEC
 
-
 STROKE_MM = SPEC["actuator"]["stroke"] / 10
 SLEW = SPEC["safety"]["slew_rate"] / 10          # mm/s
 FRAME = SPEC["actuator"]["frame_us"] * 1e-6      # s

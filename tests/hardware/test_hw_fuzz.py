@@ -6,11 +6,10 @@ exactly as the Python parser (the same rules) counts it on the same bytes.
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import serial
-
-from dataclasses import replace
 
 from hardware import protocol as P
 from hardware.lawspec import default_config, positions_detail, start_law_detail

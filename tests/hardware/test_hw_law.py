@@ -9,18 +9,16 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from lawcases import A_LAYOUT, a_config, random_inputs, t_config
 
 from fmus.controller import core
 from fmus.controller.block import ControllerBlock
 from hardware import protocol as P
 from hardware.boardlaw import ModelLaw, PilLaw, SilLaw, cycles_budget, position_blocks
 from hardware.build import DoesNotFit, build
-from hardware.lawspec import (LAWS, PARAMS, LawError, default_config, generate_law_header, positions_detail,
-                              start_law_detail)
+from hardware.lawspec import LAWS, PARAMS, LawError, default_config, generate_law_header, positions_detail, start_law_detail
 from hardware.link import BoardRejected, SerialLink
 from hardware.simboard import SimBoard
-
-from lawcases import A_LAYOUT, a_config, random_inputs, t_config
 
 LAW_SPEC = P.SPEC["law"]
 DETAIL = LAW_SPEC["detail"]

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from lawcases import t_config
 
 from hardware import protocol as P
 from hardware.boardlaw import PilLaw, position_blocks
 from hardware.link import BoardReset
 from hardware.sil import SilLaw
-
-from lawcases import t_config
 
 MODES = P.SPEC["law"]["modes"]
 HOLD_S = P.SPEC["law"]["hold_after_ms"] / 1e3
@@ -124,7 +123,7 @@ def test_positions_stopping_for_2_s_level_the_surface(pil):
         if mode == MODES["LEVEL"]:
             assert st.target == (SAFE,) * 10 and np.all(np.asarray(z) == 0.5 * pil.config.params["stroke"])
     # level within the slew time of the largest move, plus the pulse latency
-    st0, pos0 = silent[first_level - 1][3], silent[first_level - 1][4]
+    pos0 = silent[first_level - 1][4]
     need = np.max(np.abs(pos0 - SAFE / 10)) / SLEW + 0.1
     pil.board.hold(pil.link, need)
     np.testing.assert_allclose(pil.board.positions(), SAFE / 10, atol=0.1)

@@ -4,7 +4,8 @@ from __future__ import annotations
 import struct
 
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hardware import protocol as P
 from hardware.protocol import SPEC

@@ -8,12 +8,11 @@ import time
 import numpy as np
 import pytest
 import serial
+from hw_proxy import FrameProxy
 
 from hardware import protocol as P
 from hardware.link import BoardReset, HandshakeError, InvalidCommand, SerialLink
 from hardware.protocol import SPEC
-
-from hw_proxy import FrameProxy
 
 FRAME = SPEC["actuator"]["frame_us"] * 1e-6
 WATCHDOG = SPEC["safety"]["watchdog_ms"] * 1e-3

@@ -7,8 +7,8 @@ import subprocess
 import pytest
 
 from hardware import protocol as P
-from hardware.prototype import PROTOTYPE_PATH
 from hardware.lawspec import default_config, generate_law_header
+from hardware.prototype import PROTOTYPE_PATH
 from hardware.spec import SPEC_PATH, generate_header, load_spec
 
 

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from orchestrator.scenario import load
 from hardware.vision import SurfaceGeometry, default_view
+from orchestrator.scenarios.schema import load
 
 
 @pytest.fixture(scope="session")

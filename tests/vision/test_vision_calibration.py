@@ -7,11 +7,20 @@ import re
 import cv2
 import numpy as np
 import pytest
-
-from hardware.vision import (BoardSpec, CameraIntrinsics, CameraPose, Tracker, VirtualCamera,
-                             VisionError, calibrate, estimate_pose, render_board_view)
-from orchestrator.cli import main
 from vision_scene import tilted
+
+from hardware.vision import (
+    BoardSpec,
+    CameraIntrinsics,
+    CameraPose,
+    Tracker,
+    VirtualCamera,
+    VisionError,
+    calibrate,
+    estimate_pose,
+    render_board_view,
+)
+from orchestrator.cli.main import main
 
 TRUE = CameraIntrinsics(np.array([[610.0, 0, 322.0], [0, 605.0, 236.0], [0, 0, 1]]),
                         np.array([-0.12, 0.05, 0.001, -0.0005, 0.0]), (640, 480))

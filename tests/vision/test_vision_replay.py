@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from orchestrator import system
-from orchestrator.scenario import load
 from hardware.vision import SurfaceGeometry, Tracker, VirtualCamera, default_view
+from orchestrator.scenarios import system
+from orchestrator.scenarios.schema import load
 
 
 def test_tracker_follows_the_u_turn_and_sees_the_delivery():

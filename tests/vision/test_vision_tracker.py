@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from hardware.vision import (FlatHomography, Tracker, TrackerConfig, VirtualCamera, VisionError,
-                             intersect_surface)
-from hardware.vision.assignment import assign
 from vision_scene import tilted
+
+from hardware.vision import FlatHomography, Tracker, TrackerConfig, VirtualCamera, VisionError, intersect_surface
+from hardware.vision.assignment import assign
 
 
 def test_ray_surface_intersection_is_exact(geom):
@@ -259,6 +258,7 @@ def test_tracker_unchanged_on_a_video_capture(geom, view, tmp_path):
     capture path, JPEG artefacts included): the same tracker places the disk within 1 mm; a
     capture of the wrong size is refused with a message naming the option."""
     import cv2
+
     from hardware.vision import open_capture
     intr, pose = view
     Z = tilted([15.0, 0.0, -15.0], [20.0, 0.0])

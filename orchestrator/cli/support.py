@@ -1,0 +1,290 @@
+"""What every ``morphsurf`` sub-command shares: an argument parser whose errors are one line,
+option types that name the option and the value, the mask file reader, and the wrapper that
+turns errors, full disks and signals into one line and an exit code (docs/cli.md).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from fmus.build import BuildError
+from fmus.common.geometry import GeometryError
+from orchestrator.cosim import signals
+from orchestrator.cosim.errors import MorphsurfError
+from orchestrator.scenarios.outputs import describe_oserror
+
+__all__ = ["SET_HELP", "OUT_HELP", "run_options", "Parser", "int_at_least", "float_at_least", "float_list", "cell_ref", "cluster_address",
+           "read_mask",
+           "flat_sets", "run_command"]
+
+
+SET_HELP = ("override scenario fields, e.g. --set actuators.tau=0.3 run.stop_time=120.0 "
+            "(values in TOML: strings quoted, lists in []); repeatable; fields, units and "
+            "defaults in docs/scenarios.md")
+OUT_HELP = ("output folder (made if missing; locked while the command runs; the files of an "
+            "earlier command there are replaced)")
+
+
+def run_options(q) -> None:
+    """--controller, --seed and --set of a command that runs one scenario (run, ssp, hil)."""
+    from fmus.controller.core import LAWS
+    from orchestrator.scenarios.guards import MAX_SEED
+
+    q.add_argument("--controller", choices=sorted(LAWS), metavar="LAW",
+                   help=f"control law, one of {', '.join(sorted(LAWS))} (default: the scenario's "
+                        "controller.law; wave in scenario A)")
+    q.add_argument("--seed", type=int_at_least(0, MAX_SEED),
+                   help="layout seed >= 0 for random object positions (default: the scenario's run.seed, 0)")
+    q.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=SET_HELP)
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line: ``morphsurf run: error: ... (see --help)``."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _type(name: str, conv, check, want: str):
+    def parse(text: str):
+        try:
+            v = conv(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {want}") from None
+        if not check(v):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {want}")
+        return v
+    parse.__name__ = name  # argparse shows it in "invalid <name> value" otherwise
+    return parse
+
+
+def int_at_least(lo: int, hi: int | None = None):
+    """An integer option >= ``lo`` (and <= ``hi`` when given)."""
+    if hi is None:
+        return _type(f"int>={lo}", int, lambda v: v >= lo, f"an integer >= {lo}")
+    return _type(f"int in [{lo}, {hi}]", int, lambda v: lo <= v <= hi,
+                 f"an integer >= {lo} and <= {hi}")
+
+
+def float_at_least(lo: float, strict: bool = False):
+    """A finite float option >= ``lo`` (> ``lo`` when ``strict``)."""
+    return _type("number", float, lambda v: math.isfinite(v) and (v > lo if strict else v >= lo),
+                 f"a number {'>' if strict else '>='} {lo:g}")
+
+
+def float_list(lo: float = 0.0):
+    """Comma-separated finite numbers >= ``lo``: ``0,0.1,0.3``."""
+    def parse(text: str):
+        out = []
+        for part in text.split(","):
+            try:
+                v = float(part)
+            except ValueError:
+                raise argparse.ArgumentTypeError(
+                    f"{part.strip()!r} in {text!r} is not a number (give numbers separated by "
+                    "commas, e.g. 0,0.1,0.3)") from None
+            if not (math.isfinite(v) and v >= lo):
+                raise argparse.ArgumentTypeError(f"{part.strip()!r} in {text!r} must be >= {lo:g}")
+            out.append(v)
+        return out
+    parse.__name__ = "list"
+    return parse
+
+
+def cell_ref(text: str):
+    """``I,J``: a cell, two integers >= 1."""
+    parts = text.split(",")
+    try:
+        I, J = (int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not I,J (two integers, e.g. 3,1)") from None
+    if I < 1 or J < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: I and J must be >= 1")
+    return I, J
+
+
+cell_ref.__name__ = "I,J"
+
+
+def cluster_address(text: str) -> str:
+    """``--cluster``: ``local``, or a scheduler address ``tcp://HOST:PORT`` (also tls://, ws://,
+    wss://) with a port in 1..65535."""
+    if text == "local":
+        return text
+    scheme, sep, rest = text.partition("://")
+    if not sep or scheme not in ("tcp", "tls", "ws", "wss"):
+        raise argparse.ArgumentTypeError(f"{text!r} is not 'local' or tcp://HOST:PORT")
+    host, colon, port = rest.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):  # [::1]:8786
+        host = host[1:-1]
+    if not colon or not host or any(c in host for c in "/ ?#@"):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected {scheme}://HOST:PORT (e.g. "
+                                         f"{scheme}://127.0.0.1:8786)")
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: port {port!r} is not a number in 1..65535")
+    return text
+
+
+cluster_address.__name__ = "address"
+
+
+#: the largest mask file read (a 1000 x 1000 grid is 1 MB)
+MASK_BYTES = 4 * 2**20
+
+
+def read_mask(path: str, option: str = "--mask"):
+    """Mask file: one line per row from north to south, ``1``/``#`` present, ``0``/``.`` absent
+    (one notation per file); blank lines and lines starting with ``# `` followed by text are
+    comments. Returns the mask indexed [I-1, J-1]."""
+    from fmus.common.inputs import read_input
+
+    raw = read_input(path, f"{option} {path}", MASK_BYTES, BuildError)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise BuildError(f"{option} {path}: not a text file (a mask is lines of 1/0 or #/.)") from None
+    if "\0" in text:
+        raise BuildError(f"{option} {path}: not a text file (a mask is lines of 1/0 or #/.)")
+    rows, kinds = [], set()
+    for no, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        cells = s.replace(" ", "").replace(",", "")
+        if not cells:
+            continue
+        if s.startswith("#") and set(cells) - set("10#."):
+            continue  # a comment: '#' then words
+        bad = set(cells) - set("10#.")
+        if bad:
+            raise BuildError(f"{option} {path} line {no}: unexpected characters "
+                             f"{''.join(sorted(bad))!r} (cells are 1/0 or #/.)")
+        kind = {c in "10" for c in cells}
+        kinds |= kind
+        if len(kind) > 1 or len(kinds) > 1:
+            raise BuildError(f"{option} {path} line {no}: mixes 1/0 with #/.; use one notation "
+                             "in a file")
+        rows.append([c in "1#" for c in cells])
+    if not rows:
+        raise BuildError(f"{option} {path}: no mask rows (lines of 1/0 or #/.)")
+    lengths = sorted({len(r) for r in rows})
+    if len(lengths) != 1:
+        raise BuildError(f"{option} {path}: rows have different lengths {lengths}; every row "
+                         "needs one character per column")
+    return np.array(rows[::-1], dtype=bool).T  # [I-1, J-1]
+
+
+def flat_sets(sets) -> list[str]:
+    """``--set a=1 b=2 --set c=3`` -> ``["a=1", "b=2", "c=3"]``."""
+    out = []
+    for s in sets or []:
+        out.extend(s if isinstance(s, list) else [s])
+    return out
+
+
+def _out_of(a) -> str | None:
+    return getattr(a, "out", None)
+
+
+def _oserror_line(e: OSError, a) -> str:
+    out = _out_of(a)
+    what = describe_oserror(e)
+    name = e.filename
+    if out is not None and name is not None:
+        try:
+            rel = Path(name).resolve().relative_to(Path(out).resolve())
+            return f"--out {out}: {what} (writing {rel}; files already written are whole)"
+        except (ValueError, OSError):
+            pass
+    # no file named (a link's error, a write's EFBIG): the message as it is, no folder blamed
+    return f"{name}: {what}" if name else what
+
+
+def run_command(func, a) -> int:
+    """Run ``func(a)`` with SIGINT/SIGTERM handled; errors become one line on stderr.
+
+    Returns the command's code, 2 for a handled error, 128 + signal for an interrupt.
+    """
+    with signals.install():
+        try:
+            return func(a)
+        except KeyboardInterrupt as e:
+            signum = getattr(e, "signum", None) or signals.requested()
+            _interrupted(a)
+            return signals.exit_code(signum)
+        except (MorphsurfError, BuildError, GeometryError) as e:
+            if signals.requested():  # a command that turned the interrupt into its own error
+                _interrupted(a, str(e))
+                return signals.exit_code()
+            _line(f"morphsurf: error: {e}")
+            return 2
+        except OSError as e:
+            if signals.requested():
+                _interrupted(a)
+                return signals.exit_code()
+            _line(f"morphsurf: error: {_oserror_line(e, a)}")
+            return 2
+        except Exception as e:  # noqa: BLE001 - the last net: a bug, never an input's fault
+            if signals.requested():
+                _interrupted(a)
+                return signals.exit_code()
+            where = _save_traceback(a)
+            text = str(e).splitlines()[0] if str(e) else ""
+            _line(f"morphsurf: internal error: {type(e).__name__}{': ' + text if text else ''}; "
+                  f"the traceback is in {where}, please report it")
+            return INTERNAL_ERROR
+
+
+#: exit code of an unexpected exception (a bug): EX_SOFTWARE of sysexits.h
+INTERNAL_ERROR = 70
+TRACEBACK = "traceback.txt"
+
+
+def _save_traceback(a) -> str:
+    """Write the current exception's traceback to OUT/traceback.txt (the command's output
+    folder), or to a file in the temporary folder when the command has none; returns where."""
+    import os
+    import tempfile
+    import traceback
+
+    text = (f"morphsurf {' '.join(sys.argv[1:])}\n" + traceback.format_exc())
+    out = _out_of(a)
+    candidates = []
+    if out is not None and Path(out).is_dir():
+        candidates.append(Path(out) / TRACEBACK)
+    candidates.append(Path(tempfile.gettempdir()) / f"morphsurf-traceback-{os.getpid()}.txt")
+    for p in candidates:
+        try:
+            p.write_text(text, encoding="utf-8")
+            return str(p)
+        except OSError:
+            continue
+    sys.stderr.write(text)  # nowhere to write it: better on the terminal than lost
+    return "the lines above"
+
+def _written(out: Path) -> list[str]:
+    """The files a command has written in its output folder (its own lock and manifest not)."""
+    from orchestrator.scenarios.outputs import LOCK, MANIFEST
+
+    try:
+        return sorted(p.name for p in out.iterdir()
+                      if p.name not in (LOCK, MANIFEST) and not p.name.startswith("."))
+    except OSError:
+        return []
+
+
+def _line(text: str) -> None:
+    print(" ".join(str(text).split("\n")), file=sys.stderr)
+
+
+def _interrupted(a, detail: str | None = None) -> None:
+    out = _out_of(a)
+    where = "nothing written"
+    if out:  # claimed only when the folder holds files of this command
+        where = f"partial results in {out}" if _written(Path(out)) else f"nothing written to {out}"
+    extra = ""
+    if detail:
+        extra = " (" + detail.removeprefix("interrupted: ") + ")"
+    _line(f"interrupted: {where}{extra}")

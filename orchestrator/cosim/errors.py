@@ -1,0 +1,64 @@
+"""The project's error types: every morphsurf error derives from :class:`MorphsurfError`, which the
+CLI turns into one line and rc 2 (docs/cli.md); the engine's own failures are the three below.
+"""
+from __future__ import annotations
+
+import difflib
+from typing import Iterable
+
+__all__ = ["MorphsurfError", "UnknownVariableError", "StepError", "ConfigError"]
+
+
+class MorphsurfError(Exception):
+    """Base class of all morphsurf errors."""
+
+
+class UnknownVariableError(MorphsurfError, KeyError):
+    """A variable name that the component does not have.
+
+    Parameters
+    ----------
+    component : str
+        Name of the component that was asked.
+    name : str
+        The unknown variable name.
+    candidates : iterable of str, optional
+        Known names, used to suggest close matches.
+    """
+
+    def __init__(self, component: str, name: str, candidates: Iterable[str] = ()):
+        self.component = component
+        self.name = name
+        close = difflib.get_close_matches(name, list(candidates), n=3, cutoff=0.6)
+        msg = f"component {component!r} has no variable {name!r}"
+        if close:
+            msg += "; did you mean " + ", ".join(repr(c) for c in close) + "?"
+        self.message = msg
+        super().__init__(msg)
+
+    def __str__(self) -> str:  # KeyError would repr() the message
+        return self.message
+
+
+class StepError(MorphsurfError, RuntimeError):
+    """A component failed to take a step.
+
+    Parameters
+    ----------
+    component : str
+        Name of the failing component.
+    t : float
+        Start time of the failed step.
+    message : str
+        What went wrong (for an FMU: the status and its log messages).
+    """
+
+    def __init__(self, component: str, t: float, message: str):
+        self.component = component
+        self.t = t
+        self.message = message
+        super().__init__(f"component {component!r} failed to step at t = {t!r}: {message}")
+
+
+class ConfigError(MorphsurfError, ValueError):
+    """An inconsistent co-simulation set-up (connections, decimation, order, step sizes)."""

@@ -1,0 +1,226 @@
+"""Back-to-back runs: a scenario run in-process with the model law driving the plant, its
+controller's inputs recorded tick by tick, then replayed through SIL and PIL and compared; and
+the same co-simulation with the board's law (SIL or PIL) as the controller, in the loop.
+
+``record(scenario, law, seed)`` runs the scenario's co-simulation (the orchestrator's in-process
+components: plant, actuators, camera, and the controller FMU's block) and keeps, at every
+control tick, what the controller read (time, the objects' measured positions, velocities and
+delivery flags) and what it commanded. ``replay(runner, recording)`` feeds those inputs to any
+runner of ``hardware.boardlaw`` (model, SIL, PIL) and returns its heights per tick.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fmus.controller.block import ControllerBlock
+from hardware.boardlaw import Comparison
+from hardware.lawspec import LawConfig
+from orchestrator.cosim.inprocess import BlockComponent
+from orchestrator.cosim.master import CosimConfig, Cosimulation
+from orchestrator.cosim.observers import MemoryRecorder
+from orchestrator.scenarios import schema as S
+from orchestrator.scenarios import system
+
+__all__ = ["Recording", "record", "replay", "compare", "random_inputs"]
+
+
+@dataclass
+class Recording:
+    """One closed-loop run's controller inputs and the model's commands, per control tick.
+
+    Arrays: ``t`` (T,), ``x, y, vx, vy, delivered`` (T, K), ``z`` (T, N) in the law's node
+    order; ``metrics`` is the run's metrics (orchestrator.scenarios.metrics) as a dict."""
+    scenario: str
+    law: str
+    seed: int
+    config: LawConfig
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    delivered: np.ndarray
+    z: np.ndarray
+    metrics: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def inputs(self, k: int):
+        return self.t[k], self.x[k], self.y[k], self.vx[k], self.vy[k], self.delivered[k]
+
+    def until(self, t_end: float) -> "Recording":
+        """The ticks up to ``t_end`` (s)."""
+        n = int(np.searchsorted(self.t, t_end + 1e-9, side="right"))
+        return Recording(self.scenario, self.law, self.seed, self.config, self.t[:n], self.x[:n], self.y[:n],
+                         self.vx[:n], self.vy[:n], self.delivered[:n], self.z[:n], self.metrics)
+
+    def whole(self, after: float = 1.0) -> "Recording":
+        """The run up to its end of interest, plus ``after`` s: the tick every object is
+        delivered, else the convergence metric's rest time; the whole recording if neither."""
+        done = np.flatnonzero(np.all(self.delivered >= 0.5, axis=1))
+        if done.size:
+            return self.until(float(self.t[done[0]]) + after)
+        rest = self.metrics.get("rest_time_s")
+        if self.metrics.get("converged") and rest is not None:
+            return self.until(float(rest) + after)
+        return self
+
+    def changes(self) -> int:
+        """Ticks whose inputs differ from the previous tick's (sets a 'changed' PIL sends)."""
+        a = np.concatenate([self.x, self.y, self.vx, self.vy, self.delivered], axis=1)
+        return int(1 + np.count_nonzero(np.any(a[1:] != a[:-1], axis=1))) if len(a) else 0
+
+
+def record(scenario, law: str | None = None, seed: int | None = None, stop_time: float | None = None,
+           overrides=(), board=None) -> Recording:
+    """Run ``scenario`` (a name, path or loaded Scenario) in-process with the model law and
+    record its controller's inputs and commands at every control tick.
+
+    ``law`` and ``stop_time`` override the scenario's (``controller.law``, ``run.stop_time``);
+    ``overrides`` are more ``field=value`` assignments, as on the command line. With ``board``
+    (a callable taking the run's LawConfig and returning a runner of ``hardware.boardlaw``:
+    ``SilLaw``, ``PilLaw``), that runner is the controller instead, in the loop: at each
+    control tick it gets the controller's inputs and its heights (float32, as LAW_OUTPUT
+    carries them) go to the actuator model, which applies its own resolution (the prototype's
+    firmware model rounds to 0.1 mm, as the board does when it drives its actuators); ``z``
+    then holds its heights."""
+    sc = scenario if isinstance(scenario, S.Scenario) else S.load(scenario)
+    sets = list(overrides)
+    if law is not None:
+        sets.append(f"controller.law='{law}'")
+    if stop_time is not None:
+        sets.append(f"run.stop_time={float(stop_time)!r}")
+    if sets:
+        sc = S.apply_overrides(sc, sets)
+    seed = sc["run.seed"] if seed is None else seed
+
+    class Recorder(ControllerBlock):
+        """The controller FMU's block, keeping what each sample read and commanded."""
+
+        def initialize(self, buf, t0):
+            super().initialize(buf, t0)
+            self.log = []
+
+        def step(self, buf, t, h):
+            n = buf[self._is]
+            super().step(buf, t, h)
+            if buf[self._is] != n:
+                i = self._in
+                self.log.append((t, *(buf[i[k]].copy() for k in ("x", "y", "vx", "vy", "delivered")),
+                                 buf[self._cmd].copy()))
+
+    class BoardController(Recorder):
+        """The controller FMU's variables and sampling, the board's law behind them."""
+
+        def __init__(self, structure, runner):
+            super().__init__(structure)
+            self.runner = runner
+
+        def initialize(self, buf, t0):
+            super().initialize(buf, t0)
+            self.runner.start(t0)
+
+        def step(self, buf, t, h):
+            if not self.sampler.due(t):
+                return
+            i = self._in
+            args = [buf[i[k]].copy() for k in ("x", "y", "vx", "vy", "delivered")]
+            z = self.runner.step(t, *args)
+            cmd = np.asarray(z, float)
+            buf[self._cmd] = cmd
+            d1, d2 = _differences(self.grid0, cmd)
+            buf[self._d1] = d1
+            buf[self._d2] = d2
+            buf[self._is] += 1
+            self.log.append((t, *args, np.asarray(z, float)))
+
+    x0, y0 = S.initial_positions(sc, seed)
+    tm = S.timing(sc)
+    comps, conns, order = system.assemble(sc, "inprocess")
+    st = system.structure_of(sc)
+    params = system.parameters_of(sc, x0, y0)
+    config = LawConfig.from_controller(st, params["controller"])
+    runner = board(config) if board is not None else None
+    block = Recorder(st) if runner is None else BoardController(st, runner)
+    comps["controller"] = BlockComponent(block, "controller")
+    for name, p in params.items():
+        comps[name].set_parameters(p)
+    dec = {"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
+    if "camera" in comps:
+        dec["camera"] = tm.dec_camera
+    cfg = CosimConfig(base_step=tm.base_step, stop_time=tm.stop_time, decimation=dec, order=order,
+                      method=sc["run.method"])
+    K = len(x0)
+    names = [f"plant.obj[{k}].{f}" for f in ("x", "y", "vx", "vy", "delivered") for k in range(1, K + 1)]
+    names += ["plant.max_nonplanarity", "actuators.travel", "actuators.max_error"]
+    rec = MemoryRecorder(names, every=tm.dec_controller)
+    cosim = Cosimulation(list(comps.values()), conns, cfg, [rec])
+    try:
+        cosim.setup()
+        status = cosim.run()
+    finally:
+        if runner is not None and hasattr(runner, "close"):
+            runner.close()
+    metrics = system._result(sc, seed, tm, dec, params, sc.grid(), rec, None, [], x0, y0, 0.0, "inprocess",
+                             status, 0.0).metrics.as_dict()
+    cols = list(zip(*block.log))
+    t, x, y, vx, vy, dl, z = (np.array(c, float) for c in cols)
+    return Recording(sc["name"], sc["controller.law"], seed, config, t, x, y, vx, vy, dl, z, metrics)
+
+
+def _differences(grid, cmd):
+    """dZ1 per column and dZ2 per row of node heights ``cmd`` (Grid.nodes order), from a pair of
+    present nodes of each line (the board's commands are separable to its rounding)."""
+    Z = np.full((grid.n + 1, grid.m + 1), np.nan)
+    ia, ja = grid.node_index
+    Z[ia, ja] = cmd
+    d1 = np.zeros(grid.n)
+    d2 = np.zeros(grid.m)
+    for i in range(grid.n):
+        j = next(j for j in range(grid.m + 1) if np.isfinite(Z[i, j]) and np.isfinite(Z[i + 1, j]))
+        d1[i] = Z[i, j] - Z[i + 1, j]
+    for j in range(grid.m):
+        i = next(i for i in range(grid.n + 1) if np.isfinite(Z[i, j]) and np.isfinite(Z[i, j + 1]))
+        d2[j] = Z[i, j] - Z[i, j + 1]
+    return d1, d2
+
+
+def replay(runner, rec: Recording, ticks: int | None = None, start: bool = True) -> np.ndarray:
+    """The heights ``runner`` (ModelLaw, SilLaw, PilLaw) gives on the recorded inputs, (T, N)."""
+    T = len(rec) if ticks is None else min(ticks, len(rec))
+    if start:
+        runner.start(float(rec.t[0]) if T else 0.0)
+    out = np.empty((T, rec.z.shape[1]))
+    for k in range(T):
+        out[k] = runner.step(*rec.inputs(k))
+    return out
+
+
+def compare(rec: Recording, z_board: np.ndarray) -> Comparison:
+    """The board's heights against the model's commands of the recording, tick by tick."""
+    c = Comparison(rec.config.layout)
+    for k in range(len(z_board)):
+        c.add(rec.z[k], z_board[k])
+    return c
+
+
+def random_inputs(cfg: LawConfig, rng: np.random.Generator, ticks: int):
+    """Per tick: t, x, y, vx, vy, delivered over the whole grid, with objects at rest, on cell
+    lines, at the walls, and delivered ones mixed in."""
+    g = cfg.grid()
+    K = cfg.layout.objects
+    period = cfg.params["period"]
+    for k in range(ticks):
+        x = rng.uniform(0, g.n * g.W, K)
+        y = rng.uniform(0, g.m * g.L, K)
+        vx = rng.normal(0, 0.3 * g.W, K)
+        vy = rng.normal(0, 0.3 * g.L, K)
+        r = rng.random(K)
+        vx[r < 0.15] = 0.0                                        # at rest
+        x[(r > 0.15) & (r < 0.25)] = np.round(x[(r > 0.15) & (r < 0.25)] / g.W) * g.W   # on a column line
+        y[r > 0.9] = g.m * g.L                                    # at the north wall
+        delivered = rng.random(K) < 0.1
+        yield k * period, x, y, vx, vy, delivered

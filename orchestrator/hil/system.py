@@ -1,0 +1,439 @@
+"""Hardware-in-the-loop runs: the controller (FMU or in-process) drives the prototype's actuators
+over the serial link and sees the objects through a camera and a tracker, on the same master.
+
+``run_hil`` writes the same files as ``system.run`` (``results.csv`` streamed, and the caller
+writes ``summary.json`` and plots from the returned ``RunResult``) plus ``camera.avi`` (the
+camera view with the tracked objects drawn) and ``hil_events.json``. A real rig is reached by a
+port path and a capture device; the simulated rig (``hil_rig``) by the same two things.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from fmus.controller.block import ControllerBlock
+from hardware.link import SerialLink
+from orchestrator.cosim import registry, signals
+from orchestrator.cosim.errors import ConfigError, MorphsurfError, StepError
+from orchestrator.cosim.inprocess import BlockComponent
+from orchestrator.cosim.master import Connection, CosimConfig, Cosimulation
+from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, Observer, ProgressBar
+from orchestrator.cosim.pacing import RealTimePacer
+from orchestrator.hil.camera import BlobTracker
+from orchestrator.hil.components import UNIT_MM, HilActuators, HilVision
+from orchestrator.hil.rig import RigClock, SimulatedRig
+from orchestrator.scenarios.metrics import compute_metrics, inside_cell
+from orchestrator.scenarios.schema import Scenario, initial_positions, timing
+from orchestrator.scenarios.system import RunResult, parameters_of, structure_of
+
+__all__ = ["HilOptions", "run_hil", "VideoSink"]
+
+_FIELDS = ("x", "y", "vx", "vy", "delivered")
+
+
+@dataclass
+class HilOptions:
+    """How to run a HIL scenario.
+
+    ``simulated``: the simulated rig (else ``port`` and ``camera`` name a real one).
+    ``realtime``: pace the master to the wall clock (always on for a real rig).
+    ``controller``: ``"fmu"`` (the built controller FMU, ``fmu_paths`` needed) or ``"inprocess"``.
+    ``faults``: ``faults(rig)`` is called after the rig starts (schedule resets, cuts, stuck
+    actuators, camera drops or occlusions). ``interpose``: factory of a component put between
+    the controller and the actuators (inputs and outputs ``z_cmd[...]``), for fault tests.
+    ``interrupt_at``: raise KeyboardInterrupt when the master reaches this time (Ctrl-C test).
+    ``observers``: more observers of the master (live progress).
+    ``vision``: on the simulated rig, ``"perspective"`` (hardware.vision's webcam view with ArUco
+    markers and its tracker) or ``"overhead"`` (an orthographic view and a colour-blob tracker).
+    ``stop_when_done``: end the run once every object is delivered, or every object is at rest
+    (tracked speed within run.speed_bound) on a still surface (no actuator moved more than
+    :data:`STILL_MM`) for run.hold_time (``morphsurf hil`` does, unless --full-time).
+    """
+    simulated: bool = True
+    realtime: bool = False
+    port: str | None = None
+    camera: str | int | None = None
+    calibration: str | None = None
+    controller: str = "inprocess"
+    fmu_paths: dict | None = None
+    hold_after: float = 0.4
+    level_after: float = 1.5
+    video: bool = True
+    progress: bool = False
+    faults: Callable | None = None
+    interpose: Callable | None = None
+    interrupt_at: float | None = None
+    vision: str = "perspective"
+    stop_when_done: bool = False
+    link_timeout: float = 0.5
+    link_retries: int = 3
+    open_timeout: float = 5.0
+    observers: list = field(default_factory=list)
+
+
+class VideoSink:
+    """Writes the camera view with the tracked objects drawn on it (MJPG in .avi, which
+    opencv-python-headless encodes and decodes with its bundled codecs). Encoding runs on a
+    thread of its own so that it never delays a tick; frames are queued, none is dropped."""
+
+    def __init__(self, path: Path, fps: float, draw: Callable):
+        import queue
+        import threading
+        self.path, self.fps, self.draw = Path(path), float(fps), draw
+        self._w = None
+        self.frames = 0
+        self.error: str | None = None
+        self._q: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="hil-video", daemon=True)
+        self._thread.start()
+
+    def __call__(self, frame: np.ndarray, m) -> None:
+        self._q.put((frame, m))
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            try:
+                self._write(*item)
+            except Exception as e:  # the run goes on without its video; the summary says so
+                self.error = f"{type(e).__name__}: {e}"
+
+    def _write(self, frame: np.ndarray, m) -> None:
+        if self._w is None:
+            h, w = frame.shape[:2]
+            self._w = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"MJPG"), self.fps, (w, h))
+            if not self._w.isOpened():
+                raise ConfigError(f"cannot write video {self.path}")
+        img = self.draw(frame, m)
+        cv2.putText(img, f"t = {m.t:6.2f} s", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
+        self._w.write(img)
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._q.put(None)
+            self._thread.join()
+        if self._w is not None:
+            self._w.release()
+            self._w = None
+
+
+class QuotedCsvRecorder(CsvRecorder):
+    """CsvRecorder whose header quotes names with commas (``actuators.z[2,1]``), so that any
+    CSV reader sees one column per variable."""
+
+    def on_start(self, cosim) -> None:
+        import csv
+        self._read = cosim.reader(self.variables)
+        self._file = open(self.path, "w", newline="", encoding="utf-8")
+        csv.writer(self._file, lineterminator="\n").writerow(["time", *self.variables])
+        self._file.flush()
+        self._last_flush = time.monotonic()
+        self._sample(cosim.time)
+
+
+#: an actuator that moved less than this over run.hold_time counts as still, mm
+STILL_MM = 0.5
+
+
+class _EndWatch(Observer):
+    """Watches, at the control instants, whether anything can still happen: every object
+    delivered, or every object at rest on a still surface for ``hold`` s (``done`` is then
+    the time, and ``why`` says which)."""
+
+    def __init__(self, K: int, nodes, every: int, hold: float, vbound: float, still: float):
+        self.K, self.nodes, self.every = K, nodes, every
+        self.hold, self.vbound, self.still = hold, vbound, still
+        self.done: float | None = None
+        self.why = ""
+        self._since = None
+        self._z0 = None
+
+    def on_start(self, cosim) -> None:
+        K = self.K
+        self.read = cosim.reader([f"vision.obj[{k}].{f}" for f in ("vx", "vy", "delivered")
+                                  for k in range(1, K + 1)] +
+                                 [f"actuators.z[{i},{j}]" for i, j in self.nodes])
+
+    def on_tick(self, k, t) -> None:
+        if k % self.every or self.done is not None:
+            return
+        v = self.read()
+        K = self.K
+        vx, vy, dl = v[:K], v[K:2 * K], v[2 * K:3 * K] > 0.5
+        z = v[3 * K:]
+        rest = dl | (np.hypot(vx, vy) <= self.vbound)  # a delivered object is done (metrics.py)
+        moved = (self._z0 is not None and not dl.all() and np.abs(z - self._z0).max() > self.still)
+        if not rest.all() or moved:
+            self._since, self._z0 = None, None
+            if not rest.all():
+                return
+        if self._since is None:
+            self._since, self._z0 = t, z.copy()
+        elif t - self._since >= self.hold - 1e-9:  # held long enough for the verdict to count
+            self.done = t
+            self.why = (f"every object delivered, ended {self.hold:g} s (run.hold_time) later"
+                        if dl.all() else
+                        f"every object delivered or at rest on a still surface from "
+                        f"{self._since:.2f} s to {t:.2f} s (run.hold_time)")
+
+
+class _Interrupt(Observer):
+    def __init__(self, t: float):
+        self.t = t
+
+    def on_tick(self, k, t):
+        if t >= self.t - 1e-12:
+            raise KeyboardInterrupt
+
+
+# -- component kinds ---------------------------------------------------------------------------
+@registry.register("hil_actuators")
+def _make_actuators(ctx: dict) -> HilActuators:
+    o: HilOptions = ctx["options"]
+    link = SerialLink(ctx["port"], timeout=o.link_timeout, retries=o.link_retries,
+                      open_timeout=o.open_timeout, seed=ctx["seed"])
+    a = HilActuators(link, ctx["grid"], ctx["unit"], "actuators", asynchronous=ctx["realtime"],
+                     wait=ctx["wait"])
+    a.set_parameters({"hold_after": o.hold_after, "level_after": o.level_after})
+    return a
+
+
+@registry.register("hil_vision")
+def _make_vision(ctx: dict) -> HilVision:
+    return HilVision(ctx["capture"], ctx["tracker"], ctx["objects"], ctx["grid"], "vision",
+                     frame_time=ctx.get("frame_time"), on_frame=ctx.get("on_frame"),
+                     grabber=ctx["realtime"])
+
+
+@registry.register("controller_inprocess")
+def _make_controller(ctx: dict):
+    return BlockComponent(ControllerBlock(ctx["structure"]), "controller")
+
+
+@registry.register("controller_fmu")
+def _make_controller_fmu(ctx: dict):
+    from orchestrator.cosim.fmu_component import FmuComponent
+    paths = ctx["options"].fmu_paths
+    if not paths or "controller" not in paths:
+        raise ConfigError("controller 'fmu' needs fmu_paths with the built controller FMU")
+    return FmuComponent(paths["controller"], name="controller")
+
+
+def _names(K: int, grid, simulated_stepped: bool) -> list[str]:
+    n = [f"vision.obj[{k}].{f}" for f in _FIELDS for k in range(1, K + 1)]
+    n += [f"vision.lost[{k}]" for k in range(1, K + 1)] + [f"vision.seen[{k}]" for k in range(1, K + 1)]
+    n += ["vision.age", "vision.latency"]
+    n += [f"actuators.z[{i},{j}]" for i, j in grid.nodes]
+    n += [f"actuators.{v}" for v in ("mode", "clamped", "rejected", "max_nonplanarity", "travel",
+                                     "watchdog_trips")]
+    if simulated_stepped:
+        n += [f"rig.obj[{k}].{f}" for f in ("x", "y", "delivered") for k in range(1, K + 1)]
+        n += [f"rig.z[{i},{j}]" for i, j in grid.nodes]
+    return n
+
+
+def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None = None,
+            out_dir: str | Path | None = None) -> RunResult:
+    """Run ``sc`` in the loop with the prototype (real or simulated); see :class:`HilOptions`.
+
+    Returns a RunResult whose positions are the tracker's; ``extra`` holds the pacing report
+    (real time), the actuator events, link counters and, on the simulated rig, its log. A lost
+    link, a board reset or another step error ends the run with status "error" (the message in
+    ``extra['error']``); Ctrl-C propagates after the files are written.
+    """
+    o = options or HilOptions()
+    seed = sc["run.seed"] if seed is None else seed
+    x0, y0 = initial_positions(sc, seed)
+    tm = timing(sc)
+    st = structure_of(sc)
+    g = sc.grid()
+    K = len(x0)
+    params = parameters_of(sc, x0, y0)
+    realtime = o.realtime or not o.simulated
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    rig = None
+    sink = None
+    try:
+        if o.simulated:
+            rig = SimulatedRig(st, params["plant"], sc["length_unit"], sc["actuators.z_start"],
+                               realtime=realtime).start()
+            if o.vision == "perspective":
+                from orchestrator.hil.vision_adapter import perspective_rig_vision
+                capture, tracker = perspective_rig_vision(rig, sc, x0, y0, seed=seed, realtime=realtime)
+            elif o.vision == "overhead":
+                capture = rig.camera
+                tracker = BlobTracker(rig.camera, K, x0, y0, st["exits"], clock=rig.now)
+            else:
+                raise ConfigError(f"vision must be 'perspective' or 'overhead', got {o.vision!r}")
+            rig.camera = capture  # the one the faults act on
+            if o.faults is not None:
+                o.faults(rig)
+            port = rig.port  # after the faults, which may put a man in the middle of the link
+            frame_time, wait = rig.now, rig.wait
+        else:
+            if o.port is None or o.camera is None:
+                raise ConfigError("a real rig needs --port and --camera")
+            if o.calibration is None:
+                raise ConfigError("--camera needs --calibration FILE (morphsurf calibrate writes one)")
+            from orchestrator.hil.vision_adapter import real_vision
+            port = o.port
+            capture, tracker = real_vision(sc, o.camera, o.calibration, x0, y0)
+            frame_time, wait = None, time.sleep
+        if out is not None and o.video:
+            sink = VideoSink(out / "camera.avi", sc["measurement.rate_hz"], tracker.draw)
+        ctx = {"options": o, "port": port, "grid": g, "unit": sc["length_unit"], "seed": seed,
+               "realtime": realtime, "wait": wait, "capture": capture, "tracker": tracker,
+               "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st}
+        comps = {"vision": registry.create("hil_vision", ctx),
+                 "controller": registry.create(f"controller_{o.controller}", ctx)}
+        comps["controller"].set_parameters(params["controller"])
+        order = ["vision", "controller"]
+        conns = [Connection(f"vision.obj[{k}].{f}", f"controller.obj[{k}].{f}")
+                 for f in _FIELDS for k in range(1, K + 1)]
+        src = "controller"
+        dec = {"vision": tm.dec_camera, "controller": tm.dec_controller, "actuators": tm.dec_controller}
+        if o.interpose is not None:
+            comps["filter"] = o.interpose(g)
+            order.append("filter")
+            dec["filter"] = tm.dec_controller
+            conns += [Connection(f"controller.z_cmd[{i},{j}]", f"filter.z_cmd[{i},{j}]") for i, j in g.nodes]
+            src = "filter"
+        comps["actuators"] = registry.create("hil_actuators", ctx)
+        order.append("actuators")
+        conns += [Connection(f"{src}.z_cmd[{i},{j}]", f"actuators.z_cmd[{i},{j}]") for i, j in g.nodes]
+        conns += [Connection("vision.age", "actuators.meas_age")]
+        conns += [Connection(f"actuators.z[{i},{j}]", f"vision.z[{i},{j}]") for i, j in g.nodes]
+        stepped_rig = rig is not None and not realtime
+        if stepped_rig:
+            comps["rig"] = RigClock(rig)
+            order.append("rig")
+        cfg = CosimConfig(base_step=tm.base_step, stop_time=tm.stop_time, decimation=dec, order=order,
+                          method="gauss-seidel")
+        names = _names(K, g, stepped_rig)
+        rec = MemoryRecorder(names, every=tm.dec_controller)
+        observers = [rec]
+        if out is not None:
+            observers.append(QuotedCsvRecorder(out / "results.csv", names, every=sc["run.record_every"],
+                                         flush_seconds=0.0 if realtime else 0.2))
+        if o.progress:
+            observers.append(ProgressBar(min_seconds=0.5))
+        observers += list(o.observers)
+        if o.interrupt_at is not None:
+            observers.append(_Interrupt(o.interrupt_at))
+        vbound = sc.speed_bound
+        watch = _EndWatch(K, g.nodes, tm.dec_controller, sc["run.hold_time"], vbound,
+                          STILL_MM / UNIT_MM[sc["length_unit"]]) if o.stop_when_done else None
+        if watch is not None:
+            observers.append(watch)
+        # a signal stops the run between ticks, never inside a link request (signals.py)
+        observers.append(signals.StopObserver())
+        pacer = RealTimePacer(tm.base_step) if realtime else None
+        cosim = Cosimulation([comps[n] for n in order], conns, cfg, observers, pacer=pacer)
+        status, error, interrupted = None, None, None
+        t1 = time.perf_counter()
+        try:
+            with signals.deferred():
+                cosim.setup()
+                t1 = time.perf_counter()
+                if watch is None:
+                    status = cosim.run()
+                else:  # one control period at a time, until nothing can happen any more
+                    while cosim.tick < cosim.stop_tick and watch.done is None:
+                        cosim.step_ticks(tm.dec_controller)
+                    cosim.close("completed")
+                    status = cosim.status
+        except StepError as e:
+            status, error = "error", str(e)
+        except KeyboardInterrupt as e:
+            status, interrupted = "interrupted", e
+        wall = time.perf_counter() - t1
+        status = cosim.status or status
+        act = comps["actuators"]
+        if status == "error" and not len(rec.time):  # failed in set-up: no sample to report
+            cosim.close("error")  # levels and stops the surface (components terminated)
+            if out is not None:
+                (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
+            raise MorphsurfError(f"{error} (nothing run; the events are in "
+                                 f"{out / 'hil_events.json' if out is not None else 'the log'})")
+        rig_final = None
+        if rig is not None and rig.board is not None:
+            try:
+                rig_final = [round(float(v), 2) for v in rig.board.positions()]
+            except Exception as e:  # a dead harness: say so, keep the rest
+                rig_final = f"unavailable: {e}"
+        if sink is not None:
+            sink.close()  # all queued frames written before the summary counts them
+        result = _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime)
+        result.extra.update({
+            "ended": (watch.why if watch is not None and watch.done is not None else
+                      f"ran to the stop time, {tm.stop_time:g} s" if status == "completed" else None),
+            "error": error, "events": act.events, "link": act.link.counters.as_dict(),
+            "pacing": pacer.report.as_dict() if pacer else None,
+            "rig": {"log": rig.log, "final_positions_mm": rig_final, "vision": o.vision,
+                    "frames": rig.camera.frames, "dropped": rig.camera.dropped} if rig else None,
+            "video": str(out / "camera.avi") if sink is not None and sink.frames else None,
+            "video_error": sink.error if sink is not None else None,
+            "tracker_processing_s": _stats(getattr(tracker, "processing_s", None)),
+            "hil": {"simulated": o.simulated, "realtime": realtime, "port": o.port if not o.simulated else None,
+                    "camera": o.camera if not o.simulated else f"simulated ({o.vision})",
+                    "hold_after_s": o.hold_after, "level_after_s": o.level_after}})
+        if out is not None:
+            (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
+        if interrupted is not None:
+            result.extra["interrupted"] = True
+            _finish(sink, rig)
+            sink = rig = None
+            if out is not None:
+                (out / "summary.json").write_text(json.dumps(result.summary(), indent=2))
+            raise interrupted
+        return result
+    finally:
+        _finish(sink, rig)
+
+
+def _finish(sink, rig) -> None:
+    if sink is not None:
+        sink.close()
+    if rig is not None:
+        rig.close()
+
+
+def _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime) -> RunResult:
+    V = rec.values
+    cols = {f: V[:, i * K:(i + 1) * K] for i, f in enumerate(_FIELDS)}
+    zc = [rec.variables.index(f"actuators.z[{i},{j}]") for i, j in g.nodes]
+    resolved = json.loads(json.dumps(sc.data))
+    resolved["run"].update(seed=seed, base_step=tm.base_step, stop_time=tm.stop_time,
+                           decimation={"vision": tm.dec_camera, "controller": tm.dec_controller,
+                                       "actuators": tm.dec_controller})
+    inside = inside_cell(g, cols["x"], cols["y"], sc["controller.reference"])
+    delivered = cols["delivered"] > 0.5
+    vbound = sc.speed_bound
+    resolved["run"]["speed_bound"] = vbound
+    # the tracker's velocities, and non-planarity and travel from the board's reported heights:
+    # no plant output is needed
+    metrics = compute_metrics(rec.time, inside, delivered, rec["actuators.max_nonplanarity"],
+                              rec["actuators.travel"], vx=cols["vx"], vy=cols["vy"],
+                              hold_time=sc["run.hold_time"], speed_bound=vbound)
+    mode = "hil-realtime" if realtime else "hil-stepped"
+    return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
+                     delivered, rec.time, V[:, zc], wall, mode, status or "error", {})
+
+
+def _stats(v):
+    if not v:
+        return None
+    a = np.asarray(v)
+    return {"frames": int(a.size), "mean": float(a.mean()), "p95": float(np.percentile(a, 95)),
+            "max": float(a.max())}

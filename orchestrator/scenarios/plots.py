@@ -1,0 +1,189 @@
+"""Plots in the paper's style: positions against time with the reference cell shaded,
+velocities, surface snapshots, and convergence-time distributions (matplotlib, Agg)."""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["plot_run", "plot_distributions", "plot_lag_sweep"]
+
+
+def _save(fig, path: Path) -> Path:
+    """Write the figure whole or not at all (a temporary file renamed; orchestrator/scenarios/outputs.py)."""
+    from orchestrator.scenarios.outputs import atomic_write
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return atomic_write(Path(path), buf.getvalue())
+
+
+def _legend_right(fig, ax) -> None:
+    """The legend of ``ax`` beside the plots, where it covers no data."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0)
+
+
+def _until_delivered(data: np.ndarray, delivered: np.ndarray) -> np.ndarray:
+    """``data`` with every sample after an object's delivery blanked (it has left the surface)."""
+    out = np.array(data, dtype=float, copy=True)
+    if delivered.size:
+        after = np.zeros_like(delivered, dtype=bool)
+        after[1:] = delivered[:-1]     # the sample of the delivery itself is kept
+        out[after] = np.nan
+    return out
+
+
+def plot_run(result, grid, ref, out_dir: Path, snapshots=(), unit="m") -> list[Path]:
+    """positions.png, velocities.png, surface.png for one run; returns the paths."""
+    out_dir = Path(out_dir)
+    paths = []
+    t = result.time
+    I, J = ref
+    m = result.metrics
+    head = f"{result.scenario['name']} — law {result.scenario['controller']['law']}"
+    dl = np.asarray(result.delivered, bool).reshape(len(t), -1) if len(t) else np.zeros((0, 0), bool)
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True, layout="constrained")
+    for a, data, lo, hi, lab in ((ax[0], result.x, (I - 1) * grid.W, I * grid.W, "x"),
+                                 (ax[1], result.y, (J - 1) * grid.L, J * grid.L, "y")):
+        a.axhspan(lo, hi, color="tab:green", alpha=0.15, label=f"reference cell C({I},{J})")
+        shown = _until_delivered(data, dl)
+        lines = a.plot(t, shown, lw=0.8)
+        lines[0].set_label(f"objects ({data.shape[1]}, one line each)")
+        k_at = [int(np.argmax(dl[:, k])) for k in range(dl.shape[1]) if dl[:, k].any()]
+        if k_at:  # where and when each delivered object left through the exit
+            ks = [k for k in range(dl.shape[1]) if dl[:, k].any()]
+            a.plot([t[i] for i in k_at], [data[i, k] for i, k in zip(k_at, ks)], "kx", ms=7,
+                   label=f"delivered through the exit ({len(ks)})")
+        if m.convergence_time_s is not None:
+            a.axvline(m.convergence_time_s, color="k", ls="--", lw=0.8,
+                      label=f"converged at {m.convergence_time_s:.1f} s")
+        a.set_ylabel(f"{lab} [{unit}]")
+        a.grid(alpha=0.3)
+    _legend_right(fig, ax[0])
+    ax[0].set_title(f"{head}: object positions, " + (
+        f"converged at {m.convergence_time_s:.1f} s" if m.converged else f"not converged ({m.verdict})"),
+        fontsize=10)
+    ax[1].set_xlabel("time [s]")
+    paths.append(_save(fig, out_dir / "positions.png"))
+
+    fig, ax = plt.subplots(2, 1, figsize=(10, 5), sharex=True, layout="constrained")
+    for a, v, lab in ((ax[0], result.vx, "vx"), (ax[1], result.vy, "vy")):
+        lines = a.plot(t, _until_delivered(v, dl), lw=0.7)
+        lines[0].set_label(f"objects ({v.shape[1]}, one line each)")
+        a.set_ylabel(f"{lab} [{unit}/s]")
+        a.grid(alpha=0.3)
+    ax[0].axhline(m.speed_bound, color="k", ls=":", lw=0.8,
+                  label=f"at-rest bound ±{m.speed_bound:.3g} {unit}/s")
+    ax[0].axhline(-m.speed_bound, color="k", ls=":", lw=0.8)
+    _legend_right(fig, ax[0])
+    ax[0].set_title(f"{head}: object velocities", fontsize=10)
+    ax[1].set_xlabel("time [s]")
+    paths.append(_save(fig, out_dir / "velocities.png"))
+
+    snaps = [s for s in snapshots if s <= t[-1]] if len(t) else []
+    skipped = [s for s in snapshots if s not in snaps]
+    if len(result.z_time) and snaps:
+        paths.append(_surface(result, grid, ref, out_dir, snaps, skipped, unit, head))
+    return paths
+
+
+def _surface(result, grid, ref, out_dir, snaps, skipped, unit, head) -> Path:
+    """One panel per snapshot, each as wide as the surface's aspect asks (no empty space), one
+    colour scale over the heights of the panels drawn (so a tilt of a few per cent of the
+    stroke shows), the legend below the panels."""
+    from matplotlib.ticker import MaxNLocator
+
+    I, J = ref
+    t = result.time
+    ia, ja = grid.node_index
+    xs = np.arange(grid.n + 1) * grid.W
+    ys = np.arange(grid.m + 1) * grid.L
+    frames = []
+    for s in snaps:
+        k = int(np.searchsorted(result.z_time, s, side="right")) - 1
+        Z = np.full((grid.n + 1, grid.m + 1), np.nan)
+        Z[ia, ja] = result.z[max(k, 0)]
+        frames.append(Z)
+    lo = float(np.nanmin([np.nanmin(Z) for Z in frames]))
+    hi = float(np.nanmax([np.nanmax(Z) for Z in frames]))
+    stroke = result.scenario["surface"]["stroke"]
+    if hi - lo < 1e-3 * stroke:  # all flat: a band around the one height
+        lo, hi = lo - 0.01 * stroke, hi + 0.01 * stroke
+    aspect = (grid.n * grid.W) / (grid.m * grid.L)
+    w = float(min(3.4 * aspect, 12.5 / len(snaps), 6.0))   # panels 3.4 in high, 12.5 in wide at most
+    h = float(np.clip(w / aspect, 1.2, 3.4))
+    fig, axs = plt.subplots(1, len(snaps), figsize=(w * len(snaps) + 1.6, h + 1.1), squeeze=False,
+                            sharey=True, layout="constrained")
+    im = None
+    for a, s, Z in zip(axs[0], snaps, frames):
+        im = a.pcolormesh(xs, ys, Z.T, shading="gouraud", cmap="viridis", vmin=lo, vmax=hi)
+        kk = int(np.searchsorted(t, s, side="right")) - 1
+        on = ~result.delivered[kk]
+        a.plot(result.x[kk, on], result.y[kk, on], "o", color="tab:red", ms=4, mec="w", mew=0.5,
+               label="objects")
+        a.add_patch(plt.Rectangle(((I - 1) * grid.W, (J - 1) * grid.L), grid.W, grid.L,
+                                  fill=False, ec="w", lw=1.5, label=f"reference cell C({I},{J})"))
+        a.set_aspect("equal")
+        a.set_title(f"t = {s:g} s", fontsize=10)
+        a.set_xlabel(f"x [{unit}]")
+        a.xaxis.set_major_locator(MaxNLocator(nbins=3 if w < 3 else 4))
+        a.yaxis.set_major_locator(MaxNLocator(nbins=5))
+    axs[0][0].set_ylabel(f"y [{unit}]")
+    handles, labels = axs[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=2, fontsize=8, facecolor="0.85")
+    fig.colorbar(im, ax=list(axs[0]), shrink=0.9,
+                 label=f"actuator extension z [{unit}]\n(scale: these snapshots; stroke {stroke:g})")
+    note = f" (snapshots after the stop time not drawn: {', '.join(f'{s:g}' for s in skipped)} s)" \
+        if skipped else ""
+    fig.suptitle(f"{head}: surface heights{note}", fontsize=10)
+    return _save(fig, out_dir / "surface.png")
+
+
+def plot_distributions(tables: dict[str, list], path: Path, title: str) -> Path:
+    """Box plots of convergence times per law, one panel per unit system / scenario; each
+    tick says the law and how many of its layouts settled."""
+    n = max(len(stats) for stats in tables.values())
+    width = max(5.0, 1.35 * n + 1.6)
+    fig, axs = plt.subplots(1, len(tables), figsize=(width * len(tables), 4.4), squeeze=False,
+                            layout="constrained")
+    for a, (name, stats) in zip(axs[0], tables.items()):
+        data = [s.converged or [np.nan] for s in stats]
+        a.boxplot(data, tick_labels=[f"{s.law}\n{s.settled}/{len(s.times)}" for s in stats])
+        for i, d in enumerate(data):
+            a.plot(np.full(len(d), i + 1) + np.random.default_rng(0).uniform(-0.08, 0.08, len(d)), d,
+                   ".", alpha=0.5)
+        a.set_title(name)
+        a.set_ylabel("convergence time of the settled runs [s]")
+        a.set_xlabel("law, and layouts settled / run")
+        a.grid(alpha=0.3)
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_lag_sweep(sweep: dict, taus, path: Path, title: str) -> Path:
+    """Mean convergence time of settled layouts and share of unsettled ones against actuator
+    tau; the legend below the panels."""
+    order = ("wave", "distributed", "funnel", "blend", "track")
+    laws = sorted({k[0] for k in sweep}, key=lambda s: order.index(s) if s in order else 9)
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.6), layout="constrained")
+    x = np.arange(len(taus))
+    for law in laws:
+        st = [sweep[(law, t)] for t in taus]
+        ax[0].plot(x, [s.mean() for s in st], "o-", label=law)
+        ax[1].plot(x, [s.never / max(1, len(s.times)) for s in st], "o-", label=law)
+    for a in ax:
+        a.set_xticks(x, [f"{t:g}" for t in taus])
+        a.set_xlabel("actuator time constant tau [s]")
+        a.grid(alpha=0.3)
+    ax[0].set_ylabel("mean convergence time of settled layouts [s]")
+    ax[1].set_ylabel("share of layouts not settled (docs/metrics.md)")
+    handles, labels = ax[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(laws), fontsize=9)
+    fig.suptitle(title)
+    return _save(fig, path)

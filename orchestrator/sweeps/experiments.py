@@ -1,0 +1,287 @@
+"""Many-run experiments: controllers over random layouts, and the actuator-lag sweep.
+
+Runs go to a process pool (one co-simulation per task; FMUs are built once by the caller).
+Single layouts are chaotic, so laws are compared on means and spreads over layouts.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from orchestrator.cosim import signals
+from orchestrator.scenarios import system
+from orchestrator.scenarios.schema import Scenario
+
+__all__ = ["LAW_ORDER", "Stats", "Probe", "probe", "duration", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table", "compare_table",
+           "format_table", "num"]
+
+LAW_ORDER = ("wave", "distributed", "funnel")
+
+
+@dataclass
+class Stats:
+    """Convergence times of one law over layouts: ``times[i]`` is None when run i did not
+    converge (docs/metrics.md: at the goal and at rest for the hold time); means and spreads
+    are over the converged ("settled") runs only."""
+
+    law: str
+    times: list
+    nonplanarity: float = 0.0
+    entry_times: list = field(default_factory=list)
+    """Time from which every object stayed at its goal, speed ignored (the metric before the
+    hold time and speed bound; for comparison only)."""
+
+    @property
+    def converged(self):
+        return [t for t in self.times if t is not None]
+
+    @property
+    def settled(self) -> int:
+        return len(self.converged)
+
+    @property
+    def never(self) -> int:
+        return sum(t is None for t in self.times)
+
+    def mean(self):
+        c = self.converged
+        return float(np.mean(c)) if c else math.nan
+
+    def row(self, ref_mean=None) -> dict:
+        c = self.converged
+        return {"law": self.law, "runs": len(self.times), "settled": self.settled,
+                "not_settled": self.never, "mean_settled_s": self.mean(),
+                "std_settled_s": float(np.std(c)) if c else math.nan,
+                "min_settled_s": float(min(c)) if c else math.nan,
+                "max_settled_s": float(max(c)) if c else math.nan,
+                "ratio_to_wave": self.mean() / ref_mean if ref_mean else math.nan,
+                "max_nonplanarity": self.nonplanarity}
+
+
+def _task(args):
+    sc, seed, mode, paths = args
+    r = system.run(sc, seed=seed, mode=mode, fmu_paths=paths, record_z=False)
+    m = r.metrics
+    return m.convergence_time_s, m.max_nonplanarity, r.wall_time, m.entry_time_s
+
+
+def default_workers() -> int:
+    """Worker processes when none are asked for: every core of this machine."""
+    return os.cpu_count() or 1
+
+
+def cap_workers(asked: int | None, runs: int, stream=None) -> int:
+    """Worker processes for ``runs`` runs: ``asked`` (default every core), but never more than
+    the cores or the runs, which would only add processes that wait; says so when it caps."""
+    cores = default_workers()
+    n = max(1, min(asked or cores, cores, runs))
+    if asked is not None and asked > n:
+        (stream or sys.stderr).write(f"--workers {asked}: using {n} (no more than the {runs} "
+                                     f"run{'s' if runs != 1 else ''} to do and the {cores} "
+                                     f"core{'s' if cores != 1 else ''} here)\n")
+    return n
+
+
+@dataclass
+class Probe:
+    """What one short run of a scenario cost on this machine, now: ``setup_s`` (instantiation)
+    and ``per_sim_s`` (wall seconds per simulated second), from ``seconds`` s simulated."""
+
+    setup_s: float
+    per_sim_s: float
+    seconds: float
+    wall_s: float
+    load: float = 0.0
+
+    def run_s(self, stop_time: float) -> float:
+        """Expected wall time of one run to ``stop_time``."""
+        return self.setup_s + self.per_sim_s * stop_time
+
+    def contention(self, workers: int) -> float:
+        """How much slower each of ``workers`` processes runs than the probe did: the cores
+        shared with the load the probe saw (its 1-minute load average, other programs)."""
+        cores = os.cpu_count() or 1
+        return max(1.0, (workers + self.load) / cores) / max(1.0, (1 + self.load) / cores)
+
+    def expected_s(self, stop_time: float, runs: int, workers: int) -> float:
+        """Expected wall time of ``runs`` runs on ``workers`` processes (whole waves)."""
+        return self.run_s(stop_time) * math.ceil(runs / max(1, workers)) * self.contention(workers)
+
+
+def probe(sc, mode: str, fmu_paths=None, seconds: float = 5.0) -> Probe:
+    """Time a run of ``sc`` cut to about ``seconds`` s of simulated time (whole base steps) in
+    this process: the measurement behind the expected durations printed before a sweep."""
+    from orchestrator.scenarios.schema import timing
+
+    tm = timing(sc)
+    load = os.getloadavg()[0]
+    n = min(max(tm.dec_controller, round(seconds / tm.base_step)), round(tm.stop_time / tm.base_step))
+    short = sc.with_overrides({"run.stop_time": n * tm.base_step, "run.snapshots": [0.0]})
+    t0 = time.perf_counter()
+    r = system.run(short, mode=mode, fmu_paths=fmu_paths, record_z=False)
+    wall = time.perf_counter() - t0
+    setup = r.extra.get("setup_time_s", 0.0)
+    return Probe(setup, r.wall_time / max(r.simulated_time, 1e-9), r.simulated_time, wall, load)
+
+
+def duration(seconds: float) -> str:
+    """'40 s', '3.2 min', '1.4 h'."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def run_many(tasks, workers: int | None = None, label: str = "runs"):
+    """Run ``(scenario, seed, mode, fmu_paths)`` tasks in a process pool of ``workers``
+    processes (default every core); returns the results in task order (see :func:`_task`).
+
+    Progress goes to stderr on a terminal. On SIGINT/SIGTERM (orchestrator/cosim/signals.py) the
+    workers stop their runs between ticks, pending tasks are dropped, and the
+    :class:`~orchestrator.cosim.signals.Interrupted` raised here carries the finished results
+    (None for the others) as ``partial``. This is the in-process pool behind ``compare`` and
+    ``lag_sweep``; orchestrator/sweeps/distributed.py plugs in as their ``runner`` instead.
+    """
+    workers = cap_workers(workers, len(tasks))
+    out = [None] * len(tasks)
+    t0 = time.perf_counter()
+    show = sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS")
+    pool = ProcessPoolExecutor(workers, initializer=signals.worker_init)
+    try:
+        futs = {pool.submit(_task, t): i for i, t in enumerate(tasks)}
+        done = 0
+        for f in as_completed(futs):
+            out[futs[f]] = f.result()
+            done += 1
+            if show:
+                el = time.perf_counter() - t0
+                sys.stderr.write(f"\r{label}: {done}/{len(tasks)}  {el:5.0f} s elapsed, "
+                                 f"ETA {el / done * (len(tasks) - done):5.0f} s ")
+                sys.stderr.flush()
+    except BaseException as e:
+        # the workers stop their runs cleanly on SIGTERM (FMUs terminated, folders removed)
+        for p in list((getattr(pool, "_processes", None) or {}).values()):
+            try:
+                p.terminate()
+            except Exception:
+                pass
+        pool.shutdown(wait=True, cancel_futures=True)
+        if isinstance(e, KeyboardInterrupt):
+            e.partial = out
+        raise
+    pool.shutdown()
+    if show:
+        sys.stderr.write("\n")
+    return out
+
+
+def compare(sc: Scenario, seeds, mode: str = "inprocess", fmu_paths=None, laws=LAW_ORDER,
+            workers=None, runner=None) -> list[Stats]:
+    """Convergence statistics of each law over the layouts of ``seeds``.
+
+    ``runner`` (an :class:`orchestrator.sweeps.distributed.Runner`) runs the tasks into a results store,
+    on a pool or on Dask; its failed runs (None) are left out of the statistics."""
+    tasks = [(sc.with_overrides({"controller.law": law}), s, mode, fmu_paths) for law in laws for s in seeds]
+    res = (runner or (lambda t, label: run_many(t, workers, label)))(tasks, f"compare {sc.name}")
+    n = len(seeds)
+    out = []
+    for i, law in enumerate(laws):
+        ok = [r for r in res[i * n:(i + 1) * n] if r is not None]
+        out.append(Stats(law, [r[0] for r in ok], max((r[1] for r in ok), default=math.nan),
+                         [r[3] for r in ok]))
+    return out
+
+
+#: look-ahead horizon [s] given under a slew limit to the occupancy laws that need it to settle
+#: once shaping slows their actuators (docs/control.md)
+SLEW_PREDICT = {"wave": 0.5, "distributed": 0.5, "blend": 0.5}
+
+
+def slew_defaults(law: str, keep=()) -> dict:
+    """Overrides that a slew limit brings by default (docs/control.md): command shaping
+    (``controller.shape = 1``) for every law and the look-ahead ``controller.predict`` of
+    :data:`SLEW_PREDICT` for wave, distributed and blend. Fields named in ``keep`` (those the
+    user set) are left alone."""
+    over = {}
+    if "controller.shape" not in keep:
+        over["controller.shape"] = 1
+    if law in SLEW_PREDICT and "controller.predict" not in keep:
+        over["controller.predict"] = SLEW_PREDICT[law]
+    return over
+
+
+def lag_sweep(sc: Scenario, taus, seeds, slew: float | None = None, mode="inprocess", fmu_paths=None,
+              laws=LAW_ORDER, workers=None, runner=None, keep=None):
+    """{(law, tau): Stats} with actuator time constant tau (and optional slew limit).
+
+    With ``slew`` > 0 each law also gets :func:`slew_defaults` (shaping, and the look-ahead
+    where the law needs it), except the fields in ``keep`` (the user's own settings); pass
+    ``keep=None`` to add none of them."""
+    tasks, keys = [], []
+    for law in laws:
+        for tau in taus:
+            over = {"controller.law": law, "actuators.tau": float(tau)}
+            if slew is not None:
+                over["actuators.v_max"] = float(slew)
+                if slew > 0 and keep is not None:
+                    over.update(slew_defaults(law, keep))
+            s2 = sc.with_overrides(over)
+            for s in seeds:
+                tasks.append((s2, s, mode, fmu_paths))
+                keys.append((law, tau))
+    res = (runner or (lambda t, label: run_many(t, workers, label)))(tasks, f"lag sweep {sc.name}")
+    out = {}
+    for (law, tau), r in zip(keys, res):
+        st = out.setdefault((law, tau), Stats(law, []))
+        if r is None:  # a failed run (stored with its error by the runner)
+            continue
+        st.times.append(r[0])
+        st.entry_times.append(r[3])
+        st.nonplanarity = max(st.nonplanarity, r[1])
+    return out
+
+
+def write_table(rows: list[dict], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def num(v, width: int, fmt: str = ".1f") -> str:
+    """``v`` formatted right-aligned in ``width``; a missing value (None, NaN) is '-'."""
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return f"{'-':>{width}}"
+    return f"{v:>{width}{fmt}}"
+
+
+def compare_table(stats, title: str):
+    """Rows and text of the compare table (ratios to the wave law's mean)."""
+    wave = next((s.mean() for s in stats if s.law == "wave"), None)
+    rows = [s.row(wave) for s in stats]
+    return rows, format_table(rows, title)
+
+
+def format_table(rows: list[dict], title: str) -> str:
+    """A text table of :meth:`Stats.row` rows; times are over the settled runs only, '-'
+    where no run settled; the ratio column only when the wave law is in the table."""
+    wave = any(r["law"] == "wave" for r in rows)
+    head = (f"{'law':<12}{'runs':>5}{'settled':>8}{'mean s':>9}{'std s':>8}{'min s':>8}{'max s':>8}"
+            + (f"{'/wave':>7}" if wave else ""))
+    lines = [title, "convergence times over the settled runs only (docs/metrics.md)"
+             + ("; '-': none settled" if any(not r["settled"] for r in rows) else ""), head,
+             "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['law']:<12}{r['runs']:>5}{r['settled']:>8}{num(r['mean_settled_s'], 9)}"
+                     f"{num(r['std_settled_s'], 8)}{num(r['min_settled_s'], 8)}{num(r['max_settled_s'], 8)}"
+                     + (num(r['ratio_to_wave'], 7, ".2f") if wave else ""))
+    return "\n".join(lines)

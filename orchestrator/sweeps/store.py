@@ -1,0 +1,397 @@
+"""Results store: one row per run (every resolved parameter flattened, metrics, status, wall
+time, code version), a Parquet dataset written as runs finish and queried with DuckDB.
+
+Runs are keyed by :func:`run_key` (resolved scenario, seed, mode, code version); see
+docs/sweeps.md for the layout, the columns and example queries.
+"""
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import re
+import subprocess
+import time
+import uuid
+from functools import lru_cache
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from orchestrator.cosim.errors import MorphsurfError
+
+__all__ = ["StoreError", "Store", "code_version", "run_key", "flatten"]
+
+_ROOT = Path(__file__).resolve().parents[2]
+#: the directories whose code decides a run's result (scenarios are hashed as data)
+_SOURCE_DIRS = ("fmus", "orchestrator")
+
+
+class StoreError(MorphsurfError):
+    """The store directory is unusable (not a store, locked by another sweep, unreadable)."""
+
+
+def _source_hash() -> str:
+    h = hashlib.sha256()
+    for d in _SOURCE_DIRS:
+        for p in sorted((_ROOT / d).rglob("*.py")):
+            h.update(str(p.relative_to(_ROOT)).encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()[:12]
+
+
+@lru_cache(maxsize=1)
+def code_version() -> str:
+    """The version of the code that computes a run, part of every run key.
+
+    ``git:<commit>`` when the package is a git work tree whose fmus/ and orchestrator/ have no
+    uncommitted change; ``git:<commit>+dirty.<hash>`` when they have (the hash is of their
+    source files, so two different uncommitted states do not share keys); without git (an
+    installed copy, or git refusing the tree) ``pkg:<version>+src.<hash>``.
+    """
+    try:
+        def git(*args):
+            return subprocess.run(["git", "-C", str(_ROOT), *args], capture_output=True, text=True,
+                                  timeout=10, check=True).stdout.strip()
+        if Path(git("rev-parse", "--show-toplevel")).resolve() != _ROOT:
+            raise OSError("package is not the root of its git tree")
+        commit = git("rev-parse", "HEAD")[:12]
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", *_SOURCE_DIRS)
+        return f"git:{commit}" + (f"+dirty.{_source_hash()}" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        from importlib.metadata import PackageNotFoundError, version
+        try:
+            v = version("morphsurf")
+        except PackageNotFoundError:
+            v = "unknown"
+        return f"pkg:{v}+src.{_source_hash()}"
+
+
+def run_key(scenario: dict, seed: int, mode: str, version: str) -> str:
+    """Hash of the resolved scenario, the layout seed, the mode and the code version."""
+    blob = json.dumps({"scenario": scenario, "seed": int(seed), "mode": mode, "code": version},
+                      sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``; lists and nested values in lists as JSON text."""
+    out = {}
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, name + "."))
+        elif isinstance(v, (list, tuple)):
+            out[name] = json.dumps(v)
+        else:
+            out[name] = v
+    return out
+
+
+# Columns with a fixed type whatever the first values are (a column of nulls would otherwise be
+# typed null in one part file and double in the next).
+_TYPES = {"key": pa.string(), "status": pa.string(), "error": pa.string(),
+          "mode": pa.string(), "seed": pa.int64(), "code_version": pa.string(),
+          "worker_code_version": pa.string(), "worker": pa.string(), "finished_at": pa.string(),
+          "retries": pa.int64(), "wall_time_s": pa.float64(), "setup_time_s": pa.float64(),
+          "task_time_s": pa.float64(), "cosim_status": pa.string()}
+
+
+def _arrow_type(values):
+    kinds = {type(v) for v in values if v is not None}
+    if not kinds:
+        return pa.float64()
+    if kinds <= {bool}:
+        return pa.bool_()
+    if kinds <= {int}:
+        return pa.int64()
+    if kinds <= {int, float}:
+        return pa.float64()
+    return pa.string()
+
+
+def _table(rows: list[dict]) -> pa.Table:
+    names = list(dict.fromkeys(k for r in rows for k in r))
+    cols, fields = [], []
+    for n in names:
+        vals = [r.get(n) for r in rows]
+        typ = _TYPES.get(n) or _arrow_type(vals)
+        if typ == pa.string():
+            vals = [None if v is None else (v if isinstance(v, str) else json.dumps(v)) for v in vals]
+        elif typ == pa.float64():
+            vals = [None if v is None else float(v) for v in vals]
+        cols.append(pa.array(vals, type=typ))
+        fields.append(pa.field(n, typ))
+    return pa.Table.from_arrays(cols, schema=pa.schema(fields))
+
+
+#: columns a part file must have to be a table of runs, or of an experiment's runs
+_RUN_COLUMNS = {"key": pa.string(), "status": pa.string()}
+_EXPERIMENT_COLUMNS = {"experiment_id": pa.string(), "kind": pa.string(), "key": pa.string(),
+                       "created_at": pa.string(), "position": pa.int64(), "label": pa.string()}
+#: folder inside the store where damaged or foreign parts are moved
+QUARANTINE = "quarantine"
+
+
+def _unreadable(f: Path, need: dict) -> str | None:
+    """Why part file ``f`` cannot be used (damaged, not Parquet, lacking a column), else None."""
+    try:
+        t = pq.read_table(f)
+    except (pa.ArrowException, OSError, ValueError) as e:
+        text = re.sub(r"(Could not open Parquet input source )?'[^']*'(: )?", "",
+                      str(e).splitlines()[0] if str(e) else type(e).__name__)
+        return f"damaged, not a readable Parquet file ({text[:100].rstrip('. ')})"
+    for name, typ in need.items():
+        if name not in t.column_names:
+            return f"not a part of a results store (no {name!r} column)"
+        if t.schema.field(name).type != typ and not (t.num_rows == 0 and
+                                                        t.schema.field(name).type == pa.null()):
+            return f"column {name!r} is {t.schema.field(name).type}, not {typ}"
+    if t.column("key").null_count:
+        return "rows without a key"
+    return None
+
+
+def _sql_list(files) -> str:
+    return "[" + ", ".join("'" + str(f).replace("'", "''") + "'" for f in files) + "]"
+
+
+class Store:
+    """A directory of Parquet files, one row per run, appended as runs finish.
+
+    Parameters
+    ----------
+    path : str or Path
+        The store directory (created if missing). Rows live in ``path/runs/*.parquet``; each
+        append writes one new file atomically (temporary name, then rename), so a sweep killed
+        at any point leaves only complete files. :meth:`compact` merges them.
+    create : bool
+        Create the directory if missing (else a missing store is a StoreError).
+    """
+
+    def __init__(self, path, create: bool = True):
+        self.path = Path(path)
+        self.runs = self.path / "runs"
+        if self.path.exists() and not self.path.is_dir():
+            raise StoreError(f"store {self.path}: exists and is not a directory")
+        if not create and not self.runs.is_dir():
+            inner = self.path / "store"
+            hint = (f"; compare and sweep keep theirs in OUT/store: morphsurf report {inner}"
+                    if (inner / "runs").is_dir() else "")
+            raise StoreError(f"store {self.path}: not a results store (no runs/ directory){hint}")
+        try:
+            self.runs.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise StoreError(f"store {self.path}: cannot create it ({e.strerror or e})") from None
+        self._lock = None
+        self._bad: dict[Path, str] = {}  # parts found unreadable but not moved (no lock)
+        self.quarantined: list[dict] = []  # what check() moved aside in this process
+
+    # -- locking: one sweep writes a store at a time (two would run the same missing keys) ----
+    def lock(self) -> "Store":
+        try:
+            f = open(self.path / ".lock", "a+")
+        except OSError as e:
+            raise StoreError(f"store {self.path}: cannot open its lock file "
+                             f"({e.strerror or e})") from None
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            f.close()
+            raise StoreError(f"store {self.path}: in use by {holder} (one sweep per store at a time)")
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()}")
+        f.flush()
+        self._lock = f
+        return self
+
+    def unlock(self) -> None:
+        if self._lock is not None:
+            fcntl.flock(self._lock, fcntl.LOCK_UN)
+            self._lock.close()
+            self._lock = None
+
+    def __enter__(self):
+        return self.lock()
+
+    def __exit__(self, *exc):
+        self.unlock()
+
+    # -- writing ------------------------------------------------------------------------------
+    def append(self, rows: list[dict]) -> Path | None:
+        """Write ``rows`` as one new Parquet file; returns its path (None for no rows)."""
+        if not rows:
+            return None
+        name = f"part-{time.time_ns()}-{uuid.uuid4().hex[:8]}.parquet"
+        tmp = self.runs / f".{name}.tmp"
+        pq.write_table(_table(rows), tmp)
+        os.replace(tmp, self.runs / name)
+        return self.runs / name
+
+    def files(self) -> list[Path]:
+        return sorted(f for f in self.runs.glob("*.parquet") if f not in self._bad)
+
+    @property
+    def unreadable(self) -> dict:
+        """Parts found bad by :meth:`check` but left in place (the store was not locked)."""
+        return dict(self._bad)
+
+    def _experiment_files(self) -> list[Path]:
+        return sorted(f for f in (self.path / "experiments").glob("*.parquet") if f not in self._bad)
+
+    # -- checking: a part that cannot be read is moved aside, and its runs are run again -------
+    def check(self) -> list[dict]:
+        """Read every part file whole; move each one that is damaged or foreign (not a table
+        of runs with ``key`` and ``status`` columns, or of experiments) into ``quarantine/``
+        with the reason in ``quarantine/log.jsonl``. Without the store's lock (:meth:`lock`)
+        the parts are only skipped, not moved. Returns the parts found bad in this call."""
+        found = []
+        for f, need in ([(f, _RUN_COLUMNS) for f in sorted(self.runs.glob("*.parquet"))] +
+                        [(f, _EXPERIMENT_COLUMNS)
+                         for f in sorted((self.path / "experiments").glob("*.parquet"))]):
+            why = _unreadable(f, need)
+            if why is None:
+                continue
+            entry = {"file": str(f.relative_to(self.path)), "reason": why,
+                     "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            if self._lock is not None:
+                entry["moved_to"] = str(self._quarantine(f, entry).relative_to(self.path))
+            else:
+                self._bad[f] = why
+            found.append(entry)
+        self.quarantined += [e for e in found if "moved_to" in e]
+        return found
+
+    def _quarantine(self, f: Path, entry: dict) -> Path:
+        q = self.path / QUARANTINE
+        q.mkdir(exist_ok=True)
+        dest = q / f.name
+        k = 1
+        while dest.exists():
+            dest = q / f"{f.stem}.{k}{f.suffix}"
+            k += 1
+        os.replace(f, dest)
+        entry = {**entry, "moved_to": str(dest.relative_to(self.path))}
+        with open(q / "log.jsonl", "a", encoding="utf-8") as log:
+            log.write(json.dumps(entry) + "\n")
+        return dest
+
+    def quarantine_log(self) -> list[dict]:
+        """Every part moved aside so far (``quarantine/log.jsonl``), oldest first."""
+        p = self.path / QUARANTINE / "log.jsonl"
+        out = []
+        try:
+            lines = p.read_text(encoding="utf-8", errors="replace").splitlines()
+        except OSError:
+            return out
+        for line in lines:
+            try:
+                e = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(e, dict):
+                out.append(e)
+        return out
+
+    def compact(self) -> None:
+        """Merge the part files into one (one row per key: the ok row, else the latest)."""
+        files = self.files()
+        if len(files) < 2:
+            return
+        tables = [pq.read_table(f) for f in files]
+        t = pa.concat_tables(tables, promote_options="permissive")
+        rows = t.to_pylist()
+        best: dict[str, dict] = {}
+        for r in rows:  # files sort by creation time, so later rows come later
+            old = best.get(r["key"])
+            if old is None or not (old["status"] == "ok" and r["status"] != "ok"):
+                best[r["key"]] = r
+        keep = t.take([i for i, r in enumerate(rows) if best[r["key"]] is r])
+        name = f"part-{time.time_ns()}-{uuid.uuid4().hex[:8]}.parquet"
+        tmp = self.runs / f".{name}.tmp"
+        pq.write_table(keep, tmp)
+        os.replace(tmp, self.runs / name)
+        for f in files:  # a crash here leaves duplicates that the next compact() removes
+            f.unlink()
+
+    def add_experiment(self, kind: str, keys: list[str], label: str = "") -> str:
+        """Record which runs one command asked for (``experiments/<kind>-<id>.parquet``, the
+        same file again when the same command is rerun); returns the experiment id."""
+        ident = hashlib.sha256(json.dumps([kind, list(keys)]).encode()).hexdigest()[:12]
+        d = self.path / "experiments"
+        d.mkdir(exist_ok=True)
+        p = d / f"{kind}-{ident}.parquet"
+        if not p.exists():
+            now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+            t = pa.table({"experiment_id": [ident] * len(keys), "kind": [kind] * len(keys),
+                          "label": [label] * len(keys), "created_at": [now] * len(keys),
+                          "position": list(range(len(keys))), "key": list(keys)})
+            tmp = d / f".{p.name}.tmp"
+            pq.write_table(t, tmp)
+            os.replace(tmp, p)
+        return ident
+
+    def experiments(self) -> list[dict]:
+        """One entry per recorded experiment: id, kind, label, created_at and its keys in order."""
+        out = []
+        for p in self._experiment_files():
+            t = pq.read_table(p).to_pydict()
+            if t["key"]:
+                out.append({"id": t["experiment_id"][0], "kind": t["kind"][0], "label": t["label"][0],
+                            "created_at": t["created_at"][0], "keys": t["key"]})
+        return sorted(out, key=lambda e: (e["created_at"], e["id"]))
+
+    # -- reading ------------------------------------------------------------------------------
+    def connect(self):
+        """A DuckDB connection with the views ``runs`` (one row per run) and ``experiments``
+        (experiment_id, kind, label, created_at, position, key: the runs each command asked for)."""
+        import duckdb
+
+        con = duckdb.connect()
+        files = self.files()
+        if files:
+            con.execute(f"CREATE VIEW runs AS SELECT * FROM read_parquet({_sql_list(files)}, "
+                        "union_by_name = true)")
+        else:
+            con.execute("CREATE VIEW runs AS SELECT NULL::VARCHAR AS key, NULL::VARCHAR AS status "
+                        "WHERE false")
+        exp = self._experiment_files()
+        if exp:
+            con.execute(f"CREATE VIEW experiments AS SELECT * FROM read_parquet({_sql_list(exp)})")
+        return con
+
+    def query(self, sql: str, params=None) -> list[dict]:
+        """Run ``sql`` (the view is ``runs``) and return the rows as dictionaries."""
+        con = self.connect()
+        try:
+            cur = con.execute(sql, params or [])
+            names = [d[0] for d in cur.description]
+            return [dict(zip(names, r)) for r in cur.fetchall()]
+        finally:
+            con.close()
+
+    def keys(self, status: str | None = None) -> set[str]:
+        """Keys of the stored runs (of one status if given)."""
+        if not self.files():
+            return set()
+        if status is None:
+            return {r["key"] for r in self.query("SELECT DISTINCT key FROM runs")}
+        return {r["key"] for r in self.query("SELECT DISTINCT key FROM runs WHERE status = ?", [status])}
+
+    def rows(self, keys=None) -> dict[str, dict]:
+        """key -> row (the ok row if a key has several, else the latest); all keys if None."""
+        if not self.files():
+            return {}
+        out: dict[str, dict] = {}
+        for r in self.query("SELECT * FROM runs ORDER BY finished_at"):
+            if keys is not None and r["key"] not in keys:
+                continue
+            old = out.get(r["key"])
+            if old is None or not (old["status"] == "ok" and r["status"] != "ok"):
+                out[r["key"]] = r
+        return out
+
