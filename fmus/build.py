@@ -36,7 +36,7 @@ KINDS = {
     "actuators": ("actuator_dynamics", "ActuatorBlock", "MorphsurfActuators"),
     "controller": ("controller", "ControllerBlock", "MorphsurfController"),
 }
-_COMMON = ("__init__.py", "geometry.py", "block.py", "slave.py", "runtime.py")
+_COMMON = ("__init__.py", "geometry.py", "lag.py", "block.py", "slave.py", "runtime.py")
 _LAYER = "fmi2_layer.c"
 
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..common.geometry import clip
+from ..common.lag import lag_slew
 
 __all__ = ["ActuatorParams", "FAULT_NONE", "FAULT_STUCK", "FAULT_DEAD", "step",
            "MODELS", "MODEL_LAG", "MODEL_FIRMWARE", "FirmwareMotion", "firmware_step", "ticks_in"]
@@ -68,32 +69,15 @@ def step(z: np.ndarray, cmd: np.ndarray, h: float, p: ActuatorParams,
          fault_mode: np.ndarray | None = None, fault_z: np.ndarray | None = None) -> np.ndarray:
     """Positions after a step h with the command held; returns a new array.
 
-    The command is clamped to [0, l]. With the slew limit v and lag tau the rate is
-    min(|cmd - z|/tau, v): the node moves at v until |cmd - z| = tau·v, then decays as
-    exp(-t/tau); both phases are solved exactly. Faulted nodes ignore the command:
+    The command is clamped to [0, l], then followed by the lag with the slew limit
+    (:func:`fmus.common.lag.lag_slew`, exact over the step). Faulted nodes ignore the command:
     FAULT_STUCK holds ``fault_z`` (clamped), FAULT_DEAD is retracted to 0.
     """
     if not h > 0:
         raise ValueError(f"step size must be > 0, got {h!r}")
     z = np.asarray(z, float)
     target = clip(np.asarray(cmd, float), 0.0, p.stroke)
-    e = target - z
-    if p.v_max > 0:
-        ae = np.abs(e)
-        knee = p.tau * p.v_max          # error below which the lag is slower than the slew
-        t_sat = np.maximum(ae - knee, 0.0) / p.v_max
-        moved = np.minimum(t_sat, h) * p.v_max
-        e_rest = ae - moved             # remaining |error| after the saturated phase
-        t_lin = h - np.minimum(t_sat, h)
-        if p.tau > 0:
-            e_rest = e_rest * np.exp(-t_lin / p.tau)
-        else:
-            e_rest = np.where(t_sat < h, 0.0, e_rest)
-        znew = target - np.sign(e) * e_rest
-    elif p.tau > 0:
-        znew = target - e * np.exp(-h / p.tau)
-    else:
-        znew = target.copy()
+    znew = lag_slew(z, target, h, p.tau, p.v_max)
     return _with_faults(znew, z, fault_mode, fault_z, p.stroke)
 
 

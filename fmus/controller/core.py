@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..common.geometry import Grid, clip, separable_heights
+from ..common.lag import lag_slew
 
 __all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave", "blend",
            "single_cell", "track", "command", "OCCUPANCY_LAWS", "occupancy", "occupancy_command",
@@ -481,24 +482,11 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
 def actuator_model_step(z, cmd, h: float, tau: float, v_max: float, stroke: float) -> np.ndarray:
     """The controller's model of its actuators: node heights after ``h`` with ``cmd`` held.
 
-    The same exact solution as the actuator FMU (first-order lag tau, slew limit v_max, 0 for
-    none, clamp to [0, stroke]), restated here because the controller FMU bundles only its
-    own code. Used to estimate the actual heights for lag feedback and command shaping."""
+    The actuator FMU's law itself (:func:`fmus.common.lag.lag_slew`: first-order lag tau, slew
+    limit v_max, 0 for none) with the command clamped to [0, stroke]. Used to estimate the
+    actual heights for lag feedback and command shaping."""
     z = np.asarray(z, float)
-    target = clip(np.asarray(cmd, float), 0.0, stroke)
-    e = target - z
-    if v_max > 0:
-        ae = np.abs(e)
-        t_sat = np.maximum(ae - tau * v_max, 0.0) / v_max
-        rest = ae - np.minimum(t_sat, h) * v_max
-        t_lin = h - np.minimum(t_sat, h)
-        rest = rest * np.exp(-t_lin / tau) if tau > 0 else np.where(t_sat < h, 0.0, rest)
-        znew = target - np.sign(e) * rest
-    elif tau > 0:
-        znew = target - e * np.exp(-h / tau)
-    else:
-        znew = target.copy()
-    return clip(znew, 0.0, stroke)
+    return clip(lag_slew(z, clip(np.asarray(cmd, float), 0.0, stroke), h, tau, v_max), 0.0, stroke)
 
 
 def shape_command(Z, z_hat, gap: float, stroke: float | None = None, nodes=None) -> np.ndarray:
