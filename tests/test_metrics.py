@@ -94,3 +94,37 @@ def test_false_convergence_example_is_not_converged(tmp_path, capsys):
     assert s["final_max_speed"] == pytest.approx(2.4, abs=0.05)
     assert s["scenario"]["run"]["speed_bound"] == pytest.approx(0.02, rel=1e-12)
     assert s["scenario"]["run"]["hold_time"] == 5.0
+
+
+class _Samples:
+    """What a MemoryRecorder holds after a run: sample times, variable names, values."""
+
+    def __init__(self, t, columns: dict):
+        self.time, self.variables = t, list(columns)
+        self.values = np.column_stack(list(columns.values()))
+
+
+def test_cosimulation_and_hil_runs_get_the_same_metrics_from_the_same_samples():
+    """One builder (system.measure) for both: the single-cell law's target-point rule applies in
+    the loop too. Samples in closed form: x = 1 + 0.5 exp(-t/2) towards the target (1, 1), so the
+    object is within the 0.02 m tolerance from t = 2 ln 25 = 6.44 s (first sample 6.5 s) and at
+    rest (speed 0.25 exp(-t/2) <= 0.02 m/s) from 2 ln 12.5 = 5.05 s; the reference cell (the
+    whole surface) holds it from t = 0, which the old HIL builder reported."""
+    sc = load("single_cell")
+    t = np.arange(201) * 0.1
+    x, vx = 1.0 + 0.5 * np.exp(-t / 2), -0.25 * np.exp(-t / 2)
+    obj = {"x": x, "y": np.ones_like(t), "vx": vx, "vy": np.zeros_like(t), "delivered": np.zeros_like(t)}
+    flat, travel = np.linspace(0.0, 0.01, t.size), np.linspace(0.0, 3.0, t.size)
+    out = {}
+    for source, nonplanarity in (("plant", "plant.max_nonplanarity"), ("vision", "actuators.max_nonplanarity")):
+        rec = _Samples(t, {**{f"{source}.obj[1].{f}": v for f, v in obj.items()},
+                           nonplanarity: flat, "actuators.travel": travel})
+        r = system.measure(sc, 0, [0.3], [1.6], rec, source=source, nonplanarity=nonplanarity,
+                           decimation={}, z_time=t, z=np.zeros((t.size, 4)), wall=0.0, mode=source,
+                           status="completed")
+        out[source] = r.metrics.as_dict()
+    assert out["plant"] == out["vision"]
+    m = out["vision"]
+    assert m["converged"] and m["convergence_time_s"] == pytest.approx(6.5, abs=1e-12)
+    assert m["rest_time_s"] == pytest.approx(6.5, abs=1e-12)
+    assert (m["max_nonplanarity"], m["actuator_travel"]) == (0.01, 3.0)

@@ -164,8 +164,9 @@ def record(scenario, law: str | None = None, seed: int | None = None, stop_time:
     finally:
         if runner is not None and hasattr(runner, "close"):
             runner.close()
-    metrics = system._result(sc, seed, tm, dec, params, sc.grid(), rec, None, [], x0, y0, 0.0, "inprocess",
-                             status, 0.0).metrics.as_dict()
+    metrics = system.measure(sc, seed, x0, y0, rec, source="plant", nonplanarity="plant.max_nonplanarity",
+                             decimation=dec, z_time=np.array([]), z=np.zeros((0, 0)), wall=0.0,
+                             mode="inprocess", status=status).metrics.as_dict()
     cols = list(zip(*block.log))
     t, x, y, vx, vy, dl, z = (np.array(c, float) for c in cols)
     return Recording(sc["name"], sc["controller.law"], seed, config, t, x, y, vx, vy, dl, z, metrics)

@@ -28,9 +28,8 @@ from orchestrator.cosim.pacing import RealTimePacer
 from orchestrator.hil.camera import BlobTracker
 from orchestrator.hil.components import UNIT_MM, HilActuators, HilVision
 from orchestrator.hil.rig import RigClock, SimulatedRig
-from orchestrator.scenarios.metrics import compute_metrics, inside_cell
 from orchestrator.scenarios.schema import Scenario, initial_positions, timing
-from orchestrator.scenarios.system import RunResult, parameters_of, structure_of
+from orchestrator.scenarios.system import RunResult, measure, parameters_of, structure_of
 
 __all__ = ["HilOptions", "run_hil", "VideoSink"]
 
@@ -374,7 +373,15 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
                 rig_final = f"unavailable: {e}"
         if sink is not None:
             sink.close()  # all queued frames written before the summary counts them
-        result = _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime)
+        # the tracker's velocities, and non-planarity and travel from the board's reported
+        # heights: no plant output is needed
+        result = measure(sc, seed, x0, y0, rec, source="vision", nonplanarity="actuators.max_nonplanarity",
+                         decimation={"vision": tm.dec_camera, "controller": tm.dec_controller,
+                                     "actuators": tm.dec_controller},
+                         z_time=rec.time, z=rec.values[:, [rec.variables.index(f"actuators.z[{i},{j}]")
+                                                           for i, j in g.nodes]],
+                         wall=wall, mode="hil-realtime" if realtime else "hil-stepped",
+                         status=status or "error")
         result.extra.update({
             "ended": (watch.why if watch is not None and watch.done is not None else
                       f"ran to the stop time, {tm.stop_time:g} s" if status == "completed" else None),
@@ -407,28 +414,6 @@ def _finish(sink, rig) -> None:
         sink.close()
     if rig is not None:
         rig.close()
-
-
-def _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime) -> RunResult:
-    V = rec.values
-    cols = {f: V[:, i * K:(i + 1) * K] for i, f in enumerate(_FIELDS)}
-    zc = [rec.variables.index(f"actuators.z[{i},{j}]") for i, j in g.nodes]
-    resolved = json.loads(json.dumps(sc.data))
-    resolved["run"].update(seed=seed, base_step=tm.base_step, stop_time=tm.stop_time,
-                           decimation={"vision": tm.dec_camera, "controller": tm.dec_controller,
-                                       "actuators": tm.dec_controller})
-    inside = inside_cell(g, cols["x"], cols["y"], sc["controller.reference"])
-    delivered = cols["delivered"] > 0.5
-    vbound = sc.speed_bound
-    resolved["run"]["speed_bound"] = vbound
-    # the tracker's velocities, and non-planarity and travel from the board's reported heights:
-    # no plant output is needed
-    metrics = compute_metrics(rec.time, inside, delivered, rec["actuators.max_nonplanarity"],
-                              rec["actuators.travel"], vx=cols["vx"], vy=cols["vy"],
-                              hold_time=sc["run.hold_time"], speed_bound=vbound)
-    mode = "hil-realtime" if realtime else "hil-stepped"
-    return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
-                     delivered, rec.time, V[:, zc], wall, mode, status or "error", {})
 
 
 def _stats(v):

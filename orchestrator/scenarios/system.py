@@ -27,7 +27,8 @@ from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, ProgressBa
 from orchestrator.scenarios.metrics import Metrics, compute_metrics, inside_cell, near_point
 from orchestrator.scenarios.schema import Scenario, _exit_side, initial_positions, timing
 
-__all__ = ["structure_of", "parameters_of", "plant_parameters", "plant_block", "build_fmus", "assemble", "RunResult", "run"]
+__all__ = ["structure_of", "parameters_of", "plant_parameters", "plant_block", "build_fmus", "assemble", "RunResult", "run",
+           "measure", "target_point"]
 
 _FIELDS = ("x", "y", "vx", "vy", "delivered")
 
@@ -55,8 +56,7 @@ def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
     act = {"tau": a["tau"], "v_max": a["v_max"], "stroke": s["stroke"], "z_start": a["z_start"],
            "model": ACTUATOR_MODELS[a["model"]], "slew": a["slew"], "update_period": a["update_period"],
            "resolution": a["resolution"]}
-    xr, yr = (c["target_point"] if c.get("target_point") else
-              ((c["reference"][0] - 0.5) * s["W"], (c["reference"][1] - 0.5) * s["L"]))
+    xr, yr = target_point(sc)
     ctrl = {"law": LAWS[c["law"]], "Ir": c["reference"][0], "Jr": c["reference"][1],
             "exit_side": _exit_side(sc.data), "W": s["W"], "L": s["L"], "stroke": s["stroke"],
             "a": c["a"], "period": 1.0 / c["rate_hz"], "exit_tilt": c["exit_tilt"], "blend": c["blend"],
@@ -229,39 +229,62 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
             t1 = time.perf_counter()
             status = cosim.run()
         except KeyboardInterrupt as e:  # the recorders hold every tick done: a partial result
-            e.partial = _result(sc, seed, tm, dec, params, g, rec, zrec, z_names, x0, y0,
-                                time.perf_counter() - t1, mode, "interrupted", t1 - t0) \
-                if len(rec.time) else None
+            e.partial = _result(sc, seed, dec, rec, zrec, z_names, x0, y0, time.perf_counter() - t1,
+                                mode, "interrupted", t1 - t0) if len(rec.time) else None
             raise
     wall = time.perf_counter() - t1
-    return _result(sc, seed, tm, dec, params, g, rec, zrec, z_names, x0, y0, wall, mode, status,
-                   t1 - t0)
+    return _result(sc, seed, dec, rec, zrec, z_names, x0, y0, wall, mode, status, t1 - t0)
 
 
-def _result(sc, seed, tm, dec, params, g, rec, zrec, z_names, x0, y0, wall, mode, status,
-            setup_time) -> RunResult:
-    """Metrics and trajectories from what the recorders hold (all of a run, or a stopped one's)."""
+def target_point(sc: Scenario) -> tuple[float, float]:
+    """The single-cell law's target point (controller.target_point, else the reference cell's
+    centre), in the scenario's length unit."""
+    s, c = sc.data["surface"], sc.data["controller"]
+    return (c["target_point"] if c.get("target_point") else
+            ((c["reference"][0] - 0.5) * s["W"], (c["reference"][1] - 0.5) * s["L"]))
+
+
+def measure(sc: Scenario, seed: int, x0, y0, rec, *, source: str, nonplanarity: str, decimation: dict,
+            z_time, z, wall: float, mode: str, status: str, extra: dict | None = None) -> RunResult:
+    """The one result and metrics builder of every run (co-simulation, SSP, HIL, back-to-back):
+    metrics and trajectories from what a recorder holds (all of a run, or a stopped one's).
+
+    ``rec`` has ``time``, ``variables`` and ``values`` (a MemoryRecorder sampled at the control
+    instants) with ``{source}.obj[k].{x,y,vx,vy,delivered}`` for every object (``source``:
+    "plant" in a co-simulation, "vision" in the loop), ``nonplanarity`` (the name of the
+    maximum non-planarity column) and ``actuators.travel``. An object is at its goal inside the
+    reference cell, or for the single-cell law within controller.target_tolerance (default 2 %
+    of the smaller cell side, written into the resolved scenario) of :func:`target_point`."""
     K = len(x0)
     V = rec.values
-    cols = {f: V[:, i * K:(i + 1) * K] for i, f in enumerate(_FIELDS)}
+    idx = {v: i for i, v in enumerate(rec.variables)}
+    cols = {f: V[:, [idx[f"{source}.obj[{k}].{f}"] for k in range(1, K + 1)]] for f in _FIELDS}
+    tm = timing(sc)
+    g = sc.grid()
     resolved = json.loads(json.dumps(sc.data))
     resolved["run"]["seed"] = seed
     resolved["run"]["base_step"] = tm.base_step
-    resolved["run"]["decimation"] = dec
+    resolved["run"]["decimation"] = decimation
     resolved["run"]["stop_time"] = tm.stop_time
     if sc["controller.law"] == "single_cell":
-        c = params["controller"]
         tol = sc["controller.target_tolerance"] or 0.02 * min(g.W, g.L)
         resolved["controller"]["target_tolerance"] = tol
-        inside = near_point(cols["x"], cols["y"], (c["xr"], c["yr"]), tol)
+        inside = near_point(cols["x"], cols["y"], target_point(sc), tol)
     else:
         inside = inside_cell(g, cols["x"], cols["y"], sc["controller.reference"])
     vbound = sc.speed_bound
     resolved["run"]["speed_bound"] = vbound
-    metrics = compute_metrics(rec.time, inside, cols["delivered"] > 0.5, V[:, 5 * K], V[:, 5 * K + 1],
-                              vx=cols["vx"], vy=cols["vy"], hold_time=sc["run.hold_time"],
-                              speed_bound=vbound)
+    delivered = cols["delivered"] > 0.5
+    metrics = compute_metrics(rec.time, inside, delivered, V[:, idx[nonplanarity]],
+                              V[:, idx["actuators.travel"]], vx=cols["vx"], vy=cols["vy"],
+                              hold_time=sc["run.hold_time"], speed_bound=vbound)
     return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
-                     cols["delivered"] > 0.5, zrec.time if zrec else np.array([]),
-                     zrec.values if zrec else np.zeros((0, len(z_names))), wall, mode, status,
-                     {"setup_time_s": setup_time})
+                     delivered, z_time, z, wall, mode, status, dict(extra or {}))
+
+
+def _result(sc, seed, dec, rec, zrec, z_names, x0, y0, wall, mode, status, setup_time) -> RunResult:
+    """:func:`measure` of a co-simulation's recorders."""
+    return measure(sc, seed, x0, y0, rec, source="plant", nonplanarity="plant.max_nonplanarity",
+                   decimation=dec, z_time=zrec.time if zrec else np.array([]),
+                   z=zrec.values if zrec else np.zeros((0, len(z_names))), wall=wall, mode=mode,
+                   status=status, extra={"setup_time_s": setup_time})
