@@ -97,6 +97,25 @@ def test_cosim_matches_inprocess(fmus_si, law, tau):
     assert a.metrics.convergence_time_s == b.metrics.convergence_time_s
 
 
+def test_assembly_goes_through_the_component_registry(monkeypatch):
+    """system.assemble makes every component with its kind's factory (cosim.registry): a
+    factory put in the registry for a kind is what the assembled system holds, in both modes
+    (reference: the very objects the replacement factories returned)."""
+    from orchestrator.cosim import registry
+    assert {"controller_fmu", "actuators_fmu", "plant_fmu", "controller_inprocess",
+            "actuators_inprocess", "plant_inprocess", "camera"} <= set(registry.kinds())
+    sc = load("prototype_t")                       # measured by a camera: four components
+    made = {}
+    for kind in ("controller_fmu", "actuators_fmu", "plant_fmu", "controller_inprocess",
+                 "actuators_inprocess", "plant_inprocess", "camera"):
+        monkeypatch.setitem(registry._FACTORIES, kind, lambda ctx, kind=kind: made.setdefault(kind, object()))
+    for mode, paths in (("inprocess", None), ("fmu", {})):
+        comps, _, order = system.assemble(sc, mode, paths)
+        assert order == ["camera", "controller", "actuators", "plant"]
+        assert comps == {n: made[n if n == "camera" else f"{n}_{mode}"]
+                         for n in order}
+
+
 def test_run_writes_csv_and_summary(tmp_path):
     rc = cli(["run", "single_cell", "--inprocess", "--set", "run.stop_time=5.0", "--out", str(tmp_path)])
     assert rc == 0

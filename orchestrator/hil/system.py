@@ -17,11 +17,9 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from fmus.controller.block import ControllerBlock
 from hardware.link import SerialLink
 from orchestrator.cosim import registry, signals
 from orchestrator.cosim.errors import ConfigError, MorphsurfError, StepError
-from orchestrator.cosim.inprocess import BlockComponent
 from orchestrator.cosim.master import Connection, CosimConfig, Cosimulation
 from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, Observer, ProgressBar
 from orchestrator.cosim.pacing import RealTimePacer
@@ -213,20 +211,6 @@ def _make_vision(ctx: dict) -> HilVision:
                      grabber=ctx["realtime"])
 
 
-@registry.register("controller_inprocess")
-def _make_controller(ctx: dict):
-    return BlockComponent(ControllerBlock(ctx["structure"]), "controller")
-
-
-@registry.register("controller_fmu")
-def _make_controller_fmu(ctx: dict):
-    from orchestrator.cosim.fmu_component import FmuComponent
-    paths = ctx["options"].fmu_paths
-    if not paths or "controller" not in paths:
-        raise ConfigError("controller 'fmu' needs fmu_paths with the built controller FMU")
-    return FmuComponent(paths["controller"], name="controller")
-
-
 def _names(K: int, grid, simulated_stepped: bool) -> list[str]:
     n = [f"vision.obj[{k}].{f}" for f in _FIELDS for k in range(1, K + 1)]
     n += [f"vision.lost[{k}]" for k in range(1, K + 1)] + [f"vision.seen[{k}]" for k in range(1, K + 1)]
@@ -293,7 +277,8 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
             sink = VideoSink(out / "camera.avi", sc["measurement.rate_hz"], tracker.draw)
         ctx = {"options": o, "port": port, "grid": g, "unit": sc["length_unit"], "seed": seed,
                "realtime": realtime, "wait": wait, "capture": capture, "tracker": tracker,
-               "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st}
+               "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st,
+               "scenario": sc, "fmu_paths": o.fmu_paths}
         comps = {"vision": registry.create("hil_vision", ctx),
                  "controller": registry.create(f"controller_{o.controller}", ctx)}
         comps["controller"].set_parameters(params["controller"])

@@ -18,7 +18,7 @@ from fmus.build import build_all
 from fmus.controller.block import ControllerBlock
 from fmus.controller.core import LAWS
 from fmus.surface_plant.block import PlantBlock
-from orchestrator.cosim import signals
+from orchestrator.cosim import registry, signals
 from orchestrator.cosim.errors import ConfigError
 from orchestrator.cosim.fmu_component import FmuComponent
 from orchestrator.cosim.inprocess import BlockComponent, Camera
@@ -98,27 +98,59 @@ def plant_block(structure: dict):
     return PlantBlock(structure)
 
 
+# -- component kinds (orchestrator/cosim/registry.py): "<name>_<mode>", and the camera ----------
+@registry.register("controller_inprocess")
+def _controller(ctx: dict) -> BlockComponent:
+    return BlockComponent(ControllerBlock(ctx["structure"]), "controller")
+
+
+@registry.register("actuators_inprocess")
+def _actuators(ctx: dict) -> BlockComponent:
+    return BlockComponent(ActuatorBlock(ctx["structure"]), "actuators")
+
+
+@registry.register("plant_inprocess")
+def _plant(ctx: dict) -> BlockComponent:
+    return BlockComponent(plant_block(ctx["structure"]), "plant")
+
+
+def _fmu_kind(name: str):
+    def make(ctx: dict) -> FmuComponent:
+        paths = ctx.get("fmu_paths")
+        if not paths or name not in paths:
+            raise ConfigError(f"{name} 'fmu' needs fmu_paths with the built {name} FMU (see build_fmus)")
+        return FmuComponent(paths[name], name=name)
+    return make
+
+
+for _name in ("controller", "actuators", "plant"):
+    registry.register(f"{_name}_fmu")(_fmu_kind(_name))
+
+
+@registry.register("camera")
+def _camera(ctx: dict) -> Camera:
+    sc = ctx["scenario"]
+    return Camera("camera", ctx["structure"]["objects"], sc["measurement.noise"], sc["run.seed"])
+
+
 def assemble(sc: Scenario, mode: str = "fmu", fmu_paths: dict | None = None):
-    """Components (controller, actuators, plant[, camera]) and their connections."""
+    """Components (controller, actuators, plant[, camera]) and their connections; the
+    components are made by their kinds' factories in orchestrator/cosim/registry.py."""
     st = structure_of(sc)
     K = st["objects"]
-    if mode == "fmu":
-        if fmu_paths is None:
-            raise ConfigError("mode 'fmu' needs fmu_paths (see build_fmus)")
-        comps = {k: FmuComponent(fmu_paths[k], name=k) for k in ("controller", "actuators", "plant")}
-    elif mode == "inprocess":
-        comps = {"controller": BlockComponent(ControllerBlock(st), "controller"),
-                 "actuators": BlockComponent(ActuatorBlock(st), "actuators"),
-                 "plant": BlockComponent(plant_block(st), "plant")}
-    else:
+    if mode not in ("fmu", "inprocess"):
         raise ConfigError(f"mode must be 'fmu' or 'inprocess', got {mode!r}")
+    if mode == "fmu" and fmu_paths is None:
+        raise ConfigError("mode 'fmu' needs fmu_paths (see build_fmus)")
+    ctx = {"scenario": sc, "structure": st, "fmu_paths": fmu_paths}
+    comps = {k: registry.create(f"{k}_{mode}", ctx) for k in ("controller", "actuators", "plant")}
     g = sc.grid()
     conns = [Connection(f"controller.z_cmd[{i},{j}]", f"actuators.z_cmd[{i},{j}]") for i, j in g.nodes]
     conns += [Connection(f"actuators.z[{i},{j}]", f"plant.z[{i},{j}]") for i, j in g.nodes]
     order = ["controller", "actuators", "plant"]
     meas = "plant"
     if sc["measurement.rate_hz"] > 0:
-        comps["camera"] = Camera("camera", K, sc["measurement.noise"], sc["run.seed"])
+        comps["camera"] = registry.create("camera", ctx)
         conns += [Connection(f"plant.obj[{k}].{f}", f"camera.obj[{k}].{f}")
                   for f in _FIELDS for k in range(1, K + 1)]
         order = ["camera"] + order
