@@ -22,8 +22,6 @@ def main() -> None:
     ap.add_argument("--nice", type=int, default=0,
                     help="change this process's niceness first (negative needs root): a HIL loop "
                          "on a shared machine competes with every other job")
-    ap.add_argument("--vision", choices=["perspective", "overhead"], default="perspective",
-                    help="the rig's camera and tracker (overhead: top-down view, blob tracker)")
     a = ap.parse_args()
     if a.nice:
         os.nice(a.nice)
@@ -32,12 +30,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         paths = system.build_fmus(sc, Path(d) / "fmus") if a.fmu else None
         r = run_hil(sc, HilOptions(realtime=True, controller="fmu" if a.fmu else "inprocess",
-                                   fmu_paths=paths, vision=a.vision), out_dir=Path(d) / "run")
+                                   fmu_paths=paths), out_dir=Path(d) / "run")
     load1 = os.getloadavg()
     p = r.extra["pacing"]
     print(f"prototype_t on the simulated rig, real time, {a.seconds:g} s: 11 Hz control, 7 Hz vision, "
           f"base tick {1e3 * p['period_s']:.2f} ms ({'FMU' if a.fmu else 'in-process'} controller, "
-          f"niceness {os.nice(0)}, vision {a.vision})")
+          f"niceness {os.nice(0)}, vision perspective)")
     print(f"load average (1, 5, 15 min) before {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, "
           f"after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f} on {os.cpu_count()} cores")
     print(f"status {r.status}; delivered {r.metrics.delivered}; wall {r.wall_time:.2f} s")

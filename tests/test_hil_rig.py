@@ -315,18 +315,28 @@ def test_pacer_sleeps_to_integer_deadlines_counts_overruns_and_skips_without_bur
     assert q._deadline(10 ** 7) - q._anchor_t == 10 ** 7 * (1 / 77)
 
 
-def test_overhead_tracker_recovers_rendered_positions_to_a_fraction_of_a_pixel():
-    from fmus.common.geometry import Grid
-    from orchestrator.hil.camera import BlobTracker, OverheadCamera, SceneState
-    g = Grid(3, 2, 250.0, 250.0, np.array([[0, 1], [1, 1], [0, 1]], bool))
+def test_rig_camera_and_tracker_recover_rendered_positions_to_a_fraction_of_a_pixel():
+    """The simulated rig's vision stack (hardware.vision's webcam view and tracker behind the
+    HIL seams, vision_adapter.perspective_rig_vision) on single frames of the rig's scene: the
+    tracked floor position against the rendered one (reference: the scene's own position), 40
+    places in the middle cell, the track seeded 42 mm off. Tolerance: mean 0.25 mm, max 0.5 mm
+    (measured 0.145 and 0.398 mm; a pixel there is about 1.5 mm)."""
+    from types import SimpleNamespace
+
+    from orchestrator.hil.camera import SceneState
+    from orchestrator.hil.vision_adapter import perspective_rig_vision
+    sc = load("prototype_t")
     rng = np.random.default_rng(1)
     err = []
     for x, y in rng.uniform(30.0, 220.0, (40, 2)) + 250.0:
         s = SceneState(0.0, np.array([x]), np.array([y]), np.array([True]), np.full(10, 50.0))
-        cam = OverheadCamera(lambda: s, g)            # 0.8 px/mm: a pixel is 1.25 mm
-        m = BlobTracker(cam, 1, [x + 30.0], [y - 30.0]).update(cam.render(s), 0.1)
+        cam, tracker = perspective_rig_vision(SimpleNamespace(scene=lambda: s, now=lambda: 0.0), sc,
+                                              [x + 30.0], [y - 30.0])
+        ok, frame = cam.read()
+        m = tracker.update(frame, 0.1, s.z)
         err.append(np.hypot(m.x[0] - x, m.y[0] - y))
-    assert max(err) <= 0.25 and not m.lost[0]        # anti-aliased disk, centroid of its pixels
+        assert ok and not m.lost[0]
+    assert np.mean(err) <= 0.25 and max(err) <= 0.5, err
 
 
 def test_realtime_rig_run_paces_every_tick_and_levels_at_the_end(tmp_path):

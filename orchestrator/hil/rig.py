@@ -21,7 +21,7 @@ from fmus.surface_plant.block import PlantBlock
 from hardware.simboard import SimBoard
 from orchestrator.cosim.component import ArrayComponent
 from orchestrator.cosim.inprocess import BlockComponent
-from orchestrator.hil.camera import OverheadCamera, SceneState
+from orchestrator.hil.camera import SceneState
 from orchestrator.hil.components import UNIT_MM, node_map
 
 __all__ = ["SimulatedRig", "RigClock"]
@@ -45,12 +45,14 @@ class SimulatedRig:
     """
 
     def __init__(self, structure: dict, plant_params: dict, unit: str = "mm", z_start: float = 50.0,
-                 realtime: bool = False, camera_px: float = 0.8, object_radius: float = 20.0):
+                 realtime: bool = False):
         self.structure, self.plant_params = structure, dict(plant_params)
         self.scale = UNIT_MM[unit]
         self.z_start = z_start
         self.realtime = realtime
-        self.camera_px, self.radius = camera_px, object_radius
+        #: the camera rendering this rig (hardware.vision's, set by the HIL run:
+        #: vision_adapter.perspective_rig_vision); its ``drop`` and ``occlude`` are faults
+        self.camera = None
         self.board: SimBoard | None = None
         self.t = 0.0
         self.stuck: dict[int, float] = {}       # scenario node index -> time from which it sticks
@@ -85,8 +87,6 @@ class SimulatedRig:
         self.z = np.full(len(g.nodes), self.z_start)
         self.plant.set_inputs(self._hz, self.z)
         self._read_truth()
-        self.camera = OverheadCamera(self.scene, g, self.camera_px, self.radius,
-                                     stroke=100.0 / self.scale, fps=30.0 if self.realtime else 0.0)
         if self.realtime:
             self._run = True
             self._wall0 = time.perf_counter()

@@ -23,7 +23,6 @@ from orchestrator.cosim.errors import ConfigError, MorphsurfError, StepError
 from orchestrator.cosim.master import Connection, CosimConfig, Cosimulation
 from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, Observer, ProgressBar
 from orchestrator.cosim.pacing import RealTimePacer
-from orchestrator.hil.camera import BlobTracker
 from orchestrator.hil.components import UNIT_MM, HilActuators, HilVision
 from orchestrator.hil.rig import RigClock, SimulatedRig
 from orchestrator.scenarios.schema import Scenario, initial_positions, timing
@@ -46,8 +45,6 @@ class HilOptions:
     the controller and the actuators (inputs and outputs ``z_cmd[...]``), for fault tests.
     ``interrupt_at``: raise KeyboardInterrupt when the master reaches this time (Ctrl-C test).
     ``observers``: more observers of the master (live progress).
-    ``vision``: on the simulated rig, ``"perspective"`` (hardware.vision's webcam view with ArUco
-    markers and its tracker) or ``"overhead"`` (an orthographic view and a colour-blob tracker).
     ``stop_when_done``: end the run once every object is delivered, or every object is at rest
     (tracked speed within run.speed_bound) on a still surface (no actuator moved more than
     :data:`STILL_MM`) for run.hold_time (``morphsurf hil`` does, unless --full-time).
@@ -66,7 +63,6 @@ class HilOptions:
     faults: Callable | None = None
     interpose: Callable | None = None
     interrupt_at: float | None = None
-    vision: str = "perspective"
     stop_when_done: bool = False
     link_timeout: float = 0.5
     link_retries: int = 3
@@ -251,14 +247,8 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         if o.simulated:
             rig = SimulatedRig(st, params["plant"], sc["length_unit"], sc["actuators.z_start"],
                                realtime=realtime).start()
-            if o.vision == "perspective":
-                from orchestrator.hil.vision_adapter import perspective_rig_vision
-                capture, tracker = perspective_rig_vision(rig, sc, x0, y0, seed=seed, realtime=realtime)
-            elif o.vision == "overhead":
-                capture = rig.camera
-                tracker = BlobTracker(rig.camera, K, x0, y0, st["exits"], clock=rig.now)
-            else:
-                raise ConfigError(f"vision must be 'perspective' or 'overhead', got {o.vision!r}")
+            from orchestrator.hil.vision_adapter import perspective_rig_vision
+            capture, tracker = perspective_rig_vision(rig, sc, x0, y0, seed=seed, realtime=realtime)
             rig.camera = capture  # the one the faults act on
             if o.faults is not None:
                 o.faults(rig)
@@ -372,13 +362,13 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
                       f"ran to the stop time, {tm.stop_time:g} s" if status == "completed" else None),
             "error": error, "events": act.events, "link": act.link.counters.as_dict(),
             "pacing": pacer.report.as_dict() if pacer else None,
-            "rig": {"log": rig.log, "final_positions_mm": rig_final, "vision": o.vision,
+            "rig": {"log": rig.log, "final_positions_mm": rig_final, "vision": "perspective",
                     "frames": rig.camera.frames, "dropped": rig.camera.dropped} if rig else None,
             "video": str(out / "camera.avi") if sink is not None and sink.frames else None,
             "video_error": sink.error if sink is not None else None,
             "tracker_processing_s": _stats(getattr(tracker, "processing_s", None)),
             "hil": {"simulated": o.simulated, "realtime": realtime, "port": o.port if not o.simulated else None,
-                    "camera": o.camera if not o.simulated else f"simulated ({o.vision})",
+                    "camera": o.camera if not o.simulated else "simulated (perspective)",
                     "hold_after_s": o.hold_after, "level_after_s": o.level_after}})
         if out is not None:
             (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))

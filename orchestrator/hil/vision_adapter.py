@@ -10,18 +10,9 @@ import numpy as np
 
 from orchestrator.hil.camera import Measurement, SceneState, near_exit
 
-__all__ = ["RigVirtualCamera", "VisionTracker", "vision_available", "perspective_rig_vision",
-           "real_vision"]
+__all__ = ["RigVirtualCamera", "VisionTracker", "perspective_rig_vision", "real_vision"]
 
 _LOST = ("lost", "searching")
-
-
-def vision_available() -> bool:
-    try:
-        import hardware.vision  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 class RigVirtualCamera:
