@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from test_cli_guards import _session  # processes of a session still alive
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -82,3 +83,49 @@ def test_pool_experiment_stops_cleanly_on_sigterm(tmp_path):
     assert sorted(os.listdir(tmpdir)) == []
     r = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True)
     assert r.stdout == b""
+
+
+def _caught(pid: int) -> int:
+    """The mask of signals process ``pid`` has handlers for (0 once it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("SigCgt:"):
+                return int(line.split()[1], 16)
+    except OSError:
+        pass
+    return 0
+
+
+@pytest.mark.parametrize("group", [False, True], ids=["parent-only", "ctrl-c"])
+def test_stability_map_stops_cleanly_on_sigint(tmp_path, group):
+    """`morphsurf stability` simulating on its process pool (72 runs): SIGINT to the parent
+    alone, or to its whole process group as Ctrl-C sends it, once both pool processes are ready
+    (their SIGTERM handler is installed, seen in /proc): rc 130, the one line last (after the
+    map's progress lines), no traceback, and no process of the command left. (Its pool used to be a bare ProcessPoolExecutor: the parent waited for
+    every queued run, and Ctrl-C failed the workers' runs inside their code.)"""
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "orchestrator.cli.main", "stability", "single_cell",
+                          "--seeds", "2", "--workers", "2", "--out", str(out)], cwd=ROOT,
+                         env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
+                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.monotonic()
+        term = 1 << (signal.SIGTERM - 1)
+        while True:
+            assert p.poll() is None, p.communicate()
+            assert time.monotonic() - t0 < 240, "the pool's processes never became ready"
+            kids = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+            if len([k for k in kids if _caught(int(k)) & term]) == 2:
+                break
+            time.sleep(0.05)
+        (os.killpg if group else os.kill)(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    except BaseException:  # a failed wait or a hung command: the whole session goes
+        os.killpg(p.pid, signal.SIGKILL)
+        p.communicate()
+        raise
+    assert p.returncode == 130, err
+    lines = err.strip().splitlines()               # the map's progress lines, then the one line
+    assert lines[-1] == f"interrupted: nothing written to {out}", err
+    assert all(ln.startswith("stability map: ") for ln in lines[:-1]) and "Traceback" not in err, err
+    assert _session(p.pid) == []

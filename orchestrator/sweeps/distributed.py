@@ -20,7 +20,7 @@ import threading
 import time
 import traceback
 from collections import deque
-from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, CancelledError, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -28,9 +28,9 @@ from pathlib import Path
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from orchestrator.cosim import signals
 from orchestrator.cosim.errors import MorphsurfError
 from orchestrator.scenarios.schema import Scenario, timing
+from orchestrator.sweeps.pool import process_pool
 from orchestrator.sweeps.store import Store, code_version, flatten, run_key
 
 __all__ = ["SweepError", "RunSpec", "make_specs", "execute_run", "execute_in_run_process", "execute_runs",
@@ -731,23 +731,22 @@ class Runner:
         prog.start()
         queue = deque(todo)
         while queue:
-            # a Ctrl-C reaches the pool processes too: they stop their run between ticks
-            # (orchestrator/cosim/signals.py) instead of failing it inside FMU code
-            ex = ProcessPoolExecutor(n, initializer=signals.worker_init)
-            futs: dict = {}
-            broken = False
+            # the one pool with the signal handling (sweeps/pool.py): on Ctrl-C or SIGTERM its
+            # processes stop their runs between ticks, and none is left behind
+            with process_pool(n) as ex:
+                futs: dict = {}
+                broken = False
 
-            def fill(k):
-                nonlocal broken
-                for _ in range(min(k, len(queue))):
-                    s = queue.popleft()
-                    try:
-                        futs[ex.submit(_pool_task, (s, paths[s.key], self.hook))] = s
-                    except BrokenProcessPool:
-                        queue.appendleft(s)
-                        broken = True
-                        return
-            try:
+                def fill(k):
+                    nonlocal broken
+                    for _ in range(min(k, len(queue))):
+                        s = queue.popleft()
+                        try:
+                            futs[ex.submit(_pool_task, (s, paths[s.key], self.hook))] = s
+                        except BrokenProcessPool:
+                            queue.appendleft(s)
+                            broken = True
+                            return
                 fill(2 * n)
                 while futs and not broken:
                     finished, _ = wait(futs, return_when=FIRST_COMPLETED)
@@ -761,10 +760,6 @@ class Runner:
                     self._store(rows, prog)
                     if not broken:
                         fill(len(finished))
-            except BaseException:
-                ex.shutdown(wait=False, cancel_futures=True)
-                raise
-            ex.shutdown(wait=True, cancel_futures=True)
             if broken:  # a process died: every run in flight is a suspect, rerun alone
                 for s in futs.values():
                     self._store([self._row(s, self._isolated(s, paths[s.key]))], prog)
@@ -775,7 +770,7 @@ class Runner:
         retries = self.retries if self.retries is not None else 2
         tries = 1 + retries
         for _ in range(retries):
-            with ProcessPoolExecutor(1, initializer=signals.worker_init) as one:
+            with process_pool(1) as one:
                 try:
                     return one.submit(_pool_task, (spec, paths, self.hook)).result()
                 except BrokenProcessPool:

@@ -10,15 +10,15 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from orchestrator.cosim import signals
 from orchestrator.scenarios import system
 from orchestrator.scenarios.schema import Scenario
+from orchestrator.sweeps.pool import process_pool
 
 __all__ = ["LAW_ORDER", "Stats", "Probe", "probe", "duration", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table", "compare_table",
            "format_table", "num"]
@@ -155,30 +155,21 @@ def run_many(tasks, workers: int | None = None, label: str = "runs"):
     out = [None] * len(tasks)
     t0 = time.perf_counter()
     show = sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS")
-    pool = ProcessPoolExecutor(workers, initializer=signals.worker_init)
     try:
-        futs = {pool.submit(_task, t): i for i, t in enumerate(tasks)}
-        done = 0
-        for f in as_completed(futs):
-            out[futs[f]] = f.result()
-            done += 1
-            if show:
-                el = time.perf_counter() - t0
-                sys.stderr.write(f"\r{label}: {done}/{len(tasks)}  {el:5.0f} s elapsed, "
-                                 f"ETA {el / done * (len(tasks) - done):5.0f} s ")
-                sys.stderr.flush()
-    except BaseException as e:
-        # the workers stop their runs cleanly on SIGTERM (FMUs terminated, folders removed)
-        for p in list((getattr(pool, "_processes", None) or {}).values()):
-            try:
-                p.terminate()
-            except Exception:
-                pass
-        pool.shutdown(wait=True, cancel_futures=True)
-        if isinstance(e, KeyboardInterrupt):
-            e.partial = out
+        with process_pool(workers) as pool:
+            futs = {pool.submit(_task, t): i for i, t in enumerate(tasks)}
+            done = 0
+            for f in as_completed(futs):
+                out[futs[f]] = f.result()
+                done += 1
+                if show:
+                    el = time.perf_counter() - t0
+                    sys.stderr.write(f"\r{label}: {done}/{len(tasks)}  {el:5.0f} s elapsed, "
+                                     f"ETA {el / done * (len(tasks) - done):5.0f} s ")
+                    sys.stderr.flush()
+    except KeyboardInterrupt as e:  # the pool's workers are stopped (sweeps/pool.py)
+        e.partial = out
         raise
-    pool.shutdown()
     if show:
         sys.stderr.write("\n")
     return out

@@ -9,7 +9,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import numpy as np
 from orchestrator.design import control_design as cd
 from orchestrator.scenarios import system
 from orchestrator.scenarios.schema import Scenario
+from orchestrator.sweeps.pool import process_pool
 
 __all__ = ["MapPoint", "nominal_gains", "predict_point", "simulate_point", "stability_map",
            "write_map", "plot_map"]
@@ -106,7 +106,7 @@ def stability_map(sc: Scenario, scales, taus, rates, seeds=(), workers: int | No
     rmap = [predict_point(sc, gains, 1.0, t, r) for r in rates for t in taus]
     if seeds:
         workers = workers or min(2, os.cpu_count() or 1)
-        with ProcessPoolExecutor(workers) as pool:
+        with process_pool(workers) as pool:  # a Ctrl-C stops its runs (sweeps/pool.py)
             for p in gmap + rmap:
                 simulate_point(sc, gains, p, seeds, pool)
     return gains, gmap, rmap

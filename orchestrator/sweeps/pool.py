@@ -1,0 +1,35 @@
+"""The one local process pool of the sweeps (experiments, the runner, the stability map), with
+the signal handling: its workers stop their runs cleanly on SIGINT or SIGTERM, and a signal or
+an error in the parent ends them before it goes on up (orchestrator/cosim/signals.py)."""
+from __future__ import annotations
+
+import contextlib
+from concurrent.futures import ProcessPoolExecutor
+
+from orchestrator.cosim import signals
+
+__all__ = ["process_pool"]
+
+
+@contextlib.contextmanager
+def process_pool(workers: int):
+    """A ``ProcessPoolExecutor`` of ``workers`` processes for the block.
+
+    A Ctrl-C reaches the workers too: each stops its run between ticks (its FMUs terminated,
+    their folders removed) instead of failing inside FMU code (``signals.worker_init``). When
+    anything leaves the block by an exception (an interrupt of the parent alone, an error), the
+    workers are sent SIGTERM, which stops them the same way, the tasks not started are dropped
+    and the pool is shut down before the exception goes on; no process is left behind. A block
+    that ends normally shuts the pool down once its tasks are done (pending ones cancelled)."""
+    pool = ProcessPoolExecutor(workers, initializer=signals.worker_init)
+    try:
+        yield pool
+    except BaseException:
+        for p in list((getattr(pool, "_processes", None) or {}).values()):
+            try:
+                p.terminate()
+            except Exception:  # noqa: BLE001 - already gone
+                pass
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True, cancel_futures=True)
