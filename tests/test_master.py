@@ -370,6 +370,33 @@ def test_progress_bar():
     assert quiet.getvalue() == ""
 
 
+def test_progress_reporter_lines_in_place_and_silent():
+    """The one progress reporter (cosim.progress) behind the run's bar, the sweeps' runs, the
+    stability map and the HIL line: off a terminal a new line when due (here every update) and
+    no repeat at the end; in place, a redraw per update and the last line ended; with no
+    interval off a terminal, nothing. Reference: the lines written out by hand."""
+    from orchestrator.cosim.progress import Progress, runs
+    out = io.StringIO()
+    p = runs("sweep", 3, out, every=0.0)
+    p.update(1)
+    p.update(1, failed=1)
+    p.close()
+    lines = out.getvalue().splitlines()
+    assert [ln.split(", ")[:2] for ln in lines] == [["sweep: 1/3 done", "0 failed"], ["sweep: 2/3 done", "1 failed"]]
+    assert all("runs/s, ETA" in ln and ln.endswith("s elapsed") for ln in lines)
+    live = io.StringIO()
+    q = Progress(lambda p: f"{p.done}/{p.total}", 2, live, in_place=True)
+    q.update(1)
+    q.update(1)
+    q.close(" ok")
+    assert live.getvalue() == "\r1/2\r2/2\r2/2 ok\n"
+    quiet = io.StringIO()
+    r = runs("x", 2, quiet, every=None)
+    r.update(2)
+    r.close()
+    assert quiet.getvalue() == ""
+
+
 def test_fmu_component_errors(fmus):
     x = FmuComponent(fmus["dahlquist"], name="x")
     x.setup(0.0, 1.0)

@@ -3,12 +3,11 @@ or simulated (``--simulated [--realtime]``). Writes what ``run`` writes (results
 summary.json, plots) plus camera.avi and hil_events.json."""
 from __future__ import annotations
 
-import sys
-import time
 from pathlib import Path
 
 from orchestrator.cosim.errors import ConfigError
 from orchestrator.cosim.observers import Observer
+from orchestrator.cosim.progress import Progress
 
 __all__ = ["add_parser", "cmd_hil"]
 
@@ -57,23 +56,25 @@ def add_parser(sub) -> None:
 
 
 class _Live(Observer):
-    """One progress line a second on stderr: time, tracked objects, surface mode, overruns."""
+    """One progress line a second on stderr (a cosim.progress.Progress written as lines): time,
+    tracked objects, surface mode, overruns."""
 
     def __init__(self, K: int, stream=None, interval: float = 1.0):
-        self.K, self.stream, self.interval = K, stream or sys.stderr, interval
+        self.K, self.stream, self.interval = K, stream, interval
 
     def on_start(self, cosim) -> None:
         self.cosim = cosim
         names = [f"vision.obj[{k}].{f}" for k in range(1, self.K + 1) for f in ("x", "y", "delivered")]
         self.read = cosim.reader(names + [f"vision.lost[{k}]" for k in range(1, self.K + 1)] +
                                  ["actuators.mode"])
-        self.next = time.monotonic() + self.interval
+        self.t = cosim.time
+        self.line = Progress(self._text, None, self.stream, in_place=False, every=self.interval)
 
     def on_tick(self, k, t) -> None:
-        now = time.monotonic()
-        if now < self.next:
-            return
-        self.next = now + self.interval
+        self.t = t
+        self.line.update()
+
+    def _text(self, _) -> str:
         v = self.read()
         objs = []
         for i in range(self.K):
@@ -83,8 +84,7 @@ class _Live(Observer):
         mode = ("control", "hold", "level", "stopped")[int(v[-1])]
         p = self.cosim.pacer
         late = f"  overruns {p.report.overruns}/{p.report.ticks}" if p is not None else ""
-        self.stream.write(f"t = {t:6.2f} s  {'  '.join(objs)}  surface {mode}{late}\n")
-        self.stream.flush()
+        return f"t = {self.t:6.2f} s  {'  '.join(objs)}  surface {mode}{late}"
 
 
 #: files of a HIL run, registered in the output folder's manifest before they are written

@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Sequence, TextIO
 
 import numpy as np
+
+from orchestrator.cosim.progress import Progress
 
 __all__ = ["Observer", "CsvRecorder", "MemoryRecorder", "ProgressBar"]
 
@@ -191,7 +192,8 @@ class MemoryRecorder(Observer):
 
 
 class ProgressBar(Observer):
-    """One-line text progress: percentage, simulated time, real-time factor and ETA.
+    """One-line text progress of a run: percentage, simulated time, real-time factor and ETA
+    (a :class:`~orchestrator.cosim.progress.Progress` of the run's ticks).
 
     Shown only once a run has taken ``min_seconds`` of wall time, and only on a terminal
     unless ``force`` is true; redrawn at most every ``interval`` seconds.
@@ -217,44 +219,30 @@ class ProgressBar(Observer):
         self.shown = False
 
     def on_start(self, cosim) -> None:
-        stream = self.stream if self.stream is not None else sys.stderr
-        self._stream = stream
-        isatty = getattr(stream, "isatty", None)
-        self._active = self.force or bool(isatty and isatty() and os.environ.get("TERM") != "dumb")
-        self._cosim = cosim
+        self._t0 = self._t = cosim.time
         self._k0 = cosim.tick
-        self._total = cosim.stop_tick - cosim.tick
-        self._t0 = cosim.time
-        self._wall0 = time.monotonic()
-        self._next = self._wall0 + self.min_seconds
+        self._bar = Progress(self._text, cosim.stop_tick - cosim.tick, self.stream,
+                             in_place=True if self.force else None, interval=self.interval,
+                             every=None, after=self.min_seconds)
 
-    def on_tick(self, k: int, t: float) -> None:
-        if not self._active:
-            return
-        now = time.monotonic()
-        if now < self._next:
-            return
-        self._next = now + self.interval
-        self._draw(k, t, now)
-
-    def _draw(self, k: int, t: float, now: float) -> None:
-        wall = now - self._wall0
-        done = k - self._k0
-        frac = done / self._total if self._total else 1.0
-        rtf = (t - self._t0) / wall if wall > 0 else float("inf")
+    def _text(self, p: Progress) -> str:
+        frac = p.done / p.total if p.total else 1.0
+        wall = p.elapsed
+        rtf = (self._t - self._t0) / wall if wall > 0 else float("inf")
         eta = wall * (1 - frac) / frac if frac > 0 else float("inf")
         if math.isfinite(eta):
             m, sec = divmod(int(eta), 60)
             eta_s = f"{m // 60:d}:{m % 60:02d}:{sec:02d}"
         else:
             eta_s = "-:--:--"
-        self._stream.write(f"\r{100 * frac:5.1f}%  t = {t:.3f} s  RTF {rtf:.2f}x  "
-                           f"ETA {eta_s}  ")
-        self._stream.flush()
-        self.shown = True
+        return f"{100 * frac:5.1f}%  t = {self._t:.3f} s  RTF {rtf:.2f}x  ETA {eta_s}  "
+
+    def on_tick(self, k: int, t: float) -> None:
+        self._t = t
+        self._bar.update(k - self._k0 - self._bar.done)
+        self.shown = self._bar.shown is not None
 
     def on_end(self, cosim, status: str) -> None:
-        if self._active and self.shown:
-            self._draw(cosim.tick, cosim.time, time.monotonic())
-            self._stream.write(f"{status}\n")
-            self._stream.flush()
+        self._t = cosim.time
+        self._bar.done = cosim.tick - self._k0
+        self._bar.close(status)

@@ -29,12 +29,13 @@ from pathlib import Path
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from orchestrator.cosim.errors import MorphsurfError
+from orchestrator.cosim.progress import Progress, runs
 from orchestrator.scenarios.schema import Scenario, timing
 from orchestrator.sweeps.pool import process_pool
 from orchestrator.sweeps.store import Store, code_version, flatten, run_key
 
 __all__ = ["SweepError", "RunSpec", "make_specs", "execute_run", "execute_in_run_process", "execute_runs",
-           "FmuBundle", "ShipFmus", "Runner", "Progress", "DASK_SETTINGS", "dask_env", "LocalDask",
+           "FmuBundle", "ShipFmus", "Runner", "DASK_SETTINGS", "dask_env", "LocalDask",
            "NO_WORKER_TIMEOUT"]
 
 
@@ -345,47 +346,6 @@ def execute_runs(items, hook=None, retries: int = 2, run_process: bool = True) -
     return [execute_run(s, f, hook) for s, f in items]
 
 
-# -- progress -------------------------------------------------------------------------------------
-class Progress:
-    """Runs done, failed, rate and ETA on stderr (a live line on a terminal, else every 5 s)."""
-
-    def __init__(self, label: str, total: int, stream=None, every: float = 5.0):
-        self.label, self.total, self.stream = label, total, stream or sys.stderr
-        self.tty = getattr(self.stream, "isatty", lambda: False)()
-        self.every = 0.0 if self.tty else every
-        self.start()
-        self.done = self.failed = 0
-        self.shown = None
-
-    def start(self) -> None:
-        """The clock of the rate and ETA starts (when the first run is sent, after start-up)."""
-        self.t0 = self.last = time.perf_counter()
-
-    def text(self) -> str:
-        el = time.perf_counter() - self.t0
-        rate = self.done / el if el > 0 else 0.0
-        eta = (self.total - self.done) / rate if rate > 0 else math.inf
-        return (f"{self.label}: {self.done}/{self.total} done, {self.failed} failed, "
-                f"{rate:.2f} runs/s, ETA {eta:.0f} s, {el:.0f} s elapsed")
-
-    def update(self, done: int, failed: int) -> None:
-        self.done += done
-        self.failed += failed
-        now = time.perf_counter()
-        if now - self.last >= self.every:
-            self.last = now
-            self.shown = (self.done, self.failed)
-            self.stream.write(("\r" if self.tty else "") + self.text() + ("" if self.tty else "\n"))
-            self.stream.flush()
-
-    def close(self) -> None:
-        if self.tty:
-            self.stream.write("\r" + self.text() + "\n")
-        elif self.shown != (self.done, self.failed):  # not the line just printed again
-            self.stream.write(self.text() + "\n")
-        self.stream.flush()
-
-
 # -- the runner -----------------------------------------------------------------------------------
 #: address schemes of a Dask scheduler
 _SCHEMES = ("tcp://", "tls://", "ws://", "wss://", "inproc://")
@@ -642,7 +602,7 @@ class Runner:
             stream.write(f"{label}: {len(specs)} runs, {self.stats['stored_before']} already in "
                          f"{self.store.path}, {len(todo)} to run (code {self.version})\n")
             if todo:
-                prog = Progress(label, len(todo), stream)
+                prog = runs(label, len(todo), stream)
                 self._buffer, self._flushed = [], time.perf_counter()
                 try:
                     try:

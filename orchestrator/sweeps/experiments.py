@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from orchestrator.cosim.progress import runs
 from orchestrator.scenarios import system
 from orchestrator.scenarios.schema import Scenario
 from orchestrator.sweeps.pool import process_pool
@@ -145,7 +146,8 @@ def run_many(tasks, workers: int | None = None, label: str = "runs"):
     """Run ``(scenario, seed, mode, fmu_paths)`` tasks in a process pool of ``workers``
     processes (default every core); returns the results in task order (see :func:`_task`).
 
-    Progress goes to stderr on a terminal. On SIGINT/SIGTERM (orchestrator/cosim/signals.py) the
+    Progress (cosim.progress.runs) goes to stderr on a terminal, or with MORPHSURF_PROGRESS
+    set, a line every 5 s. On SIGINT/SIGTERM (orchestrator/cosim/signals.py) the
     workers stop their runs between ticks, pending tasks are dropped, and the
     :class:`~orchestrator.cosim.signals.Interrupted` raised here carries the finished results
     (None for the others) as ``partial``. This is the in-process pool behind ``compare`` and
@@ -153,25 +155,19 @@ def run_many(tasks, workers: int | None = None, label: str = "runs"):
     """
     workers = cap_workers(workers, len(tasks))
     out = [None] * len(tasks)
-    t0 = time.perf_counter()
     show = sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS")
+    prog = runs(label, len(tasks), every=5.0 if show else None)
     try:
         with process_pool(workers) as pool:
             futs = {pool.submit(_task, t): i for i, t in enumerate(tasks)}
-            done = 0
             for f in as_completed(futs):
                 out[futs[f]] = f.result()
-                done += 1
-                if show:
-                    el = time.perf_counter() - t0
-                    sys.stderr.write(f"\r{label}: {done}/{len(tasks)}  {el:5.0f} s elapsed, "
-                                     f"ETA {el / done * (len(tasks) - done):5.0f} s ")
-                    sys.stderr.flush()
+                prog.update(1)
     except KeyboardInterrupt as e:  # the pool's workers are stopped (sweeps/pool.py)
         e.partial = out
         raise
-    if show:
-        sys.stderr.write("\n")
+    finally:
+        prog.close()
     return out
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from orchestrator.cosim.progress import runs
 from orchestrator.design import control_design as cd
 from orchestrator.scenarios import system
 from orchestrator.scenarios.schema import Scenario
@@ -106,9 +107,14 @@ def stability_map(sc: Scenario, scales, taus, rates, seeds=(), workers: int | No
     rmap = [predict_point(sc, gains, 1.0, t, r) for r in rates for t in taus]
     if seeds:
         workers = workers or min(2, os.cpu_count() or 1)
-        with process_pool(workers) as pool:  # a Ctrl-C stops its runs (sweeps/pool.py)
-            for p in gmap + rmap:
-                simulate_point(sc, gains, p, seeds, pool)
+        prog = runs("stability map", len(gmap + rmap) * len(seeds))
+        try:
+            with process_pool(workers) as pool:  # a Ctrl-C stops its runs (sweeps/pool.py)
+                for p in gmap + rmap:
+                    simulate_point(sc, gains, p, seeds, pool)
+                    prog.update(len(seeds))
+        finally:
+            prog.close()
     return gains, gmap, rmap
 
 
