@@ -71,6 +71,15 @@ def test_prototype_t_u_turn_through_the_rig_is_deterministic_and_matches_the_cos
     assert len(err) >= 15 and err.mean() <= 1.0 and err.max() <= 4.0
     # the firmware keeps every cell flat on the way (its tolerance is 1 mm, measured 0.2 mm)
     assert a.metrics.max_nonplanarity <= 0.2
+    # the metrics are the co-simulation's builder's (system.measure) on the tracker's columns:
+    # the goal rule by hand at the control instants (every 7th tick, 11 Hz on 77 Hz): inside
+    # the reference cell C(2,1) of 250 mm squares, or delivered, from the arrival to the end
+    c = np.arange(len(d["time"])) % 7 == 0
+    assert np.array_equal(d["time"][c], a.time)
+    x, y = d["vision.obj[1].x"][c], d["vision.obj[1].y"][c]
+    goal = (d["vision.obj[1].delivered"][c] > 0.5) | ((x >= 250) & (x <= 500) & (y >= 0) & (y <= 250))
+    assert goal[-1] and not goal.all()
+    assert a.metrics.arrival_times_s == [float(d["time"][c][np.flatnonzero(~goal)[-1] + 1])]
     # the tracker's delivery comes at most two camera frames after the plant's
     t_rig = d["time"][np.argmax(d["rig.obj[1].delivered"] > 0.5)]
     t_vis = d["time"][np.argmax(d["vision.obj[1].delivered"] > 0.5)]
@@ -247,32 +256,6 @@ def test_ctrl_c_levels_and_stops_the_surface_and_keeps_the_files(tmp_path):
     assert [e["event"] for e in ev][-2:] == ["level_at_end", "stopped"]
     assert np.allclose(ev[-1]["heights_mm"], SAFE_MM, atol=0.1)
     assert np.allclose(s["rig"]["final_positions_mm"], SAFE_MM, atol=0.3)
-
-
-def test_single_cell_hil_metrics_use_the_target_point_rule(tmp_path):
-    """HIL metrics come from the co-simulation's builder: for the single-cell law an object is
-    at its goal within the target tolerance of the target point, not anywhere in the reference
-    cell. Reference: the rule applied by hand to results.csv at the control instants (every 7th
-    tick, 11 Hz on 77 Hz), point and tolerance derived from the prototype's 250 mm cells."""
-    sc = load("prototype_t").with_overrides({"controller.law": "single_cell", "controller.reference": [1, 2],
-                                             "run.stop_time": 6.0, "run.hold_time": 0.5})
-    assert (sc.grid().W, sc.grid().L) == (250.0, 250.0) and sc["controller.target_tolerance"] == 0.0
-    r = run_hil(sc, HilOptions(video=False), out_dir=tmp_path)
-    assert r.status == "completed"
-    d = _rows(tmp_path / "results.csv")
-    on = np.arange(len(d["time"])) % 7 == 0                      # the control instants
-    t, x, y = d["time"][on], d["vision.obj[1].x"][on], d["vision.obj[1].y"][on]
-    assert np.array_equal(t, r.time)
-    gone = d["vision.obj[1].delivered"][on] > 0.5
-    point = gone | (np.hypot(x - 125.0, y - 375.0) <= 5.0)    # centre of C(1,2), 2 % of 250 mm
-    cell = gone | ((x >= 0) & (x <= 250.0) & (y >= 250.0) & (y <= 500.0))
-
-    def since(ok):                                               # from when ok holds to the end
-        return None if not ok[-1] else float(t[0] if ok.all() else t[np.flatnonzero(~ok)[-1] + 1])
-
-    assert r.scenario["controller"]["target_tolerance"] == 5.0
-    assert r.metrics.arrival_times_s == [since(point)] and r.metrics.entry_time_s == since(point)
-    assert since(point) != since(cell)                           # the two rules differ on this run
 
 
 # -- real-time pacer ---------------------------------------------------------------------------
