@@ -17,20 +17,16 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from fmus.controller.block import ControllerBlock
 from hardware.link import SerialLink
 from orchestrator.cosim import registry, signals
 from orchestrator.cosim.errors import ConfigError, MorphsurfError, StepError
-from orchestrator.cosim.inprocess import BlockComponent
 from orchestrator.cosim.master import Connection, CosimConfig, Cosimulation
 from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, Observer, ProgressBar
 from orchestrator.cosim.pacing import RealTimePacer
-from orchestrator.hil.camera import BlobTracker
 from orchestrator.hil.components import UNIT_MM, HilActuators, HilVision
 from orchestrator.hil.rig import RigClock, SimulatedRig
-from orchestrator.scenarios.metrics import compute_metrics, inside_cell
 from orchestrator.scenarios.schema import Scenario, initial_positions, timing
-from orchestrator.scenarios.system import RunResult, parameters_of, structure_of
+from orchestrator.scenarios.system import RunResult, measure, parameters_of, structure_of
 
 __all__ = ["HilOptions", "run_hil", "VideoSink"]
 
@@ -49,8 +45,6 @@ class HilOptions:
     the controller and the actuators (inputs and outputs ``z_cmd[...]``), for fault tests.
     ``interrupt_at``: raise KeyboardInterrupt when the master reaches this time (Ctrl-C test).
     ``observers``: more observers of the master (live progress).
-    ``vision``: on the simulated rig, ``"perspective"`` (hardware.vision's webcam view with ArUco
-    markers and its tracker) or ``"overhead"`` (an orthographic view and a colour-blob tracker).
     ``stop_when_done``: end the run once every object is delivered, or every object is at rest
     (tracked speed within run.speed_bound) on a still surface (no actuator moved more than
     :data:`STILL_MM`) for run.hold_time (``morphsurf hil`` does, unless --full-time).
@@ -69,7 +63,6 @@ class HilOptions:
     faults: Callable | None = None
     interpose: Callable | None = None
     interrupt_at: float | None = None
-    vision: str = "perspective"
     stop_when_done: bool = False
     link_timeout: float = 0.5
     link_retries: int = 3
@@ -214,20 +207,6 @@ def _make_vision(ctx: dict) -> HilVision:
                      grabber=ctx["realtime"])
 
 
-@registry.register("controller_inprocess")
-def _make_controller(ctx: dict):
-    return BlockComponent(ControllerBlock(ctx["structure"]), "controller")
-
-
-@registry.register("controller_fmu")
-def _make_controller_fmu(ctx: dict):
-    from orchestrator.cosim.fmu_component import FmuComponent
-    paths = ctx["options"].fmu_paths
-    if not paths or "controller" not in paths:
-        raise ConfigError("controller 'fmu' needs fmu_paths with the built controller FMU")
-    return FmuComponent(paths["controller"], name="controller")
-
-
 def _names(K: int, grid, simulated_stepped: bool) -> list[str]:
     n = [f"vision.obj[{k}].{f}" for f in _FIELDS for k in range(1, K + 1)]
     n += [f"vision.lost[{k}]" for k in range(1, K + 1)] + [f"vision.seen[{k}]" for k in range(1, K + 1)]
@@ -268,14 +247,8 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         if o.simulated:
             rig = SimulatedRig(st, params["plant"], sc["length_unit"], sc["actuators.z_start"],
                                realtime=realtime).start()
-            if o.vision == "perspective":
-                from orchestrator.hil.vision_adapter import perspective_rig_vision
-                capture, tracker = perspective_rig_vision(rig, sc, x0, y0, seed=seed, realtime=realtime)
-            elif o.vision == "overhead":
-                capture = rig.camera
-                tracker = BlobTracker(rig.camera, K, x0, y0, st["exits"], clock=rig.now)
-            else:
-                raise ConfigError(f"vision must be 'perspective' or 'overhead', got {o.vision!r}")
+            from orchestrator.hil.vision_adapter import perspective_rig_vision
+            capture, tracker = perspective_rig_vision(rig, sc, x0, y0, seed=seed, realtime=realtime)
             rig.camera = capture  # the one the faults act on
             if o.faults is not None:
                 o.faults(rig)
@@ -294,7 +267,8 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
             sink = VideoSink(out / "camera.avi", sc["measurement.rate_hz"], tracker.draw)
         ctx = {"options": o, "port": port, "grid": g, "unit": sc["length_unit"], "seed": seed,
                "realtime": realtime, "wait": wait, "capture": capture, "tracker": tracker,
-               "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st}
+               "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st,
+               "scenario": sc, "fmu_paths": o.fmu_paths}
         comps = {"vision": registry.create("hil_vision", ctx),
                  "controller": registry.create(f"controller_{o.controller}", ctx)}
         comps["controller"].set_parameters(params["controller"])
@@ -374,19 +348,27 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
                 rig_final = f"unavailable: {e}"
         if sink is not None:
             sink.close()  # all queued frames written before the summary counts them
-        result = _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime)
+        # the tracker's velocities, and non-planarity and travel from the board's reported
+        # heights: no plant output is needed
+        result = measure(sc, seed, x0, y0, rec, source="vision", nonplanarity="actuators.max_nonplanarity",
+                         decimation={"vision": tm.dec_camera, "controller": tm.dec_controller,
+                                     "actuators": tm.dec_controller},
+                         z_time=rec.time, z=rec.values[:, [rec.variables.index(f"actuators.z[{i},{j}]")
+                                                           for i, j in g.nodes]],
+                         wall=wall, mode="hil-realtime" if realtime else "hil-stepped",
+                         status=status or "error")
         result.extra.update({
             "ended": (watch.why if watch is not None and watch.done is not None else
                       f"ran to the stop time, {tm.stop_time:g} s" if status == "completed" else None),
             "error": error, "events": act.events, "link": act.link.counters.as_dict(),
             "pacing": pacer.report.as_dict() if pacer else None,
-            "rig": {"log": rig.log, "final_positions_mm": rig_final, "vision": o.vision,
+            "rig": {"log": rig.log, "final_positions_mm": rig_final, "vision": "perspective",
                     "frames": rig.camera.frames, "dropped": rig.camera.dropped} if rig else None,
             "video": str(out / "camera.avi") if sink is not None and sink.frames else None,
             "video_error": sink.error if sink is not None else None,
             "tracker_processing_s": _stats(getattr(tracker, "processing_s", None)),
             "hil": {"simulated": o.simulated, "realtime": realtime, "port": o.port if not o.simulated else None,
-                    "camera": o.camera if not o.simulated else f"simulated ({o.vision})",
+                    "camera": o.camera if not o.simulated else "simulated (perspective)",
                     "hold_after_s": o.hold_after, "level_after_s": o.level_after}})
         if out is not None:
             (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
@@ -407,28 +389,6 @@ def _finish(sink, rig) -> None:
         sink.close()
     if rig is not None:
         rig.close()
-
-
-def _result(sc, seed, tm, x0, y0, rec, K, g, wall, status, realtime) -> RunResult:
-    V = rec.values
-    cols = {f: V[:, i * K:(i + 1) * K] for i, f in enumerate(_FIELDS)}
-    zc = [rec.variables.index(f"actuators.z[{i},{j}]") for i, j in g.nodes]
-    resolved = json.loads(json.dumps(sc.data))
-    resolved["run"].update(seed=seed, base_step=tm.base_step, stop_time=tm.stop_time,
-                           decimation={"vision": tm.dec_camera, "controller": tm.dec_controller,
-                                       "actuators": tm.dec_controller})
-    inside = inside_cell(g, cols["x"], cols["y"], sc["controller.reference"])
-    delivered = cols["delivered"] > 0.5
-    vbound = sc.speed_bound
-    resolved["run"]["speed_bound"] = vbound
-    # the tracker's velocities, and non-planarity and travel from the board's reported heights:
-    # no plant output is needed
-    metrics = compute_metrics(rec.time, inside, delivered, rec["actuators.max_nonplanarity"],
-                              rec["actuators.travel"], vx=cols["vx"], vy=cols["vy"],
-                              hold_time=sc["run.hold_time"], speed_bound=vbound)
-    mode = "hil-realtime" if realtime else "hil-stepped"
-    return RunResult(resolved, x0, y0, metrics, rec.time, cols["x"], cols["y"], cols["vx"], cols["vy"],
-                     delivered, rec.time, V[:, zc], wall, mode, status or "error", {})
 
 
 def _stats(v):
