@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .common import params as table
 from .common.block import BlockError
 from .common.geometry import GeometryError, Grid
 
@@ -36,7 +37,7 @@ KINDS = {
     "actuators": ("actuator_dynamics", "ActuatorBlock", "MorphsurfActuators"),
     "controller": ("controller", "ControllerBlock", "MorphsurfController"),
 }
-_COMMON = ("__init__.py", "geometry.py", "block.py", "slave.py", "runtime.py")
+_COMMON = ("__init__.py", "geometry.py", "params.py", "block.py", "slave.py", "runtime.py")
 _LAYER = "fmi2_layer.c"
 
 
@@ -83,17 +84,13 @@ def validate(structure: dict) -> dict:
                 raise BuildError(f"{key} has {len(s[key])} values but objects = {s['objects']}")
         if "Ir" in p or "Jr" in p:
             grid.check_cell(int(p.get("Ir", 1)), int(p.get("Jr", 1)), "reference cell (Ir, Jr)")
-        for name, lo, strict in (("stroke", 0.0, True), ("tau", 0.0, False), ("v_max", 0.0, False),
-                                 ("W", 0.0, True), ("L", 0.0, True), ("g", 0.0, True),
-                                 ("mass", 0.0, True), ("b", 0.0, False), ("period", 0.0, True)):
-            if name in p:
-                v = float(p[name])
-                if not np.isfinite(v) or (v <= lo if strict else v < lo):
-                    label = "l (stroke)" if name == "stroke" else name
-                    raise BuildError(f"{label} must be {'>' if strict else '>='} {lo:g}, got {v!r}")
+        # every start value given is checked against the table's range (a name by its codes)
+        for (component, name), row in table.FMI_ROWS.items():
+            if name in p and component != "mujoco":
+                v = p[name]
+                table.check(component, name, table.fmi_value(row, v) if isinstance(v, str) else v)
         # the blocks check the rest of the structure (exits, mask, object count) when declared
         from .actuator_dynamics.block import ActuatorBlock
-        from .controller import core as ccore
         from .controller.block import ControllerBlock
         from .surface_plant.block import PlantBlock
         for block in (PlantBlock, ActuatorBlock):
@@ -101,15 +98,13 @@ def validate(structure: dict) -> dict:
         if s.get("plant_engine") == "mujoco":
             from .surface_plant.mujoco_block import MujocoPlantBlock
             MujocoPlantBlock(s)
-        if "law" in p and isinstance(p["law"], str) and p["law"] not in ccore.LAWS:
-            raise BuildError(f"law must be one of {sorted(ccore.LAWS)}, got {p['law']!r}")
         if s.get("x0") is not None and s.get("y0") is not None:
             bad = np.flatnonzero(~grid.inside(s["x0"], s["y0"]))
             if bad.size:
                 k = int(bad[0])
                 raise BuildError(f"obj[{k + 1}] start ({s['x0'][k]:g}, {s['y0'][k]:g}) is not on a present cell")
-        ControllerBlock(s)  # after the law-name check: it maps the name to its code
-    except (GeometryError, BlockError) as e:
+        ControllerBlock(s)
+    except (GeometryError, BlockError, table.ParamError) as e:
         raise BuildError(str(e)) from None
     return s
 
@@ -213,7 +208,7 @@ def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
         if v is not None and not (np.isfinite(v) and v > 0):
             raise BuildError(f"{label} must be finite and > 0, got {v!r}")
     if step_size is None:
-        step_size = float(s["params"].get("period", 1.0 / 11.0))
+        step_size = float(s["params"].get("period", table.start("controller", "period")))
     binaries = {p: fmi_binary(p) for p in TARGETS}
     sub, block_cls, model = KINDS[kind]
     block_mod = "block"

@@ -22,21 +22,7 @@ class ActuatorBlock(Block):
         super().__init__(structure)
         g = Grid(int(structure["n"]), int(structure["m"]), 1.0, 1.0, structure.get("mask"))
         self.grid = g
-        p = structure.get("params", {})
-        d = core.ActuatorParams()
-        self.add("tau", "parameter", p.get("tau", d.tau), "time", "time constant of the lag (0: ideal)")
-        self.add("v_max", "parameter", p.get("v_max", d.v_max), "speed", "slew limit (0: none)")
-        self.add("stroke", "parameter", p.get("stroke", d.stroke), "length", "stroke l: positions in [0, l]")
-        self.add("z_start", "parameter", p.get("z_start", 0.0), "length", "initial height of every node")
-        self.add("model", "parameter", p.get("model", core.MODEL_LAG), None,
-                 "0 lag (tau, v_max per node); 1 firmware (all nodes on a straight line, the "
-                 "farthest at slew, every update_period, commands rounded to resolution)", kind="integer")
-        self.add("slew", "parameter", p.get("slew", 0.0), "speed",
-                 "firmware model: speed of the farthest-moving actuator (0: none)")
-        self.add("update_period", "parameter", p.get("update_period", 0.02), "time",
-                 "firmware model: control tick (positions change at multiples of it)")
-        self.add("resolution", "parameter", p.get("resolution", 0.0), "length",
-                 "firmware model: command resolution, positions in 1/256 of it (0: exact)")
+        self.declare("actuators")
         nodes = g.nodes
         for Ia, Ja in nodes:
             self.add(f"fault_mode[{Ia},{Ja}]", "parameter", 0, None,
@@ -52,7 +38,7 @@ class ActuatorBlock(Block):
             self.add(f"z_cmd[{Ia},{Ja}]", "input", 0.0, "length",
                      f"commanded height of node ({Ia},{Ja}); unconnected: 0 (retracted)", group="cmd")
         for Ia, Ja in nodes:
-            self.add(f"z[{Ia},{Ja}]", "output", p.get("z_start", 0.0), "length",
+            self.add(f"z[{Ia},{Ja}]", "output", self.vars[self.index("z_start")].start, "length",
                      f"height of node ({Ia},{Ja})", group="z")
         for Ia, Ja in nodes:
             self.add(f"v[{Ia},{Ja}]", "output", 0.0, "speed",
@@ -63,19 +49,19 @@ class ActuatorBlock(Block):
     def initialize(self, buf: np.ndarray, t0: float) -> None:
         try:
             self.params = core.ActuatorParams(
-                tau=self.param(buf, "tau", lo=0.0), v_max=self.param(buf, "v_max", lo=0.0),
-                stroke=self.param(buf, "stroke", lo=0.0, lo_open=True))
+                tau=self.param(buf, "tau"), v_max=self.param(buf, "v_max"),
+                stroke=self.param(buf, "stroke"))
         except ValueError as e:
             raise BlockError(str(e)) from None
-        self.param(buf, "z_start", lo=0.0, hi=self.params.stroke)
-        self.model = self.param(buf, "model", lo=0, hi=max(core.MODELS.values()), integer=True)
+        self.param(buf, "z_start", hi=self.params.stroke)
+        self.model = self.param(buf, "model")
+        # the firmware model's parameters are checked whichever model runs
+        slew, period, res = (self.param(buf, k) for k in ("slew", "update_period", "resolution"))
         self.motion = None
         if self.model == core.MODEL_FIRMWARE:
             try:
-                self.motion = core.FirmwareMotion(
-                    slew=self.param(buf, "slew", lo=0.0),
-                    period=self.param(buf, "update_period", lo=0.0, lo_open=True),
-                    resolution=self.param(buf, "resolution", lo=0.0), stroke=self.params.stroke)
+                self.motion = core.FirmwareMotion(slew=slew, period=period, resolution=res,
+                                                  stroke=self.params.stroke)
             except ValueError as e:
                 raise BlockError(str(e)) from None
         fm = buf[self.group("fault_mode")]

@@ -12,15 +12,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..common import params as table
 from ..common.geometry import clip
 
 __all__ = ["ActuatorParams", "FAULT_NONE", "FAULT_STUCK", "FAULT_DEAD", "step",
            "MODELS", "MODEL_LAG", "MODEL_FIRMWARE", "FirmwareMotion", "firmware_step", "ticks_in"]
 
 FAULT_NONE, FAULT_STUCK, FAULT_DEAD = 0, 1, 2
-MODEL_LAG, MODEL_FIRMWARE = 0, 1
 #: actuator model names (scenario field actuators.model) -> code (FMI parameter ``model``)
-MODELS = {"lag": MODEL_LAG, "firmware": MODEL_FIRMWARE}
+MODELS = table.codes("actuators.model")
+MODEL_LAG, MODEL_FIRMWARE = MODELS["lag"], MODELS["firmware"]
 #: the firmware's position fixed point: 1/256 of the command resolution
 _Q = 256
 
@@ -39,17 +40,14 @@ class ActuatorParams:
         Stroke l [length], > 0; positions stay in [0, l].
     """
 
-    tau: float = 0.0
-    v_max: float = 0.0
-    stroke: float = 1.0
+    # defaults and ranges: the table (fmus/common/params.py)
+    tau: float = table.start("actuators", "tau")
+    v_max: float = table.start("actuators", "v_max")
+    stroke: float = table.start("actuators", "stroke")
 
     def __post_init__(self):
-        if not np.isfinite(self.tau) or self.tau < 0:
-            raise ValueError(f"tau must be finite and >= 0, got {self.tau!r}")
-        if not np.isfinite(self.v_max) or self.v_max < 0:
-            raise ValueError(f"v_max must be finite and >= 0 (0 = no slew limit), got {self.v_max!r}")
-        if not np.isfinite(self.stroke) or self.stroke <= 0:
-            raise ValueError(f"stroke l must be finite and > 0, got {self.stroke!r}")
+        for name in ("tau", "v_max", "stroke"):
+            table.check("actuators", name, getattr(self, name))
 
 
 
@@ -121,10 +119,9 @@ class FirmwareMotion:
     stroke: float
 
     def __post_init__(self):
-        for name, lo_open in (("slew", False), ("period", True), ("resolution", False), ("stroke", True)):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v < 0 or (lo_open and v == 0):
-                raise ValueError(f"{name} must be finite and {'> 0' if lo_open else '>= 0'}, got {v!r}")
+        for name, fmi in (("slew", "slew"), ("period", "update_period"), ("resolution", "resolution"),
+                          ("stroke", "stroke")):
+            table.check("actuators", fmi, getattr(self, name), label=name)
 
 
 #: tolerance of a tick instant, as a fraction of the period: hosts round time (libcosim's

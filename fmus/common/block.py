@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import params as _table
+
 __all__ = ["Var", "Block", "BlockError", "units_for"]
 
 
@@ -88,6 +90,19 @@ class Block:
         if group is not None:
             self._groups.setdefault(group, []).append(idx)
         return idx
+
+    def declare(self, component: str, docs: dict | None = None) -> None:
+        """Declare ``component``'s FMI parameters from the table (:mod:`.params`), in its
+        order: each start value is the structure's ``params`` entry (a named choice by name or
+        code) or the table's start; ``docs`` words a description for this block instead."""
+        self.component = component
+        given = self.structure.get("params", {})
+        for row in _table.fmi_rows(component):
+            v = given.get(row.fmi, row.fmi_start)
+            if isinstance(v, (str, bool)):
+                v = _table.fmi_value(row, v)  # a choice by name: its code
+            self.add(row.fmi, "parameter", v, row.unit, (docs or {}).get(row.fmi, row.fmi_doc),
+                     kind=row.fmi_kind)
 
     def group(self, name: str) -> slice:
         """Contiguous slice of the buffer that holds the array ``name``."""
@@ -182,11 +197,20 @@ class Block:
         result: on all of them)."""
         return None
 
-    def param(self, buf, name, *, lo=None, hi=None, lo_open=False, integer=False):
-        """Parameter value by name, checked against a range (BlockError naming it)."""
+    def param(self, buf, name, *, lo=None, hi=None, lo_open=False, integer=None):
+        """Parameter value by name, checked against its range in the table (:meth:`declare`)
+        and against ``lo``/``hi`` beyond it (BlockError naming it)."""
         if not hasattr(self, "_pidx"):
             self._pidx = {v.name: k for k, v in enumerate(self.vars) if v.causality == "parameter"}
         val = float(buf[self._pidx[name]])
+        component = getattr(self, "component", None)
+        if component is not None and (component, name) in _table.FMI_ROWS:
+            if integer is None:
+                integer = _table.fmi_row(component, name).fmi_kind == "integer"
+            try:
+                _table.check(component, name, val, label=f"parameter {name}")
+            except _table.ParamError as e:
+                raise BlockError(str(e)) from None
         bad = not np.isfinite(val)
         if lo is not None:
             bad |= val <= lo if lo_open else val < lo

@@ -1,6 +1,8 @@
 """Variable table and step of the controller FMU (adapter-free; see fmus.common.block)."""
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 
 from ..common.block import Block, BlockError, object_count
@@ -24,50 +26,7 @@ class ControllerBlock(Block):
         g = Grid(int(structure["n"]), int(structure["m"]), 1.0, 1.0, structure.get("mask"))
         self.grid0 = g
         K = object_count(structure)
-        p = structure.get("params", {})
-        d = core.ControlParams()
-        law = p.get("law", d.law)
-        self.add("law", "parameter", core.LAWS[law] if isinstance(law, str) else law, None,
-                 "control law: " + ", ".join(f"{v} {k}" for k, v in core.LAWS.items()), kind="integer")
-        self.add("Ir", "parameter", p.get("Ir", d.Ir), None, "reference cell column I_r (1-based)", kind="integer")
-        self.add("Jr", "parameter", p.get("Jr", d.Jr), None, "reference cell row J_r (1-based)", kind="integer")
-        self.add("exit_side", "parameter", p.get("exit_side", d.exit_side), None,
-                 "exit on the reference cell: 0 none, 1 W, 2 E, 3 S, 4 N", kind="integer")
-        self.add("W", "parameter", p.get("W", 1.0), "length", "cell width along x")
-        self.add("L", "parameter", p.get("L", 1.0), "length", "cell length along y")
-        self.add("stroke", "parameter", p.get("stroke", d.stroke), "length", "actuator stroke l")
-        self.add("a", "parameter", p.get("a", d.a), "one", "share of the stroke for x (b = 1 - a for y)")
-        self.add("period", "parameter", p.get("period", 1.0 / 11.0), "time", "sample period")
-        for name, unit, what in (("Kx", "one", "position gain x"), ("Ky", "one", "position gain y"),
-                                 ("Mx", "length", "saturation of the x error"),
-                                 ("My", "length", "saturation of the y error"),
-                                 ("Dx", "time", "velocity gain x"), ("Dy", "time", "velocity gain y"),
-                                 ("xr", "length", "reference point x"), ("yr", "length", "reference point y")):
-            self.add(name, "parameter", p.get(name, getattr(d, name)), unit, "single-cell law: " + what)
-        _D = object()  # default from core.ControlParams
-        for name, unit, what, default in (
-                ("exit_tilt", "one", "share of the stroke tilting the reference cell towards its exit", _D),
-                ("predict", "time", "look-ahead horizon of the occupancy of distributed/wave/blend "
-                                    "(0: the paper's laws)", _D),
-                ("blend", "one", "law 'blend': share of the stroke laid out as the static funnel (rest: wave)", _D),
-                ("Fx", "one", "single-cell/track laws: feedback of the estimated actual dZ1", _D),
-                ("Fy", "one", "single-cell/track laws: feedback of the estimated actual dZ2", _D),
-                ("band", "length", "track law: half-width of the target box about (xr, yr), 0 inside it", _D),
-                ("mu_s", "one", "track law: static friction compensated", 0.0),
-                ("mu_k", "one", "track law: kinetic friction compensated", 0.0),
-                ("boost", "speed", "track law: extra approach speed far from the target (0: none)", _D),
-                ("boost_rate", "rate", "track law: rate at which the extra speed fades with the distance", _D),
-                ("boost_from", "length", "track law: distance to the target box below which there is no "
-                                         "extra speed", _D),
-                ("edge_gain", "one", "track law: gain on the error of objects in the reference cell outside "
-                                     "the box", _D)):
-            self.add(name, "parameter", p.get(name, getattr(d, name) if default is _D else default), unit, what)
-        # the controller's model of its actuators (estimator and command shaping)
-        self.add("tau", "parameter", p.get("tau", 0.0), "time", "actuator time constant (model)")
-        self.add("v_max", "parameter", p.get("v_max", 0.0), "speed", "actuator slew limit (model), 0: none")
-        self.add("z_start", "parameter", p.get("z_start", 0.0), "length", "initial node height (model)")
-        self.add("shape", "parameter", p.get("shape", 0), None,
-                 "1: command shaping keeps cells planar under the slew limit (any law)", kind="integer")
+        self.declare("controller")
         for name, unit, what in (("x", "length", "measured x position"), ("y", "length", "measured y position"),
                                  ("vx", "speed", "measured x velocity"), ("vy", "speed", "measured y velocity"),
                                  ("delivered", "one", "1 if delivered (ignored by the laws)")):
@@ -86,31 +45,26 @@ class ControllerBlock(Block):
 
     def initialize(self, buf: np.ndarray, t0: float) -> None:
         g0 = self.grid0
-        law = self.param(buf, "law", lo=0, hi=max(core.LAWS.values()), integer=True)
-        W = self.param(buf, "W", lo=0.0, lo_open=True)
-        L = self.param(buf, "L", lo=0.0, lo_open=True)
+        law = self.param(buf, "law")
+        W = self.param(buf, "W")
+        L = self.param(buf, "L")
         self.grid = Grid(g0.n, g0.m, W, L, g0.mask)
         p = core.ControlParams(
             law=_LAW_NAMES[law],
-            Ir=self.param(buf, "Ir", integer=True), Jr=self.param(buf, "Jr", integer=True),
-            stroke=self.param(buf, "stroke"), a=self.param(buf, "a"),
-            **{k: self.param(buf, k) for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy", "xr", "yr",
-                                                 "exit_tilt", "blend", "predict", "Fx", "Fy", "band", "mu_s", "mu_k",
-                                                 "boost", "boost_rate", "boost_from", "edge_gain")},
-            exit_side=self.param(buf, "exit_side", integer=True))
+            **{f.name: self.param(buf, f.name) for f in fields(core.ControlParams) if f.name != "law"})
         try:
             p.validate(self.grid)
         except ValueError as e:
             raise BlockError(str(e)) from None
         self.params = p
-        self.sampler = core.Sampler(self.param(buf, "period", lo=0.0, lo_open=True), t0)
-        self.tau = self.param(buf, "tau", lo=0.0)
-        self.v_max = self.param(buf, "v_max", lo=0.0)
-        self.shape = self.param(buf, "shape", lo=0, hi=1, integer=True) == 1
+        self.sampler = core.Sampler(self.param(buf, "period"), t0)
+        self.tau = self.param(buf, "tau")
+        self.v_max = self.param(buf, "v_max")
+        self.shape = self.param(buf, "shape") == 1
         # shaping gap: the largest lead of a command over the actuators for which none reaches
         # its slew limit (v_max·tau); without lag, half a period of travel (docs/control.md)
         self.gap = self.v_max * max(self.tau, 0.5 * self.sampler.period)
-        self.z_hat = np.full((g0.n + 1, g0.m + 1), self.param(buf, "z_start", lo=0.0, hi=p.stroke))
+        self.z_hat = np.full((g0.n + 1, g0.m + 1), self.param(buf, "z_start", hi=p.stroke))
         self._last = None  # (time, command) of the previous sample
         # the actuator model's estimate is read by the lag feedback and the shaping only
         self._estimate = self.shape or p.law not in core.OCCUPANCY_LAWS

@@ -7,10 +7,11 @@ velocity feedback. :class:`Sampler` holds a command for one sample period.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
+from ..common import params as table
 from ..common.geometry import Grid, clip, separable_heights
 
 __all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave", "blend",
@@ -18,7 +19,7 @@ __all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave",
            "Sampler", "actuator_model_step", "shape_command"]
 
 #: law name -> integer code used by the FMU parameter ``law``
-LAWS = {"funnel": 0, "distributed": 1, "wave": 2, "single_cell": 3, "blend": 4, "track": 5}
+LAWS = table.codes("controller.law")
 _SIDES = {0: None, 1: "W", 2: "E", 3: "S", 4: "N"}
 
 
@@ -78,62 +79,42 @@ class ControlParams:
         (y); 1: none (docs/control.md).
     """
 
-    law: str = "wave"
-    Ir: int = 1
-    Jr: int = 1
-    stroke: float = 1.0
-    a: float = 0.5
-    Kx: float = 0.25
-    Ky: float = 0.25
-    Mx: float = 1.0
-    My: float = 1.0
-    Dx: float = 0.0
-    Dy: float = 0.0
-    xr: float = 0.5
-    yr: float = 0.5
-    exit_side: int = 0
-    exit_tilt: float = 0.0
-    blend: float = 0.5
-    predict: float = 0.0
-    Fx: float = 0.0
-    Fy: float = 0.0
-    band: float = 0.0
-    mu_s: float = 0.0
-    mu_k: float = 0.0
-    boost: float = 0.0
-    boost_rate: float = 0.0
-    boost_from: float = 0.0
-    edge_gain: float = 1.0
+    # defaults and ranges: the table (fmus/common/params.py)
+    law: str = table.default("controller.law")
+    Ir: int = table.start("controller", "Ir")
+    Jr: int = table.start("controller", "Jr")
+    stroke: float = table.start("controller", "stroke")
+    a: float = table.start("controller", "a")
+    Kx: float = table.start("controller", "Kx")
+    Ky: float = table.start("controller", "Ky")
+    Mx: float = table.start("controller", "Mx")
+    My: float = table.start("controller", "My")
+    Dx: float = table.start("controller", "Dx")
+    Dy: float = table.start("controller", "Dy")
+    xr: float = table.start("controller", "xr")
+    yr: float = table.start("controller", "yr")
+    exit_side: int = table.start("controller", "exit_side")
+    exit_tilt: float = table.start("controller", "exit_tilt")
+    blend: float = table.start("controller", "blend")
+    predict: float = table.start("controller", "predict")
+    Fx: float = table.start("controller", "Fx")
+    Fy: float = table.start("controller", "Fy")
+    band: float = table.start("controller", "band")
+    mu_s: float = table.start("controller", "mu_s")
+    mu_k: float = table.start("controller", "mu_k")
+    boost: float = table.start("controller", "boost")
+    boost_rate: float = table.start("controller", "boost_rate")
+    boost_from: float = table.start("controller", "boost_from")
+    edge_gain: float = table.start("controller", "edge_gain")
 
     def validate(self, grid: Grid) -> None:
         """Raise ValueError naming the parameter that is out of range for ``grid``."""
         if self.law not in LAWS:
             raise ValueError(f"law must be one of {sorted(LAWS)}, got {self.law!r}")
         grid.check_cell(int(self.Ir), int(self.Jr), what="reference cell (Ir, Jr)")
-        if not np.isfinite(self.stroke) or self.stroke <= 0:
-            raise ValueError(f"stroke l must be finite and > 0, got {self.stroke!r}")
-        if not (0.0 <= self.a <= 1.0):
-            raise ValueError(f"a must be in [0, 1] (b = 1 - a), got {self.a!r}")
-        for name in ("Kx", "Ky", "Mx", "My", "Dx", "Dy"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
-        if int(self.exit_side) not in _SIDES:
-            raise ValueError(f"exit_side must be 0 (none) or 1..4 (W, E, S, N), got {self.exit_side!r}")
-        if not (0.0 <= self.exit_tilt < 1.0):
-            raise ValueError(f"exit_tilt must be in [0, 1), got {self.exit_tilt!r}")
-        if not (np.isfinite(self.predict) and self.predict >= 0.0):
-            raise ValueError(f"predict must be finite and >= 0, got {self.predict!r}")
-        if not (0.0 <= self.blend <= 1.0):
-            raise ValueError(f"blend must be in [0, 1], got {self.blend!r}")
-        for name in ("mu_s", "mu_k", "boost", "boost_rate", "boost_from", "edge_gain"):
-            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)!r}")
-        if not (np.isfinite(self.band) and self.band >= 0):
-            raise ValueError(f"band must be finite and >= 0, got {self.band!r}")
-        for name in ("Fx", "Fy"):
-            if not np.isfinite(getattr(self, name)):
-                raise ValueError(f"{name} must be finite, got {getattr(self, name)!r}")
+        for f in fields(self):
+            if f.name not in ("law", "Ir", "Jr"):
+                table.check("controller", f.name, getattr(self, f.name))
         if self.law == "single_cell" and (grid.n, grid.m) != (1, 1):
             raise ValueError(f"law 'single_cell' needs an S(1,1) grid, got S({grid.n},{grid.m})")
 

@@ -43,11 +43,6 @@ def check_start_speeds(block: Block, buf: np.ndarray) -> None:
                              f"limit of {lim:g} {block.units['speed'][0]}")
 
 
-def _code(names: tuple, value) -> int:
-    """Integer code of a named choice given by name or already as its code."""
-    return names.index(value) if isinstance(value, str) else int(value)
-
-
 class PlantBlock(Block):
     """Objects on the surface: inputs node heights z[Ia,Ja], outputs object states."""
 
@@ -63,55 +58,24 @@ class PlantBlock(Block):
         g = self.model0.grid
         K = object_count(structure)
         self.K = K
-        d = core.PlantParams()
-        p = structure.get("params", {})
-        self.add("W", "parameter", p.get("W", 1.0), "length", "cell width along x")
-        self.add("L", "parameter", p.get("L", 1.0), "length", "cell length along y")
-        self.add("g", "parameter", p.get("g", d.g), "accel", "gravity")
-        self.add("b", "parameter", p.get("b", d.b), "friction", "viscous friction coefficient b_f (F = -b v)")
-        self.add("mass", "parameter", p.get("mass", d.mass), "mass", "object mass")
-        self.add("mu_s", "parameter", p.get("mu_s", d.mu_s), "one", "static Coulomb friction coefficient (0: none)")
-        self.add("mu_k", "parameter", p.get("mu_k", d.mu_k), "one", "kinetic Coulomb friction coefficient (0: none)")
-        self.add("h_max", "parameter", p.get("h_max", d.h_max), "time",
-                 "largest internal step on warped or moving cells, with Coulomb friction, in flight")
-        # named "physics", not "model": the actuator block has a "model" (its motion law) and
-        # a structure's params are shared by the three blocks
-        self.add("physics", "parameter", _code(core.MODELS, p.get("physics", d.model)), None,
-                 "plant model: 0 physical (3-D), 1 the paper's eq. 14 (horizontal)", kind="integer")
-        self.add("crease", "parameter", _code(core.CREASES, p.get("crease", d.crease)), None,
-                 "concave creases: 0 smooth (speed kept), 1 inelastic (normal part lost)",
-                 kind="integer")
-        self.add("moving_surface", "parameter", int(p.get("moving_surface", d.moving_surface)), None,
-                 "1: heights move linearly over a step (their rate acts on the objects); 0: held",
-                 kind="integer")
-        self.add("restitution", "parameter", p.get("restitution", d.restitution), "one",
-                 "normal restitution of wall impacts and object collisions (1: elastic)")
-        self.add("landing_restitution", "parameter",
-                 p.get("landing_restitution", d.landing_restitution), "one",
-                 "normal restitution when a flying object lands (0: lands and slides)")
-        self.add("radius", "parameter", p.get("radius", d.radius), "length",
-                 "object radius (0: points); disks collide with walls and each other")
+        self.declare("plant")
         declare_objects_and_surface(self, structure, g, K)
         self._ia, self._ja = g.node_index
         self._ci, self._cj = g.cell_index
 
     def initialize(self, buf: np.ndarray, t0: float) -> None:
-        pos = dict(lo=0.0, lo_open=True)
-        W = self.param(buf, "W", **pos)
-        L = self.param(buf, "L", **pos)
+        W = self.param(buf, "W")
+        L = self.param(buf, "L")
         try:
             params = core.PlantParams(
-                g=self.param(buf, "g", **pos), b=self.param(buf, "b", lo=0.0),
-                mass=self.param(buf, "mass", **pos), mu_s=self.param(buf, "mu_s", lo=0.0),
-                mu_k=self.param(buf, "mu_k", lo=0.0), h_max=self.param(buf, "h_max", **pos),
-                model=core.MODELS[self.param(buf, "physics", lo=0, hi=len(core.MODELS) - 1,
-                                             integer=True)],
-                crease=core.CREASES[self.param(buf, "crease", lo=0, hi=len(core.CREASES) - 1,
-                                               integer=True)],
-                moving_surface=bool(self.param(buf, "moving_surface", lo=0, hi=1, integer=True)),
-                restitution=self.param(buf, "restitution", lo=0.0, hi=1.0),
-                landing_restitution=self.param(buf, "landing_restitution", lo=0.0, hi=1.0),
-                radius=self.param(buf, "radius", lo=0.0))
+                g=self.param(buf, "g"), b=self.param(buf, "b"), mass=self.param(buf, "mass"),
+                mu_s=self.param(buf, "mu_s"), mu_k=self.param(buf, "mu_k"),
+                h_max=self.param(buf, "h_max"), model=core.MODELS[self.param(buf, "physics")],
+                crease=core.CREASES[self.param(buf, "crease")],
+                moving_surface=bool(self.param(buf, "moving_surface")),
+                restitution=self.param(buf, "restitution"),
+                landing_restitution=self.param(buf, "landing_restitution"),
+                radius=self.param(buf, "radius"))
             self.model = plant_structure_model(self.structure, W, L, params)
         except ValueError as e:
             raise BlockError(str(e)) from None
@@ -270,7 +234,7 @@ def declare_objects_and_surface(block: Block, structure: dict, g, K: int, centre
 
     ``centre``, ``height`` and ``impacts`` word the descriptions for a plant whose objects have
     a size (the position is that of the centre, the height that of the lowest point)."""
-    p = structure.get("params", {})
+    W, L = (block.vars[block.index(k)].start for k in ("W", "L"))  # declared before
     x0 = structure.get("x0") or [None] * K
     y0 = structure.get("y0") or [None] * K
     if len(x0) != K or len(y0) != K:
@@ -281,7 +245,7 @@ def declare_objects_and_surface(block: Block, structure: dict, g, K: int, centre
             v = vals[k]
             if v is None:  # default: the centre of a present cell, cyclically
                 I, J = cells[k % len(cells)]
-                v = (I - 0.5) * p.get("W", 1.0) if name == "x0" else (J - 0.5) * p.get("L", 1.0)
+                v = (I - 0.5) * W if name == "x0" else (J - 0.5) * L
             block.add(f"obj[{k + 1}].{name}", "parameter", v, "length", f"{what} of object {k + 1}",
                       group=name, limit=POSITION_LIMIT / float(block.units["length"][1]["factor"]))
     for name, what in (("vx0", "initial x velocity"), ("vy0", "initial y velocity")):

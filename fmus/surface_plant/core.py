@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..common import params as table
 from ..common.geometry import GeometryError, Grid, patch_gradient, patch_height
 
 __all__ = ["SimulationError", "StepBudgetError", "StepBudget", "DEFAULT_BUDGET", "PlantParams", "Exit",
@@ -22,10 +23,10 @@ __all__ = ["SimulationError", "StepBudgetError", "StepBudget", "DEFAULT_BUDGET",
 
 _SIDES = {"W": (0, -1), "E": (0, +1), "S": (1, -1), "N": (1, +1)}
 #: plant models: "physical" (3-D, this module's default) and "paper" (eq. 14 as published)
-MODELS = ("physical", "paper")
+MODELS = tuple(sorted(table.codes("plant.model"), key=table.codes("plant.model").get))
 #: concave-crease laws: "smooth" (limit of a small fillet: speed kept, energy conserved),
 #: "inelastic" (the velocity component normal to the new cell is lost)
-CREASES = ("smooth", "inelastic")
+CREASES = tuple(sorted(table.codes("plant.crease"), key=table.codes("plant.crease").get))
 
 
 class SimulationError(RuntimeError):
@@ -133,34 +134,30 @@ class PlantParams:
         changes act on the objects. False: the end heights are held over the step.
     """
 
-    g: float = 9.81
-    b: float = 0.1
-    mass: float = 1.0
-    mu_s: float = 0.0
-    mu_k: float = 0.0
-    h_max: float = 1e-3
+    # defaults and ranges of the parameters: the table (fmus/common/params.py)
+    g: float = table.start("plant", "g")
+    b: float = table.start("plant", "b")
+    mass: float = table.start("plant", "mass")
+    mu_s: float = table.start("plant", "mu_s")
+    mu_k: float = table.start("plant", "mu_k")
+    h_max: float = table.start("plant", "h_max")
     flat_tol: float = 1e-11
     rest_length: float = 1e-6
-    model: str = "physical"
-    restitution: float = 1.0
-    landing_restitution: float = 0.0
-    crease: str = "smooth"
-    radius: float = 0.0
-    moving_surface: bool = True
+    model: str = table.default("plant.model")
+    restitution: float = table.start("plant", "restitution")
+    landing_restitution: float = table.start("plant", "landing_restitution")
+    crease: str = table.default("plant.crease")
+    radius: float = table.start("plant", "radius")
+    moving_surface: bool = table.start("plant", "moving_surface") == 1
 
     def __post_init__(self):
-        for name in ("g", "mass", "h_max"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be finite and > 0, got {v!r}")
-        for name in ("b", "mu_s", "mu_k", "flat_tol", "rest_length", "radius"):
+        for name in ("g", "b", "mass", "mu_s", "mu_k", "h_max", "restitution", "landing_restitution",
+                     "radius"):
+            table.check("plant", name, getattr(self, name))
+        for name in ("flat_tol", "rest_length"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
-        for name in ("restitution", "landing_restitution"):
-            v = getattr(self, name)
-            if not (0.0 <= v <= 1.0):
-                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
         if self.mu_k > self.mu_s:
             raise ValueError(f"mu_k ({self.mu_k}) must not exceed mu_s ({self.mu_s})")
         if self.model not in MODELS:

@@ -60,21 +60,12 @@ class MujocoPlantBlock(Block):
         self.shape = structure.get("shape", "sphere")
         if self.shape not in SHAPES:
             raise BlockError(f"shape must be one of {SHAPES}, got {self.shape!r}")
-        d = core.PlantParams()
-        p = structure.get("params", {})
-        self.add("W", "parameter", p.get("W", 1.0), "length", "cell width along x")
-        self.add("L", "parameter", p.get("L", 1.0), "length", "cell length along y")
-        self.add("g", "parameter", p.get("g", d.g), "accel", "gravity")
-        self.add("b", "parameter", p.get("b", d.b), "friction", "viscous drag b (F = -b v, 3-D)")
-        self.add("mass", "parameter", p.get("mass", d.mass), "mass", "object mass")
-        self.add("mu_s", "parameter", p.get("mu_s", d.mu_s), "one",
-                 "static friction coefficient (MuJoCo has one coefficient: mu_k is used)")
-        self.add("mu_k", "parameter", p.get("mu_k", d.mu_k), "one", "contact friction coefficient")
-        self.add("h_max", "parameter", p.get("h_max", d.h_max), "time", "MuJoCo time step (largest)")
-        self.add("restitution", "parameter", p.get("restitution", d.restitution), "one",
-                 "wall restitution (1: elastic; set through the contact damping)")
-        self.add("radius", "parameter", p.get("radius", 0.0), "length",
-                 "object radius (0: 2 % of the smaller cell side, MuJoCo needs a size)")
+        self.declare("mujoco", docs={
+            "b": "viscous drag b (F = -b v, 3-D)",
+            "mu_s": "static friction coefficient (MuJoCo has one coefficient: mu_k is used)",
+            "mu_k": "contact friction coefficient", "h_max": "MuJoCo time step (largest)",
+            "restitution": "wall restitution (1: elastic; set through the contact damping)",
+            "radius": "object radius (0: 2 % of the smaller cell side, MuJoCo needs a size)"})
         declare_objects_and_surface(
             self, structure, g, K, centre=" of the centre", height="height of the object's lowest point",
             impacts="number of wall contacts begun so far")
@@ -172,17 +163,9 @@ class MujocoPlantBlock(Block):
         import mujoco  # noqa: PLC0415 (only this plant needs it; a clear error if missing)
 
         self.mj = mujoco
-        pos = dict(lo=0.0, lo_open=True)
-        W = self.param(buf, "W", **pos)
-        L = self.param(buf, "L", **pos)
-        gr = self.param(buf, "g", **pos)
-        b = self.param(buf, "b", lo=0.0)
-        mass = self.param(buf, "mass", **pos)
-        mu = self.param(buf, "mu_k", lo=0.0)
-        self.param(buf, "mu_s", lo=0.0)
-        h = self.param(buf, "h_max", **pos)
-        e = self.param(buf, "restitution", lo=0.0, hi=1.0)
-        r_given = self.param(buf, "radius", lo=0.0)
+        W, L, gr, b, mass, mu, _, h, e, r_given = (
+            self.param(buf, k) for k in ("W", "L", "g", "b", "mass", "mu_k", "mu_s", "h_max",
+                                         "restitution", "radius"))
         r = r_given or 0.02 * min(W, L)
         if 2 * r >= min(W, L):
             raise BlockError(f"parameter radius must be less than half the cell size, got {r!r}")
