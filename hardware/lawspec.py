@@ -21,6 +21,7 @@ from typing import Mapping
 
 import numpy as np
 
+from fmus.common import params as table
 from fmus.common.geometry import Grid
 from fmus.controller import core
 
@@ -221,12 +222,11 @@ class LawConfig:
         if not (_LAW["min_period_ms"] <= period_ms <= _LAW["max_period_ms"]):
             raise LawError(f"period = {p['period']!r} s is outside the board's "
                            f"{_LAW['min_period_ms']}..{_LAW['max_period_ms']} ms")
-        for k in ("W", "L"):
-            if not float(p[k]) > 0:
-                raise LawError(f"{k} must be > 0, got {p[k]!r}")
-        for k in ("tau", "v_max"):
-            if not float(p[k]) >= 0:
-                raise LawError(f"{k} must be >= 0, got {p[k]!r}")
+        for k in ("W", "L", "tau", "v_max"):  # the ranges of the table of parameters
+            try:
+                table.check("controller", k, p[k])
+            except table.ParamError as e:
+                raise LawError(str(e)) from None
         if not (0.0 <= float(p["z_start"]) <= float(p["stroke"])):
             raise LawError(f"z_start = {p['z_start']!r} must be within the stroke [0, {p['stroke']!r}]")
 

@@ -21,6 +21,7 @@ from orchestrator.cli.support import (
     float_at_least,
     float_list,
     int_at_least,
+    parameter_value,
     read_mask,
     run_command,
     run_options,
@@ -344,10 +345,10 @@ def build_parser() -> Parser:
                         "present/absent cells (default: every cell present)")
     b.add_argument("--ref", type=cell_ref, metavar="I,J",
                    help="reference cell, column I and row J from 1 (default: the FMU's start value, C(1,1))")
-    b.add_argument("--stroke", type=float_at_least(0, strict=True), help="actuator stroke [length unit]")
-    b.add_argument("--tau", type=float_at_least(0), help="actuator time constant [s]")
-    b.add_argument("--W", type=float_at_least(0, strict=True), help="cell width along x [length unit]")
-    b.add_argument("--L", type=float_at_least(0, strict=True), help="cell length along y [length unit]")
+    b.add_argument("--stroke", type=parameter_value("actuators", "stroke"), help="actuator stroke [length unit]")
+    b.add_argument("--tau", type=parameter_value("actuators", "tau"), help="actuator time constant [s]")
+    b.add_argument("--W", type=parameter_value("plant", "W"), help="cell width along x [length unit]")
+    b.add_argument("--L", type=parameter_value("plant", "L"), help="cell length along y [length unit]")
     b.add_argument("--seed", type=int_at_least(0, MAX_SEED), default=0,
                    help="layout seed of the start values (default 0)")
     b.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)

@@ -12,12 +12,13 @@ from pathlib import Path
 import numpy as np
 
 from fmus.build import BuildError
+from fmus.common import params as table
 from fmus.common.geometry import GeometryError
 from orchestrator.cosim import signals
 from orchestrator.cosim.errors import MorphsurfError
 from orchestrator.scenarios.outputs import describe_oserror
 
-__all__ = ["SET_HELP", "OUT_HELP", "run_options", "Parser", "int_at_least", "float_at_least", "float_list", "cell_ref", "cluster_address",
+__all__ = ["SET_HELP", "OUT_HELP", "run_options", "Parser", "int_at_least", "float_at_least", "parameter_value", "float_list", "cell_ref", "cluster_address",
            "read_mask",
            "flat_sets", "run_command"]
 
@@ -74,6 +75,14 @@ def float_at_least(lo: float, strict: bool = False):
     """A finite float option >= ``lo`` (> ``lo`` when ``strict``)."""
     return _type("number", float, lambda v: math.isfinite(v) and (v > lo if strict else v >= lo),
                  f"a number {'>' if strict else '>='} {lo:g}")
+
+
+def parameter_value(component: str, name: str):
+    """A number option in the range of ``component``'s FMI parameter ``name`` (the table of
+    parameters, fmus/common/params.py)."""
+    row = table.fmi_row(component, name)
+    return _type("number", float, lambda v: table.in_range(row, v, fmi=True),
+                 f"a number {table.range_text(row, fmi=True)}")
 
 
 def float_list(lo: float = 0.0):

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from fmus.common import params as table
 from fmus.common.geometry import GeometryError, Grid
 from fmus.common.inputs import read_text_input
-from fmus.controller.core import LAWS
 from hardware.prototype import PrototypeError, fill_scenario
 from orchestrator.cosim.errors import ConfigError
 from orchestrator.scenarios import guards
@@ -34,102 +34,15 @@ class ScenarioError(ConfigError):
 
 
 #: plant models a scenario can select (plant.model)
-PLANT_MODELS = ("physical", "paper", "mujoco")
+PLANT_MODELS = table.row("plant.model").choices
 
 
-# field -> (type, default, check) ; check returns an error string or None
-def _pos(v):
-    return None if v > 0 else "must be > 0"
-
-
-def _nonneg(v):
-    return None if v >= 0 else "must be >= 0"
-
-
-def _unit(v):
-    return None if 0 <= v <= 1 else "must be in [0, 1]"
-
-
-_SCHEMA = {
-    "name": (str, None, None),
-    "description": (str, "", None),
-    "units": (str, "SI", lambda v: None if v in ("SI", "paper") else "must be 'SI' or 'paper'"),
-    "length_unit": (str, "m", lambda v: None if v in ("m", "cm", "mm") else "must be 'm', 'cm' or 'mm'"),
-    "surface.cols": (int, None, lambda v: None if v >= 1 else "must be >= 1"),
-    "surface.rows": (int, None, lambda v: None if v >= 1 else "must be >= 1"),
-    "surface.W": (float, None, _pos),
-    "surface.L": (float, None, _pos),
-    "surface.stroke": (float, None, _pos),
-    "surface.mask": (list, None, None),
-    "surface.exits": (list, [], None),
-    "surface.note": (str, "", None),
-    "surface.prototype": (str, None, None),   # a prototype file defining the surface fields
-    "objects.count": (int, None, lambda v: None if v >= 1 else "must be >= 1"),
-    "objects.layout": (str, "random_cover",
-                       lambda v: None if v in ("random_cover", "random", "cell_centres", "explicit")
-                       else "must be one of random_cover, random, cell_centres, explicit"),
-    "objects.x0": (list, None, None),
-    "objects.y0": (list, None, None),
-    "objects.margin": (float, 0.0, _nonneg),
-    "objects.mass": (float, 1.0, _pos),
-    "objects.b": (float, 0.1, _nonneg),
-    "objects.g": (float, 9.81, _pos),
-    "objects.mu_s": (float, 0.0, _nonneg),
-    "objects.mu_k": (float, 0.0, _nonneg),
-    "objects.h_max": (float, 1e-3, _pos),
-    "objects.radius": (float, 0.0, _nonneg),
-    "objects.shape": (str, "sphere", lambda v: None if v in ("sphere", "box") else "must be 'sphere' or 'box'"),
-    # plant physics (docs/physics.md): "paper" is eq. 14 as published, "physical" the 3-D
-    # point-mass/disk model, "mujoco" the MuJoCo-backed plant
-    "plant.model": (str, "physical", lambda v: None if v in PLANT_MODELS else f"must be one of {list(PLANT_MODELS)}"),
-    "plant.crease": (str, "smooth", lambda v: None if v in ("smooth", "inelastic") else "must be 'smooth' or 'inelastic'"),
-    "plant.surface": (str, "moving", lambda v: None if v in ("moving", "held") else "must be 'moving' or 'held'"),
-    "plant.restitution": (float, 1.0, _unit),
-    "plant.landing_restitution": (float, 0.0, _unit),
-    "actuators.tau": (float, 0.0, _nonneg),
-    "actuators.v_max": (float, 0.0, _nonneg),
-    "actuators.z_start": (float, 0.0, _nonneg),
-    "actuators.model": (str, "lag", lambda v: None if v in ("lag", "firmware") else "must be 'lag' or 'firmware'"),
-    "actuators.slew": (float, 0.0, _nonneg),          # firmware model: farthest actuator's speed
-    "actuators.update_period": (float, 0.02, _pos),    # firmware model: control tick [s]
-    "actuators.resolution": (float, 0.0, _nonneg),    # firmware model: command resolution
-    "controller.law": (str, "wave", lambda v: None if v in LAWS else f"must be one of {sorted(LAWS)}"),
-    "controller.reference": (list, None, None),
-    "controller.a": (float, 0.5, _unit),
-    "controller.rate_hz": (float, 11.0, _pos),
-    "controller.Kx": (float, 0.25, _nonneg),
-    "controller.Ky": (float, 0.25, _nonneg),
-    "controller.Mx": (float, 1.0, _nonneg),
-    "controller.My": (float, 1.0, _nonneg),
-    "controller.Dx": (float, 0.0, _nonneg),
-    "controller.Dy": (float, 0.0, _nonneg),
-    "controller.exit_tilt": (float, 0.0, lambda v: None if 0 <= v < 1 else "must be in [0, 1)"),
-    "controller.target_point": (list, None, None),
-    "controller.blend": (float, 0.5, _unit),
-    "controller.predict": (float, 0.0, _nonneg),
-    "controller.target_tolerance": (float, 0.0, _nonneg),
-    # lag feedback gains, command shaping and the gain design (docs/control.md)
-    "controller.Fx": (float, 0.0, None),
-    "controller.Fy": (float, 0.0, None),
-    "controller.band": (float, 0.0, _nonneg),
-    "controller.shape": (int, 0, lambda v: None if v in (0, 1) else "must be 0 or 1"),
-    "controller.design": (str, "auto", lambda v: None if v in ("auto", "none", "lqr")
-                          else "must be 'auto', 'none' or 'lqr'"),
-    "measurement.rate_hz": (float, 0.0, _nonneg),
-    "measurement.noise": (float, 0.0, _nonneg),
-    "run.stop_time": (float, 300.0, _pos),
-    "run.plant_substeps": (int, 1, lambda v: None if v >= 1 else "must be >= 1"),
-    "run.method": (str, "gauss-seidel",
-                   lambda v: None if v in ("gauss-seidel", "jacobi") else "must be 'gauss-seidel' or 'jacobi'"),
-    "run.seed": (int, 0, None),
-    "run.record_every": (int, 1, lambda v: None if v >= 1 else "must be >= 1"),
-    "run.snapshots": (list, [0.0, 10.0, 30.0, 60.0], None),
-    # convergence (docs/metrics.md): every object at its goal and at rest for hold_time s;
-    # speed_bound in length unit / s, default 1 % of the smaller cell side per second
-    "run.hold_time": (float, 5.0, _nonneg),
-    "run.speed_bound": (float, None, _pos),
-    "run.settle_note": (str, "", None),
-}
+_TYPES = {"float": float, "int": int, "str": str, "list": list}
+# field -> (type, default, check) ; check returns an error string or None. From the table of
+# parameters (fmus/common/params.py), in its order.
+_SCHEMA = {p.key: (_TYPES[p.type], p.default, table.scenario_check(p)) for p in table.TABLE if p.key}
+#: the fields a scenario must give
+_REQUIRED = tuple(p.key for p in table.TABLE if p.required)
 _SECTIONS = {"surface", "objects", "plant", "actuators", "controller", "measurement", "run"}
 # fields that are not in the schema but are easily guessed: say what to use instead
 _HINTS = {f"controller.{k}": " (the single-cell law's target is controller.target_point = [x, y])"
@@ -215,9 +128,7 @@ def validate(data: dict, source: str = "scenario") -> Scenario:
     for field, (typ, default, check) in _SCHEMA.items():
         v = _get(data, field)
         if v is None:
-            if default is None and field in ("name", "surface.cols", "surface.rows", "surface.W",
-                                             "surface.L", "surface.stroke", "objects.count",
-                                             "controller.reference"):
+            if default is None and field in _REQUIRED:
                 raise ScenarioError(f"{source}: missing required field {field}")
             if default is not None:
                 _set(data, field, copy.deepcopy(default))

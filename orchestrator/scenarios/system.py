@@ -13,10 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from fmus.actuator_dynamics.block import ActuatorBlock
-from fmus.actuator_dynamics.core import MODELS as ACTUATOR_MODELS
 from fmus.build import build_all
+from fmus.common import params as table
 from fmus.controller.block import ControllerBlock
-from fmus.controller.core import LAWS
 from fmus.surface_plant.block import PlantBlock
 from orchestrator.cosim import signals
 from orchestrator.cosim.errors import ConfigError
@@ -27,7 +26,7 @@ from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, ProgressBa
 from orchestrator.scenarios.metrics import Metrics, compute_metrics, inside_cell, near_point
 from orchestrator.scenarios.schema import Scenario, _exit_side, initial_positions, timing
 
-__all__ = ["structure_of", "parameters_of", "plant_parameters", "plant_block", "build_fmus", "assemble", "RunResult", "run"]
+__all__ = ["structure_of", "parameters_of", "plant_block", "build_fmus", "assemble", "RunResult", "run"]
 
 _FIELDS = ("x", "y", "vx", "vy", "delivered")
 
@@ -45,39 +44,22 @@ def structure_of(sc: Scenario) -> dict:
 
 
 def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
-    """FMI parameter values of every component for one run."""
-    s, o, a, c = (sc.data[k] for k in ("surface", "objects", "actuators", "controller"))
-    plant = {"W": s["W"], "L": s["L"], "g": o["g"], "b": o["b"], "mass": o["mass"],
-             "mu_s": o["mu_s"], "mu_k": o["mu_k"], "h_max": o["h_max"], **plant_parameters(sc)}
+    """FMI parameter values of every component for one run: each scenario field of the table
+    of parameters (fmus/common/params.py) to the components its row names, then what the
+    scenario derives (reference cell, exit side, target point, designed gains, layout)."""
+    s, c = sc.data["surface"], sc.data["controller"]
+    plant = "mujoco" if sc["plant.model"] == "mujoco" else "plant"
+    out = {name: {row.fmi: table.fmi_value(row, sc[row.key]) for row in table.fmi_rows(comp) if row.key}
+           for name, comp in (("plant", plant), ("actuators", "actuators"), ("controller", "controller"))}
     for k in range(len(x0)):
-        plant[f"obj[{k + 1}].x0"] = float(x0[k])
-        plant[f"obj[{k + 1}].y0"] = float(y0[k])
-    act = {"tau": a["tau"], "v_max": a["v_max"], "stroke": s["stroke"], "z_start": a["z_start"],
-           "model": ACTUATOR_MODELS[a["model"]], "slew": a["slew"], "update_period": a["update_period"],
-           "resolution": a["resolution"]}
+        out["plant"][f"obj[{k + 1}].x0"] = float(x0[k])
+        out["plant"][f"obj[{k + 1}].y0"] = float(y0[k])
     xr, yr = (c["target_point"] if c.get("target_point") else
               ((c["reference"][0] - 0.5) * s["W"], (c["reference"][1] - 0.5) * s["L"]))
-    ctrl = {"law": LAWS[c["law"]], "Ir": c["reference"][0], "Jr": c["reference"][1],
-            "exit_side": _exit_side(sc.data), "W": s["W"], "L": s["L"], "stroke": s["stroke"],
-            "a": c["a"], "period": 1.0 / c["rate_hz"], "exit_tilt": c["exit_tilt"], "blend": c["blend"],
-            "predict": c["predict"],
-            "xr": xr, "yr": yr, **{k: c[k] for k in ("Kx", "Ky", "Mx", "My", "Dx", "Dy", "Fx", "Fy", "band")},
-            "tau": a["tau"], "v_max": a["v_max"], "z_start": a["z_start"], "shape": c["shape"],
-            "mu_s": o["mu_s"], "mu_k": o["mu_k"]}
+    out["controller"].update(Ir=c["reference"][0], Jr=c["reference"][1], exit_side=_exit_side(sc.data),
+                             xr=xr, yr=yr)
     from orchestrator.design.control_design import designed_gains  # python-control, imported only when designing
-    ctrl.update(designed_gains(sc))
-    return {"plant": plant, "actuators": act, "controller": ctrl}
-
-
-def plant_parameters(sc: Scenario) -> dict[str, float]:
-    """The plant-physics FMI parameters of a scenario (docs/physics.md)."""
-    from fmus.surface_plant import core as pcore
-    pl = sc.data["plant"]
-    out = {"restitution": pl["restitution"], "radius": sc["objects.radius"]}
-    if pl["model"] != "mujoco":
-        out.update({"physics": pcore.MODELS.index(pl["model"]), "crease": pcore.CREASES.index(pl["crease"]),
-                    "moving_surface": int(pl["surface"] == "moving"),
-                    "landing_restitution": pl["landing_restitution"]})
+    out["controller"].update(designed_gains(sc))
     return out
 
 

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fmus.common import params as table
+
 __all__ = ["Case", "CASES", "Instance", "Fmu", "run_table", "run_chain", "format_table"]
 
 OK, WARNING, DISCARD, ERROR, FATAL = 0, 1, 2, 3, 4
@@ -420,7 +422,7 @@ def format_table(rows: list[dict]) -> str:
 
 
 # --- a closed loop in the host ----------------------------------------------------------------
-def run_chain(fmus: dict[str, Fmu], stop: float = 20.0, h: float = 1.0 / 11.0,
+def run_chain(fmus: dict[str, Fmu], stop: float = 20.0, h: float = table.start("controller", "period"),
               inst: dict[str, Instance] | None = None, free: bool = True) -> np.ndarray:
     """Controller -> actuators -> plant -> controller, all stepped at ``h`` (Jacobi) with
     raw FMI calls from t = 0; returns the plant's outputs at ``stop``. ``inst``: instances
