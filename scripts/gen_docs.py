@@ -46,7 +46,73 @@ def layout() -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
-SECTIONS = {"layout": ("docs/layout.md", layout)}
+def _table():
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from fmus.common import params
+    return params
+
+
+def _value(v) -> str:
+    if isinstance(v, str):
+        return f"`{v}`" if v else "empty"
+    if isinstance(v, list):
+        return ", ".join(_value(x) for x in v) if v else "none"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _unit(p, params) -> str:
+    return p.doc_unit or params.DOC_UNITS.get(p.unit, p.unit) or "-"
+
+
+def scenario_fields() -> str:
+    """The table of docs/scenarios.md: every scenario field of the table of parameters."""
+    params = _table()
+    out = ["| field | unit | default | range | FMI parameter (FMUs) | meaning |", "|---|---|---|---|---|---|"]
+    for p in params.TABLE:
+        if not p.key:
+            continue
+        default = p.doc_default or ("required" if p.required else
+                                    "-" if p.default is None else _value(p.default))
+        fmi = "-"
+        if p.fmi:
+            conv = " = 1 / value" if p.reciprocal else " (its code)" if p.codes else ""
+            fmi = f"`{p.fmi}`{conv} ({', '.join(p.to)})"
+        out.append(f"| `{p.key}` | {_unit(p, params)} | {default} | {params.range_text(p) or '-'} "
+                   f"| {fmi} | {p.doc} |")
+    out += ["", "FMI parameters that no field sets directly: the scenario derives them (Ir, Jr "
+            "from `controller.reference`, `exit_side` from `surface.exits`, `xr`, `yr` from "
+            "`controller.target_point`) or the gain design sets them (docs/control.md).", "",
+            "| FMI parameter (FMUs) | unit | start | range | meaning |", "|---|---|---|---|---|"]
+    for p in params.TABLE:
+        if p.fmi and not p.key:
+            out.append(f"| `{p.fmi}` ({', '.join(p.to)}) | {_unit(p, params)} | {_value(p.start)} "
+                       f"| {params.range_text(p, fmi=True) or '-'} | {p.doc} |")
+    return "\n".join(out) + "\n"
+
+
+def fmu_parameters(component: str):
+    """The parameter table of one FMU's README, from the table of parameters."""
+    def make() -> str:
+        params = _table()
+        out = ["| parameter | type | unit | start | range | scenario field | meaning |",
+               "|---|---|---|---|---|---|---|"]
+        for p in params.fmi_rows(component):
+            start = p.fmi_start
+            start = f"{start:.6g}" if isinstance(start, float) else str(start)
+            out.append(f"| `{p.fmi}` | {'Real' if p.fmi_kind == 'real' else 'Integer'} "
+                       f"| {params.DOC_UNITS.get(p.unit, '-') if p.unit else '-'} | {start} "
+                       f"| {params.range_text(p, fmi=True) or '-'} | {f'`{p.key}`' if p.key else '-'} "
+                       f"| {p.fmi_doc} |")
+        return "\n".join(out) + "\n"
+    return make
+
+
+SECTIONS = {"layout": ("docs/layout.md", layout),
+            "scenario_fields": ("docs/scenarios.md", scenario_fields),
+            "plant_parameters": ("fmus/surface_plant/README.md", fmu_parameters("plant")),
+            "actuator_parameters": ("fmus/actuator_dynamics/README.md", fmu_parameters("actuators")),
+            "controller_parameters": ("fmus/controller/README.md", fmu_parameters("controller"))}
 
 
 def _span(name: str) -> re.Pattern:
