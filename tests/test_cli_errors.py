@@ -2,11 +2,10 @@
 line on stderr naming the option or field as written, and what is (or is not) on disk."""
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import os
-import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
 import pytest
@@ -153,44 +152,99 @@ def test_a_rerun_replaces_the_old_runs_files(tmp_path, capsys):
     assert _files(out) == [".morphsurf-files.json", ".morphsurf.lock", "notes.txt"]
 
 
-def test_read_only_out(tmp_path, capsys):
-    if os.geteuid() == 0:  # root ignores permission bits: use a read-only bind mount if we can
-        ro = tmp_path / "ro"
-        ro.mkdir()
-        if subprocess.run(["mount", "--bind", "-o", "ro", str(ro), str(ro)],
-                          capture_output=True).returncode != 0:
-            pytest.skip("root cannot make a read-only folder here (no bind mount)")
-        try:
-            subprocess.run(["mount", "-o", "remount,ro,bind", str(ro)], check=True, capture_output=True)
-            rc = cli(["run", "single_cell", *FAST, "--out", str(ro / "o")])
-        finally:
-            subprocess.run(["umount", str(ro)], capture_output=True)
-        want = f"morphsurf: error: --out {ro / 'o'}: read-only file system"
-    else:
-        ro = tmp_path / "ro"
-        ro.mkdir(mode=0o555)
-        rc = cli(["run", "single_cell", *FAST, "--out", str(ro / "o")])
-        want = f"morphsurf: error: --out {ro / 'o'}: permission denied"
+def _under(path, root: Path) -> bool:
+    try:
+        return Path(os.fsdecode(path)).resolve().is_relative_to(root)
+    except (TypeError, ValueError):  # a file descriptor, or a path that cannot be one
+        return False
+
+
+@pytest.fixture
+def read_only_folder(tmp_path, monkeypatch):
+    """A folder on which every creation fails as on a read-only mount (or one without write
+    permission), whoever runs the test: os.mkdir and os.open with a write or create flag raise
+    OSError(errno) for paths inside it. Root ignores permission bits and needs a bind mount
+    for a real read-only folder, so the system calls the program makes are failed instead."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    root = ro.resolve()
+    state = {"errno": errno.EROFS}
+    real_mkdir, real_open = os.mkdir, os.open
+    writing = os.O_WRONLY | os.O_RDWR | os.O_CREAT | os.O_TRUNC | os.O_APPEND
+
+    def fail(path):
+        n = state["errno"]
+        raise OSError(n, os.strerror(n), os.fsdecode(path))
+
+    def mkdir(path, *a, **k):
+        if _under(path, root):
+            fail(path)
+        return real_mkdir(path, *a, **k)
+
+    def open_(path, flags, *a, **k):
+        if flags & writing and _under(path, root):
+            fail(path)
+        return real_open(path, flags, *a, **k)
+
+    monkeypatch.setattr(os, "mkdir", mkdir)
+    monkeypatch.setattr(os, "open", open_)
+    return ro, state
+
+
+@pytest.mark.parametrize("code, what", [(errno.EROFS, "read-only file system"),
+                                        (errno.EACCES, "permission denied")])
+def test_read_only_out(read_only_folder, capsys, code, what):
+    ro, state = read_only_folder
+    state["errno"] = code
+    rc = cli(["run", "single_cell", *FAST, "--out", str(ro / "o")])
+    want = f"morphsurf: error: --out {ro / 'o'}: {what}"
     assert rc == 2
     assert _err(capsys) == want
     assert not (ro / "o").exists()
 
 
 @pytest.fixture
-def small_tmpfs():
-    """A 96 kB tmpfs (root only); skipped with the reason where it cannot be mounted."""
-    if os.geteuid() != 0 or shutil.which("mount") is None:
-        pytest.skip("a small tmpfs needs root and mount(8)")
-    d = Path(tempfile.mkdtemp(prefix="msurf_full_"))
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(d)], capture_output=True)
-    if r.returncode != 0:
-        d.rmdir()
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
-    try:
-        yield d
-    finally:
-        subprocess.run(["umount", str(d)], capture_output=True)
-        d.rmdir()
+def small_tmpfs(tmp_path, monkeypatch):
+    """A folder that fills up like a 96 kB file system, whoever runs the test (a real small
+    tmpfs needs root and mount(8)). The program's data reaches its files through os.write and
+    os.pwrite (outputs.atomic_write, the CSV recorder, the lock file): for a descriptor of a
+    file inside the folder these write what still fits (a short write, as the kernel does)
+    and then raise OSError(ENOSPC); the space used is the size of the files in the folder,
+    so removing or truncating a file frees it."""
+    d = tmp_path / "disk"
+    d.mkdir()
+    root = d.resolve()
+    size = 96 * 1024
+    real_write, real_pwrite = os.write, os.pwrite
+
+    def cut(fd, data, end: int):
+        """``data``, or the part of it that still fits when it ends at offset ``end``."""
+        try:
+            ours = _under(os.readlink(f"/proc/self/fd/{fd}").removesuffix(" (deleted)"), root)
+        except OSError:
+            ours = False
+        if not ours:
+            return data
+        if fcntl.fcntl(fd, fcntl.F_GETFL) & os.O_APPEND:
+            end = os.fstat(fd).st_size + len(data)
+        grow = end - os.fstat(fd).st_size
+        free = size - sum(p.lstat().st_size for p in root.rglob("*") if p.is_file() and not p.is_symlink())
+        if grow <= free:
+            return data
+        keep = len(data) - (grow - max(free, 0))
+        if keep <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return memoryview(data)[:keep]
+
+    def write(fd, data):
+        return real_write(fd, cut(fd, data, os.lseek(fd, 0, os.SEEK_CUR) + len(data)))
+
+    def pwrite(fd, data, offset):
+        return real_pwrite(fd, cut(fd, data, offset + len(data)), offset)
+
+    monkeypatch.setattr(os, "write", write)
+    monkeypatch.setattr(os, "pwrite", pwrite)
+    return d
 
 
 def test_full_disk_leaves_whole_rows_and_no_broken_files(small_tmpfs, capsys):
