@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from orchestrator.sweeps.store import Store
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -66,12 +68,14 @@ def test_pool_experiment_stops_cleanly_on_sigterm(tmp_path):
     out = tmp_path / "out"
     p, tmpdir = _start(["compare", "paper_grid_si", "--mode", "inprocess", "--seeds", "6",
                         "--workers", "2", "--out", str(out)], tmp_path)
+    runs = out / "store" / "runs"
     t0 = time.monotonic()
-    while not (out / "store").exists():       # the runs are being handed out
+    # the pool is at work: its processes started, a run finished and was stored (a Parquet
+    # file appears whole, renamed from a temporary name), and the other 17 are still to come
+    while not (runs.is_dir() and any(runs.glob("*.parquet"))):
         assert p.poll() is None, p.communicate()
         assert time.monotonic() - t0 < 300
-        time.sleep(0.1)
-    time.sleep(1.0)
+        time.sleep(0.05)
     p.send_signal(signal.SIGTERM)
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 143, stderr.decode()
@@ -79,6 +83,7 @@ def test_pool_experiment_stops_cleanly_on_sigterm(tmp_path):
     assert err[-1].startswith(f"interrupted: partial results in {out}"), stderr.decode()
     assert "Traceback" not in stderr.decode()
     assert not (out / "compare.csv").exists()
+    assert 1 <= len(Store(out / "store", create=False).keys()) < 18   # the runs stored stay
     assert sorted(os.listdir(tmpdir)) == []
     r = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True)
     assert r.stdout == b""
