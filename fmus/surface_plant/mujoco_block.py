@@ -169,7 +169,11 @@ class MujocoPlantBlock(Block):
         return segs
 
     def initialize(self, buf: np.ndarray, t0: float) -> None:
-        import mujoco  # noqa: PLC0415 (only this plant needs it; a clear error if missing)
+        try:
+            import mujoco  # noqa: PLC0415 (only this plant needs it)
+        except ImportError as e:  # the same line in every host (orchestrator.cosim.errors.require)
+            raise BlockError("plant.model = 'mujoco' needs the 'mujoco' extra (no module 'mujoco'): "
+                             "pip install 'morphsurf[mujoco]'") from e
 
         self.mj = mujoco
         pos = dict(lo=0.0, lo_open=True)

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from orchestrator.cosim.errors import ConfigError
+from orchestrator.cosim.errors import ConfigError, require
 from orchestrator.cosim.observers import Observer
 
 __all__ = ["add_parser", "cmd_hil"]
@@ -93,6 +93,7 @@ _FILES = ("results.csv", "summary.json", "hil_events.json", "camera.avi", "posit
 
 
 def cmd_hil(a) -> int:
+    require("hil", "morphsurf hil", "cv2", "serial")  # before the HIL modules, which import both
     from orchestrator.cli.support import flat_sets
     from orchestrator.hil.system import HilOptions, run_hil
     from orchestrator.scenarios import system

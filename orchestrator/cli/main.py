@@ -25,7 +25,7 @@ from orchestrator.cli.support import (
     run_command,
     run_options,
 )
-from orchestrator.cosim.errors import MorphsurfError
+from orchestrator.cosim.errors import MorphsurfError, require
 from orchestrator.scenarios import system
 from orchestrator.scenarios.guards import MAX_SEED
 from orchestrator.scenarios.metrics import verdict_of
@@ -172,6 +172,7 @@ def cmd_compare(a) -> int:
     if a.first_seed + a.seeds - 1 > MAX_SEED:
         raise MorphsurfError(f"--first-seed {a.first_seed} --seeds {a.seeds}: the last seed "
                              f"would be over {MAX_SEED}")
+    _cluster_extra(a)
     sc = _scenario(a)
     with OutputDir(a.out) as od:
         out = od.path
@@ -196,6 +197,7 @@ def cmd_sweep(a) -> int:
     from orchestrator.scenarios.plots import plot_lag_sweep
     from orchestrator.sweeps.report import format_sweep, sweep_rows
 
+    _cluster_extra(a)
     sc = _scenario(a)
     laws = _laws(a.laws)
     taus = a.taus
@@ -218,6 +220,12 @@ def cmd_sweep(a) -> int:
                        f"{sc.name} ({sc['units']}): convergence against actuator lag")
     print(f"wrote {out / 'lag_sweep.csv'}, {out / 'lag_sweep.png'}")
     return 0
+
+
+def _cluster_extra(a) -> None:
+    """--cluster without the 'cluster' extra: one line before anything is built or written."""
+    if a.cluster:
+        require("cluster", f"morphsurf {a.cmd} --cluster", "distributed")
 
 
 def _runner(a, out: Path, experiment: str):
@@ -422,6 +430,11 @@ def build_parser() -> Parser:
     return p
 
 
+def cmd_calibrate(a) -> int:
+    require("hil", "morphsurf calibrate", "cv2")
+    return vision_cli.cmd_calibrate(a)
+
+
 def main(argv=None) -> int:
     """Run ``morphsurf`` with ``argv``; returns the exit code (0, 2 for an error, 130/143 when
     interrupted by SIGINT/SIGTERM)."""
@@ -436,7 +449,7 @@ def main(argv=None) -> int:
     if hasattr(a, "func"):  # sub-commands registered with set_defaults(func=...)
         return run_command(a.func, a)
     cmds = {"build": cmd_build, "run": cmd_run, "compare": cmd_compare, "sweep": cmd_sweep,
-            "ssp": cmd_ssp, "main": mainjob.cmd_main, "calibrate": vision_cli.cmd_calibrate,
+            "ssp": cmd_ssp, "main": mainjob.cmd_main, "calibrate": cmd_calibrate,
             "report": cmd_report, "hil": cli_hil.cmd_hil}
     return run_command(cmds[a.cmd], a)
 

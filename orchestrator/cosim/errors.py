@@ -4,9 +4,10 @@ CLI turns into one line and rc 2 (docs/cli.md); the engine's own failures are th
 from __future__ import annotations
 
 import difflib
+import importlib
 from typing import Iterable
 
-__all__ = ["MorphsurfError", "UnknownVariableError", "StepError", "ConfigError"]
+__all__ = ["MorphsurfError", "UnknownVariableError", "StepError", "ConfigError", "MissingExtra", "require"]
 
 
 class MorphsurfError(Exception):
@@ -62,3 +63,19 @@ class StepError(MorphsurfError, RuntimeError):
 
 class ConfigError(MorphsurfError, ValueError):
     """An inconsistent co-simulation set-up (connections, decimation, order, step sizes)."""
+
+
+class MissingExtra(MorphsurfError, ImportError):
+    """A feature whose packages come with an extra of pyproject.toml that is not installed."""
+
+
+def require(extra: str, feature: str, *modules: str) -> None:
+    """Import ``modules`` (the packages ``feature`` needs); if one cannot be imported, raise
+    :class:`MissingExtra` naming the feature and the extra that brings it, in one line:
+    "--cluster needs the 'cluster' extra (no module 'distributed'): pip install 'morphsurf[cluster]'"."""
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except ImportError as e:
+            raise MissingExtra(f"{feature} needs the {extra!r} extra (no module {name!r}): "
+                               f"pip install 'morphsurf[{extra}]'") from e

@@ -24,17 +24,16 @@ from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecu
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from functools import partial
 from pathlib import Path
 
-from distributed.diagnostics.plugin import WorkerPlugin
-
 from orchestrator.cosim import signals
-from orchestrator.cosim.errors import MorphsurfError
+from orchestrator.cosim.errors import MorphsurfError, require
 from orchestrator.scenarios.schema import Scenario, timing
 from orchestrator.sweeps.store import Store, code_version, flatten, run_key
 
 __all__ = ["SweepError", "RunSpec", "make_specs", "execute_run", "execute_in_run_process", "execute_runs",
-           "FmuBundle", "ShipFmus", "Runner", "Progress", "DASK_SETTINGS", "dask_env", "LocalDask",
+           "FmuBundle", "install_bundle", "Runner", "Progress", "DASK_SETTINGS", "dask_env", "LocalDask",
            "NO_WORKER_TIMEOUT"]
 
 
@@ -104,21 +103,13 @@ class FmuBundle:
 _BUNDLES: dict[str, dict] = {}
 
 
-class ShipFmus(WorkerPlugin):
-    """Writes a bundle's FMUs into each worker's local directory when the worker starts (the
-    scheduler keeps the plugin and sends it to workers that join or restart later)."""
-
-    idempotent = True
-
-    def __init__(self, bundle: FmuBundle, run_processes: bool = True):
-        self.bundle = bundle
-        self.run_processes = run_processes
-        self.name = f"morphsurf-fmus-{bundle.digest}"
-
-    def setup(self, worker):
-        _BUNDLES[self.bundle.digest] = self.bundle.write(Path(worker.local_directory) / "morphsurf-fmus")
-        if self.run_processes:  # one per worker thread, started now rather than by the first runs
-            start_run_processes(worker.state.nthreads)
+def install_bundle(bundle: FmuBundle, folder: Path, nthreads: int, run_processes: bool = True) -> None:
+    """On a Dask worker (the setup of :class:`~orchestrator.sweeps.dask_plugin.ShipFmus`):
+    write ``bundle``'s FMUs into ``folder`` and, with ``run_processes``, start one run process
+    per worker thread now rather than at the first runs."""
+    _BUNDLES[bundle.digest] = bundle.write(folder)
+    if run_processes:
+        start_run_processes(nthreads)
 
 
 def _worker_name() -> str:
@@ -598,6 +589,8 @@ class Runner:
     stats: dict = field(default_factory=dict)
 
     def __post_init__(self):
+        if self.cluster is not None:  # before the store is made: a missing extra leaves nothing
+            require("cluster", "--cluster", "distributed")
         if not isinstance(self.store, Store):
             self.store = Store(self.store)
         if self.retries is not None and self.retries < 0:
@@ -826,6 +819,8 @@ class Runner:
         from distributed import as_completed
         from distributed.scheduler import KilledWorker
 
+        from orchestrator.sweeps.dask_plugin import ShipFmus
+
         client, cluster = self._client(len(todo))
         try:
             refs = {}
@@ -837,7 +832,8 @@ class Runner:
                 pk = tuple(sorted((k, str(v)) for k, v in p.items()))
                 if pk not in refs:
                     bundle = FmuBundle.from_paths(p)
-                    client.register_plugin(ShipFmus(bundle, self.run_process))
+                    client.register_plugin(ShipFmus(bundle, partial(install_bundle,
+                                                                    run_processes=self.run_process)))
                     refs[pk] = bundle.digest
                 refs[s.key] = refs[pk]
             threads = sum(client.nthreads().values()) or 1
