@@ -313,7 +313,10 @@ def _sweep_cmd(out: Path, seeds: int, *extra) -> list[str]:
 
 def test_sigint_stops_a_cli_sweep_with_130_and_the_rerun_does_exactly_the_missing_runs(tmp_path):
     out = tmp_path / "sw"
-    cmd = _sweep_cmd(out, 8)  # 2 laws x 2 lags x 8 layouts = 32 runs of ~0.2 s
+    # 2 laws x 2 lags x 8 layouts = 32 runs of ~0.4 s (600 s simulated: since issue 21's fast
+    # paths the 60 s runs took ~0.03 s, and the sweep could end before the first part was
+    # stored and the signal sent); the signal follows the first stored part, ~1 s in
+    cmd = _sweep_cmd(out, 8, "--set=run.stop_time=600.0")
     # its own session and process group: SIGINT is not ignored (as it is for a background job
     # of a non-interactive shell), and it goes to the pool processes too, as Ctrl-C on a terminal
     p = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdin=subprocess.DEVNULL,
