@@ -176,3 +176,119 @@ def dask_processes(tmp_path):
                 pass
             p.wait()
         log.close()
+
+
+# --- the tiers: `./scripts/test.sh -m "not slow"` is the fast tier (docs/testing.md) ------------
+#: modules left out of the fast tier as a whole
+SLOW_MODULES = {
+    "tests/hardware/test_hw_backtoback.py",  # whole runs back to back, SIL and PIL (150 s)
+    "tests/hardware/test_hw_fuzz.py",
+    "tests/test_control_targets.py",         # the designed law's targets over many layouts (114 s)
+    "tests/test_host_matrix.py",             # every host on every export (the SSP end-to-end stays)
+    "tests/test_physics_reference.py",       # results.csv byte-identical to a recorded run (53 s)
+    "tests/test_receiving_machine.py",       # fresh venvs of other CPythons
+}
+#: single tests left out (every parameter; ``name[id]`` for one): each took 1 s or more at
+#: 95f97c9 (docs/testing.md has the measurement); the fast tier keeps one end-to-end test per
+#: mode (FAST_END_TO_END) and the contract and closed-form tests
+SLOW_TESTS = {
+    "tests/hardware/test_hw_board_fault.py": ["test_check_status_accepts_the_real_boards_replies_and_names_each_impossibility"],
+    "tests/hardware/test_hw_law.py": ["test_positions_blocks_assemble_a_set_and_bad_ones_are_refused",
+                                      "test_scenario_a_runs_on_the_mega_stepped_and_equals_sil",
+                                      "test_the_law_on_the_board_is_the_sil_law_bit_for_bit"],
+    "tests/hardware/test_hw_law_faults.py": ["test_a_board_reset_mid_run_is_detected"],
+    "tests/hardware/test_hw_link.py": ["test_damaged_frames_are_counted_and_retried_both_ways"],
+    "tests/hardware/test_hw_robustness.py": ["test_a_wrong_nonce_is_retried_with_backoff_not_flooded"],
+    "tests/test_cli_errors.py": ["test_a_rerun_replaces_the_old_runs_files"],
+    "tests/test_cli_guards.py": ["test_a_sweep_with_no_worker_left_says_so",
+                                 "test_an_unexpected_exception_is_one_line_rc_70_and_the_traceback_is_kept",
+                                 "test_ctrl_c_of_a_localcluster_sweep",
+                                 "test_hil_ends_when_every_object_is_delivered_and_keeps_going_with_full_time",
+                                 "test_sigint_to_a_compare_on_a_real_dask_scheduler",
+                                 "test_two_hil_runs_into_one_folder_one_lock"],
+    "tests/test_control_design.py": ["test_track_law_beats_the_funnel_on_unseen_layouts",
+                                     "test_track_predicted_stability_holds_in_simulation"],
+    "tests/test_control_exit.py": ["test_far_field_boost_and_edge_gain_speed_up_scenario_a_on_unseen_layouts",
+                                   "test_prototype_t_track_delivers_before_the_wave_through_the_simulated_rig",
+                                   "test_track_speeds_in_friction_units_halve_scenario_a_in_paper_units"],
+    "tests/test_control_slew.py": ["test_sweep_command_passes_the_users_set_fields_through"],
+    "tests/test_crossval.py": ["test_mujoco_plant_fmu_is_valid_and_runs_in_the_master",
+                               "test_plants_agree_where_they_claim_the_same_physics"],
+    "tests/test_extras.py": ["test_mujoco_plant_without_mujoco_names_the_extra",
+                             "test_compare_on_the_process_pool_needs_no_extra"],
+    "tests/test_fmi_conformance.py": ["test_consecutive_processes_do_not_crash",
+                                      "test_memory_is_flat_over_instantiate_free_cycles"],
+    "tests/test_fmu_safety.py": ["test_the_windows_dll_fails_cleanly_in_a_c_host_under_wine",
+                                 "test_two_fmus_with_different_bundled_code_each_run_their_own_and_leave_sys_path"],
+    "tests/test_hil_rig.py": ["test_board_reset_mid_run_is_detected_and_stops_the_run",
+                              "test_cli_hil_simulated_writes_the_run_files_and_names_bad_options",
+                              "test_link_cut_mid_run_stops_cleanly_and_keeps_every_row",
+                              "test_non_flat_and_nan_commands_are_rejected_and_nothing_moves_out_of_flat",
+                              "test_occluded_object_holds_then_levels_the_surface",
+                              "test_realtime_rig_run_paces_every_tick_and_levels_at_the_end",
+                              "test_stuck_actuator_is_visible_on_disk_and_the_rest_of_the_surface_levels"],
+    "tests/test_hostile_inputs.py": ["test_fuzzed_archives_run_correctly_or_are_refused_in_one_line",
+                                     "test_hostile_input_is_refused_where_it_enters",
+                                     "test_zip_bomb_is_refused_before_extraction_within_a_disk_bound"],
+    "tests/test_hosts.py": ["test_archive_declares_one_parameter_set_step_sizes_and_start_values_that_match",
+                            "test_consecutive_processes_in_other_engines_do_not_crash",
+                            "test_libcosim_matches_our_master_on_its_nanosecond_grid",
+                            "test_morphsurf_run_of_an_archive_equals_the_run_of_its_scenario",
+                            "test_multi_rate_hosts_reproduce_our_master_with_their_transfer_rule",
+                            "test_single_rate_hosts_reproduce_our_master"],
+    "tests/test_metrics.py": ["test_false_convergence_example_is_not_converged"],
+    "tests/test_orchestrator.py": ["test_compare_writes_table_and_plot",
+                                   "test_lag_breaks_the_wave_but_not_the_funnel",
+                                   "test_look_ahead_distributed_beats_the_static_funnel_under_lag",
+                                   "test_look_ahead_makes_the_wave_settle_under_lag",
+                                   "test_paper_table_reproduced_in_paper_units",
+                                   "test_si_units_reverse_the_ordering",
+                                   "test_single_track_all_laws_converge_funnel_slowest_in_paper_units"],
+    "tests/test_plant.py": ["test_event_driven_result_does_not_depend_on_the_step"],
+    # the random scenes of 0.5 s or more (of 100; the other 77 take 10 s together)
+    "tests/test_plant_fast.py": [f"test_random_scene_steps_bit_identical_with_and_without_shortcuts[{seed}]"
+                                 for seed in (3, 9, 10, 13, 20, 28, 42, 43, 54, 56, 58, 59, 61, 65, 66,
+                                              69, 76, 79, 81, 82, 88, 93, 98)]
+                                + ["test_the_one_object_root_finder_equals_the_vectorised_one"],
+    "tests/test_plots.py": ["test_a_delivered_object_line_ends_at_its_delivery_with_a_mark",
+                            "test_run_figures_have_separate_tick_labels_legends_off_the_data_and_full_surface_panels"],
+    "tests/test_signals.py": ["test_fmu_run_stops_cleanly", "test_pool_experiment_stops_cleanly_on_sigterm"],
+    "tests/test_sweeps.py": ["test_bad_sweep_options_are_one_line_errors",
+                             "test_dask_workers_one_killed_mid_sweep_every_run_stored_once_as_the_pool_gives",
+                             "test_localcluster_runs_with_our_dask_settings_and_the_last_rows_are_written_before_it_closes",
+                             "test_report_reproduces_the_compare_table_of_scenario_a",
+                             "test_retry_failed_flag_reruns_a_failed_run_and_stores_it_once_as_ok",
+                             "test_run_that_segfaults_its_worker_is_failed_after_retries_and_the_sweep_goes_on",
+                             "test_sigint_stops_a_cli_sweep_with_130_and_the_rerun_does_exactly_the_missing_runs"],
+}
+#: the end-to-end test of each mode that the fast tier keeps (never in SLOW_TESTS)
+FAST_END_TO_END = {
+    "in-process": "tests/test_orchestrator.py::test_run_writes_csv_and_summary",
+    "FMU co-simulation": "tests/test_orchestrator.py::test_cosim_matches_inprocess",
+    "SSP": "tests/test_orchestrator.py::test_ssp_export_runs_in_fmpys_ssp_runner_like_our_jacobi_master",
+    "sweep": "tests/test_sweeps.py::test_interrupted_sweep_resumes_with_exactly_the_missing_runs",
+    "simulated HIL": "tests/test_hil_rig.py::test_prototype_t_u_turn_through_the_rig_is_deterministic_and_matches_the_cosimulation",
+    "firmware in simavr": "tests/hardware/test_hw_firmware.py::test_height_frame_moves_actuators_to_target_in_the_slew_limited_time",
+}
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m selects on the marks
+def pytest_collection_modifyitems(config, items):
+    """Mark the tests of SLOW_MODULES and SLOW_TESTS ``slow``; a name there that its module no
+    longer defines, or a fast end-to-end test marked slow, is a usage error (the tiers would
+    drift silently)."""
+    root = Path(__file__).resolve().parent.parent
+    seen = {}
+    for item in items:
+        path = Path(str(item.fspath)).resolve().relative_to(root).as_posix()
+        name = getattr(item, "originalname", item.name)
+        if path in SLOW_TESTS and path not in seen:
+            seen[path] = item.module
+        if path in SLOW_MODULES or name in SLOW_TESTS.get(path, ()) or item.name in SLOW_TESTS.get(path, ()):
+            item.add_marker(pytest.mark.slow)
+        if f"{path}::{name}" in FAST_END_TO_END.values() and item.get_closest_marker("slow"):
+            raise pytest.UsageError(f"{path}::{name} is a fast end-to-end test, but marked slow")
+    for path, module in seen.items():
+        for entry in SLOW_TESTS[path]:
+            if not hasattr(module, entry.split("[")[0]):
+                raise pytest.UsageError(f"tests/conftest.py SLOW_TESTS: {path} has no test {entry}")
