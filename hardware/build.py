@@ -22,7 +22,8 @@ from pathlib import Path
 from .lawspec import LawConfig, LawLayout, default_config, generate_law_header
 from .spec import generate_header
 
-__all__ = ["BuildError", "DoesNotFit", "Artifacts", "MCUS", "build", "build_sil", "avr_size", "BUILD_DIR"]
+__all__ = ["BuildError", "DoesNotFit", "Artifacts", "MCUS", "build", "build_sil", "avr_size", "missing_tools",
+           "BUILD_DIR"]
 
 HERE = Path(__file__).resolve().parent
 BUILD_DIR = Path(os.environ.get("MORPHSURF_HW_BUILD", HERE.parent / "build" / "hardware"))
@@ -180,6 +181,19 @@ def build_sil(config: LawConfig | LawLayout, real: str = "float") -> Path:
                 raise BuildError(f"build finished but {out} is missing")
         _sil_cached[key] = out
         return out
+
+
+def missing_tools(firmware: bool = True) -> list[str]:
+    """What this machine lacks to build and run the law: a host C compiler (software in the
+    loop), and with ``firmware`` the AVR toolchain, Debian's Arduino core and simavr (processor
+    in the loop); hardware/install_debian_deps.sh installs them all. Empty when nothing is missing."""
+    need = [("cc", shutil.which("cc") is not None)]
+    if firmware:
+        need += [("avr-gcc", shutil.which("avr-gcc") is not None),
+                 ("arduino-core-avr", Path("/usr/share/arduino/Arduino.mk").is_file()),
+                 ("simavr (libsimavr-dev)", shutil.which("pkg-config") is not None and subprocess.run(
+                     ["pkg-config", "--exists", "simavr", "simavrparts"]).returncode == 0)]
+    return [name for name, ok in need if not ok]
 
 
 def avr_size(art: Artifacts) -> dict[str, int]:

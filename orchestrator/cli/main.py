@@ -111,6 +111,11 @@ def _run(a, ssp) -> int:
     from orchestrator.ssp.run import scenario_of
 
     sc = scenario_of(ssp) if ssp else _scenario(a)
+    replace = None
+    if a.board_control:  # checked before anything is written: the law, the tools, the MCU
+        from orchestrator.hil.backtoback import check_board_control
+        check_board_control(sc, a.board_control)
+        replace = {"controller": ("controller_board", {"board_control": a.board_control})}
     t_start = time.perf_counter()
     with OutputDir(a.out) as od:
         out = od.path
@@ -123,7 +128,7 @@ def _run(a, ssp) -> int:
         od.file("summary.json")
         try:
             r = system.run(sc, seed=seed, mode="inprocess" if a.inprocess else "fmu", fmu_paths=paths,
-                           out_dir=out, progress=True, ssp=ssp)
+                           out_dir=out, progress=True, ssp=ssp, replace=replace)
         except KeyboardInterrupt as e:
             if getattr(e, "partial", None) is not None:  # what was done, marked interrupted
                 od.write_json("summary.json", e.partial.summary())
@@ -140,12 +145,28 @@ def _run(a, ssp) -> int:
     print(f"simulated {r.simulated_time:g} s in {wall:.2f} s of wall time for the whole command "
           f"({r.simulated_time / wall:.0f}x real time; set-up {r.extra.get('setup_time_s', 0):.2f} s, "
           f"stepping {r.wall_time:.2f} s, the rest FMU build and plots)")
+    b = r.extra.get("board")
+    if b:
+        print(_board_line(a.board_control, b))
     skipped = [t for t in sc["run.snapshots"] if t > r.simulated_time]
     if skipped:
         print(f"surface.png: snapshots after the stop time not drawn: "
               f"{', '.join(f'{t:g}' for t in skipped)} s (run.snapshots)")
     print(f"wrote {out / 'results.csv'}, {out / 'summary.json'}, " + ", ".join(str(f) for f in figs))
     return 0
+
+
+def _board_line(mode: str, b: dict) -> str:
+    """One line on the board's law: where it ran, its command difference from the model and,
+    on the target, its worst cycles per tick and RAM high water."""
+    text = (f"board law {b['law']} ({mode}"
+            + (f", {b['board']}, {b['clock']} clock" if mode == "pil" else ", host, float32") + "): "
+            f"{b['ticks_compared']} ticks, commands within {b['max_command_diff_mm']:.3f} mm of the model's "
+            f"({b['ticks_over_one_step']} over one {b['resolution_mm']:g} mm step)")
+    if mode == "pil":
+        text += (f"; worst {b['max_cycles_per_tick']} cycles a tick ({100 * b['max_share_of_budget']:.1f} % "
+                 f"of {b['cycles_budget']}), RAM high water {b['ram_high_water_bytes']} of {b['sram_bytes']} B")
+    return text
 
 
 def _ssp_argument(a):
@@ -155,7 +176,7 @@ def _ssp_argument(a):
     from orchestrator.ssp.run import open_ssp
 
     for opt, val in (("--set", a.set), ("--controller", a.controller), ("--seed", a.seed),
-                     ("--inprocess", a.inprocess)):
+                     ("--inprocess", a.inprocess), ("--board-control", a.board_control)):
         if val:
             raise MorphsurfError(f"{opt} does not apply to an SSP archive ({a.scenario}): its "
                                  "FMUs carry their parameters; export another with 'morphsurf ssp'")
@@ -357,6 +378,11 @@ def build_parser() -> Parser:
                          "results.csv (streamed, whole rows), summary.json and plots to --out.")
     r.add_argument("--inprocess", action="store_true",
                    help="run the models without FMUs (same numbers, faster start)")
+    r.add_argument("--board-control", nargs="?", const="pil", choices=["pil", "sil"], metavar="{pil,sil}",
+                   help="the board's law as the controller: 'pil' (the default of a bare --board-control) "
+                        "the firmware in simavr, fed through the serial bytes; 'sil' the same C law on the "
+                        "host in float32. The controller FMU's law runs alongside on the same inputs; "
+                        "summary.json gets a 'board' block (docs/hil.md)")
     r.add_argument("--out", required=True, help=_OUT_HELP)
     c = sub.add_parser("compare", help="compare the controllers over random layouts",
                        description="Run the wave, distributed and funnel laws over --seeds random "

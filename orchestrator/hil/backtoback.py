@@ -15,15 +15,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fmus.controller.block import ControllerBlock
-from hardware.boardlaw import Comparison
-from hardware.lawspec import LawConfig
+from hardware.boardlaw import Comparison, ModelLaw, PilLaw, SilLaw, choose_mcu
+from hardware.build import missing_tools
+from hardware.lawspec import LawConfig, LawError
+from orchestrator.cosim import registry
+from orchestrator.cosim.errors import ConfigError
 from orchestrator.cosim.inprocess import BlockComponent
 from orchestrator.cosim.master import CosimConfig, Cosimulation
 from orchestrator.cosim.observers import MemoryRecorder
 from orchestrator.scenarios import schema as S
 from orchestrator.scenarios import system
 
-__all__ = ["Recording", "record", "replay", "compare", "random_inputs"]
+__all__ = ["Recording", "record", "replay", "compare", "random_inputs", "BoardController",
+           "BoardControllerComponent", "BOARD_MODES", "board_law_config", "check_board_control"]
 
 
 @dataclass
@@ -97,54 +101,13 @@ def record(scenario, law: str | None = None, seed: int | None = None, stop_time:
         sc = S.apply_overrides(sc, sets)
     seed = sc["run.seed"] if seed is None else seed
 
-    class Recorder(ControllerBlock):
-        """The controller FMU's block, keeping what each sample read and commanded."""
-
-        def initialize(self, buf, t0):
-            super().initialize(buf, t0)
-            self.log = []
-
-        def step(self, buf, t, h):
-            n = buf[self._is]
-            super().step(buf, t, h)
-            if buf[self._is] != n:
-                i = self._in
-                self.log.append((t, *(buf[i[k]].copy() for k in ("x", "y", "vx", "vy", "delivered")),
-                                 buf[self._cmd].copy()))
-
-    class BoardController(Recorder):
-        """The controller FMU's variables and sampling, the board's law behind them."""
-
-        def __init__(self, structure, runner):
-            super().__init__(structure)
-            self.runner = runner
-
-        def initialize(self, buf, t0):
-            super().initialize(buf, t0)
-            self.runner.start(t0)
-
-        def step(self, buf, t, h):
-            if not self.sampler.due(t):
-                return
-            i = self._in
-            args = [buf[i[k]].copy() for k in ("x", "y", "vx", "vy", "delivered")]
-            z = self.runner.step(t, *args)
-            cmd = np.asarray(z, float)
-            buf[self._cmd] = cmd
-            d1, d2 = _differences(self.grid0, cmd)
-            buf[self._d1] = d1
-            buf[self._d2] = d2
-            buf[self._is] += 1
-            self.log.append((t, *args, np.asarray(z, float)))
-
     x0, y0 = S.initial_positions(sc, seed)
     tm = S.timing(sc)
     comps, conns, order = system.assemble(sc, "inprocess")
     st = system.structure_of(sc)
     params = system.parameters_of(sc, x0, y0)
     config = LawConfig.from_controller(st, params["controller"])
-    runner = board(config) if board is not None else None
-    block = Recorder(st) if runner is None else BoardController(st, runner)
+    block = Recorder(st) if board is None else BoardController(st, board, model=False)
     comps["controller"] = BlockComponent(block, "controller")
     for name, p in params.items():
         comps[name].set_parameters(p)
@@ -162,13 +125,164 @@ def record(scenario, law: str | None = None, seed: int | None = None, stop_time:
         cosim.setup()
         status = cosim.run()
     finally:
-        if runner is not None and hasattr(runner, "close"):
-            runner.close()
+        if board is not None:
+            block.close()
     metrics = system._result(sc, seed, tm, dec, params, sc.grid(), rec, None, [], x0, y0, 0.0, "inprocess",
                              status, 0.0).metrics.as_dict()
     cols = list(zip(*block.log))
     t, x, y, vx, vy, dl, z = (np.array(c, float) for c in cols)
     return Recording(sc["name"], sc["controller.law"], seed, config, t, x, y, vx, vy, dl, z, metrics)
+
+
+class Recorder(ControllerBlock):
+    """The controller FMU's block, keeping what each sample read and commanded."""
+
+    def initialize(self, buf, t0):
+        super().initialize(buf, t0)
+        self.log = []
+
+    def step(self, buf, t, h):
+        n = buf[self._is]
+        super().step(buf, t, h)
+        if buf[self._is] != n:
+            i = self._in
+            self.log.append((t, *(buf[i[k]].copy() for k in ("x", "y", "vx", "vy", "delivered")),
+                             buf[self._cmd].copy()))
+
+
+class BoardController(Recorder):
+    """The controller FMU's variables, parameters and sampling, the board's law behind them.
+
+    ``make_runner(config)`` gives the runner (``SilLaw``, ``PilLaw``) for the run's LawConfig,
+    which is built at initialisation from the parameter values the block holds then (the
+    scenario's, set like the FMU's). At each control tick the runner gets the controller's
+    inputs and its heights (float32, as LAW_OUTPUT carries them) are the outputs ``z_cmd``;
+    with ``model``, the model law (``ModelLaw``, the controller FMU's own block) runs alongside
+    on the same inputs and ``comparison`` holds the differences (``hardware.boardlaw.Comparison``).
+    A law the board does not run, or a layout no board fits, is a ConfigError naming it.
+    """
+
+    def __init__(self, structure, make_runner, model: bool = True):
+        super().__init__(structure)
+        self.structure = dict(structure)
+        self.make_runner = make_runner
+        self.with_model = model
+        self.runner = self.model = self.comparison = self.config = None
+
+    def initialize(self, buf, t0):
+        super().initialize(buf, t0)
+        params = {v.name: float(buf[self.index(v.name)]) for v in self.vars if v.causality == "parameter"}
+        self.close()
+        try:
+            self.config = LawConfig.from_controller(self.structure, params)
+        except LawError as e:
+            raise ConfigError(f"the board's law: {e}") from None
+        self.runner = self.make_runner(self.config)
+        self.runner.start(t0)
+        if self.with_model:
+            self.model = ModelLaw(self.config)
+            self.model.start(t0)
+            self.comparison = Comparison(self.config.layout)
+
+    def step(self, buf, t, h):
+        if not self.sampler.due(t):
+            return
+        i = self._in
+        args = [buf[i[k]].copy() for k in ("x", "y", "vx", "vy", "delivered")]
+        cmd = np.asarray(self.runner.step(t, *args), float)
+        if self.model is not None:
+            self.comparison.add(self.model.step(t, *args), cmd)
+        buf[self._cmd] = cmd
+        d1, d2 = _differences(self.grid0, cmd)
+        buf[self._d1] = d1
+        buf[self._d2] = d2
+        buf[self._is] += 1
+        self.log.append((t, *args, cmd))
+
+    def board_block(self) -> dict:
+        """summary.json's ``board`` block: PIL's (timing, RAM, flash, bytes on the target) or
+        SIL's (the law and its arithmetic), with the comparison against the model."""
+        r = self.runner
+        if hasattr(r, "board_block"):
+            return r.board_block(self.comparison)
+        block = {"law": self.config.law, "mode": "sil", "arithmetic": "float32" if r.real == "float" else "float64"}
+        if self.comparison is not None:
+            block.update(self.comparison.summary())
+        return block
+
+    def close(self) -> None:
+        if self.runner is not None and hasattr(self.runner, "close"):
+            self.runner.close()
+        self.runner = None
+
+
+class BoardControllerComponent(BlockComponent):
+    """A :class:`BoardController` as a component: at the end of the run (terminate) it keeps
+    the ``board`` block, read from the board before it is shut down (``summary_blocks``)."""
+
+    def __init__(self, block: BoardController, name: str = "controller"):
+        super().__init__(block, name)
+        self.blocks: dict = {}
+
+    def terminate(self) -> None:
+        b = self.block
+        try:
+            if b.runner is not None and not self.blocks:
+                self.blocks = {"board": b.board_block()}
+        finally:
+            b.close()
+
+    def summary_blocks(self) -> dict:
+        return dict(self.blocks)
+
+
+#: the ``--board-control`` modes: processor in the loop (the firmware in simavr) and software
+#: in the loop (the same C law on the host, in float32 as on the board)
+BOARD_MODES = ("pil", "sil")
+
+
+def board_law_config(sc: S.Scenario) -> LawConfig:
+    """The LawConfig of a scenario's controller (its structure and parameters, as the FMU gets
+    them); a ConfigError naming what the board cannot run (a law, a layout)."""
+    x0, y0 = S.initial_positions(sc, sc["run.seed"])
+    try:
+        return LawConfig.from_controller(system.structure_of(sc), system.parameters_of(sc, x0, y0)["controller"])
+    except LawError as e:
+        raise ConfigError(f"--board-control: {e}") from None
+
+
+def check_board_control(sc: S.Scenario, mode: str) -> LawConfig:
+    """Everything ``--board-control MODE`` needs, checked before anything runs: a law the board
+    runs, the tools (hardware/install_debian_deps.sh), and for PIL an AVR the firmware fits.
+    One-line ConfigErrors naming what is wrong."""
+    if mode not in BOARD_MODES:
+        raise ConfigError(f"--board-control must be one of {', '.join(BOARD_MODES)}, got {mode!r}")
+    config = board_law_config(sc)
+    missing = missing_tools(firmware=mode == "pil")
+    if missing:
+        raise ConfigError(f"--board-control {mode} needs {', '.join(missing)}, not found on this machine "
+                          "(hardware/install_debian_deps.sh installs them)")
+    if mode == "pil":
+        try:
+            choose_mcu(config)
+        except LawError as e:
+            raise ConfigError(f"--board-control pil: {e}") from None
+    return config
+
+
+@registry.register("controller_board")
+def _make_board_controller(ctx: dict) -> BoardControllerComponent:
+    """ctx: ``structure``, ``board_control`` (one of BOARD_MODES); optional ``link_path``."""
+    mode = ctx["board_control"]
+    if mode == "pil":
+        def make(config):
+            return PilLaw(config, link_path=ctx.get("link_path"))
+    elif mode == "sil":
+        def make(config):
+            return SilLaw(config, "float")
+    else:
+        raise ConfigError(f"board_control must be one of {', '.join(BOARD_MODES)}, got {mode!r}")
+    return BoardControllerComponent(BoardController(ctx["structure"], make), ctx.get("name", "controller"))
 
 
 def _differences(grid, cmd):

@@ -18,7 +18,7 @@ from fmus.build import build_all
 from fmus.controller.block import ControllerBlock
 from fmus.controller.core import LAWS
 from fmus.surface_plant.block import PlantBlock
-from orchestrator.cosim import signals
+from orchestrator.cosim import registry, signals
 from orchestrator.cosim.errors import ConfigError
 from orchestrator.cosim.fmu_component import FmuComponent
 from orchestrator.cosim.inprocess import BlockComponent, Camera
@@ -171,18 +171,24 @@ class RunResult:
 
 def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: dict | None = None,
         out_dir: str | Path | None = None, progress: bool = False, record_z: bool = True,
-        ssp=None, transfer: str = "every-tick") -> RunResult:
+        ssp=None, transfer: str = "every-tick", replace: dict | None = None) -> RunResult:
     """Run a scenario once; with ``out_dir``, stream ``results.csv`` there as it goes.
 
     With ``ssp`` (an :class:`~orchestrator.ssp.run.SspSystem` whose ``meta`` holds ``sc``), the
     archive's FMUs, connections, parameter set and step sizes are run instead of the scenario's
     own assembly (mode "ssp"); ``transfer`` is the master's transfer rule (see CosimConfig).
+    ``replace`` maps a component's name to ``(kind, ctx)``: that component is made by the
+    registry's factory of ``kind`` instead (ctx gets the structure and the name), with the same
+    connections and parameters (``morphsurf run --board-control``). A component with a
+    ``summary_blocks()`` method adds what it returns, after the run, to the result's extra.
     """
     seed = sc["run.seed"] if seed is None else seed
     x0, y0 = initial_positions(sc, seed)
     tm = timing(sc)
     if ssp is None:
         comps, conns, order = assemble(sc, mode, fmu_paths)
+        for name, (kind, ctx) in (replace or {}).items():
+            comps[name] = registry.create(kind, {**ctx, "structure": structure_of(sc), "name": name})
         params = parameters_of(sc, x0, y0)
         dec = {"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
         if "camera" in comps:
@@ -234,8 +240,10 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
                 if len(rec.time) else None
             raise
     wall = time.perf_counter() - t1
-    return _result(sc, seed, tm, dec, params, g, rec, zrec, z_names, x0, y0, wall, mode, status,
-                   t1 - t0)
+    r = _result(sc, seed, tm, dec, params, g, rec, zrec, z_names, x0, y0, wall, mode, status, t1 - t0)
+    for c in comps.values():
+        r.extra.update(c.summary_blocks() if hasattr(c, "summary_blocks") else {})
+    return r
 
 
 def _result(sc, seed, tm, dec, params, g, rec, zrec, z_names, x0, y0, wall, mode, status,
