@@ -50,6 +50,10 @@ def add_parser(sub) -> None:
     q.add_argument("--calibration", help="camera calibration file (from morphsurf calibrate)")
     run_options(q)
     q.add_argument("--inprocess", action="store_true", help="controller without its FMU")
+    q.add_argument("--board-control", action="store_true",
+                   help="the paper's architecture: the board runs the scenario's law (START_LAW), the PC "
+                        "tracks and sends the objects' states (POSITIONS at every camera frame); the "
+                        "board holds and levels the surface on stale positions itself (docs/hil.md)")
     q.add_argument("--no-video", action="store_true", help="do not write camera.avi")
     q.add_argument("--full-time", action="store_true",
                    help="run to run.stop_time even when every object is delivered or at rest")
@@ -114,19 +118,27 @@ def cmd_hil(a) -> int:
         over.append(f"controller.law='{a.controller}'")
     if over:
         sc = sc.with_overrides(over)
+    if a.board_control:  # before anything is written: a law the board runs, and the tools
+        if a.inprocess:
+            raise ConfigError("--board-control runs no controller on the PC: --inprocess does not apply")
+        from orchestrator.hil.backtoback import board_law_config, check_board_control
+        if a.simulated:   # the firmware in simavr, and an AVR it fits
+            check_board_control(sc, "pil")
+        else:             # the board's own firmware: the law and its layout (checked at the handshake)
+            board_law_config(sc)
     with OutputDir(a.out) as od:
         out = od.path
         for f in _FILES:
             od.file(f)
         paths = None
-        if not a.inprocess:
+        if not a.inprocess and not a.board_control:
             od.file("fmus")
             paths = system.build_fmus(sc, out / "fmus")
         opts = HilOptions(simulated=a.simulated, realtime=a.realtime, port=a.port,
                           camera=int(a.camera) if a.camera and a.camera.isdigit() else a.camera,
-                          calibration=a.calibration, controller="inprocess" if a.inprocess else "fmu",
+                          calibration=a.calibration, controller="inprocess" if a.inprocess or a.board_control else "fmu",
                           fmu_paths=paths, video=not a.no_video, progress=False,
-                          stop_when_done=not a.full_time)
+                          stop_when_done=not a.full_time, board_control=a.board_control)
         opts.observers = [_Live(sc["objects.count"])]
         # Ctrl-C and SIGTERM stop the run between ticks; the surface is levelled and stopped,
         # and the files written so far are kept (run_command prints the one line)
@@ -139,7 +151,15 @@ def cmd_hil(a) -> int:
     print(f"{sc.name} on the {where}: law={sc['controller.law']}: "
           + (f"converged in {ct:.2f} s" if ct is not None else "did not converge")
           + f"; {r.metrics.delivered} delivered; status {r.status}"
-          + (f"; {r.extra['ended']}" if r.extra.get("ended") else "") + f"; wall {r.wall_time:.1f} s")
+          + (f"; {r.extra['ended']}" if r.extra.get("ended") else "") + f"; wall {r.wall_time:.1f} s"
+          + ("; the law on the board" if a.board_control else ""))
+    b = r.extra.get("board")
+    if b:
+        print(f"board law {b['law']}: {b['ticks_compared']} evaluations compared with the model, commands within "
+              f"{b['max_command_diff_mm']:.3f} mm ({b['ticks_over_one_step']} over one {b['resolution_mm']:g} mm step)"
+              + (f", then not: {b['stopped_comparing']}" if b["stopped_comparing"] else "")
+              + f"; worst {b['max_cycles_per_tick']} cycles a tick ({100 * b['max_share_of_budget']:.1f} % of "
+              f"{b['cycles_budget']}), RAM high water {b['ram_high_water_bytes']} of {b['sram_bytes']} B")
     pacing = r.extra.get("pacing")
     if pacing:
         print(f"real time: {pacing['overruns']} overruns in {pacing['ticks']} ticks "

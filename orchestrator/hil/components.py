@@ -24,7 +24,7 @@ from hardware.prototype import MM_PER_UNIT, PrototypeError, load_prototype
 from orchestrator.cosim.component import ArrayComponent
 from orchestrator.cosim.errors import ConfigError, StepError
 
-__all__ = ["UNIT_MM", "node_map", "HilActuators", "HilVision", "MODES"]
+__all__ = ["UNIT_MM", "node_map", "HilActuators", "HilBoardLaw", "HilVision", "MODES"]
 
 log = logging.getLogger("morphsurf.hil")
 
@@ -92,6 +92,13 @@ class _LinkWorker:
 
 
 def _do(link: SerialLink, kind: str, arg):
+    if kind == "positions":   # a set of object states, block by block (law mode)
+        ack = None
+        for block in arg:
+            ack = link.positions(block)
+        return ack
+    if kind == "law":         # the board's state and its law's last heights (law mode)
+        return link.status(), link.law_output()
     if kind == "set":
         return link.set_heights(arg)
     if kind == "stop":
@@ -139,7 +146,7 @@ class HilActuators(ArrayComponent):
                  asynchronous: bool = False, wait: Callable[[float], None] = time.sleep,
                  settle_timeout: float = 8.0, unreachable_wait: float = 3.5):
         nodes = grid.nodes
-        self.inputs = [f"z_cmd[{i},{j}]" for i, j in nodes] + ["meas_age"]
+        self.inputs = self._input_names(grid)
         self.outputs = ([f"z[{i},{j}]" for i, j in nodes] +
                         ["mode", "clamped", "rejected", "max_nonplanarity", "travel",
                          "watchdog_trips", "timeouts"])
@@ -159,6 +166,9 @@ class HilActuators(ArrayComponent):
         self._worker: _LinkWorker | None = None
         self._closed = False
         self._fault: BoardFault | None = None
+
+    def _input_names(self, grid: Grid) -> list[str]:
+        return [f"z_cmd[{i},{j}]" for i, j in grid.nodes] + ["meas_age"]
 
     # -- helpers -------------------------------------------------------------------------
     def event(self, t: float, kind: str, **detail) -> None:
@@ -375,6 +385,173 @@ class HilActuators(ArrayComponent):
             self.link.close()
 
 
+#: the board's law modes ([law.modes] of the protocol spec) as the actuators' ``mode`` output
+_LAW_TO_MODE = {"CONTROL": "control", "HOLD": "hold", "LEVEL": "level", "OFF": "stopped"}
+
+
+class HilBoardLaw(HilActuators):
+    """The paper's architecture: the board runs the control law; the PC tracks and sends.
+
+    At the start it sends START_LAW (the scenario's law and parameters, ``config``), after
+    checking that the firmware was built for this law layout (PONG's law hash). At every camera
+    frame received (input ``frames`` grows) it sends the objects' states as a POSITIONS set
+    (inputs ``obj[k].x, y, vx, vy, delivered``, scenario unit), stamped with the frame's time
+    and ``meas_age`` (connect the vision's ``fix_age``: how old the oldest fix is); a dropped
+    frame sends nothing. The board holds the surface when its positions are 0.4 s old and
+    levels it at 1.5 s, by itself: this side has no hold/level rule of its own. At every
+    control instant (``period``) it reads STATUS (the outputs, as HilActuators') and the law's
+    last heights (GET_LAW). ``mode`` is the board's law mode (control, hold, level; stopped when
+    the law is off). The model law (the controller FMU's block) runs on the set each of the
+    board's evaluations used, while the board's ticks are seen one after another in CONTROL;
+    ``board_block()`` is summary.json's ``board`` block. Ends as HilActuators (LEVEL stops the
+    law, then STOP).
+    """
+
+    def __init__(self, link: SerialLink, grid: Grid, config, unit: str = "mm", name: str = "actuators",
+                 asynchronous: bool = False, wait: Callable[[float], None] = time.sleep,
+                 law_timing: Callable | None = None, **kw):
+        from hardware.boardlaw import Comparison, ModelLaw
+        self.config = config
+        self.K = config.layout.objects
+        super().__init__(link, grid, unit, name, asynchronous, wait, **kw)
+        self.period = float(config.params["period"])
+        self.law_timing = law_timing
+        self.model = ModelLaw(config)
+        self.comparison = Comparison(config.layout)
+        self._Comparison = Comparison
+
+    def _input_names(self, grid: Grid) -> list[str]:
+        return ([f"obj[{k}].{f}" for f in ("x", "y", "vx", "vy", "delivered") for k in range(1, self.K + 1)]
+                + ["meas_age", "frames"])
+
+    def initialize(self, start_time, stop_time):
+        from hardware.link import BoardRejected as _Rejected
+        super().initialize(start_time, stop_time)
+        lay = self.config.layout
+        if self.link.pong.law_hash != lay.hash:
+            raise StepError(self.name, start_time, f"the firmware on {self.link.url} is built for law layout "
+                            f"0x{self.link.pong.law_hash:08X}, this scenario needs 0x{lay.hash:08X} "
+                            "(flash the firmware built for it: hardware/README.md)")
+        self._t0 = start_time
+        self._frames = -1
+        self._next_k = 0                   # the next control instant, in periods from the start
+        self._sets: dict[int, tuple] = {}  # t_ms -> the states sent (this side's float64)
+        self._seen_tick = -1               # the board's last evaluation compared
+        self._comparing = True
+        self.comparison = self._Comparison(lay)
+        self.model.start(0.0)
+        self.law_events = {"sets_sent": 0, "positions_bytes": 0, "law_reads": 0, "ticks_skipped": 0,
+                           "stopped_comparing": None}
+        try:
+            ack = self.link.start_law(self.config.start_law())
+        except _Rejected as e:
+            raise StepError(self.name, start_time, f"START_LAW refused: {e}") from None
+        self.event(start_time, "law_started", law=self.config.law, next_us=ack.next_us)
+        self._set_mode("control", start_time)
+
+    def step(self, t: float, h: float) -> None:
+        self._t = t
+        if self._worker is not None:
+            self._drain()
+        K = self.K
+        u = self.u
+        frames = int(u[5 * K + 1])
+        if frames != self._frames:        # a frame was tracked: its states go to the board
+            self._frames = frames
+            self._send_positions(t, u)
+        k = int(round((t - self._t0) / self.period))
+        if k >= self._next_k and abs(t - self._t0 - k * self.period) <= 0.5 * h + 1e-12:
+            self._next_k = k + 1
+            self._send("law")
+
+    def _send_positions(self, t: float, u) -> None:
+        from hardware.boardlaw import position_blocks
+        from hardware.lawspec import LawError
+        K = self.K
+        states = tuple(u[i * K:(i + 1) * K].copy() for i in range(5))
+        age_ms = int(min(max(u[5 * K] * 1e3, 0.0), 65535.0))
+        try:
+            blocks = position_blocks(self.config.layout, t - self._t0, *states, age_ms=age_ms)
+        except LawError as e:              # a non-finite state: not sent (the board ages the last set)
+            self.y[self.N + 2] += 1
+            self.event(t, "rejected", reason="NAN", message=str(e))
+            return
+        self._sets[blocks[0].t_ms] = states
+        self.law_events["sets_sent"] += 1
+        self.law_events["positions_bytes"] += sum(len(P.encode(b, 0)) for b in blocks)
+        self._send("positions", blocks)
+
+    def _handle(self, kind: str, arg, st, err) -> None:
+        if kind not in ("positions", "law"):
+            return super()._handle(kind, arg, st, err)
+        if err is not None:
+            if isinstance(err, BoardRejected):  # a set the board refused (LAW: which object)
+                self.y[self.N + 2] += 1
+                self.event(self._t, "rejected", reason=err.reject.reason_name, message=str(err))
+                return
+            raise err
+        if kind == "positions":
+            return
+        status, out = st
+        self._apply_status(status)
+        self.law_events["law_reads"] += 1
+        self._set_mode(_LAW_TO_MODE.get(P.LAW_MODES.get(status.law_mode, "OFF"), "stopped"), self._t,
+                       law_mode=status.law_mode_name, stale_ms=status.stale_ms)
+        self._compare(out)
+
+    def _compare(self, out) -> None:
+        """The model on the set the board's evaluation used, while its ticks come one by one."""
+        if not self._comparing or out.tick == 0xFFFFFFFF or out.tick <= self._seen_tick:
+            return
+        why = None
+        if out.tick != self._seen_tick + 1:
+            why = f"board tick {self._seen_tick + 1} not seen (read tick {out.tick})"
+        elif out.mode_name != "CONTROL":
+            why = f"board tick {out.tick} in {out.mode_name}"
+        elif out.t_ms not in self._sets:
+            why = f"board tick {out.tick} used a set this side did not send (t_ms {out.t_ms})"
+        if why is not None:   # the model cannot follow the board's own state from here
+            self._comparing = False
+            self.law_events["stopped_comparing"] = why
+            return
+        self._seen_tick = out.tick
+        z_model = self.model.step(out.tick * self.period, *self._sets[out.t_ms])
+        self.comparison.add(z_model, np.asarray(out.z, float))
+
+    def board_block(self) -> dict:
+        """summary.json's ``board`` block: the law, its cycles (the harness's marker-pin count on
+        the simulated rig, else the firmware's own Timer1 count), RAM high water (the Uno's
+        2 KB, stack painting), the serial traffic, and the comparison with the model."""
+        from hardware.boardlaw import cycles_budget
+        st = self.status
+        budget = cycles_budget(self.period)
+        tm = self.law_timing() if self.law_timing is not None else None
+        cycles = tm.max if tm is not None else (st.law_max_cycles if st is not None else None)
+        sram = 2048
+        sets = max(self.law_events["sets_sent"], 1)
+        block = {"law": self.config.law, "mode": "hil", "board": "Arduino Uno", "clock": "free",
+                 "evaluations": st.law_ticks if st is not None else None,
+                 "max_cycles_per_tick": cycles,
+                 "cycles_source": "harness marker pin" if tm is not None else "firmware Timer1",
+                 "cycles_budget": budget, "max_share_of_budget": cycles / budget if cycles is not None else None,
+                 "firmware_max_cycles": st.law_max_cycles if st is not None else None,
+                 "late_ticks": st.law_late if st is not None else None,
+                 "ram_high_water_bytes": sram - st.ram_free if st is not None else None, "sram_bytes": sram,
+                 "positions_bytes_per_set": self.law_events["positions_bytes"] / sets,
+                 "sets_sent": self.law_events["sets_sent"], "law_reads": self.law_events["law_reads"],
+                 "stopped_comparing": self.law_events["stopped_comparing"]}
+        block.update(self.comparison.summary())
+        return block
+
+    def terminate(self) -> None:
+        if not self._closed and self.link.is_open and self._fault is None:
+            try:   # the last state of the run's law (its counters), before LEVEL stops it
+                self.status = self._request("status")
+            except (LinkError, BoardReset, OSError):
+                pass
+        super().terminate()
+
+
 def _as_dict(reply) -> dict:
     """A protocol message as JSON-ready fields (the STATUS kept in hil_events.json)."""
     import dataclasses
@@ -389,8 +566,9 @@ class HilVision(ArrayComponent):
     Inputs ``z[Ia,Ja]`` (current node heights, for trackers that map onto the raised surface).
     Outputs ``obj[k].x, y, vx, vy, delivered``, ``lost[k]``, ``seen[k]`` (detected in the
     last frame), ``age`` (s since the oldest fix of an
-    object still on the surface; 0 when all are delivered), ``latency`` (s, of the last frame)
-    and ``frames``/``dropped`` counts. Lost objects keep their last position, zero velocity.
+    object still on the surface, as it will be at the next frame; 0 when all are delivered),
+    ``latency`` (s, of the last frame), ``frames``/``dropped`` counts and ``fix_age`` (the same
+    oldest fix's age at this frame: what a POSITIONS set sent now carries). Lost objects keep their last position, zero velocity.
 
     Parameters
     ----------
@@ -412,7 +590,7 @@ class HilVision(ArrayComponent):
         self.inputs = [f"z[{i},{j}]" for i, j in grid.nodes]
         self.outputs = ([f"obj[{k}].{f}" for f in fields for k in range(1, K + 1)] +
                         [f"lost[{k}]" for k in range(1, K + 1)] + [f"seen[{k}]" for k in range(1, K + 1)] +
-                        ["age", "latency", "frames", "dropped"])
+                        ["age", "latency", "frames", "dropped", "fix_age"])
         super().__init__(name)
         self.cap, self.tracker, self.K = capture, tracker, K
         self.frame_time = frame_time
@@ -481,6 +659,7 @@ class HilVision(ArrayComponent):
         y[7 * K] = float(t + h - self._t_fix[on].min()) if on.any() else 0.0
         y[7 * K + 1] = m.latency
         y[7 * K + 2], y[7 * K + 3] = self._frames, self._dropped
+        y[7 * K + 4] = float(t - self._t_fix[on].min()) if on.any() else 0.0
         if self.on_frame is not None and frame is not None:
             self.on_frame(frame, m)
 

@@ -42,15 +42,19 @@ class SimulatedRig:
         Initial actuator position, scenario unit (the board powers up pulsing its safe level).
     realtime : bool
         Free-run at real time (a thread steps the plant) instead of stepped simulated time.
+    law : hardware.lawspec.LawConfig, optional
+        The law the firmware is built for (its layout and compiled defaults; default: the
+        default build's), for runs with the law on the board.
     """
 
     def __init__(self, structure: dict, plant_params: dict, unit: str = "mm", z_start: float = 50.0,
-                 realtime: bool = False, camera_px: float = 0.8, object_radius: float = 20.0):
+                 realtime: bool = False, camera_px: float = 0.8, object_radius: float = 20.0, law=None):
         self.structure, self.plant_params = structure, dict(plant_params)
         self.scale = UNIT_MM[unit]
         self.z_start = z_start
         self.realtime = realtime
         self.camera_px, self.radius = camera_px, object_radius
+        self.law = law
         self.board: SimBoard | None = None
         self.t = 0.0
         self.stuck: dict[int, float] = {}       # scenario node index -> time from which it sticks
@@ -96,7 +100,7 @@ class SimulatedRig:
 
     def _new_board(self) -> SimBoard:
         b = SimBoard(initial_mm=self.z_start * self.scale, speed=1.0 if self.realtime else 0.0,
-                     link=self.port)
+                     link=self.port, law=self.law)
         return b.start()
 
     def close(self) -> None:

@@ -25,8 +25,9 @@ from orchestrator.cosim.inprocess import BlockComponent
 from orchestrator.cosim.master import Connection, CosimConfig, Cosimulation
 from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, Observer, ProgressBar
 from orchestrator.cosim.pacing import RealTimePacer
+from orchestrator.hil.backtoback import board_law_config
 from orchestrator.hil.camera import BlobTracker
-from orchestrator.hil.components import UNIT_MM, HilActuators, HilVision
+from orchestrator.hil.components import UNIT_MM, HilActuators, HilBoardLaw, HilVision
 from orchestrator.hil.rig import RigClock, SimulatedRig
 from orchestrator.scenarios.metrics import compute_metrics, inside_cell
 from orchestrator.scenarios.schema import Scenario, initial_positions, timing
@@ -75,6 +76,10 @@ class HilOptions:
     link_retries: int = 3
     open_timeout: float = 5.0
     observers: list = field(default_factory=list)
+    board_control: bool = False
+    """The paper's architecture: the board runs the scenario's law (START_LAW at the start),
+    the PC sends the tracked objects' states (POSITIONS, at every camera frame) and the board's
+    own stale-position rules hold and level the surface (HilBoardLaw); no controller on the PC."""
 
 
 class VideoSink:
@@ -196,11 +201,32 @@ class _Interrupt(Observer):
 
 
 # -- component kinds ---------------------------------------------------------------------------
+def _link(ctx: dict) -> SerialLink:
+    o: HilOptions = ctx["options"]
+    return SerialLink(ctx["port"], timeout=o.link_timeout, retries=o.link_retries,
+                      open_timeout=o.open_timeout, seed=ctx["seed"])
+
+
+@registry.register("hil_board_law")
+def _make_board_law(ctx: dict) -> HilBoardLaw:
+    return HilBoardLaw(_link(ctx), ctx["grid"], ctx["law"], ctx["unit"], "actuators", asynchronous=ctx["realtime"],
+                       wait=ctx["wait"], law_timing=ctx.get("law_timing"))
+
+
+def _board_law_loop(comps: dict, ctx: dict, K: int, g, tm):
+    """The loop of a run with the law on the board: vision -> actuators (HilBoardLaw, stepped
+    every base tick: POSITIONS at each frame, STATUS and GET_LAW at each control instant)."""
+    comps = {"vision": comps["vision"], "actuators": registry.create("hil_board_law", ctx)}
+    conns = [Connection(f"vision.obj[{k}].{f}", f"actuators.obj[{k}].{f}") for f in _FIELDS for k in range(1, K + 1)]
+    conns += [Connection("vision.fix_age", "actuators.meas_age"), Connection("vision.frames", "actuators.frames")]
+    conns += [Connection(f"actuators.z[{i},{j}]", f"vision.z[{i},{j}]") for i, j in g.nodes]
+    return comps, ["vision", "actuators"], conns, {"vision": tm.dec_camera, "actuators": 1}
+
+
 @registry.register("hil_actuators")
 def _make_actuators(ctx: dict) -> HilActuators:
     o: HilOptions = ctx["options"]
-    link = SerialLink(ctx["port"], timeout=o.link_timeout, retries=o.link_retries,
-                      open_timeout=o.open_timeout, seed=ctx["seed"])
+    link = _link(ctx)
     a = HilActuators(link, ctx["grid"], ctx["unit"], "actuators", asynchronous=ctx["realtime"],
                      wait=ctx["wait"])
     a.set_parameters({"hold_after": o.hold_after, "level_after": o.level_after})
@@ -264,10 +290,11 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         out.mkdir(parents=True, exist_ok=True)
     rig = None
     sink = None
+    law = board_law_config(sc) if o.board_control else None
     try:
         if o.simulated:
             rig = SimulatedRig(st, params["plant"], sc["length_unit"], sc["actuators.z_start"],
-                               realtime=realtime).start()
+                               realtime=realtime, law=law).start()
             if o.vision == "perspective":
                 from orchestrator.hil.vision_adapter import perspective_rig_vision
                 capture, tracker = perspective_rig_vision(rig, sc, x0, y0, seed=seed, realtime=realtime)
@@ -294,7 +321,8 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
             sink = VideoSink(out / "camera.avi", sc["measurement.rate_hz"], tracker.draw)
         ctx = {"options": o, "port": port, "grid": g, "unit": sc["length_unit"], "seed": seed,
                "realtime": realtime, "wait": wait, "capture": capture, "tracker": tracker,
-               "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st}
+               "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st,
+               "law": law, "law_timing": rig.board.law_timing if rig is not None else None}
         comps = {"vision": registry.create("hil_vision", ctx),
                  "controller": registry.create(f"controller_{o.controller}", ctx)}
         comps["controller"].set_parameters(params["controller"])
@@ -314,6 +342,8 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         conns += [Connection(f"{src}.z_cmd[{i},{j}]", f"actuators.z_cmd[{i},{j}]") for i, j in g.nodes]
         conns += [Connection("vision.age", "actuators.meas_age")]
         conns += [Connection(f"actuators.z[{i},{j}]", f"vision.z[{i},{j}]") for i, j in g.nodes]
+        if o.board_control:
+            comps, order, conns, dec = _board_law_loop(comps, ctx, K, g, tm)
         stepped_rig = rig is not None and not realtime
         if stepped_rig:
             comps["rig"] = RigClock(rig)
@@ -385,9 +415,11 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
             "video": str(out / "camera.avi") if sink is not None and sink.frames else None,
             "video_error": sink.error if sink is not None else None,
             "tracker_processing_s": _stats(getattr(tracker, "processing_s", None)),
+            "board": act.board_block() if o.board_control else None,
             "hil": {"simulated": o.simulated, "realtime": realtime, "port": o.port if not o.simulated else None,
                     "camera": o.camera if not o.simulated else f"simulated ({o.vision})",
-                    "hold_after_s": o.hold_after, "level_after_s": o.level_after}})
+                    "hold_after_s": o.hold_after, "level_after_s": o.level_after,
+                    "board_control": o.board_control}})
         if out is not None:
             (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
         if interrupted is not None:
