@@ -18,7 +18,7 @@ import numpy as np
 import serial
 
 from . import protocol as P
-from .status_check import check_status
+from .status_check import check_law_reply, check_status
 
 __all__ = ["LinkError", "LinkTimeout", "HandshakeError", "BoardRejected", "BoardReset", "BoardFault",
            "InvalidCommand", "LinkCounters", "SerialLink", "check_status"]
@@ -76,13 +76,14 @@ class BoardRejected(LinkError):
 
 
 class BoardFault(LinkError):
-    """The board sent a STATUS that no working board can send (heights beyond the stroke, an
-    actuator clamped low and high at once, a counter that went back or jumped): its state is not
-    to be trusted. ``reply`` is the STATUS as received, ``why`` what is impossible about it."""
+    """The board sent a STATUS, LAW_ACK or LAW_OUTPUT that no working board can send (heights
+    beyond the stroke, an actuator clamped low and high at once, a counter that went back or
+    jumped, a law mode the protocol does not define): its state is not to be trusted. ``reply``
+    is the reply as received, ``why`` what is impossible about it."""
 
     def __init__(self, why: str, reply):
         self.why, self.reply = why, reply
-        super().__init__(f"board fault: impossible STATUS ({why})")
+        super().__init__(f"board fault: impossible {getattr(reply, 'NAME', 'reply')} ({why})")
 
 
 @dataclass
@@ -142,6 +143,8 @@ class SerialLink:
         self.boot_id: int | None = None
         self.check_replies = True    # STATUS replies checked by check_status (BoardFault)
         self._last_status = None     # the last STATUS of this boot (counters only grow)
+        self._last_law: dict = {}    # the last LAW_ACK and LAW_OUTPUT since START_LAW
+        self._law_stroke = None      # the stroke the last START_LAW sent (None: the compiled one)
 
     # ------------------------------------------------------------------ open / close
     @property
@@ -207,6 +210,7 @@ class SerialLink:
                 old, self.boot_id = self.boot_id, reply.boot_id
                 if old != reply.boot_id:
                     self._last_status = None  # a new boot counts from zero
+                    self._last_law = {}
                 if old is not None and old != reply.boot_id:
                     self.counters.board_resets += 1
                     raise BoardReset(old, reply.boot_id, reply)
@@ -299,6 +303,8 @@ class SerialLink:
                 self._check_boot(reply)
                 if isinstance(reply, P.Status):
                     self._check_status(reply)
+                elif isinstance(reply, (P.LawAck, P.LawOutput)):
+                    self._check_law(reply)
                 return reply
             self.counters.stale += 1
             last = LinkError(f"expected {expect.__name__}, got {type(reply).__name__}")
@@ -316,11 +322,21 @@ class SerialLink:
         if why is None:
             self._last_status = st
 
+    def _check_law(self, reply) -> None:
+        kind = type(reply)
+        why = check_law_reply(reply, self._last_law.get(kind), self.pong.law_objects if self.pong else None,
+                              self._law_stroke)
+        if why is not None and self.check_replies:
+            raise BoardFault(why, reply)
+        if why is None:
+            self._last_law[kind] = reply
+
     def _check_boot(self, reply) -> None:
         boot = getattr(reply, "boot_id", None)
         if boot is not None and self.boot_id is not None and boot != self.boot_id:
             old, self.boot_id = self.boot_id, boot
             self._last_status = None
+            self._last_law = {}
             self.counters.board_resets += 1
             raise BoardReset(old, boot, reply)
 
@@ -361,6 +377,9 @@ class SerialLink:
     # ------------------------------------------------------------------ law mode
     def start_law(self, msg: P.StartLaw) -> P.LawAck:
         """Start (or restart) the board's law; raises BoardRejected (LAW) when it refuses."""
+        self._last_law = {}          # a new law counts its evaluations from zero
+        defaults = msg.flags & P.SPEC["law"]["flags"]["DEFAULTS"]
+        self._law_stroke = None if defaults else float(msg.param[P.SPEC["law"]["params"].index("stroke")])
         return self.request(msg, P.LawAck)
 
     def positions(self, block: P.Positions) -> P.LawAck:

@@ -76,3 +76,86 @@ def test_the_link_raises_board_fault_with_the_reply(board):
             with pytest.raises(BoardFault, match=r"board fault: impossible STATUS \(output height 100.5 mm") as e:
                 link.status()
     assert e.value.reply.output[0] == STROKE + 5
+
+
+def _law_replies(link, board):
+    """The real firmware's law replies over a moving run: LAW_ACKs and LAW_OUTPUTs in order."""
+    from hardware.boardlaw import position_blocks
+    from hardware.lawspec import default_config
+    cfg = default_config()
+    acks, outs = [link.start_law(cfg.start_law())], []
+    period = cfg.params["period"]
+    for k in range(8):
+        t = k * period
+        for blk in position_blocks(cfg.layout, t, 60.0 + 60.0 * t, 440.0, 60.0, 0.0, 0.0):
+            acks.append(link.positions(blk))
+        board.run(period)
+        outs.append(link.law_output())
+    return cfg, acks, outs
+
+
+def test_check_law_reply_accepts_the_real_boards_law_replies_and_names_each_impossibility(board):
+    from hardware.status_check import check_law_reply
+    with SerialLink(board.port, timeout=2.0) as link:
+        cfg, acks, outs = _law_replies(link, board)
+        st = link.status()
+    stroke = cfg.params["stroke"]
+    K = cfg.layout.objects
+    for prev, cur in zip(acks, acks[1:]):
+        assert check_law_reply(cur, prev, K, stroke) is None
+    for prev, cur in zip(outs, outs[1:]):
+        assert check_law_reply(cur, prev, K, stroke) is None
+    assert outs[-1].tick > outs[0].tick and outs[-1].mode_name == "CONTROL"
+    a, o = acks[-1], outs[-1]
+    assert check_law_reply(dataclasses.replace(o, mode=9), outs[-2]) == "LAW_OUTPUT law mode 9 is none of [0, 1, 2, 3]"
+    assert check_law_reply(dataclasses.replace(a, mode=7)) == "LAW_ACK law mode 7 is none of [0, 1, 2, 3]"
+    assert check_law_reply(dataclasses.replace(a, blocks=K + 1), None, K) == \
+        f"LAW_ACK has {K + 1} objects of a set received, the law takes {K}"
+    assert check_law_reply(dataclasses.replace(a, ticks=acks[-2].ticks - 1), acks[-2]) == \
+        f"LAW_ACK evaluations went back from {acks[-2].ticks} to {acks[-2].ticks - 1}"
+    assert check_law_reply(dataclasses.replace(o, next_us=10_000_001)) == \
+        "LAW_OUTPUT next evaluation in 10000001 us, beyond the longest period of 10000 ms"
+    assert check_law_reply(dataclasses.replace(o, tick=outs[0].tick), outs[-2]) == \
+        f"LAW_OUTPUT tick went back from {outs[-2].tick} to {outs[0].tick}"
+    z = list(o.z)
+    z[3] = float("nan")
+    assert check_law_reply(dataclasses.replace(o, z=tuple(z))) == "LAW_OUTPUT height nan of node 3 is not finite"
+    z[3] = stroke + 1.0
+    assert check_law_reply(dataclasses.replace(o, z=tuple(z)), None, K, stroke) == \
+        f"LAW_OUTPUT height {stroke + 1:g} of node 3 is beyond the law's stroke of {stroke:g}"
+    assert check_status(st) is None
+    assert check_status(dataclasses.replace(st, law_mode=4)) == "law mode 4 is none of [0, 1, 2, 3]"
+
+
+class _LawRewriter:
+    """The proxy's hook: the ``after``-th LAW_OUTPUT to the host and later ones rewritten."""
+
+    def __init__(self, rewrite, after: int):
+        self.rewrite, self.after, self.seen = rewrite, after, 0
+        self.parser = P.FrameParser("to_host")
+        self.parser.set_counts({"block": 1, "nodes": 10})
+
+    def __call__(self, direction: str, frame: bytes) -> bytes:
+        if direction != "to_host":
+            return frame
+        out = b""
+        for ev in self.parser.feed(frame):
+            msg = ev.message() if isinstance(ev, P.Frame) else None
+            if isinstance(msg, P.LawOutput):
+                self.seen += 1
+                if self.seen >= self.after:
+                    out += P.encode(self.rewrite(msg), ev.seq)
+                    continue
+            out += frame
+        return out
+
+
+def test_the_link_raises_board_fault_on_an_impossible_law_output(board):
+    """A LAW_OUTPUT whose tick goes back (a board that forgot its evaluations without a reboot)."""
+    hook = _LawRewriter(lambda o: dataclasses.replace(o, tick=0), after=3)
+    with FrameProxy(board.port, hook) as proxy:
+        with SerialLink(proxy.port, timeout=1.0) as link:
+            with pytest.raises(BoardFault, match=r"board fault: impossible LAW_OUTPUT \(LAW_OUTPUT tick went "
+                                                 r"back from \d+ to 0\)") as e:
+                _law_replies(link, board)
+    assert e.value.reply.tick == 0
