@@ -18,11 +18,14 @@ from hardware.status_check import check_status
 STROKE = P.STROKE  # 0.1 mm
 
 class _Rewriter:
-    """The proxy's hook: STATUS replies to the host from the ``after``-th on are rewritten."""
+    """The proxy's hook: replies of type ``kind`` (STATUS) to the host from the ``after``-th on
+    are rewritten (``counts``: the law layout's message counts, for LAW_OUTPUT)."""
 
-    def __init__(self, rewrite, after: int = 12):
-        self.rewrite, self.after, self.seen, self.faked = rewrite, after, 0, 0
+    def __init__(self, rewrite, after: int = 12, kind=P.Status, counts=None):
+        self.rewrite, self.after, self.seen, self.faked, self.kind = rewrite, after, 0, 0, kind
         self.parser = P.FrameParser("to_host")
+        if counts:
+            self.parser.set_counts(counts)
 
     def __call__(self, direction: str, frame: bytes) -> bytes:
         if direction != "to_host":
@@ -30,7 +33,7 @@ class _Rewriter:
         out = b""
         for ev in self.parser.feed(frame):
             msg = ev.message() if isinstance(ev, P.Frame) else None
-            if isinstance(msg, P.Status):
+            if isinstance(msg, self.kind):
                 self.seen += 1
                 if self.seen >= self.after:
                     self.faked += 1
@@ -127,32 +130,10 @@ def test_check_law_reply_accepts_the_real_boards_law_replies_and_names_each_impo
     assert check_status(dataclasses.replace(st, law_mode=4)) == "law mode 4 is none of [0, 1, 2, 3]"
 
 
-class _LawRewriter:
-    """The proxy's hook: the ``after``-th LAW_OUTPUT to the host and later ones rewritten."""
-
-    def __init__(self, rewrite, after: int):
-        self.rewrite, self.after, self.seen = rewrite, after, 0
-        self.parser = P.FrameParser("to_host")
-        self.parser.set_counts({"block": 1, "nodes": 10})
-
-    def __call__(self, direction: str, frame: bytes) -> bytes:
-        if direction != "to_host":
-            return frame
-        out = b""
-        for ev in self.parser.feed(frame):
-            msg = ev.message() if isinstance(ev, P.Frame) else None
-            if isinstance(msg, P.LawOutput):
-                self.seen += 1
-                if self.seen >= self.after:
-                    out += P.encode(self.rewrite(msg), ev.seq)
-                    continue
-            out += frame
-        return out
-
-
 def test_the_link_raises_board_fault_on_an_impossible_law_output(board):
     """A LAW_OUTPUT whose tick goes back (a board that forgot its evaluations without a reboot)."""
-    hook = _LawRewriter(lambda o: dataclasses.replace(o, tick=0), after=3)
+    hook = _Rewriter(lambda o: dataclasses.replace(o, tick=0), after=3, kind=P.LawOutput,
+                     counts={"block": 1, "nodes": 10})
     with FrameProxy(board.port, hook) as proxy:
         with SerialLink(proxy.port, timeout=1.0) as link:
             with pytest.raises(BoardFault, match=r"board fault: impossible LAW_OUTPUT \(LAW_OUTPUT tick went "
