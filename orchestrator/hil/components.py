@@ -92,13 +92,11 @@ class _LinkWorker:
 
 
 def _do(link: SerialLink, kind: str, arg):
-    if kind == "positions":   # a set of object states, block by block (law mode)
-        ack = None
-        for block in arg:
-            ack = link.positions(block)
-        return ack
-    if kind == "law":         # the board's state and its law's last heights (law mode)
-        return link.status(), link.law_output()
+    if kind == "law":         # law mode: a set of object states (POSITIONS, block by block),
+        blocks, read = arg    # then the board's state and its law's last heights
+        for block in blocks or ():
+            link.positions(block)
+        return (link.status(), link.law_output()) if read else None
     if kind == "set":
         return link.set_heights(arg)
     if kind == "stop":
@@ -455,16 +453,21 @@ class HilBoardLaw(HilActuators):
             self._drain()
         K = self.K
         u = self.u
+        blocks = None
         frames = int(u[5 * K + 1])
         if frames != self._frames:        # a frame was tracked: its states go to the board
             self._frames = frames
-            self._send_positions(t, u)
+            blocks = self._positions(t, u)
         k = int(round((t - self._t0) / self.period))
-        if k >= self._next_k and abs(t - self._t0 - k * self.period) <= 0.5 * h + 1e-12:
+        read = k >= self._next_k and abs(t - self._t0 - k * self.period) <= 0.5 * h + 1e-12
+        if read:
             self._next_k = k + 1
-            self._send("law")
+        if blocks or read:                # one request a tick (the worker takes one at a time)
+            self._send("law", (blocks, read))
 
-    def _send_positions(self, t: float, u) -> None:
+    def _positions(self, t: float, u):
+        """This frame's POSITIONS blocks (None when a state is not finite: nothing is sent, and
+        the board ages the last set)."""
         from hardware.boardlaw import position_blocks
         from hardware.lawspec import LawError
         K = self.K
@@ -472,17 +475,17 @@ class HilBoardLaw(HilActuators):
         age_ms = int(min(max(u[5 * K] * 1e3, 0.0), 65535.0))
         try:
             blocks = position_blocks(self.config.layout, t - self._t0, *states, age_ms=age_ms)
-        except LawError as e:              # a non-finite state: not sent (the board ages the last set)
+        except LawError as e:
             self.y[self.N + 2] += 1
             self.event(t, "rejected", reason="NAN", message=str(e))
-            return
+            return None
         self._sets[blocks[0].t_ms] = states
         self.law_events["sets_sent"] += 1
         self.law_events["positions_bytes"] += sum(len(P.encode(b, 0)) for b in blocks)
-        self._send("positions", blocks)
+        return blocks
 
     def _handle(self, kind: str, arg, st, err) -> None:
-        if kind not in ("positions", "law"):
+        if kind != "law":
             return super()._handle(kind, arg, st, err)
         if err is not None:
             if isinstance(err, BoardRejected):  # a set the board refused (LAW: which object)
@@ -490,7 +493,7 @@ class HilBoardLaw(HilActuators):
                 self.event(self._t, "rejected", reason=err.reject.reason_name, message=str(err))
                 return
             raise err
-        if kind == "positions":
+        if st is None:                    # positions only
             return
         status, out = st
         self._apply_status(status)
@@ -544,6 +547,9 @@ class HilBoardLaw(HilActuators):
         return block
 
     def terminate(self) -> None:
+        if self._worker is not None:   # the link is this thread's from here (no request in flight)
+            self._worker.close()
+            self._worker = None
         if not self._closed and self.link.is_open and self._fault is None:
             try:   # the last state of the run's law (its counters), before LEVEL stops it
                 self.status = self._request("status")

@@ -132,6 +132,12 @@ class SimulatedRig:
         with self._lock:
             return SceneState(self.t, self.x.copy(), self.y.copy(), ~self.delivered, self.z.copy())
 
+    def law_timing(self):
+        """The firmware's law evaluations as the harness timed them (``SimBoard.law_timing``),
+        under the rig's lock (in real time the world thread talks to the harness too)."""
+        with self._lock:
+            return self.board.law_timing()
+
     def board_time(self) -> float:
         return self._board_t0 + self.board.time()
 

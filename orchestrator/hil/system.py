@@ -322,7 +322,7 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
         ctx = {"options": o, "port": port, "grid": g, "unit": sc["length_unit"], "seed": seed,
                "realtime": realtime, "wait": wait, "capture": capture, "tracker": tracker,
                "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st,
-               "law": law, "law_timing": rig.board.law_timing if rig is not None else None}
+               "law": law, "law_timing": rig.law_timing if rig is not None else None}
         comps = {"vision": registry.create("hil_vision", ctx),
                  "controller": registry.create(f"controller_{o.controller}", ctx)}
         comps["controller"].set_parameters(params["controller"])

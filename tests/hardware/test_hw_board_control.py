@@ -190,3 +190,19 @@ def test_hil_positions_stopping_hold_then_level_on_the_board_itself(tmp_path, en
     # the model is compared with the board until the board's first held tick, not after
     assert r.extra["board"]["stopped_comparing"].endswith("in HOLD")
     assert r.extra["board"]["max_command_diff_mm"] <= STEP_MM
+
+
+def test_hil_with_the_law_on_the_board_in_real_time_feeds_the_board_and_levels_at_the_end(tmp_path):
+    """Paced to the wall clock (no timing claim: the machine may be loaded): one link request a
+    tick from the worker thread (positions and the reads together, none superseded), the board's
+    law running on its own clock all along (no watchdog trip), the end levelled and stopped."""
+    r = run_hil(_sc(3.0), HilOptions(board_control=True, realtime=True, video=False, vision="overhead"),
+                out_dir=tmp_path)
+    assert r.status == "completed" and r.extra["pacing"]["ticks"] == 231
+    names = [e["event"] for e in r.extra["events"]]
+    assert names[:2] == ["link_open", "law_started"] and names[-2:] == ["level_at_end", "stopped"]
+    assert "watchdog_trip" not in names and r.extra["link"]["timeouts"] == 0
+    b = r.extra["board"]
+    assert b["sets_sent"] >= 15 and b["law_reads"] >= 25 and b["evaluations"] >= 20
+    assert b["ticks_compared"] >= 1 and b["max_command_diff_mm"] <= STEP_MM
+    assert np.allclose(r.extra["events"][-1]["heights_mm"], SAFE_MM, atol=0.1)
