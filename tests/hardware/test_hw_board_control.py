@@ -65,7 +65,7 @@ def test_run_scenario_a_with_the_firmware_as_controller_converges_as_the_fmu_law
     Mega 2560, stepped: the layout does not fit the Uno) against the controller FMU's law: every
     layout converges, the mean convergence time within 5 %; every command within one step."""
     times = {"fmu": [], "pil": []}
-    sets = ["--set", "run.stop_time=110"]          # the FMU law settles by 99 s on these layouts
+    sets = ["--set", "run.stop_time=120"]          # every object at rest by 106 s on these layouts
     for seed in (0, 1, 2):
         for kind, extra in (("fmu", []), ("pil", ["--board-control", "pil"])):
             out = tmp_path / f"{kind}{seed}"
