@@ -206,3 +206,26 @@ def test_hil_with_the_law_on_the_board_in_real_time_feeds_the_board_and_levels_a
     assert b["sets_sent"] >= 15 and b["law_reads"] >= 25 and b["evaluations"] >= 20
     assert b["ticks_compared"] >= 1 and b["max_command_diff_mm"] <= STEP_MM
     assert np.allclose(r.extra["events"][-1]["heights_mm"], SAFE_MM, atol=0.1)
+
+
+@pytest.mark.parametrize("what", ["cut", "reset"])
+def test_hil_with_the_law_on_the_board_a_cut_link_or_a_board_reset_ends_the_run_levelled(tmp_path, what):
+    """Link cut at 1.5 s: "link lost", the unreachable board's watchdog levels the actuators
+    (the law stops with it). Board reset at 1.5 s: detected by the next reply's boot identifier,
+    the new firmware (its law off) levelled and stopped. Either way status error, the rig's
+    actuators at the safe level."""
+    def faults(rig):
+        rig.schedule(1.5, what)
+    kw = {"open_timeout": 0.3, "link_timeout": 0.1} if what == "cut" else {}
+    r = run_hil(_sc(4.0), HilOptions(board_control=True, faults=faults, **kw), out_dir=tmp_path)
+    names = [e["event"] for e in r.extra["events"]]
+    assert r.status == "error" and names[:2] == ["link_open", "law_started"]
+    if what == "cut":
+        assert "link lost" in r.extra["error"] and names[-2:] == ["link_lost", "end_without_link"]
+    else:
+        assert "board reset" in r.extra["error"] and r.extra["link"]["board_resets"] == 1
+        assert names.index("board_reset") < names.index("level_at_end") and names[-1] == "stopped"
+    d = _rows(tmp_path / "results.csv")
+    assert 1.5 <= d["time"][-1] <= 1.5 + PERIOD + 1 / 77 + 1e-9     # every row up to the tick that saw it
+    assert np.allclose(r.extra["rig"]["final_positions_mm"], SAFE_MM, atol=0.3)
+    assert r.extra["board"]["ticks_compared"] >= 15 and r.extra["board"]["max_command_diff_mm"] <= STEP_MM
