@@ -42,10 +42,13 @@ class SimulatedRig:
         Initial actuator position, scenario unit (the board powers up pulsing its safe level).
     realtime : bool
         Free-run at real time (a thread steps the plant) instead of stepped simulated time.
+    law : hardware.lawspec.LawConfig, optional
+        The law the firmware is built for (its layout and compiled defaults; default: the
+        default build's), for runs with the law on the board.
     """
 
     def __init__(self, structure: dict, plant_params: dict, unit: str = "mm", z_start: float = 50.0,
-                 realtime: bool = False):
+                 realtime: bool = False, law=None):
         self.structure, self.plant_params = structure, dict(plant_params)
         self.scale = UNIT_MM[unit]
         self.z_start = z_start
@@ -53,6 +56,7 @@ class SimulatedRig:
         #: the camera rendering this rig (hardware.vision's, set by the HIL run:
         #: vision_adapter.perspective_rig_vision); its ``drop`` and ``occlude`` are faults
         self.camera = None
+        self.law = law
         self.board: SimBoard | None = None
         self.t = 0.0
         self.stuck: dict[int, float] = {}       # scenario node index -> time from which it sticks
@@ -96,7 +100,7 @@ class SimulatedRig:
 
     def _new_board(self) -> SimBoard:
         b = SimBoard(initial_mm=self.z_start * self.scale, speed=1.0 if self.realtime else 0.0,
-                     link=self.port)
+                     link=self.port, law=self.law)
         return b.start()
 
     def close(self) -> None:
@@ -127,6 +131,12 @@ class SimulatedRig:
     def scene(self) -> SceneState:
         with self._lock:
             return SceneState(self.t, self.x.copy(), self.y.copy(), ~self.delivered, self.z.copy())
+
+    def law_timing(self):
+        """The firmware's law evaluations as the harness timed them (``SimBoard.law_timing``),
+        under the rig's lock (in real time the world thread talks to the harness too)."""
+        with self._lock:
+            return self.board.law_timing()
 
     def board_time(self) -> float:
         return self._board_t0 + self.board.time()
