@@ -112,6 +112,10 @@ def instantiate_slave(fmu_path: Path, tmp_dir: Path):
         _KEEP.extend((alloc, release))
         _CALLBACKS.allocateMemory = alloc
         _CALLBACKS.freeMemory = release
+    # fmpy's proxy keeps one logger for the whole process (its s_logger), re-set only when it is
+    # handed callbacks whose logger is not the proxy yet: give it ours again each time, so the
+    # messages come here even after an FmuComponent (another test) installed its own
+    _CALLBACKS.logger = _LOGGER_FN
     addLoggerProxy(ctypes.byref(_CALLBACKS))
     md = read_model_description(str(fmu_path))
     unzip = extract(str(fmu_path), str(tmp_dir))

@@ -196,7 +196,7 @@ def test_hil_with_the_law_on_the_board_in_real_time_feeds_the_board_and_levels_a
     """Paced to the wall clock (no timing claim: the machine may be loaded): one link request a
     tick from the worker thread (positions and the reads together, none superseded), the board's
     law running on its own clock all along (no watchdog trip), the end levelled and stopped."""
-    r = run_hil(_sc(3.0), HilOptions(board_control=True, realtime=True, video=False, vision="overhead"),
+    r = run_hil(_sc(3.0), HilOptions(board_control=True, realtime=True, video=False),
                 out_dir=tmp_path)
     assert r.status == "completed" and r.extra["pacing"]["ticks"] == 231
     names = [e["event"] for e in r.extra["events"]]
