@@ -129,3 +129,16 @@ def test_stability_map_stops_cleanly_on_sigint(tmp_path, group):
     assert lines[-1] == f"interrupted: nothing written to {out}", err
     assert all(ln.startswith("stability map: ") for ln in lines[:-1]) and "Traceback" not in err, err
     assert _session(p.pid) == []
+
+
+def test_a_workers_interrupt_reaches_the_parent_whole():
+    """A pool worker whose run a signal stopped returns signals.Interrupted to the parent
+    through pickle (concurrent.futures): it comes back with its signal, as raised (reference:
+    the exception before the round trip). It used to fail to unpickle ('interrupted by SIGTERM'
+    is not a signal), which broke the pool."""
+    import pickle
+
+    from orchestrator.cosim.signals import Interrupted
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        e = pickle.loads(pickle.dumps(Interrupted(sig)))
+        assert type(e) is Interrupted and e.signum == sig and str(e) == str(Interrupted(sig))

@@ -25,6 +25,11 @@ class Interrupted(KeyboardInterrupt):
         self.signum = signum
         self.partial = None
 
+    def __reduce__(self):
+        # a pool worker's stopped run comes back to the parent as this exception: rebuilt from
+        # its signal (the default, from the message, failed and broke the pool)
+        return type(self), (self.signum,)
+
 
 def _handler(signum, frame):
     first = _state["signum"] is None

@@ -25,11 +25,16 @@ def process_pool(workers: int):
     try:
         yield pool
     except BaseException:
-        for p in list((getattr(pool, "_processes", None) or {}).values()):
+        while True:
             try:
-                p.terminate()
-            except Exception:  # noqa: BLE001 - already gone
-                pass
-        pool.shutdown(wait=True, cancel_futures=True)
+                for p in list((getattr(pool, "_processes", None) or {}).values()):
+                    try:
+                        p.terminate()
+                    except Exception:  # noqa: BLE001 - already gone
+                        pass
+                pool.shutdown(wait=True, cancel_futures=True)
+                break
+            except KeyboardInterrupt:  # a second signal while stopping them: stop them all the same
+                continue
         raise
     pool.shutdown(wait=True, cancel_futures=True)
