@@ -196,6 +196,13 @@ SLOW_MODULES = {
 #: 95f97c9 (docs/testing.md has the measurement); the fast tier keeps one end-to-end test per
 #: mode (FAST_END_TO_END) and the contract and closed-form tests
 SLOW_TESTS = {
+    # issue 20's command-line tests of the law on the board (a minute of PIL for scenario A,
+    # the real-time loop)
+    "tests/hardware/test_hw_board_control.py": [
+        "test_run_scenario_a_with_the_firmware_as_controller_converges_as_the_fmu_law",
+        "test_hil_with_the_law_on_the_board_in_real_time_feeds_the_board_and_levels_at_the_end",
+        "test_hil_prototype_t_with_the_law_on_the_board_is_delivered_as_with_the_pc_law",
+        "test_run_prototype_t_with_the_firmware_as_controller_writes_the_board_block"],
     "tests/hardware/test_hw_board_fault.py": ["test_check_status_accepts_the_real_boards_replies_and_names_each_impossibility"],
     "tests/hardware/test_hw_law.py": ["test_positions_blocks_assemble_a_set_and_bad_ones_are_refused",
                                       "test_scenario_a_runs_on_the_mega_stepped_and_equals_sil",
@@ -256,7 +263,8 @@ SLOW_TESTS = {
                                 + ["test_the_one_object_root_finder_equals_the_vectorised_one"],
     "tests/test_plots.py": ["test_a_delivered_object_line_ends_at_its_delivery_with_a_mark",
                             "test_run_figures_have_separate_tick_labels_legends_off_the_data_and_full_surface_panels"],
-    "tests/test_signals.py": ["test_fmu_run_stops_cleanly", "test_pool_experiment_stops_cleanly_on_sigterm"],
+    "tests/test_signals.py": ["test_fmu_run_stops_cleanly", "test_pool_experiment_stops_cleanly_on_sigterm",
+                              "test_stability_map_stops_cleanly_on_sigint"],
     "tests/test_sweeps.py": ["test_bad_sweep_options_are_one_line_errors",
                              "test_dask_workers_one_killed_mid_sweep_every_run_stored_once_as_the_pool_gives",
                              "test_localcluster_runs_with_our_dask_settings_and_the_last_rows_are_written_before_it_closes",
