@@ -45,7 +45,11 @@ def test_fmu_run_stops_cleanly(tmp_path, sig, code):
     """FMU mode, where the signal used to land in the FMU's Python code ('component plant
     failed to step ... KeyboardInterrupt', rc 2): now the master stops between ticks."""
     out = tmp_path / "out"
-    p, tmpdir = _start(["run", "paper_grid_si", "--out", str(out)], tmp_path)
+    # a run that cannot settle and outlasts the signal: since issue 21 the 160 s of
+    # paper_grid_si take about 0.5 s and the wave settled before the signal on a busy machine
+    # (lagged actuators, 3000 s: the wave does not settle under lag in SI, docs/findings.md)
+    p, tmpdir = _start(["run", "paper_grid_si", "--set", "actuators.tau=0.3", "--set", "run.stop_time=3000.0",
+                        "--out", str(out)], tmp_path)
     _wait_rows(out / "results.csv", 50, p)
     p.send_signal(sig)
     stdout, stderr = p.communicate(timeout=120)
@@ -57,7 +61,7 @@ def test_fmu_run_stops_cleanly(tmp_path, sig, code):
     assert len(rows) > 51 and len({len(r) for r in rows}) == 1      # whole rows only
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "interrupted" and s["converged"] is False
-    assert 0 < s["simulated_time_s"] < 300.0
+    assert 0 < s["simulated_time_s"] < 3000.0
     assert sorted(os.listdir(tmpdir)) == []      # every extracted FMU folder removed
 
 
