@@ -30,6 +30,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "scripts"))
+import trees  # noqa: E402
 
 
 def _load() -> str:
@@ -57,8 +59,8 @@ def _cases(quick: bool) -> dict:
 def worker(tree: Path, quick: bool) -> int:
     """Run the cases named on stdin with the code of ``tree``; one JSON line each on stdout."""
     sys.path.insert(0, str(tree))
-    from orchestrator.scenarios import system
-    from orchestrator.scenarios.schema import load, validate
+    m = trees.modules(tree)
+    system, load, validate = m.system, m.schema.load, m.schema.validate
 
     cases = _cases(quick)
     tmp = Path(tempfile.mkdtemp(prefix="msurf_bench_"))

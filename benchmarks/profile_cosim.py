@@ -48,8 +48,10 @@ def main() -> int:
     ap.add_argument("--stop", type=float, default=300.0)
     a = ap.parse_args()
     sys.path.insert(0, str(a.tree.resolve()))
-    from orchestrator.scenarios import system
-    from orchestrator.scenarios.schema import load
+    sys.path.insert(1, str(ROOT / "scripts"))
+    import trees
+    m = trees.modules(a.tree.resolve())
+    system, load = m.system, m.schema.load
 
     over = {"controller.law": "funnel", "run.stop_time": a.stop}
     if a.tau > 0:

@@ -65,12 +65,19 @@ def _sha(*arrays) -> str:
     return h.hexdigest()
 
 
+def _modules():
+    """The run API of the tree being recorded (MORPHSURF_TREE, set by :func:`record`), by its layout."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import trees
+    return trees.modules(os.environ.get("MORPHSURF_TREE") or None)
+
+
 def one(task):
     """One run: (key, record) with the CSV digest for the first CSV_SEEDS layouts."""
     import numpy as np
 
-    from orchestrator.scenarios import system
-    from orchestrator.scenarios.schema import load
+    m = _modules()
+    system, load = m.system, m.schema.load
 
     name, law, seed = task
     sc = load(name).with_overrides({"controller.law": law, "run.stop_time": STOP[name]})
@@ -90,15 +97,15 @@ def scene(name):
     """(name, record) of one scene of :data:`SCENES`: every output at every tick."""
     import numpy as np
 
-    from orchestrator.cosim.master import CosimConfig, Cosimulation
-    from orchestrator.cosim.observers import MemoryRecorder
-    from orchestrator.scenarios import system
-    from orchestrator.scenarios.schema import initial_positions, load
+    m = _modules()
+    CosimConfig, Cosimulation = m.master.CosimConfig, m.master.Cosimulation
+    MemoryRecorder, system = m.observers.MemoryRecorder, m.system
+    initial_positions, load = m.schema.initial_positions, m.schema.load
 
     scn, over = SCENES[name]
     sc = load(scn).with_overrides(over) if over else load(scn)
     x0, y0 = initial_positions(sc, 1)
-    tm = system.timing(sc)
+    tm = m.schema.timing(sc)
     comps, conns, order = system.assemble(sc, "inprocess")
     for n, p in system.parameters_of(sc, x0, y0).items():
         comps[n].set_parameters(p)
@@ -126,6 +133,7 @@ def record(tree: Path | None, workers: int, seeds: int = SEEDS) -> dict:
     if tree is not None:
         # the other tree's packages are imported in the workers (a fresh interpreter each)
         os.environ["PYTHONPATH"] = str(tree)
+        os.environ["MORPHSURF_TREE"] = str(tree)
         sys.path.insert(0, str(tree))
     with ProcessPoolExecutor(workers) as pool:
         # the long scenes first, so that the pool's two ends finish together
