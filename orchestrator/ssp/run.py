@@ -298,24 +298,23 @@ def _meta(z: SafeZip, path: Path) -> dict | None:
     return meta
 
 
-def _time(text, where: str) -> float:
+def _number(text, where: str, ok, need: str) -> float:
+    """``text`` as a float, refused in one line naming ``where`` unless ``ok(value)``."""
     try:
         v = float(text)
     except (TypeError, ValueError):
         raise SspError(f"{where} = {text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise SspError(f"{where} = {text!r} is not finite")
+    if not ok(v):
+        raise SspError(f"{where} = {text!r} {need}")
     return v
+
+
+def _time(text, where: str) -> float:
+    return _number(text, where, math.isfinite, "is not finite")
 
 
 def _positive(text, where: str) -> float:
-    try:
-        v = float(text)
-    except (TypeError, ValueError):
-        raise SspError(f"{where} = {text!r} is not a number") from None
-    if not (math.isfinite(v) and v > 0):
-        raise SspError(f"{where} = {text!r} must be a positive finite number")
-    return v
+    return _number(text, where, lambda v: math.isfinite(v) and v > 0, "must be a positive finite number")
 
 
 def scenario_of(ssp: SspSystem):
