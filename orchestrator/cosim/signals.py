@@ -10,7 +10,7 @@ import contextlib
 import signal
 import threading
 
-__all__ = ["Interrupted", "install", "deferred", "requested", "StopObserver", "worker_init",
+__all__ = ["Interrupted", "STOP_SIGNALS", "install", "held", "deferred", "requested", "StopObserver", "worker_init",
            "exit_code"]
 
 _state = {"signum": None, "defer": 0}
@@ -29,6 +29,10 @@ class Interrupted(KeyboardInterrupt):
         # a pool worker's stopped run comes back to the parent as this exception: rebuilt from
         # its signal (the default, from the message, failed and broke the pool)
         return type(self), (self.signum,)
+
+
+#: the signals that stop a run
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def _handler(signum, frame):
@@ -79,8 +83,20 @@ def worker_init() -> None:
     A worker only notes the signal: its run stops at the next tick, a run not yet started does
     not start, and the pool's shutdown ends the idle process."""
     _state["signum"] = None
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in STOP_SIGNALS:
         signal.signal(s, _worker_handler)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)  # blocked by the pool while forking
+
+
+@contextlib.contextmanager
+def held():
+    """Within the block a first signal only sets the flag, also when one came before; the caller
+    checks :func:`requested` after it (a store write and its count, never split by a signal)."""
+    _state["defer"] += 1
+    try:
+        yield
+    finally:
+        _state["defer"] -= 1
 
 
 @contextlib.contextmanager

@@ -27,6 +27,7 @@ from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
 
+from orchestrator.cosim import signals
 from orchestrator.cosim.errors import MorphsurfError, require
 from orchestrator.cosim.progress import Progress, runs
 from orchestrator.scenarios.schema import Scenario, timing
@@ -638,14 +639,18 @@ class Runner:
         last = self.stats["ran"] + len(self._buffer) >= self.stats["to_run"]
         if not self._buffer or not (flush or last or now - self._flushed >= self.flush_seconds):
             return
-        rows, self._buffer = self._buffer, []
-        self.store.append(rows)
-        self._flushed = now
-        self.stats["t_last_stored"] = time.perf_counter()
-        failed = sum(r["status"] != "ok" for r in rows)
-        self.stats["ran"] += len(rows)
-        self.stats["failed"] += failed
-        prog.update(len(rows), failed)
+        before = signals.requested()
+        with signals.held():  # a signal here would leave the runs written but not counted
+            rows, self._buffer = self._buffer, []
+            self.store.append(rows)
+            self._flushed = now
+            self.stats["t_last_stored"] = time.perf_counter()
+            failed = sum(r["status"] != "ok" for r in rows)
+            self.stats["ran"] += len(rows)
+            self.stats["failed"] += failed
+            prog.update(len(rows), failed)
+        if before is None and signals.requested() is not None:
+            raise signals.Interrupted(signals.requested())
         if self.on_stored is not None:
             self.on_stored(rows)
 

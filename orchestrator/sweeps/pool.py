@@ -4,11 +4,26 @@ an error in the parent ends them before it goes on up (orchestrator/cosim/signal
 from __future__ import annotations
 
 import contextlib
+import signal
 from concurrent.futures import ProcessPoolExecutor
 
 from orchestrator.cosim import signals
 
 __all__ = ["process_pool"]
+
+
+class _Pool(ProcessPoolExecutor):
+    """Forks its workers with SIGINT and SIGTERM blocked: a forked worker inherits the parent's
+    handler (the CLI's, which raises), so a Ctrl-C between the fork and ``signals.worker_init``
+    raised in the worker's bootstrap and printed "Process ForkProcess-N:" on the terminal. Blocked,
+    the signal waits until worker_init has put the worker's own handler in place and unblocks."""
+
+    def _spawn_process(self):
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, signals.STOP_SIGNALS)
+        try:
+            super()._spawn_process()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 @contextlib.contextmanager
@@ -21,7 +36,7 @@ def process_pool(workers: int):
     workers are sent SIGTERM, which stops them the same way, the tasks not started are dropped
     and the pool is shut down before the exception goes on; no process is left behind. A block
     that ends normally shuts the pool down once its tasks are done (pending ones cancelled)."""
-    pool = ProcessPoolExecutor(workers, initializer=signals.worker_init)
+    pool = _Pool(workers, initializer=signals.worker_init)
     try:
         yield pool
     except BaseException:
