@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 import subprocess
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -239,8 +240,15 @@ def test_step_law_only_runs_a_stepped_law_and_a_retry_runs_it_once(law_board):
     first = link.step_law()
     raw = P.encode(P.StepLaw(), link._seq)                     # the same frame again (a retry)
     link._ser.write(raw)
+    # the reply crosses the pty when the host gets to read it: wait for it (a timeout, not a
+    # bound), then give the board as long again, so that a second answer would show
+    parser = P.FrameParser("to_host", counts=cfg.layout.counts)
+    again, deadline = [], time.monotonic() + 30.0
+    while not again and time.monotonic() < deadline:
+        board.run(0.05)
+        again += parser.feed(link._ser.read(link._ser.in_waiting))
     board.run(0.05)
-    again = P.FrameParser("to_host", counts=cfg.layout.counts).feed(link._ser.read(link._ser.in_waiting))
+    again += parser.feed(link._ser.read(link._ser.in_waiting))
     assert [P.decode_message(e.msg_id, e.payload).tick for e in again] == [first.tick]
     assert link.step_law().tick == first.tick + 1 and link.status().duplicates == 1
 
