@@ -57,3 +57,20 @@ def test_scenario_a_bounds_in_both_unit_systems():
     assert np.mean(stroke_bound(si, seeds, "fixed")) == pytest.approx(4.0, abs=0.05)
     with pytest.raises(ValueError, match="allocation"):
         stroke_bound(si, [0], "dynamic")
+
+
+def test_bound_command_prints_the_tables_means_and_refuses_bad_input_in_one_line(capsys):
+    from orchestrator.cli.main import main
+    # the means of docs/control.md (hand-checked above through stroke_bound), to the 0.1 s printed
+    assert main(["bound", "paper_grid", "--seeds", "20"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("paper_grid fixed stroke share: lower bound per layout mean 53.7 s")
+    assert out[1].startswith("paper_grid whole stroke share: lower bound per layout mean 36.8 s")
+    for argv, says in ((["bound", "paper_grid", "--seeds", "0"], "--seeds"),
+                       (["bound", "paper_grid", "--seeds", "x"], "--seeds"),
+                       (["bound", "no_such_scenario"], "no_such_scenario")):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr()
+        lines = err.err.strip().splitlines()
+        assert len(lines) == 1 and says in lines[0] and "Traceback" not in err.err, (argv, err.err)
+        assert err.out == ""
