@@ -101,14 +101,12 @@ def held():
 
 @contextlib.contextmanager
 def deferred():
-    """Within the block a first signal only sets the flag (see :class:`StopObserver`)."""
-    _state["defer"] += 1
-    try:
+    """Within the block a first signal only sets the flag (see :class:`StopObserver`); a signal
+    that came before it stops the block at once."""
+    with held():
         if _state["signum"] is not None:
             raise Interrupted(_state["signum"])
         yield
-    finally:
-        _state["defer"] -= 1
 
 
 class StopObserver:
