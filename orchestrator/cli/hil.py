@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from orchestrator.cli.support import command_line, fmus_summary
 from orchestrator.cosim.errors import ConfigError, require
 from orchestrator.cosim.observers import Observer
 from orchestrator.cosim.progress import Progress
@@ -134,7 +135,12 @@ def cmd_hil(a) -> int:
         paths = None
         if not a.inprocess and not a.board_control:
             od.file("fmus")
-            paths = system.build_fmus(sc, out / "fmus")
+            seed = sc["run.seed"] if a.seed is None else a.seed
+            paths = system.build_fmus(
+                sc, out / "fmus", seed, command=command_line(a, seed, "run"),
+                runs=("In this command only `MorphsurfController.fmu` ran, against the rig through its camera "
+                      "(vision); the plant and actuator FMUs are the co-simulated counterpart of that rig, "
+                      "with the same start values (`morphsurf run` with the same arguments runs them)."))
         opts = HilOptions(simulated=a.simulated, realtime=a.realtime, port=a.port,
                           camera=int(a.camera) if a.camera and a.camera.isdigit() else a.camera,
                           calibration=a.calibration, controller="inprocess" if a.inprocess or a.board_control else "fmu",
@@ -144,7 +150,10 @@ def cmd_hil(a) -> int:
         # Ctrl-C and SIGTERM stop the run between ticks; the surface is levelled and stopped,
         # and the files written so far are kept (run_command prints the one line)
         r = run_hil(sc, opts, seed=a.seed, out_dir=out)
-        od.write_json("summary.json", r.summary())
+        summary = r.summary()
+        if paths is not None:
+            summary["fmus"] = fmus_summary(sc, seed)
+        od.write_json("summary.json", summary)
         figs = plot_run(r, sc.grid(), sc["controller.reference"], out, sc["run.snapshots"],
                         sc["length_unit"])
     ct = r.metrics.convergence_time_s

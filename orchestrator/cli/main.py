@@ -17,9 +17,11 @@ from orchestrator.cli.support import (
     Parser,
     cell_ref,
     cluster_address,
+    command_line,
     flat_sets,
     float_at_least,
     float_list,
+    fmus_summary,
     int_at_least,
     parameter_value,
     read_mask,
@@ -31,7 +33,7 @@ from orchestrator.scenarios import system
 from orchestrator.scenarios.guards import MAX_SEED
 from orchestrator.scenarios.metrics import verdict_of
 from orchestrator.scenarios.outputs import OutputDir
-from orchestrator.scenarios.schema import SCENARIO_DIR, initial_positions, load
+from orchestrator.scenarios.schema import SCENARIO_DIR, load
 from orchestrator.sweeps import experiments as ex
 
 __all__ = ["main"]
@@ -49,14 +51,22 @@ def cmd_build(a) -> int:
                 raise MorphsurfError(f"--{opt} does not apply with a SCENARIO ({a.scenario}); "
                                      f"use --set for its fields")
         sc = load(a.scenario).with_overrides(flat_sets(a.set))
-        st = system.structure_of(sc)
-        params = {}
-        for p in system.parameters_of(sc, *initial_positions(sc, a.seed)).values():
-            params.update(p)
-        st["params"] = {k: v for k, v in params.items() if not k.startswith("obj[")}
+        a.seed = sc["run.seed"] if a.seed is None else a.seed
+        with OutputDir(a.out) as out:
+            for name in ("MorphsurfPlant.fmu", "MorphsurfActuators.fmu", "MorphsurfController.fmu", "README.md"):
+                out.file(name)
+            # the experiment of `morphsurf run SCENARIO --seed N`: its start values and steps
+            paths = system.build_fmus(sc, a.out, a.seed, command=command_line(a, a.seed, "run"))
+        for kind, p in paths.items():
+            print(f"{kind:<11} {p}")
+        print(f"start values: {sc.name} with layout seed {a.seed}; the coupling is in {Path(a.out) / 'README.md'}")
+        return 0
     else:
         if a.cols is None or a.rows is None or a.objects is None:
             raise BuildError("give a SCENARIO or all of --cols, --rows and --objects")
+        if a.seed is not None:
+            raise BuildError(f"--seed {a.seed} needs a SCENARIO (its layout gives the start positions); "
+                             "without one the objects start at the cell centres")
         st = {"n": a.cols, "m": a.rows, "objects": a.objects, "params": {}}
         if a.mask:
             mask = _read_mask(a.mask)
@@ -121,10 +131,10 @@ def _run(a, ssp) -> int:
     with OutputDir(a.out) as od:
         out = od.path
         paths = None
-        if not a.inprocess and ssp is None:
-            od.file("fmus")
-            paths = system.build_fmus(sc, out / "fmus")
         seed = sc["run.seed"] if a.seed is None else a.seed
+        if not a.inprocess and ssp is None:  # the FMUs with this run's start values, a README beside
+            od.file("fmus")
+            paths = system.build_fmus(sc, out / "fmus", seed, command=command_line(a, seed))
         od.file("results.csv")
         od.file("summary.json")
         try:
@@ -135,6 +145,8 @@ def _run(a, ssp) -> int:
                 od.write_json("summary.json", e.partial.summary())
             raise
         summary = r.summary()
+        if paths is not None:  # what the FMUs beside the summary hold, and what they cannot
+            summary["fmus"] = fmus_summary(sc, seed)
         od.write_json("summary.json", summary)
         for f in ("positions.png", "velocities.png", "surface.png"):
             od.file(f)
@@ -188,6 +200,12 @@ def _ssp_argument(a):
 MAX_SEEDS = 100_000
 
 
+#: the README of the FMUs of compare and sweep: one build serves every run
+_MANY = ("This command ran these FMUs for many runs (laws, layouts, lags): each run set its own law, start "
+         "positions and parameters at run time (its row in the store); the start values above are the "
+         "scenario's own run.")
+
+
 def cmd_compare(a) -> int:
     from orchestrator.scenarios.plots import plot_distributions
 
@@ -200,7 +218,8 @@ def cmd_compare(a) -> int:
         out = od.path
         if a.mode == "fmu":
             od.file("fmus")
-        paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
+        paths = system.build_fmus(sc, out / "fmus", command=command_line(a, sc["run.seed"], "run"), runs=_MANY) \
+            if a.mode == "fmu" else None
         seeds = list(range(a.first_seed, a.first_seed + a.seeds))
         stats = ex.compare(sc, seeds, a.mode, paths, workers=a.workers, runner=_runner(a, out, "compare"),
                            laws=_laws(a.laws))
@@ -228,7 +247,8 @@ def cmd_sweep(a) -> int:
         out = od.path
         if a.mode == "fmu":
             od.file("fmus")
-        paths = system.build_fmus(sc, out / "fmus") if a.mode == "fmu" else None
+        paths = system.build_fmus(sc, out / "fmus", command=command_line(a, sc["run.seed"], "run"), runs=_MANY) \
+            if a.mode == "fmu" else None
         # --slew brings shaping (and the look-ahead) unless --set names them (docs/control.md)
         keep = {kv.split("=", 1)[0].strip() for kv in flat_sets(a.set)}
         sweep = ex.lag_sweep(sc, taus, seeds, a.slew, a.mode, paths, workers=a.workers,
@@ -378,8 +398,9 @@ def build_parser() -> Parser:
     b.add_argument("--tau", type=parameter_value("actuators", "tau"), help="actuator time constant [s]")
     b.add_argument("--W", type=parameter_value("plant", "W"), help="cell width along x [length unit]")
     b.add_argument("--L", type=parameter_value("plant", "L"), help="cell length along y [length unit]")
-    b.add_argument("--seed", type=int_at_least(0, MAX_SEED), default=0,
-                   help="layout seed of the start values (default 0)")
+    b.add_argument("--seed", type=int_at_least(0, MAX_SEED),
+                   help="with a SCENARIO: the layout seed whose start positions the FMUs carry "
+                        "(default: the scenario's run.seed, as for 'morphsurf run')")
     b.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE", help=_SET_HELP)
     b.add_argument("--out", required=True, help="folder for the three .fmu files")
     r = _scenario_parser(sub, "run", "run one scenario, or an SSP archive (.ssp) as its SSD says",

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from orchestrator.cli.support import fmus_summary
 from orchestrator.scenarios import system
 from orchestrator.scenarios.metrics import inside_cell
 from orchestrator.scenarios.outputs import OutputDir
@@ -95,20 +96,25 @@ def cmd_main(a) -> int:
         out = od.path
         built = {}
         for name in ("paper_grid", "paper_grid_si"):
-            od.file(f"{name}/fmus")
-            built[name] = system.build_fmus(load(name), out / name / "fmus")
-        _expect(built, len(seeds), a.workers)
+            for law in LAWS:  # each showcase run's own FMUs: its law, layout 0 and stop time as start values
+                od.file(f"{name}/{law}/fmus")
+                built[name, law] = system.build_fmus(
+                    _showcase(load(name), law), out / name / law / "fmus", 0,
+                    command=f"morphsurf run {name} --controller {law} --seed 0 --set run.stop_time={TABLE_STOP[name]!r}",
+                    runs="Built by `morphsurf main` for its layout-0 run of this law: the results.csv and "
+                         "summary.json in the folder above are that run (the same as the command above).")
+        _expect({name: built[name, LAWS[0]] for name in ("paper_grid", "paper_grid_si")}, len(seeds), a.workers)
         for name in ("paper_grid", "paper_grid_si"):
             sc = load(name)
-            paths = built[name]
             show[name] = {}
             for law in LAWS:
-                s2 = sc.with_overrides({"controller.law": law, "run.stop_time": TABLE_STOP[name]})
+                s2 = _showcase(sc, law)
+                paths = built[name, law]
                 d = f"{name}/{law}"
                 for f in ("results.csv", "summary.json", "positions.png", "velocities.png", "surface.png"):
                     od.file(f"{d}/{f}")
                 r = system.run(s2, seed=0, mode="fmu", fmu_paths=paths, out_dir=out / d)
-                od.write_json(f"{d}/summary.json", r.summary())
+                od.write_json(f"{d}/summary.json", {**r.summary(), "fmus": fmus_summary(s2, 0)})
                 plot_run(r, s2.grid(), s2["controller.reference"], out / d, s2["run.snapshots"],
                          s2["length_unit"])
                 show[name][law] = r
@@ -135,6 +141,11 @@ def cmd_main(a) -> int:
     print(f"wrote {out}/ (per-run results.csv, summary.json, plots; tables; convergence.png; "
           f"report.json) in {time.perf_counter() - t0:.0f} s")
     return 0
+
+
+def _showcase(sc, law: str):
+    """The scenario of the main job's layout-0 run of ``law`` (through the FMUs)."""
+    return sc.with_overrides({"controller.law": law, "run.stop_time": TABLE_STOP[sc.name]})
 
 
 def _expect(built: dict, seeds: int, workers) -> None:

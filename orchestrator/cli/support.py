@@ -193,6 +193,27 @@ def flat_sets(sets) -> list[str]:
     return out
 
 
+def command_line(a, seed: int, cmd: str | None = None) -> str:
+    """The command (``a.cmd``, or ``cmd``) with ``a``'s scenario, --controller, --seed ``seed`` and
+    --set that runs the experiment of the FMUs a command wrote (for the README beside them)."""
+    parts = ["morphsurf", cmd or a.cmd, str(a.scenario)]
+    if getattr(a, "controller", None):
+        parts += ["--controller", a.controller]
+    parts += ["--seed", str(seed)]
+    for kv in flat_sets(getattr(a, "set", None)):
+        parts += ["--set", f'"{kv}"']
+    return " ".join(parts)
+
+
+def fmus_summary(sc, seed: int) -> dict:
+    """summary.json's ``fmus``: where the run's FMUs are, the layout they start from and the
+    coupling they cannot hold (fmus/README.md says the same)."""
+    from orchestrator.scenarios.fmu_readme import coupling_of
+
+    return {"folder": "fmus", "readme": "fmus/README.md", "start_values": f"this run's (layout seed {seed})",
+            "coupling_not_in_the_fmus": coupling_of(sc)}
+
+
 def _out_of(a) -> str | None:
     return getattr(a, "out", None)
 

@@ -26,7 +26,7 @@ from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, ProgressBa
 from orchestrator.scenarios.metrics import Metrics, compute_metrics, inside_cell, near_point
 from orchestrator.scenarios.schema import Scenario, _exit_side, initial_positions, timing
 
-__all__ = ["structure_of", "parameters_of", "plant_block", "build_fmus", "assemble", "RunResult", "run",
+__all__ = ["structure_of", "parameters_of", "experiment_structure", "fmu_steps", "plant_block", "build_fmus", "assemble", "RunResult", "run",
            "measure", "target_point"]
 
 _FIELDS = ("x", "y", "vx", "vy", "delivered")
@@ -63,13 +63,51 @@ def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
     return out
 
 
-def build_fmus(sc: Scenario, out_dir) -> dict[str, Path]:
-    """Build the scenario's three FMUs into ``out_dir`` (each DefaultExperiment carries the
-    scenario's stop time and that component's step)."""
+def experiment_structure(sc: Scenario, seed: int | None = None) -> dict:
+    """The build-time structure of a scenario's FMUs with every start value of one run: each
+    parameter of :func:`parameters_of` (one value per name: a name two components share has
+    one value) and the start positions of layout ``seed`` (default ``run.seed``), so that the
+    FMUs loaded with no parameter set run that experiment (docs/fmi.md, "Start values")."""
+    seed = sc["run.seed"] if seed is None else seed
+    x0, y0 = initial_positions(sc, seed)
+    st = structure_of(sc)
+    st["x0"], st["y0"] = [float(v) for v in x0], [float(v) for v in y0]
+    merged: dict = {}
+    for comp, p in parameters_of(sc, x0, y0).items():
+        for k, v in p.items():
+            if k.startswith("obj["):  # the positions: x0/y0 above
+                continue
+            if k in merged and merged[k] != v:  # one structure serves the three FMUs
+                raise ConfigError(f"{sc.name}: parameter {k!r} has two values ({merged[k]!r} and "
+                                  f"{v!r}, the second for the {comp}); the FMUs cannot carry both")
+            merged[k] = v
+    st["params"] = merged
+    return st
+
+
+def fmu_steps(sc: Scenario) -> dict[str, float]:
+    """Each component's communication step in a run of ``sc`` (s): base step times its decimation."""
     tm = timing(sc)
-    steps = {"controller": tm.base_step * tm.dec_controller, "actuators": tm.base_step * tm.dec_plant,
-             "plant": tm.base_step * tm.dec_plant}
-    return build_all(structure_of(sc), out_dir, step_sizes=steps, stop_time=tm.stop_time)
+    return {"controller": tm.base_step * tm.dec_controller, "actuators": tm.base_step * tm.dec_plant,
+            "plant": tm.base_step * tm.dec_plant}
+
+
+def build_fmus(sc: Scenario, out_dir, seed: int | None = None, *, command: str | None = None,
+               runs: str | None = None) -> dict[str, Path]:
+    """Build the scenario's three FMUs into ``out_dir`` as the experiment of one run: start
+    values from :func:`experiment_structure` (layout ``seed``, default ``run.seed``), each
+    DefaultExperiment with the scenario's stop time and that component's step. With
+    ``command`` (the command line that builds them), also write ``out_dir/README.md``: what the
+    files hold and what they cannot (the coupling); ``runs`` says what else the command runs
+    with them (e.g. other layouts), when it does."""
+    tm = timing(sc)
+    seed = sc["run.seed"] if seed is None else seed
+    paths = build_all(experiment_structure(sc, seed), out_dir, step_sizes=fmu_steps(sc),
+                      stop_time=tm.stop_time)
+    if command is not None:
+        from orchestrator.scenarios.fmu_readme import write_readme
+        write_readme(sc, seed, Path(out_dir), paths, command, runs)
+    return paths
 
 
 def plant_block(structure: dict):

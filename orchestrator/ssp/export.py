@@ -93,12 +93,7 @@ def export_ssp(sc: Scenario, out: str | Path, seed: int | None = None, multirate
     seed = sc["run.seed"] if seed is None else seed
     x0, y0 = initial_positions(sc, seed)
     params = system.parameters_of(sc, x0, y0)
-    st = system.structure_of(sc)
-    st["x0"], st["y0"] = [float(v) for v in x0], [float(v) for v in y0]
-    merged = {}
-    for p in params.values():
-        merged.update({k: v for k, v in p.items() if not k.startswith("obj[")})
-    st["params"] = merged
+    st = system.experiment_structure(sc, seed)  # every binding below is also a start value
     tm = timing(sc)
     steps = ({"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
              if multirate else {"controller": 1, "actuators": 1, "plant": 1})

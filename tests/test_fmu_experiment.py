@@ -1,0 +1,125 @@
+"""The FMUs a command writes are that command's experiment (issue 25): their start values are
+the scenario's (structure, every parameter, the seed's start positions) and their steps the
+run's, so that FMPy loading them with no parameter set reproduces the command's results.
+
+References: the scenario file read here with tomllib (W = 2.0 and the other fields), the run's
+own summary.json (its initial positions), the closed form of the step (1 / rate_hz), and the
+run's results.csv against another master (docs/examples/fmpy_cosim.py on fmpy's FMU2Slave).
+Seeds 64321 and 64322 are used by no other test.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import pytest
+
+from orchestrator.cli.main import main as cli
+
+ROOT = Path(__file__).resolve().parents[1]
+SEED = 64321
+STOP = 3.0
+SCENARIO = tomllib.loads((ROOT / "scenarios" / "paper_grid_si.toml").read_text())
+KINDS = ("MorphsurfPlant", "MorphsurfActuators", "MorphsurfController")
+
+
+def starts(fmu: Path) -> tuple[dict, ET.Element]:
+    """Start value of every variable that has one, and the DefaultExperiment element."""
+    with zipfile.ZipFile(fmu) as z:
+        md = ET.fromstring(z.read("modelDescription.xml"))
+    out = {}
+    for sv in md.find("ModelVariables"):
+        if sv[0].get("start") is not None:
+            out[sv.get("name")] = float(sv[0].get("start"))
+    return out, md.find("DefaultExperiment")
+
+
+def read_csv(path: Path) -> tuple[list[str], np.ndarray]:
+    rows = list(csv.reader(path.open()))
+    return rows[0], np.array([[float(v) for v in r] for r in rows[1:]])
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    assert cli(["run", "paper_grid_si", "--seed", str(SEED), "--set", f"run.stop_time={STOP}",
+                "--out", str(out)]) == 0
+    return out
+
+
+def test_the_plant_fmu_of_run_starts_w_and_every_object_at_the_runs_own_values(run_dir):
+    summary = json.loads((run_dir / "summary.json").read_text())
+    x0, y0 = summary["initial_positions"]["x"], summary["initial_positions"]["y"]
+    assert len(x0) == SCENARIO["objects"]["count"] == 20
+    s, de = starts(run_dir / "fmus" / "MorphsurfPlant.fmu")
+    # W, L and the objects' fields from the scenario file (exact: they are written with repr)
+    assert s["W"] == SCENARIO["surface"]["W"] == 2.0 and s["L"] == SCENARIO["surface"]["L"]
+    for key in ("mass", "b", "g"):
+        assert s[key] == SCENARIO["objects"][key], key
+    for k in range(20):  # the run's own start positions, not the cell centres
+        assert (s[f"obj[{k + 1}].x0"], s[f"obj[{k + 1}].y0"]) == (x0[k], y0[k]), k
+    assert not all((x / 2.0) % 1 == 0.5 for x in x0)  # the random layout, not the cell centres
+    # the step the run gave the plant (1/11 s: one plant step per control period) and its stop
+    assert float(de.get("stepSize")) == pytest.approx(1 / 11, rel=1e-15)
+    assert float(de.get("stopTime")) == STOP
+    a, _ = starts(run_dir / "fmus" / "MorphsurfActuators.fmu")
+    c, de_c = starts(run_dir / "fmus" / "MorphsurfController.fmu")
+    assert a["stroke"] == SCENARIO["surface"]["stroke"] and a["tau"] == SCENARIO["actuators"]["tau"]
+    assert (c["Ir"], c["Jr"]) == tuple(SCENARIO["controller"]["reference"])
+    assert c["a"] == SCENARIO["controller"]["a"]
+    assert float(de_c.get("stepSize")) == pytest.approx(1 / SCENARIO["controller"]["rate_hz"], rel=1e-15)
+    # what the FMUs cannot hold is said beside them and in the summary
+    readme = (run_dir / "fmus" / "README.md").read_text()
+    assert f"--seed {SEED}" in readme and "gauss-seidel" in readme and "cannot hold" in readme
+    fm = summary["fmus"]
+    assert fm["readme"] == "fmus/README.md" and fm["coupling_not_in_the_fmus"]["method"] == "gauss-seidel"
+    assert fm["coupling_not_in_the_fmus"]["order"] == ["controller", "actuators", "plant"]
+
+
+def test_the_fmus_of_run_loaded_in_fmpy_with_no_parameter_reproduce_the_runs_results(run_dir, tmp_path):
+    """docs/examples/fmpy_cosim.py sets no parameter; its plant outputs equal results.csv to 1e-9 m."""
+    out = tmp_path / "fmpy.csv"
+    p = subprocess.run([sys.executable, str(ROOT / "docs" / "examples" / "fmpy_cosim.py"),
+                        str(run_dir / "fmus"), "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    head, ours = read_csv(run_dir / "results.csv")
+    h2, theirs = read_csv(out)
+    rows = {round(t / (1 / 11)): i for i, t in enumerate(theirs[:, 0])}
+    cols = [n for n in head if n.startswith("plant.obj[") and n in h2]
+    assert len(cols) == 20 * 5
+    a = ours[:, [head.index(n) for n in cols]]
+    b = theirs[[rows[round(t / (1 / 11))] for t in ours[:, 0]]][:, [h2.index(n) for n in cols]]
+    assert len(a) == round(STOP * 11) + 1
+    assert float(np.max(np.abs(a - b))) <= 1e-9
+    assert float(np.max(np.abs(a[-1] - a[0]))) > 0.1  # the objects moved: not agreement at rest
+
+
+def test_build_honours_the_seed_and_equals_the_runs_fmus(run_dir, tmp_path):
+    sets = ["--set", f"run.stop_time={STOP}"]
+    for seed in (SEED, SEED + 1):
+        assert cli(["build", "paper_grid_si", "--seed", str(seed), *sets, "--out", str(tmp_path / str(seed))]) == 0
+    for kind in KINDS:
+        ran, de_r = starts(run_dir / "fmus" / f"{kind}.fmu")
+        built, de_b = starts(tmp_path / str(SEED) / f"{kind}.fmu")
+        assert built == ran, kind  # every start value, the run's
+        assert dict(de_b.attrib) == dict(de_r.attrib), kind  # its step and stop time
+    other, _ = starts(tmp_path / str(SEED + 1) / "MorphsurfPlant.fmu")
+    ran, _ = starts(run_dir / "fmus" / "MorphsurfPlant.fmu")
+    moved = [k for k in range(1, 21) if (other[f"obj[{k}].x0"], other[f"obj[{k}].y0"]) != (ran[f"obj[{k}].x0"], ran[f"obj[{k}].y0"])]
+    assert len(moved) == 20  # another layout
+    assert (tmp_path / str(SEED) / "README.md").read_text().startswith(
+        f'# These FMUs are the experiment of `morphsurf run paper_grid_si --seed {SEED} --set "run.stop_time={STOP}"`')
+
+
+def test_build_without_a_scenario_refuses_a_seed_in_one_line(tmp_path, capsys):
+    rc = cli(["build", "--cols", "2", "--rows", "2", "--objects", "1", "--seed", "3", "--out", str(tmp_path / "b")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--seed 3 needs a SCENARIO" in err[0], err
+    assert not (tmp_path / "b").exists()
