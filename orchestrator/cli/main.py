@@ -301,7 +301,7 @@ def _sweep_args(q) -> None:
 
 
 def cmd_ssp(a) -> int:
-    from orchestrator.ssp.export import export_note, export_ssp
+    from orchestrator.ssp.export import export_note, export_ssp, fmpy_note
 
     out = Path(a.out)
     if out.is_dir() or a.out.endswith(("/", "\\")):
@@ -320,9 +320,9 @@ def cmd_ssp(a) -> int:
     path = out
     print(f"wrote {path}: {sc.name} [{sc['units']} units], layout seed {seed}, law {sc['controller.law']}, "
           "Jacobi coupling")
-    note = export_note(sc)
-    if note:
-        print(f"morphsurf: note: {note}", file=sys.stderr)
+    for note in (export_note(sc), fmpy_note(sc, a.multirate)):
+        if note:
+            print(f"morphsurf: note: {note}", file=sys.stderr)
     return 0
 
 

@@ -35,7 +35,7 @@ from orchestrator.cosim.errors import ConfigError
 from orchestrator.scenarios import system
 from orchestrator.scenarios.schema import Scenario, initial_positions, timing
 
-__all__ = ["export_ssp", "export_note", "PARAMETER_SET", "OSP_ANNOTATION", "MORPHSURF_ANNOTATION",
+__all__ = ["export_ssp", "export_note", "fmpy_note", "POSITION_FREE_LAWS", "PARAMETER_SET", "OSP_ANNOTATION", "MORPHSURF_ANNOTATION",
            "SCENARIO_RESOURCE", "COUPLING"]
 
 NS = {
@@ -72,6 +72,24 @@ def export_note(sc: Scenario) -> str | None:
                 f"libcosim have): --set run.method='{COUPLING['method']}' gives the same run "
                 "from the scenario")
     return None
+
+
+#: the laws whose command reads no object position (fmus/controller/core.py: occupancy())
+POSITION_FREE_LAWS = ("funnel",)
+
+
+def fmpy_note(sc: Scenario, multirate: bool = False) -> str | None:
+    """One line when FMPy's own SSP runner (``fmpy.simulate_ssp``) runs another experiment from
+    the archive of ``sc`` than every other host, else None (docs/hosts.md, "FMPy's SSP runner")."""
+    if multirate:
+        return ("FMPy's simulate_ssp cannot run this archive (one step size for every FMU; it is "
+                "multi-rate); docs/examples/fmpy_cosim.py can")
+    if sc["controller.law"] in POSITION_FREE_LAWS:
+        return None
+    return (f"FMPy's simulate_ssp gives another result for this archive: it feeds 0.0 to every input "
+            f"in its first step (law {sc['controller.law']!r} then sees every object at the origin once) "
+            "and labels each row with its step's start time; docs/examples/fmpy_cosim.py runs it as "
+            "Ecos, libcosim and morphsurf do (docs/hosts.md)")
 
 
 def _declared_types(fmu: Path) -> dict[str, str]:
