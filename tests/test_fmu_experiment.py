@@ -123,3 +123,20 @@ def test_build_without_a_scenario_refuses_a_seed_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--seed 3 needs a SCENARIO" in err[0], err
     assert not (tmp_path / "b").exists()
+
+
+def test_the_archive_holds_exactly_the_members_docs_fmi_md_lists(run_dir):
+    """docs/fmi.md's list of an FMU's contents, against the archive the run wrote."""
+    import re
+
+    text = (ROOT / "docs" / "fmi.md").read_text()
+    text = text.replace("<code digest>", "<code-digest>")  # one token per member name
+    listed = set(re.findall(r"^    ((?:modelDescription\.xml|binaries|documentation|resources)\S*)", text, re.M))
+    with zipfile.ZipFile(run_dir / "fmus" / "MorphsurfPlant.fmu") as z:
+        names = z.namelist()
+    tops = set()
+    for n in names:
+        n = re.sub(r"msurf_plant_[0-9a-f]{10}_lib/.*", "msurf_<kind>_<code-digest>_lib/", n)
+        n = re.sub(r"msurf_plant_[0-9a-f]{10}", "msurf_<kind>_<digest>", n)
+        tops.add(n.replace("MorphsurfPlant", "<Model>"))
+    assert tops == listed, (sorted(tops ^ listed))
