@@ -136,7 +136,7 @@ def hidden(tmp_path_factory):
     path = d / "hidden_mm.ssp"
     assert cli(["ssp", str(d / "hidden_mm.toml"), "--seed", "31", "--out", str(path)]) == 0
     names = [f"plant.obj[{k}].{f}" for f in "xy" for k in range(1, 8)]
-    runs = {h: run_host(h, path, names).values for h in HOSTS}
+    runs = {h: run_host(h, path, names).values for h in HOSTS + ("ecospy-bare",)}
     runs["example"] = run_example(path, names, d / "example.csv")
     return d, path, runs
 
@@ -146,7 +146,8 @@ def test_every_host_but_fmpys_ssp_runner_agrees_to_1e_9_m_on_a_hidden_style_mask
     (our master on the SSD) within 1e-9 m at every tick, with the wave law (it reads the
     positions) and actuator lag; the Ecos CLI's CSV in mm resolves 1e-9 m."""
     _, _, runs = hidden
-    hosts = ("morphsurf", "example", "ecospy", "libcosimpy", "ecos")
+    # ecospy-bare: Ecos without the archive's parameter set, on the FMUs' start values alone
+    hosts = ("morphsurf", "example", "ecospy", "ecospy-bare", "libcosimpy", "ecos")
     for a, b in itertools.combinations(hosts, 2):
         d = np.abs(runs[a] - runs[b]) * 1e-3
         assert np.isnan(d[1:]).sum() == 0, (a, b)

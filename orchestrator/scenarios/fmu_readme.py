@@ -11,14 +11,19 @@ from pathlib import Path
 
 from orchestrator.scenarios.schema import Scenario, initial_positions, timing
 
-__all__ = ["write_readme", "coupling_of"]
+__all__ = ["write_readme", "coupling_of", "fmu_steps"]
+
+
+def fmu_steps(sc: Scenario) -> dict[str, float]:
+    """Each component's communication step in a run of ``sc`` (s): base step times its decimation."""
+    tm = timing(sc)
+    return {"controller": tm.base_step * tm.dec_controller, "actuators": tm.base_step * tm.dec_plant,
+            "plant": tm.base_step * tm.dec_plant}
 
 
 def coupling_of(sc: Scenario) -> dict:
     """What the FMUs of ``sc`` cannot carry: method, stepping order, base step and steps, and
     the components that are not FMUs (the camera model); goes into summary.json."""
-    from orchestrator.scenarios.system import fmu_steps
-
     tm = timing(sc)
     out = {"method": sc["run.method"], "order": ["controller", "actuators", "plant"],
            "base_step_s": tm.base_step, "steps_s": fmu_steps(sc), "stop_time_s": tm.stop_time,

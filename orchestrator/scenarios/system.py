@@ -23,6 +23,7 @@ from orchestrator.cosim.fmu_component import FmuComponent
 from orchestrator.cosim.inprocess import BlockComponent, Camera
 from orchestrator.cosim.master import Connection, CosimConfig, Cosimulation
 from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, ProgressBar
+from orchestrator.scenarios.fmu_readme import fmu_steps, write_readme
 from orchestrator.scenarios.metrics import Metrics, compute_metrics, inside_cell, near_point
 from orchestrator.scenarios.schema import Scenario, _exit_side, initial_positions, timing
 
@@ -85,13 +86,6 @@ def experiment_structure(sc: Scenario, seed: int | None = None) -> dict:
     return st
 
 
-def fmu_steps(sc: Scenario) -> dict[str, float]:
-    """Each component's communication step in a run of ``sc`` (s): base step times its decimation."""
-    tm = timing(sc)
-    return {"controller": tm.base_step * tm.dec_controller, "actuators": tm.base_step * tm.dec_plant,
-            "plant": tm.base_step * tm.dec_plant}
-
-
 def build_fmus(sc: Scenario, out_dir, seed: int | None = None, *, command: str | None = None,
                runs: str | None = None) -> dict[str, Path]:
     """Build the scenario's three FMUs into ``out_dir`` as the experiment of one run: start
@@ -105,7 +99,6 @@ def build_fmus(sc: Scenario, out_dir, seed: int | None = None, *, command: str |
     paths = build_all(experiment_structure(sc, seed), out_dir, step_sizes=fmu_steps(sc),
                       stop_time=tm.stop_time)
     if command is not None:
-        from orchestrator.scenarios.fmu_readme import write_readme
         write_readme(sc, seed, Path(out_dir), paths, command, runs)
     return paths
 

@@ -1,8 +1,8 @@
 """Run one SSP archive in other FMI hosts and in our master, each in a process of its own.
 
 Hosts: ``morphsurf`` (our master, :mod:`orchestrator.ssp.run`), ``fmpy`` (``fmpy.simulate_ssp``),
-``ecospy`` (Ecos's Python binding), ``libcosimpy`` (libcosim's) and ``ecos`` (the Ecos CLI through
-``scripts/ecos``). Every host returns the same named outputs at every base tick, so a test or a
+``ecospy`` (Ecos's Python binding; ``ecospy-bare`` initialises without the archive's parameter
+set), ``libcosimpy`` (libcosim's) and ``ecos`` (the Ecos CLI through ``scripts/ecos``). Every host returns the same named outputs at every base tick, so a test or a
 benchmark compares them element by element; see docs/hosts.md for what each host does
 differently (first-step inputs, transfer rule, integer-nanosecond time, CSV precision).
 
@@ -26,9 +26,11 @@ import numpy as np
 from orchestrator.cosim.errors import ConfigError
 from orchestrator.ssp.export import PARAMETER_SET
 
-__all__ = ["HOSTS", "HostRun", "HostError", "run_host", "record", "ecos_launcher"]
+__all__ = ["HOSTS", "BARE_HOSTS", "HostRun", "HostError", "run_host", "record", "ecos_launcher"]
 
 HOSTS = ("morphsurf", "fmpy", "ecospy", "libcosimpy", "ecos")
+#: ecospy initialised without the archive's parameter set: the FMUs' start values alone
+BARE_HOSTS = ("ecospy-bare",)
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -134,13 +136,13 @@ def record(host: str, ssp_path, names: list[str], transfer: str | None = None,
         # FMPy's row j holds the outputs after its step j (its time column is the step start)
         for i, name in enumerate(names):
             out[1:, i] = res[name][:n]
-    elif host == "ecospy":
+    elif host in ("ecospy", "ecospy-bare"):
         from ecospy import EcosLib, EcosSimulation
 
         EcosLib.set_log_level("warn")
         ids = [name.replace(".", "::", 1) for name in names]
         with EcosSimulation(base, ssp_path=str(ssp_path)) as sim:
-            sim.init(parameter_set=PARAMETER_SET)
+            sim.init(parameter_set=PARAMETER_SET if host == "ecospy" else None)
             t0, c0 = time.perf_counter(), time.process_time()
             out[0] = [sim.get_real(i) for i in ids]
             for k in range(1, n + 1):
@@ -225,8 +227,8 @@ def run_host(host: str, ssp_path, names: list[str], transfer: str | None = None,
 
     ``transfer`` and ``base_step`` apply to our master (see :func:`record`).
     """
-    if host not in HOSTS:
-        raise HostError(f"unknown host {host!r}; hosts are {', '.join(HOSTS)}")
+    if host not in HOSTS + BARE_HOSTS:
+        raise HostError(f"unknown host {host!r}; hosts are {', '.join(HOSTS + BARE_HOSTS)}")
     base, n, _ = _plan(ssp_path)
     base = base if base_step is None else base_step
     with tempfile.TemporaryDirectory(prefix="morphsurf_host_") as d:
