@@ -140,3 +140,66 @@ def test_the_archive_holds_exactly_the_members_docs_fmi_md_lists(run_dir):
         n = re.sub(r"msurf_plant_[0-9a-f]{10}", "msurf_<kind>_<digest>", n)
         tops.add(n.replace("MorphsurfPlant", "<Model>"))
     assert tops == listed, (sorted(tops ^ listed))
+
+
+def example_agrees_with(folder: Path, results: Path, step: float, tmp: Path) -> float:
+    """Largest difference (length unit) between results.csv and docs/examples/fmpy_cosim.py run on
+    the FMUs of ``folder`` with no parameter set, over every plant object column both hold."""
+    out = tmp / "fmpy.csv"
+    p = subprocess.run([sys.executable, str(ROOT / "docs" / "examples" / "fmpy_cosim.py"), str(folder),
+                        "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    head, ours = read_csv(results)
+    h2, theirs = read_csv(out)
+    rows = {round(t / step): i for i, t in enumerate(theirs[:, 0])}
+    cols = [n for n in head if n.startswith("plant.obj[") and n in h2]
+    assert cols
+    a = ours[:, [head.index(n) for n in cols]]
+    b = theirs[[rows[round(t / step)] for t in ours[:, 0]]][:, [h2.index(n) for n in cols]]
+    assert float(np.max(np.abs(a[-1] - a[0]))) > 0.0  # something moved
+    return float(np.max(np.abs(a - b)))
+
+
+def test_the_main_jobs_fmus_are_each_showcase_runs_experiment(tmp_path, monkeypatch):
+    """`morphsurf main` (its stop times cut to 3 s, one layout per law): each law's layout-0
+    run has its own FMUs, whose controller starts with that law and whose plant starts at the
+    run's positions; FMPy on them with no parameter set gives that run's results.csv."""
+    from fmus.common import params as table
+    from orchestrator.cli import mainjob
+
+    monkeypatch.setitem(mainjob.TABLE_STOP, "paper_grid", 3.0)
+    monkeypatch.setitem(mainjob.TABLE_STOP, "paper_grid_si", 3.0)
+    out = tmp_path / "main"
+    assert cli(["main", "--seeds", "1", "--workers", "1", "--out", str(out)]) == 0
+    codes = table.codes("controller.law")
+    for name in ("paper_grid", "paper_grid_si"):
+        for law in mainjob.LAWS:
+            d = out / name / law
+            c, de = starts(d / "fmus" / "MorphsurfController.fmu")
+            assert c["law"] == codes[law], (name, law)
+            assert float(de.get("stopTime")) == 3.0
+            s, _ = starts(d / "fmus" / "MorphsurfPlant.fmu")
+            init = json.loads((d / "summary.json").read_text())["initial_positions"]
+            assert [s[f"obj[{k + 1}].x0"] for k in range(20)] == init["x"], (name, law)
+            assert f"--controller {law} --seed 0" in (d / "fmus" / "README.md").read_text()
+    assert example_agrees_with(out / "paper_grid_si" / "funnel" / "fmus",
+                               out / "paper_grid_si" / "funnel" / "results.csv", 1 / 11, tmp_path) <= 1e-9
+
+
+def test_the_hil_commands_fmus_carry_its_start_values_and_say_what_ran(tmp_path):
+    """`morphsurf hil --simulated` (prototype_t, seed 17: seeds over 2147 fail in the virtual camera, cv2.setRNGSeed): the controller FMU it ran starts at
+    the scenario file's values; the README says only the controller ran; summary.json names the
+    camera model that no FMU holds."""
+    proto = tomllib.loads((ROOT / "scenarios" / "prototype_t.toml").read_text())
+    out = tmp_path / "hil"
+    assert cli(["hil", "prototype_t", "--simulated", "--no-video", "--seed", "17",
+                "--set", "run.stop_time=1.0", "--out", str(out)]) == 0
+    c, de = starts(out / "fmus" / "MorphsurfController.fmu")
+    assert (c["Ir"], c["Jr"]) == tuple(proto["controller"]["reference"])
+    assert c["exit_tilt"] == proto["controller"]["exit_tilt"] and c["a"] == proto["controller"]["a"]
+    assert float(de.get("stepSize")) == pytest.approx(1 / proto["controller"]["rate_hz"], rel=1e-15)
+    s, _ = starts(out / "fmus" / "MorphsurfPlant.fmu")
+    assert (s["obj[1].x0"], s["obj[1].y0"]) == (proto["objects"]["x0"][0], proto["objects"]["y0"][0])
+    assert "only `MorphsurfController.fmu` ran" in (out / "fmus" / "README.md").read_text()
+    fm = json.loads((out / "summary.json").read_text())["fmus"]["coupling_not_in_the_fmus"]
+    assert "camera (measurement at 7 Hz" in fm["not_an_fmu"]
