@@ -203,3 +203,24 @@ def test_the_hil_commands_fmus_carry_its_start_values_and_say_what_ran(tmp_path)
     assert "only `MorphsurfController.fmu` ran" in (out / "fmus" / "README.md").read_text()
     fm = json.loads((out / "summary.json").read_text())["fmus"]["coupling_not_in_the_fmus"]
     assert "camera (measurement at 7 Hz" in fm["not_an_fmu"]
+
+
+def test_fmus_built_for_one_layout_run_another_as_its_own_fmus_do(tmp_path):
+    """The start values are defaults, never a second source of truth: FMUs built for seed 64321
+    run seed 64322 (every parameter set by the master) with the results.csv, byte for byte, of
+    the FMUs built for 64322, whose module names differ (the start values are in the digest).
+    So compare and sweep may build once, and the store's run keys need no FMU digest."""
+    from orchestrator.scenarios import system
+    from orchestrator.scenarios.schema import load
+
+    sc = load("paper_grid_si").with_overrides([f"run.stop_time={STOP}"])
+    a = system.build_fmus(sc, tmp_path / "a", SEED)
+    b = system.build_fmus(sc, tmp_path / "b", SEED + 1)
+    for kind in ("plant", "controller"):
+        with zipfile.ZipFile(a[kind]) as za, zipfile.ZipFile(b[kind]) as zb:
+            ma = [n for n in za.namelist() if n.endswith("_entry.py")]
+            mb = [n for n in zb.namelist() if n.endswith("_entry.py")]
+        assert ma != mb, kind  # two experiments never share a module name in one process
+    for name, paths in (("ra", a), ("rb", b)):
+        system.run(sc, seed=SEED + 1, mode="fmu", fmu_paths=paths, out_dir=tmp_path / name)
+    assert (tmp_path / "ra" / "results.csv").read_bytes() == (tmp_path / "rb" / "results.csv").read_bytes()
