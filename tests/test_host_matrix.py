@@ -186,6 +186,14 @@ def test_fmpys_ssp_runner_agrees_when_the_law_does_not_read_positions_and_morphs
     assert "simulate_ssp" not in capsys.readouterr().err
 
 
+def test_morphsurf_ssp_says_fmpys_runner_cannot_run_a_multirate_archive(tmp_path, capsys):
+    """`--multirate`: FMPy's runner has one step size (orchestrator/ssp/hosts.py refuses it too)."""
+    assert cli(["ssp", "paper_grid_si", "--controller", "funnel", "--set", "run.method='jacobi'",
+                "--set", "run.plant_substeps=2", "--multirate", "--out", str(tmp_path / "m.ssp")]) == 0
+    err = [line for line in capsys.readouterr().err.splitlines() if "simulate_ssp" in line]
+    assert len(err) == 1 and "cannot run this archive" in err[0], err
+
+
 def test_morphsurf_run_of_the_archive_equals_the_scenario_run_with_jacobi(case, tmp_path):
     """The default export steps every FMU at the base step (the controller samples at its own
     period inside): `morphsurf run x.ssp` writes the results.csv, byte for byte, of `morphsurf
