@@ -382,8 +382,10 @@ def build_parser() -> Parser:
                                               main_time=_main_time()))
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     b = sub.add_parser("build", help="build the plant, actuator and controller FMUs",
-                       description="Build the three FMUs from a SCENARIO (its structure, with its "
-                                   "parameters as start values) or from --cols/--rows/--objects.")
+                       description="Build the three FMUs from a SCENARIO, as the experiment of "
+                                   "'morphsurf run SCENARIO --seed N' (its structure, every parameter, "
+                                   "the layout's start positions and each FMU's step as start values; "
+                                   "OUT/README.md says the coupling), or from --cols/--rows/--objects.")
     b.add_argument("scenario", nargs="?", metavar="SCENARIO",
                    help=f"a scenario name ({_scenarios()}) or a .toml file")
     b.add_argument("--cols", type=int_at_least(1), help="columns of cells (along x), >= 1")
