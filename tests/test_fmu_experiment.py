@@ -224,3 +224,16 @@ def test_fmus_built_for_one_layout_run_another_as_its_own_fmus_do(tmp_path):
     for name, paths in (("ra", a), ("rb", b)):
         system.run(sc, seed=SEED + 1, mode="fmu", fmu_paths=paths, out_dir=tmp_path / name)
     assert (tmp_path / "ra" / "results.csv").read_bytes() == (tmp_path / "rb" / "results.csv").read_bytes()
+
+
+def test_the_fmpy_example_refuses_what_it_cannot_run_in_one_line(tmp_path):
+    """docs/examples/fmpy_cosim.py: FMUs of `build --cols ...` have no stop time (give --stop),
+    a folder without the plant FMU; each one line on stderr, rc 2, no CSV written."""
+    assert cli(["build", "--cols", "2", "--rows", "1", "--objects", "1", "--out", str(tmp_path / "b")]) == 0
+    (tmp_path / "empty").mkdir()
+    for folder, words in ((tmp_path / "b", "give --stop"), (tmp_path / "empty", "no MorphsurfPlant.fmu")):
+        p = subprocess.run([sys.executable, str(ROOT / "docs" / "examples" / "fmpy_cosim.py"), str(folder),
+                            "--out", str(tmp_path / "x.csv")], capture_output=True, text=True, timeout=600)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and words in lines[0], (p.returncode, lines)
+        assert not (tmp_path / "x.csv").exists()

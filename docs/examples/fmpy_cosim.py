@@ -16,6 +16,7 @@ first. Writes ``time`` and every plant output per step, as ``repr`` (full precis
 import argparse
 import csv
 import shutil
+import sys
 import tempfile
 import zipfile
 from pathlib import Path
@@ -31,6 +32,7 @@ def main():
     ap.add_argument("fmus", help="a folder with the three .fmu files, or an .ssp archive")
     ap.add_argument("--method", choices=("gauss-seidel", "jacobi"),
                     help="coupling (default: jacobi for an .ssp, as its SSD says; else gauss-seidel, morphsurf run's)")
+    ap.add_argument("--stop", type=float, help="stop time, s (default: the FMUs' DefaultExperiment stopTime)")
     ap.add_argument("--out", default="fmpy_results.csv", help="CSV to write (default fmpy_results.csv)")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="fmpy_cosim_"))
@@ -40,12 +42,19 @@ def main():
             zipfile.ZipFile(folder).extractall(tmp / "ssp")
             folder = tmp / "ssp" / "resources"
         method = a.method or ("jacobi" if Path(a.fmus).suffix == ".ssp" else "gauss-seidel")
-        run(sorted(folder.glob("*.fmu")), method, Path(a.out), tmp)
+        run(sorted(folder.glob("*.fmu")), method, Path(a.out), tmp, a.stop)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def run(paths, method, out, tmp):
+def fail(message):
+    print(f"fmpy_cosim.py: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def run(paths, method, out, tmp, stop=None):
+    if "MorphsurfPlant" not in {p.stem for p in paths}:
+        fail(f"no MorphsurfPlant.fmu among {[p.name for p in paths] or 'no .fmu files'}")
     comps = {}
     for p in paths:
         md = read_model_description(p)
@@ -56,7 +65,11 @@ def run(paths, method, out, tmp):
                                "outputs": [n for n, v in var.items() if v.causality == "output"]}
     comps = {n: comps[n] for n in ORDER if n in comps}
     base = min(c["step"] for c in comps.values())
-    stop = min(float(c["md"].defaultExperiment.stopTime) for c in comps.values())
+    if stop is None:
+        stops = [c["md"].defaultExperiment.stopTime for c in comps.values()]
+        if None in stops:  # FMUs of `morphsurf build --cols ...` have none
+            fail("the FMUs give no stop time: give --stop")
+        stop = min(float(t) for t in stops)
     ticks = round(stop / base)
     # each input from the output of the same name: source -> (its value references, ours)
     for name, c in comps.items():
