@@ -188,7 +188,7 @@ SLOW_MODULES = {
     "tests/hardware/test_hw_backtoback.py",  # whole runs back to back, SIL and PIL (150 s)
     "tests/hardware/test_hw_fuzz.py",
     "tests/test_control_targets.py",         # the designed law's targets over many layouts (114 s)
-    "tests/test_fmu_experiment.py",          # the FMUs of run, build, main, hil are the experiment (35 s)
+    "tests/test_fmu_experiment.py",          # the FMUs of run, build, main, hil are the experiment (21 s)
     "tests/test_host_matrix.py",             # every host on every export (the SSP end-to-end stays)
     "tests/test_physics_reference.py",       # results.csv byte-identical to a recorded run (53 s)
     "tests/test_receiving_machine.py",       # fresh venvs of other CPythons
