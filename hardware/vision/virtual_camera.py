@@ -20,6 +20,8 @@ COLORS = {
     "magenta": (200, 40, 200),
 }
 
+# OpenCV's RNG seed is a C int
+_CV_SEED_MOD = 2**31 - 1
 _SHIFT = 4                      # fixed-point bits of the drawing calls: 1/16 px vertices
 _SCALE = float(1 << _SHIFT)
 
@@ -356,8 +358,10 @@ class VirtualCamera:
             img = cv2.GaussianBlur(img, (0, 0), self.blur_sigma)
         if self.noise_sigma > 0:
             noise = np.empty(img.shape, np.int16)
-            # OpenCV's generator (fast), reseeded per frame so a run's frames are reproducible
-            cv2.setRNGSeed(self._seed * 1_000_003 + self.frames_read)
+            # OpenCV's generator (fast), reseeded per frame so a run's frames are reproducible;
+            # it takes a C int, and run.seed goes up to 2**63 - 1: the seed is folded into
+            # [0, 2**31 - 1), which leaves every seed below 2147 as it was
+            cv2.setRNGSeed((self._seed * 1_000_003 + self.frames_read) % _CV_SEED_MOD)
             cv2.randn(noise, 0, self.noise_sigma)
             img = cv2.add(img, noise, dtype=cv2.CV_8U)
         return img

@@ -316,3 +316,21 @@ def test_draw_marks_each_track(geom, view):
     uv = tr.surface_to_pixels([[375.0, 320.0, 50.0]])[0]
     assert len(changed) > 50
     assert np.all(np.hypot(changed[:, 1] - uv[0], changed[:, 0] - uv[1]) < 120)
+
+
+def test_the_largest_seed_a_scenario_allows_renders_and_tracks(geom, view):
+    """run.seed may be up to 2**63 - 1 (the schema's MAX_SEED); the camera's noise generator
+    takes a C int. With that seed the noisy frames render, two cameras of one seed give the same
+    frame bit for bit, and the tracker finds the four disks within 1.5 mm of where they were put
+    (the bound of the tilted-T test above)."""
+    from orchestrator.scenarios.guards import MAX_SEED
+    Z = tilted([-20.0, 0.0, 25.0], [-30.0, 0.0], base=60.0)
+    pos = np.array([[(I - 0.5) * 250, (J - 0.5) * 250] for I, J in [(1, 2), (2, 2), (3, 2), (2, 1)]])
+    colors = ["orange", "green", "blue", "magenta"]
+    _, frame = _frames(geom, view, Z, pos, seed=MAX_SEED, colors=colors)
+    _, again = _frames(geom, view, Z, pos, seed=MAX_SEED, colors=colors)
+    assert np.array_equal(frame, again)
+    intr, _ = view
+    m = Tracker(geom, intr, initial=pos, colors=colors).update(frame, 0.0, Z)
+    est = np.array([[o.x, o.y] for o in m.objects])
+    assert np.hypot(*(est - pos).T).max() <= 1.5
