@@ -9,10 +9,11 @@ imports nothing of ours. References: the project's own run of the same archive i
 (on libcosim's nanosecond grid for libcosim), and our C host's run outside the namespace.
 
 Without numpy: libcosimpy and our C host fail with one message naming numpy. FMPy cannot be
-installed without numpy (it imports it itself). Ecos (ecospy and its CLI) logs our message at
-its debug level but goes on as if the FMU had been instantiated, with outputs at 0: the FMU
-cannot stop a host that ignores a NULL from fmi2Instantiate (scripts/ecos, our launcher of the
-CLI, exits 3 then).
+installed without numpy (it imports it itself). Ecos (ecospy and its CLI) ignores the NULL of
+fmi2Instantiate and every status after it: it then reads NaN for every output (fmi2GetReal on
+NULL answers NaN), and the reason is on its stderr (the FMU writes it there as well as to the
+logger, which Ecos shows at its debug level only); scripts/ecos, our launcher of the CLI,
+exits 3 then. A Python 3.8, as the host or first on PATH, is named and refused in one sentence.
 """
 from __future__ import annotations
 
@@ -176,7 +177,7 @@ def test_without_numpy_the_hosts_fail_with_one_message_naming_numpy(rx, tmp_path
     r, _ = _run(rx, "py3.12-nonumpy", "libcosimpy")
     assert r.returncode == 3 and "FAILED" in r.stdout
     assert "fmi2Instantiate: numpy cannot be imported in Python 3.12" in r.stdout + r.stderr
-    # ecospy: the message at Ecos's debug level (Ecos itself goes on with zeros)
+    # ecospy: the message at Ecos's debug level
     r, _ = _run(rx, "py3.12-nonumpy", "ecospy", RX_LOG="debug")
     assert "fmi2Instantiate: numpy cannot be imported in Python 3.12" in r.stdout + r.stderr
     args = _c_host(rx, tmp_path)
@@ -210,3 +211,115 @@ def test_our_ecos_launcher_exits_3_naming_numpy_where_ecos_would_go_on(rx, tmp_p
                        env=env, timeout=300, stdin=subprocess.DEVNULL)
     assert r.returncode == 3, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
     assert "fmi2Instantiate: numpy cannot be imported in Python 3.12" in r.stdout + r.stderr
+
+
+NUMPY_FAILURE = "fmi2Instantiate failed: numpy cannot be imported in Python 3.12"
+
+
+def test_ecospy_without_numpy_reads_nan_never_numbers_with_the_reason_on_stderr(rx):
+    """Ecos goes on after the NULL of fmi2Instantiate and ignores every status: every position
+    it reads is NaN (not the 0.0 of before), and the reason is on stderr at Ecos's default log
+    level (warn)."""
+    r, out = _run(rx, "py3.12-nonumpy", "ecospy")
+    assert NUMPY_FAILURE in r.stderr, (r.stdout + r.stderr)[-3000:]
+    if r.returncode == 0:  # Ecos went on: nothing it read may look like a result
+        got = np.loadtxt(out, delimiter=",", ndmin=2)
+        assert got.shape == (int(round(STOP / STEP)) + 1, len(NAMES)) and np.isnan(got).all(), got[:2]
+    else:
+        assert r.returncode == 3 and "FAILED" in r.stdout, r.stdout
+
+
+def test_the_ecos_cli_without_numpy_writes_nan_never_numbers_with_the_reason_on_stderr(rx, tmp_path):
+    """The Ecos CLI itself (not our launcher), in the namespace, its FMUs pointed at the venv
+    without numpy: its CSV holds NaN for every position (or it fails), and stderr the reason."""
+    venvs, _, archive, *_ = rx
+    venv = venvs / "py3.12-nonumpy"
+    exe = next(venv.glob("lib/python3.*/site-packages/ecospy/binaries/ecos"))
+    if not os.access(exe, os.X_OK):  # the wheel ships it without the exec bit (scripts/ecos)
+        exe.chmod(0o755)
+    (tmp_path / "b.ssp").write_bytes(archive.read_bytes())
+    r = _ns([str(exe), "simulate", "--path", str(tmp_path / "b.ssp"), "--stepSize", repr(STEP),
+             # 12 steps: with fewer than 10 the CLI divides by zero in its progress report
+             "--stopTime", repr(12.5 * STEP), "--parameterSet", "morphsurf", "--noParallel", "-l", "warn"],
+            {"PATH": "/usr/bin:/bin", "HOME": "/tmp", "MORPHSURF_FMU_PYTHON": str(venv / "bin" / "python")},
+            tmp_path)
+    assert NUMPY_FAILURE in r.stderr, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
+    csvs = sorted(tmp_path.glob("*.csv"))
+    rows, cols = [], []
+    if csvs:
+        lines = csvs[0].read_text().splitlines()
+        head = [h.strip() for h in lines[0].split(", ")]
+        cols = [head.index(n.replace(".", "::", 1) + "[REAL]") for n in NAMES]
+        rows = [[float(v) for v in ln.split(", ")] for ln in lines[1:]]
+    assert all(np.isnan(row[c]) for row in rows for c in cols), rows[:2]  # no number, ever
+    if r.returncode == 0:  # Ecos went on: a CSV of every step, NaN throughout
+        assert len(rows) >= 12, (len(rows), r.stdout[-2000:])
+
+
+def _python38() -> str:
+    """The machine's CPython 3.8 (pyenv's; docs/testing.md)."""
+    found = sorted(glob.glob("/root/.pyenv/versions/3.8.*/bin/python3.8")
+                   + glob.glob(str(Path.home() / ".pyenv/versions/3.8.*/bin/python3.8")))
+    if not found:
+        pytest.fail("no CPython 3.8 under ~/.pyenv/versions: the version-refusal tests need one")
+    return found[0]
+
+
+_CTYPES_HOST = """
+import ctypes, sys
+so, res, guid = sys.argv[1:4]
+lib = ctypes.CDLL(so)
+LOG = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_char_p)
+log = LOG(lambda env, name, status, cat, msg: print("LOG", status, msg.decode().replace("%%", "%")))
+class CB(ctypes.Structure):
+    _fields_ = [("logger", LOG), ("a", ctypes.c_void_p), ("f", ctypes.c_void_p), ("s", ctypes.c_void_p),
+                ("e", ctypes.c_void_p)]
+lib.fmi2Instantiate.restype = ctypes.c_void_p
+c = lib.fmi2Instantiate(b"py38", 1, guid.encode(), res.encode(), ctypes.byref(CB(log, None, None, None, None)), 0, 0)
+print("INSTANCE", "NULL" if not c else "OK")
+"""
+
+
+def test_a_python_3_8_host_is_refused_in_one_whole_sentence(rx, tmp_path):
+    """A Python 3.8 process (ctypes) loading the FMU: NULL and one message with the whole
+    version number (the interpreter's own platform.python_version()), nothing cut."""
+    py = _python38()
+    version = subprocess.run([py, "-c", "import platform; print(platform.python_version())"],
+                             capture_output=True, text=True, check=True).stdout.strip()
+    args = _c_host(rx, tmp_path)
+    r = subprocess.run([py, "-c", _CTYPES_HOST, *args[1:4]], capture_output=True, text=True, timeout=300,
+                       env={"PATH": "/usr/bin:/bin"})
+    logs = [ln for ln in r.stdout.splitlines() if ln.startswith("LOG")]
+    want = (f"fmi2Instantiate: the host runs Python {version}, outside the CPython 3.9-3.13 this FMU "
+            "needs (run it from a host on such a Python)")
+    assert r.returncode == 0 and "INSTANCE NULL" in r.stdout, r.stdout + r.stderr
+    assert logs == [f"LOG 3 {want}"], logs
+    assert f"fmi2Instantiate failed: {want.split(': ', 1)[1]}" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("then", ["py3.12-nonumpy", "py3.13"])
+def test_a_python_3_8_first_on_path_is_named_with_the_reason_beside_the_next(rx, tmp_path, then):
+    """The C host with a 3.8 python3 first on PATH, then a venv's: the 3.8 is refused by name
+    and the next candidate used. Without numpy there, the one message names both candidates and
+    why each failed; with numpy (3.13), the FMU runs as it does on the build Python (1e-9)."""
+    py38_dir = str(Path(_python38()).parent)
+    venvs = rx[0]
+    args = _c_host(rx, tmp_path)
+    r = _ns(args, {"PATH": f"{py38_dir}:{venvs / then / 'bin'}:/usr/bin:/bin"}, tmp_path)
+    logs = [ln for ln in r.stdout.splitlines() if ln.startswith("LOG 3")]
+    refused = f"{py38_dir}/python3 is Python 3.8, outside the 3.9-3.13 this FMU needs"
+    if then == "py3.13":
+        ref = subprocess.run(args, capture_output=True, text=True, timeout=300,
+                             env={"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": sys.executable})
+        assert r.returncode == 0 and ref.returncode == 0, r.stdout + r.stderr
+        outs = lambda p: {ln.split()[1]: float(ln.split()[2]) for ln in p.stdout.splitlines() if ln.startswith("OUT")}  # noqa: E731
+        a, b = outs(ref), outs(r)
+        assert a.keys() == b.keys() and max(abs(a[k] - b[k]) for k in a) <= 1e-9
+        return
+    assert r.returncode == 1 and len(logs) == 1, r.stdout + r.stderr
+    msg = logs[0]
+    assert msg.startswith("LOG 3 chost: fmi2Instantiate: numpy cannot be imported in Python 3.12 at "
+                          f"{venvs / then / 'bin' / 'python3'} "), msg
+    assert msg.endswith(f" (Pythons refused before it: {refused})"), msg
+    assert msg.count("(") == msg.count(")"), msg
+    assert NUMPY_FAILURE in r.stderr and refused in r.stderr, r.stderr

@@ -153,9 +153,9 @@ static void vlog_msg(const fmi2CallbackFunctions *cb, const char *name, int logg
 {
     if (!cb || !cb->logger) return;
     if (status < fmi2Warning && !logging_on) return;
-    char raw[4096];
+    char raw[8192];
     vsnprintf(raw, sizeof raw, fmt, ap);
-    char esc[8200];
+    char esc[16400];
     size_t j = 0;
     for (size_t i = 0; raw[i] && j < sizeof esc - 2; i++) {
         if (raw[i] == '%') esc[j++] = '%';
@@ -220,6 +220,13 @@ static struct {
 static int py_ready;           /* py filled and an interpreter running */
 static PyObject *py_boot_code; /* the compiled bootstrap below */
 static char py_origin[1200];   /* which Python, for messages */
+static char py_refused[3000];  /* the candidates refused before the Python found, for messages */
+static char last_failure[8192]; /* why the last fmi2Instantiate returned NULL, for NULL callers */
+
+/* The oldest and newest minor version looked for when judging a candidate (those outside
+ * PY_MIN_MINOR..PY_MAX_MINOR are named and refused, not passed over in silence). */
+#define PY_SCAN_LO 6
+#define PY_SCAN_HI 20
 
 #ifdef _WIN32
 typedef HMODULE lib_t;
@@ -305,7 +312,7 @@ static int probe_exe(const char *exe, int *minor, char *lib, size_t libsize, cha
 {
     char real[PATH_MAX];
     if (access(exe, X_OK) != 0 || !realpath(exe, real)) {
-        note(seen, seensize, "%s: not an executable", exe);
+        note(seen, seensize, "%s is not an executable", exe);
         return -1;
     }
     const char *base = strrchr(real, '/');
@@ -315,17 +322,19 @@ static int probe_exe(const char *exe, int *minor, char *lib, size_t libsize, cha
     if (m < 0) { /* python3 itself, not a link to python3.X: a sibling python3.X that is it */
         char dir[PATH_MAX], cand[PATH_MAX + 16], r2[PATH_MAX];
         snprintf(dir, sizeof dir, "%.*s", (int)(base - real), real);
-        for (int k = PY_MAX_MINOR + 2; k >= 6 && m < 0; k--) {
+        for (int k = PY_SCAN_HI; k >= PY_SCAN_LO && m < 0; k--) {
             snprintf(cand, sizeof cand, "%spython3.%d", dir, k);
             if (realpath(cand, r2) && strcmp(r2, real) == 0) m = k;
         }
     }
     if (m < 0) {
-        note(seen, seensize, "%s (-> %s): version unknown (not named python3.X)", exe, real);
+        note(seen, seensize, "%s (-> %s) has a version that cannot be told from its name (not python3.X)",
+             exe, real);
         return -1;
     }
     if (m < PY_MIN_MINOR || m > PY_MAX_MINOR) {
-        note(seen, seensize, "%s: Python 3.%d, not 3.%d-3.%d", exe, m, PY_MIN_MINOR, PY_MAX_MINOR);
+        note(seen, seensize, "%s is Python 3.%d, outside the 3.%d-3.%d this FMU needs", exe, m,
+             PY_MIN_MINOR, PY_MAX_MINOR);
         return -1;
     }
     /* prefix = the folder above bin/; the standard library and libpython live under it */
@@ -338,7 +347,7 @@ static int probe_exe(const char *exe, int *minor, char *lib, size_t libsize, cha
     char path[PATH_MAX + 64];
     snprintf(path, sizeof path, "%s/lib/python3.%d/os.py", prefix, m);
     if (!file_exists(path)) {
-        note(seen, seensize, "%s: Python 3.%d without its standard library (%s)", exe, m, path);
+        note(seen, seensize, "%s is Python 3.%d without its standard library (no %s)", exe, m, path);
         return -1;
     }
     const char *dirs[] = {"%s/lib", "%s/lib/x86_64-linux-gnu", "%s/lib64", "/usr/lib/x86_64-linux-gnu",
@@ -352,7 +361,7 @@ static int probe_exe(const char *exe, int *minor, char *lib, size_t libsize, cha
             return 0;
         }
     }
-    note(seen, seensize, "%s: Python 3.%d without a shared libpython3.%d.so.1.0 (a build without "
+    note(seen, seensize, "%s is Python 3.%d without a shared libpython3.%d.so.1.0 (a build without "
          "--enable-shared)", exe, m, m);
     return -1;
 }
@@ -362,6 +371,7 @@ static int probe_exe(const char *exe, int *minor, char *lib, size_t libsize, cha
 static int find_python(char *exe, size_t exesize, char *lib, size_t libsize, int *minor, char *err, size_t errsize)
 {
     char seen[3000] = "";
+    py_refused[0] = 0;
     const char *env = getenv("MORPHSURF_FMU_PYTHON");
     if (env && *env) {
         snprintf(exe, exesize, "%s", env);
@@ -370,6 +380,8 @@ static int find_python(char *exe, size_t exesize, char *lib, size_t libsize, int
                  "the python executable of a CPython 3.%d-3.%d with numpy", seen, PY_MIN_MINOR, PY_MAX_MINOR);
         return -1;
     }
+    char tried[64][512]; /* each candidate once (a folder may be on PATH twice) */
+    int ntried = 0;
     char names[8][16];
     int nn = 0;
     snprintf(names[nn++], 16, "python3");
@@ -385,7 +397,14 @@ static int find_python(char *exe, size_t exesize, char *lib, size_t libsize, int
             if (!*d) continue;
             snprintf(exe, exesize, "%s/%s", d, names[i]);
             if (access(exe, X_OK) != 0) continue;
-            if (probe_exe(exe, minor, lib, libsize, seen, sizeof seen) == 0) return 0;
+            int dup = 0;
+            for (int t = 0; t < ntried && !dup; t++) dup = strcmp(tried[t], exe) == 0;
+            if (dup) continue;
+            if (ntried < 64) snprintf(tried[ntried++], sizeof tried[0], "%s", exe);
+            if (probe_exe(exe, minor, lib, libsize, seen, sizeof seen) == 0) {
+                snprintf(py_refused, sizeof py_refused, "%s", seen);
+                return 0;
+            }
         }
     }
     snprintf(err, errsize, "no Python found: this FMU runs its model in CPython 3.%d-3.%d with numpy; "
@@ -395,41 +414,93 @@ static int find_python(char *exe, size_t exesize, char *lib, size_t libsize, int
     return -1;
 }
 #else
-/* Windows: the python3X.dll beside the executable (or beside the home of its venv). */
+/* Windows: a candidate python.exe is judged by the python3X.dll beside it (or beside the home
+ * of its venv): 0 with lib/minor set, or -1 with the reason noted in seen. */
+static int probe_win(const char *exe, char *lib, size_t libsize, int *minor, char *seen, size_t seensize)
+{
+    if (!file_exists(exe)) {
+        note(seen, seensize, "%s does not exist", exe);
+        return -1;
+    }
+    char dir[MAX_PATH];
+    snprintf(dir, sizeof dir, "%s", exe);
+    char *s = strrchr(dir, '\\');
+    char *s2 = strrchr(dir, '/');
+    if (s2 && (!s || s2 > s)) s = s2;
+    if (s) *s = 0;
+    char cfg[MAX_PATH + 32];
+    snprintf(cfg, sizeof cfg, "%s\\..\\pyvenv.cfg", dir);
+    FILE *f = fopen(cfg, "r");
+    if (f) { /* a venv: its python3X.dll is in the base installation ("home = ...") */
+        char line[1024];
+        while (fgets(line, sizeof line, f))
+            if (strncmp(line, "home", 4) == 0 && strchr(line, '=')) {
+                char *v = strchr(line, '=') + 1;
+                while (*v == ' ') v++;
+                v[strcspn(v, "\r\n")] = 0;
+                snprintf(dir, sizeof dir, "%s", v);
+            }
+        fclose(f);
+    }
+    for (int k = PY_SCAN_HI; k >= PY_SCAN_LO; k--) {
+        snprintf(lib, libsize, "%s\\python3%d.dll", dir, k);
+        if (!file_exists(lib)) continue;
+        if (k < PY_MIN_MINOR || k > PY_MAX_MINOR) {
+            note(seen, seensize, "%s is Python 3.%d (python3%d.dll), outside the 3.%d-3.%d this FMU needs",
+                 exe, k, k, PY_MIN_MINOR, PY_MAX_MINOR);
+            return -1;
+        }
+        *minor = k;
+        return 0;
+    }
+    note(seen, seensize, "%s has no python3X.dll beside it (in %s)", exe, dir);
+    return -1;
+}
+
+/* The first usable Python: MORPHSURF_FMU_PYTHON, else each python.exe on PATH in order, else
+ * the one Windows' own search finds. */
 static int find_python(char *exe, size_t exesize, char *lib, size_t libsize, int *minor, char *err, size_t errsize)
 {
     char seen[3000] = "";
+    py_refused[0] = 0;
     const char *env = getenv("MORPHSURF_FMU_PYTHON");
-    if (env && *env) snprintf(exe, exesize, "%s", env);
-    else if (!SearchPathA(NULL, "python.exe", NULL, (DWORD)exesize, exe, NULL)) exe[0] = 0;
-    if (exe[0]) {
-        char dir[MAX_PATH];
-        snprintf(dir, sizeof dir, "%s", exe);
-        char *s = strrchr(dir, '\\');
-        if (!s) s = strrchr(dir, '/');
-        if (s) *s = 0;
-        char cfg[MAX_PATH + 32];
-        snprintf(cfg, sizeof cfg, "%s\\..\\pyvenv.cfg", dir);
-        FILE *f = fopen(cfg, "r");
-        if (f) { /* a venv: its python3X.dll is in the base installation ("home = ...") */
-            char line[1024];
-            while (fgets(line, sizeof line, f))
-                if (strncmp(line, "home", 4) == 0 && strchr(line, '=')) {
-                    char *v = strchr(line, '=') + 1;
-                    while (*v == ' ') v++;
-                    v[strcspn(v, "\r\n")] = 0;
-                    snprintf(dir, sizeof dir, "%s", v);
+    if (env && *env) {
+        snprintf(exe, exesize, "%s", env);
+        if (probe_win(exe, lib, libsize, minor, seen, sizeof seen) == 0) return 0;
+        snprintf(err, errsize, "MORPHSURF_FMU_PYTHON does not name a usable Python (%s): point it at "
+                 "the python.exe of a CPython 3.%d-3.%d with numpy", seen, PY_MIN_MINOR, PY_MAX_MINOR);
+        return -1;
+    }
+    char tried[64][MAX_PATH];
+    int ntried = 0;
+    const char *path = getenv("PATH");
+    char work[8192];
+    snprintf(work, sizeof work, "%s", path ? path : "");
+    for (int pass = 0; pass < 2; pass++) {
+        char *save = NULL;
+        char *d = pass == 0 ? strtok_s(work, ";", &save) : NULL;
+        char found[MAX_PATH];
+        if (pass == 1 && SearchPathA(NULL, "python.exe", NULL, (DWORD)sizeof found, found, NULL)) d = found;
+        while (d) {
+            if (*d) {
+                if (pass == 0) {
+                    size_t len = strlen(d);
+                    snprintf(exe, exesize, "%s%spython.exe", d, len && (d[len - 1] == '\\' || d[len - 1] == '/') ? "" : "\\");
+                } else {
+                    snprintf(exe, exesize, "%s", d);
                 }
-            fclose(f);
-        }
-        for (int k = PY_MAX_MINOR; k >= PY_MIN_MINOR; k--) {
-            snprintf(lib, libsize, "%s\\python3%d.dll", dir, k);
-            if (file_exists(lib)) {
-                *minor = k;
-                return 0;
+                int dup = 0;
+                for (int t = 0; t < ntried && !dup; t++) dup = _stricmp(tried[t], exe) == 0;
+                if (!dup && file_exists(exe)) {
+                    if (ntried < 64) snprintf(tried[ntried++], sizeof tried[0], "%s", exe);
+                    if (probe_win(exe, lib, libsize, minor, seen, sizeof seen) == 0) {
+                        snprintf(py_refused, sizeof py_refused, "%s", seen);
+                        return 0;
+                    }
+                }
             }
+            d = pass == 0 ? strtok_s(NULL, ";", &save) : NULL;
         }
-        note(seen, sizeof seen, "%s: no python3%d.dll-python3%d.dll in %s", exe, PY_MIN_MINOR, PY_MAX_MINOR, dir);
     }
     snprintf(err, errsize, "no Python found: this FMU runs its model in CPython 3.%d-3.%d with numpy; "
              "set MORPHSURF_FMU_PYTHON to that python.exe, or put it on PATH (looked at: %s)",
@@ -447,7 +518,7 @@ static int ensure_python(char *err, size_t errsize)
     /* 1. the host runs Python already (its symbols are in the process) */
 #ifdef _WIN32
     HMODULE self = NULL;
-    for (int k = PY_MAX_MINOR; k >= PY_MIN_MINOR && !self; k--) {
+    for (int k = PY_SCAN_HI; k >= PY_SCAN_LO && !self; k--) { /* any 3.X: one outside is refused below */
         char dll[32];
         snprintf(dll, sizeof dll, "python3%d.dll", k);
         self = GetModuleHandleA(dll);
@@ -461,10 +532,12 @@ static int ensure_python(char *err, size_t errsize)
     if (is_init && is_init()) {
         snprintf(py_origin, sizeof py_origin, "the host's Python");
         if ((rc = resolve_api(proc, err, errsize)) != 0) goto out;
-        int m = minor_of_version(py.GetVersion());
+        const char *v = py.GetVersion();
+        int m = minor_of_version(v);
         if (m < PY_MIN_MINOR || m > PY_MAX_MINOR) {
-            snprintf(err, errsize, "the host runs Python %.20s; this FMU needs CPython 3.%d-3.%d",
-                     py.GetVersion(), PY_MIN_MINOR, PY_MAX_MINOR);
+            /* the version number alone: the rest ("(default, May ...") is build detail */
+            snprintf(err, errsize, "the host runs Python %.*s, outside the CPython 3.%d-3.%d this FMU needs "
+                     "(run it from a host on such a Python)", (int)strcspn(v, " "), v, PY_MIN_MINOR, PY_MAX_MINOR);
             rc = -1;
             goto out;
         }
@@ -496,7 +569,8 @@ static int ensure_python(char *err, size_t errsize)
     snprintf(py_origin, sizeof py_origin, "Python 3.%d at %s (%s)", minor, exe, lib);
     if ((rc = resolve_api(h, err, errsize)) != 0) goto out;
     if (minor_of_version(py.GetVersion()) != minor) {
-        snprintf(err, errsize, "%s reports version %.20s", py_origin, py.GetVersion());
+        snprintf(err, errsize, "%s reports version %.*s, not 3.%d", py_origin,
+                 (int)strcspn(py.GetVersion(), " "), py.GetVersion(), minor);
         rc = -1;
         goto out;
     }
@@ -791,6 +865,50 @@ static void resource_path(const char *loc, char *res, size_t size)
     while (j > 1 && (res[j - 1] == '/' || res[j - 1] == '\\')) res[--j] = 0;
 }
 
+/* fmi2Instantiate's failure: the message to the host's logger and to stderr (hosts that log
+ * our messages at a debug level, or not at all, still show it), kept for the calls a host may
+ * make on the NULL it got (fmi2GetReal then answers NaN); with python_stage, the candidate
+ * Pythons refused before the one that failed are named too. Frees c; returns NULL. */
+static fmi2Component instantiate_failed(Inst *c, const char *name, int python_stage, const char *fmt, ...)
+{
+    char msg[sizeof last_failure];
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(msg, sizeof msg, fmt, ap);
+    va_end(ap);
+    if (python_stage && py_refused[0]) {
+        size_t len = strlen(msg);
+        snprintf(msg + len, sizeof msg - len, " (Pythons refused before it: %s)", py_refused);
+    }
+    lock();
+    snprintf(last_failure, sizeof last_failure, "%s", msg);
+    unlock();
+    fprintf(stderr, "morphsurf FMU %s: fmi2Instantiate failed: %s\n", name, msg);
+    fflush(stderr);
+    if (c) {
+        refuse(c, "fmi2Instantiate: %s", msg);
+        destroy(c);
+    }
+    return NULL;
+}
+
+/* A call on the NULL of a failed fmi2Instantiate (hosts such as Ecos go on with it and ignore
+ * every status): said once on stderr, with the reason. */
+static void null_instance(const char *fn)
+{
+    static int said;
+    lock();
+    int first = !said;
+    said = 1;
+    char why[sizeof last_failure];
+    snprintf(why, sizeof why, "%s", last_failure[0] ? last_failure : "no instance was created");
+    unlock();
+    if (!first) return;
+    fprintf(stderr, "morphsurf FMU: %s called without an instance (fmi2Instantiate failed: %s): "
+            "every Real read from it is NaN\n", fn, why);
+    fflush(stderr);
+}
+
 EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
                                      fmi2String fmuResourceLocation,
                                      const fmi2CallbackFunctions *functions, fmi2Boolean visible,
@@ -798,47 +916,29 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
 {
     (void)visible;
     const char *name = instanceName ? instanceName : "";
-    if (!functions) return NULL;
+    if (!functions) return instantiate_failed(NULL, name, 0, "no callback functions given (NULL)");
     Inst *c = (Inst *)alloc_mem(functions, 1, sizeof(Inst));
-    if (!c) return NULL;
+    if (!c) return instantiate_failed(NULL, name, 0, "out of memory");
     memset(c, 0, sizeof *c);
     c->cb = *functions;
     c->logging_on = loggingOn != 0;
     c->name = strdup(name);
     c->state = ST_INSTANTIATED;
-    if (fmuType != fmi2CoSimulation) {
-        refuse(c, "fmi2Instantiate: this FMU supports co-simulation only");
-        destroy(c);
-        return NULL;
-    }
+    if (fmuType != fmi2CoSimulation) return instantiate_failed(c, name, 0, "this FMU supports co-simulation only");
     char res[4096];
     resource_path(fmuResourceLocation ? fmuResourceLocation : "", res, sizeof res);
-    if (!res[0]) {
-        refuse(c, "fmi2Instantiate: no resource location given");
-        destroy(c);
-        return NULL;
-    }
+    if (!res[0]) return instantiate_failed(c, name, 0, "no resource location given");
     char entry[512], package[512];
     read_setting(res, "entry", entry, sizeof entry);
     read_setting(res, "package", package, sizeof package);
     read_setting(res, "guid", c->guid, sizeof c->guid);
-    if (!entry[0] || !package[0]) {
-        refuse(c, "fmi2Instantiate: %s/morphsurf_fmu.txt is missing or names no entry module and package "
-               "(is the resource location this FMU's resources folder?)", res);
-        destroy(c);
-        return NULL;
-    }
-    if (c->guid[0] && fmuGUID && strcmp(c->guid, fmuGUID) != 0) {
-        refuse(c, "fmi2Instantiate: GUID %s does not match this FMU's %s", fmuGUID, c->guid);
-        destroy(c);
-        return NULL;
-    }
+    if (!entry[0] || !package[0])
+        return instantiate_failed(c, name, 0, "%s/morphsurf_fmu.txt is missing or names no entry module and "
+                                  "package (is the resource location this FMU's resources folder?)", res);
+    if (c->guid[0] && fmuGUID && strcmp(c->guid, fmuGUID) != 0)
+        return instantiate_failed(c, name, 0, "GUID %s does not match this FMU's %s", fmuGUID, c->guid);
     char err[6000];
-    if (ensure_python(err, sizeof err) != 0) {
-        refuse(c, "fmi2Instantiate: %s", err);
-        destroy(c);
-        return NULL;
-    }
+    if (ensure_python(err, sizeof err) != 0) return instantiate_failed(c, name, 1, "%s", err);
     char *msg = NULL;
     int ok = 0;
     int g = py.GILEnsure();
@@ -879,9 +979,8 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
     } while (0);
     py.GILRelease(g);
     if (!ok) {
-        refuse(c, "fmi2Instantiate: %s", msg ? msg : "failed");
+        instantiate_failed(c, name, 1, "%s", msg ? msg : "failed");
         free(msg);
-        destroy(c);
         return NULL;
     }
     return c;
@@ -980,7 +1079,12 @@ static fmi2Status check_get(Inst *c, const char *fn)
 EXPORT fmi2Status fmi2GetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[])
 {
     Inst *c = as_inst(comp);
-    if (!c) return fmi2Error;
+    if (!c) { /* no instance (a failed fmi2Instantiate): NaN, never a plausible number */
+        null_instance("fmi2GetReal");
+        if (value)
+            for (size_t i = 0; i < nvr; i++) value[i] = NAN;
+        return fmi2Error;
+    }
     if (nvr == 0) return fmi2OK;
     if (!vr || !value) return check_refs(c, "fmi2GetReal", vr, nvr, value, 0);
     fmi2Status s = check_get(c, "fmi2GetReal");
