@@ -244,7 +244,7 @@ def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
             dest.unlink()
         raw = tmp / f"{model}.pythonfmu.fmu"
         FmuBuilder.build_FMU(script, dest=raw, project_files=[tmp / lib, entry],
-                             needsExecutionTool="true")  # see slave.CAPABILITIES
+                             needsExecutionTool="false")  # see slave.CAPABILITIES
         _finish_archive(raw, dest, model, module, lib, binaries, s, kind)
     log.info("built %s", dest)
     return dest

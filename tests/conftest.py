@@ -230,6 +230,8 @@ SLOW_TESTS = {
     "tests/test_fmi_conformance.py": ["test_consecutive_processes_do_not_crash",
                                       "test_memory_is_flat_over_instantiate_free_cycles"],
     "tests/test_fmu_safety.py": ["test_the_windows_dll_fails_cleanly_in_a_c_host_under_wine",
+                                 "test_the_windows_dll_runs_a_tilted_masked_plant_with_a_windows_cpython_as_linux64",
+                                 "test_under_wine_a_python_3_8_is_refused_in_one_sentence_naming_every_candidate",
                                  "test_two_fmus_with_different_bundled_code_each_run_their_own_and_leave_sys_path"],
     "tests/test_hil_rig.py": ["test_board_reset_mid_run_is_detected_and_stops_the_run",
                               "test_cli_hil_simulated_writes_the_run_files_and_names_bad_options",

@@ -4,7 +4,9 @@
  *
  *   fmi_c_host BINARY RESOURCE_URI GUID H STEPS VALUE NIN VR [VR ...]
  *
- * The first NIN VRs are inputs, set to VALUE before every step; the others are outputs.
+ * The first NIN VRs are inputs, set to VALUE before every step (VALUE "A:B" sets input i, from
+ * 0, to A + B * i: a tilted surface when the inputs are a grid's heights in order); the others
+ * are outputs.
  * Prints "STATUS name value" for the checked misuses (a zero step, setting the first
  * output), then "OUT vr value" per output VR after STEPS steps of size H (17 significant
  * digits), and exits 0 when every call that should succeed did.
@@ -90,7 +92,8 @@ int main(int argc, char **argv)
     unsigned *vr = malloc(n * sizeof *vr);
     double *val = malloc(n * sizeof *val);
     for (int i = 0; i < n; i++) vr[i] = (unsigned)atoi(argv[8 + i]);
-    for (int i = 0; i < nin; i++) val[i] = value;
+    const char *ramp = strchr(argv[6], ':');
+    for (int i = 0; i < nin; i++) val[i] = ramp ? value + atof(ramp + 1) * i : value;
     int bad = 0;
     bad |= fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) != 0;
     bad |= fmi2EnterInitializationMode(c) != 0;

@@ -65,7 +65,7 @@ def test_shipped_binary_needs_glibc_2_17_and_names_no_path_of_this_machine(fmu_p
             assert p.encode() not in data, (member, p)
     md = ET.fromstring(members["modelDescription.xml"])
     assert md.get("generationTool").startswith("morphsurf ")
-    assert md.find("CoSimulation").get("needsExecutionTool") == "true"
+    assert md.find("CoSimulation").get("needsExecutionTool") == "false"  # the model is inside
     assert "documentation/externalDependencies.html" in names
 
 
@@ -73,9 +73,15 @@ def test_shipped_binary_needs_glibc_2_17_and_names_no_path_of_this_machine(fmu_p
 def test_every_fmu_documents_its_requirements_variables_and_an_example(fmu_paths, kind):
     with zipfile.ZipFile(fmu_paths(kind, "T")) as z:
         doc = z.read("documentation/index.html").decode()
+        deps = z.read("documentation/externalDependencies.html").decode()
         md = ET.fromstring(z.read("modelDescription.xml"))
+    # the run-time library the FMU needs, and how it is found (needsExecutionTool is false)
+    for phrase in ('needsExecutionTool="false"', "CPython 3.9 to 3.13 with numpy",
+                   "MORPHSURF_FMU_PYTHON", "python3 and then python3.13", "python.exe in each folder of PATH",
+                   "stderr", "NaN"):
+        assert phrase in deps, phrase
     for phrase in ("Requirements", "CPython 3.9 to 3.13", "numpy", "MORPHSURF_FMU_PYTHON",
-                   "glibc 2.17", "fmpy.simulate_fmu", "untested"):
+                   "glibc 2.17", "fmpy.simulate_fmu", "binaries/win64"):
         assert phrase in doc, phrase
     for sv in md.find("ModelVariables"):  # every variable, with its unit
         assert f"<code>{sv.get('name')}</code>" in doc, sv.get("name")
@@ -275,6 +281,114 @@ def _wine_prefix() -> Path:
     p = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "morphsurf" / "wine"
     p.parent.mkdir(parents=True, exist_ok=True)
     return p
+
+
+# --- the win64 DLL with a Windows CPython (scripts/windows_python.sh), under Wine ------------
+#: a surface no other test uses: S(4,5) with two cells masked out, 4 objects, tilted
+WIN_STRUCTURE = {"n": 4, "m": 5, "objects": 4,
+                 "mask": [[1, 1, 1, 1, 1], [1, 0, 1, 1, 1], [1, 1, 1, 0, 1], [1, 1, 1, 1, 1]],
+                 "params": {"W": 0.5, "L": 0.4, "stroke": 0.2, "Ir": 1, "Jr": 1}}
+WIN_STEP, WIN_STEPS, WIN_TILT = "0.05", "30", "0:0.002"  # z of input i = 0.002 i: a tilted plane
+
+
+def _wine() -> str:
+    wine = shutil.which("wine64") or next((p for p in ("/usr/lib/wine/wine64",) if os.path.exists(p)), None)
+    assert wine, "wine64 is installed by scripts/install_test_deps.sh"
+    return wine
+
+
+def _winpath(p: Path) -> str:
+    return "Z:" + str(p).replace("/", "\\")
+
+
+@pytest.fixture(scope="module")
+def windows_plant(tmp_path_factory):
+    """The Windows CPython folder, the plant FMU of WIN_STRUCTURE extracted, tests/fmi_c_host.c
+    built for Windows (zig) and for Linux (cc), and the host arguments after the binary."""
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "windows_python.sh"), sys.executable], capture_output=True,
+                       text=True, timeout=1200, stdin=subprocess.DEVNULL)
+    assert r.returncode == 0, r.stderr[-2000:]
+    winpy = Path(r.stdout.strip().splitlines()[-1])
+    assert (winpy / "python.exe").exists() and (winpy / "Lib" / "site-packages" / "numpy").is_dir()
+    from fmus.build import build_fmu
+
+    d = tmp_path_factory.mktemp("win")
+    fmu = d / "fmu"
+    with zipfile.ZipFile(build_fmu("plant", WIN_STRUCTURE, d / "b")) as z:
+        z.extractall(fmu)
+        root = ET.fromstring(z.read("modelDescription.xml"))
+    svs = root.find("ModelVariables").findall("ScalarVariable")
+    ins = [v.get("valueReference") for v in svs if v.get("causality") == "input"]
+    outs = [v.get("valueReference") for v in svs if v.get("causality") == "output"]
+    assert len(ins) == 30 and len(outs) > 20
+    exe, native = d / "host.exe", d / "chost"
+    subprocess.run([sys.executable, "-m", "ziglang", "cc", "-target", "x86_64-windows-gnu", "-O2", "-s", "-o",
+                    str(exe), str(ROOT / "tests" / "fmi_c_host.c")], check=True, cwd=d)
+    subprocess.run([shutil.which("cc") or shutil.which("gcc"), "-O1", "-o", str(native),
+                    str(ROOT / "tests" / "fmi_c_host.c"), "-ldl"], check=True)
+    rest = [root.get("guid"), WIN_STEP, WIN_STEPS, WIN_TILT, str(len(ins)), *ins, *outs]
+    return winpy, fmu, exe, native, rest
+
+
+def _under_wine(exe: Path, args: list[str], tmp: Path, **env) -> subprocess.CompletedProcess:
+    """exe under wine64, our prefix, stdio on pipes (Wine 8 gives a Windows Python that writes
+    to a plain file an invalid handle)."""
+    base = {"PATH": "/usr/bin:/bin", "HOME": str(tmp), "WINEPREFIX": str(_wine_prefix()), "WINEDEBUG": "-all"}
+    return subprocess.run([_wine(), str(exe), *args], capture_output=True, text=True, timeout=600,
+                          env={**base, **env}, input="")
+
+
+def _outs(stdout: str) -> dict[str, float]:
+    return {ln.split()[1]: float(ln.split()[2]) for ln in stdout.splitlines() if ln.startswith("OUT")}
+
+
+def test_the_windows_dll_runs_a_tilted_masked_plant_with_a_windows_cpython_as_linux64(windows_plant, tmp_path):
+    """The plant's win64 DLL in the Windows C host under Wine, its model run by the embeddable
+    CPython 3.13 with numpy 2.1.3 (MORPHSURF_FMU_PYTHON), 30 steps on a tilted S(4,5) with two
+    cells masked out: every output equals the linux64 .so's in the Linux C host (build Python)
+    to 1e-12, and the objects moved."""
+    winpy, fmu, exe, native, rest = windows_plant
+    ref = subprocess.run([str(native), str(fmu / "binaries" / "linux64" / "MorphsurfPlant.so"),
+                          (fmu / "resources").as_uri(), *rest], capture_output=True, text=True, timeout=300,
+                         env={"PATH": "/usr/bin:/bin", "MORPHSURF_FMU_PYTHON": sys.executable})
+    assert ref.returncode == 0 and "DONE" in ref.stdout, ref.stdout + ref.stderr
+    r = _under_wine(exe, [_winpath(fmu / "binaries" / "win64" / "MorphsurfPlant.dll"),
+                          "file:///Z:" + str(fmu / "resources"), *rest], tmp_path,
+                    MORPHSURF_FMU_PYTHON=_winpath(winpy / "python.exe"))
+    assert r.returncode == 0 and "DONE" in r.stdout, (r.stdout + r.stderr)[-3000:]
+    a, b = _outs(ref.stdout), _outs(r.stdout)
+    assert a.keys() == b.keys() and len(a) == len(rest) - 5 - 30
+    assert max(abs(a[k] - b[k]) for k in a) <= 1e-12, max(abs(a[k] - b[k]) for k in a)
+    x = [a[vr] for vr in rest[5 + 30:5 + 30 + 8]]  # obj[1..4].x, obj[1..4].y
+    start = [0.25, 0.75, 1.25, 1.75, 0.2, 0.2, 0.2, 0.2]  # the cell centres they start at
+    assert max(abs(p - q) for p, q in zip(x, start)) > 0.01, x  # the objects rolled downhill
+
+
+def test_under_wine_a_python_3_8_is_refused_in_one_sentence_naming_every_candidate(windows_plant, tmp_path):
+    """A Windows CPython is judged by the python3X.dll beside its python.exe (the FMU loads
+    nothing it refuses, so the two folders hold empty files of those names): MORPHSURF_FMU_PYTHON
+    naming a 3.8 is refused by name; with PATH (WINEPATH) holding a 3.8 and then a folder
+    without any python3X.dll, the one message names both and why."""
+    winpy, fmu, exe, native, rest = windows_plant
+    old, bare = tmp_path / "py38", tmp_path / "bare"
+    for d, files in ((old, ("python.exe", "python38.dll")), (bare, ("python.exe",))):
+        d.mkdir()
+        for f in files:
+            (d / f).write_bytes(b"")
+    args = [_winpath(fmu / "binaries" / "win64" / "MorphsurfPlant.dll"), "file:///Z:" + str(fmu / "resources"), *rest]
+    refused = f"{_winpath(old / 'python.exe')} is Python 3.8 (python38.dll), outside the 3.9-3.13 this FMU needs"
+    r = _under_wine(exe, args, tmp_path, MORPHSURF_FMU_PYTHON=_winpath(old / "python.exe"))
+    logs = [ln for ln in r.stdout.splitlines() if ln.startswith("LOG")]
+    assert r.returncode == 1 and "instantiate failed" in r.stdout, r.stdout + r.stderr
+    assert logs == [f"LOG 3 chost: fmi2Instantiate: MORPHSURF_FMU_PYTHON does not name a usable Python "
+                    f"({refused}): point it at the python.exe of a CPython 3.9-3.13 with numpy"], logs
+    assert refused in r.stderr, r.stderr
+    r = _under_wine(exe, args, tmp_path, WINEPATH=f"{_winpath(old)};{_winpath(bare)}")
+    logs = [ln for ln in r.stdout.splitlines() if ln.startswith("LOG")]
+    assert r.returncode == 1 and len(logs) == 1, r.stdout + r.stderr
+    assert logs[0].startswith("LOG 3 chost: fmi2Instantiate: no Python found: "), logs
+    assert f"(looked at: {refused}; {_winpath(bare / 'python.exe')} has no python3X.dll beside it " in logs[0], logs
+    assert logs[0].count("(") == logs[0].count(")"), logs
 
 
 @pytest.mark.parametrize("engine", ["point", "mujoco"])

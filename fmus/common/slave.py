@@ -23,8 +23,10 @@ _CAUS = {"parameter": Fmi2Causality.parameter, "input": Fmi2Causality.input,
 
 #: CoSimulation attributes of the project's FMI binary (see docs/fmi.md)
 CAPABILITIES = {
-    # the model runs in a CPython the FMU does not contain (documentation/externalDependencies.html)
-    "needsExecutionTool": "true",
+    # false: the model is in the FMU (its code in resources/, run by the binary); no tool that
+    # generated it is needed. What it needs is a run-time library, a CPython with numpy:
+    # FMI 2.0's documentation/externalDependencies.html says which and how it is found.
+    "needsExecutionTool": "false",
     "canHandleVariableCommunicationStepSize": "true",
     "canInterpolateInputs": "false",
     "maxOutputDerivativeOrder": "0",
