@@ -175,23 +175,19 @@ def _case(name: str, stop: float, py: str, work: Path) -> dict:
                 needsExecutionTool=info["needsExecutionTool"], pyfmi=info["pyfmi"], python=info["python"])
 
 
-def _refusal(py: str, work: Path) -> str:
-    """What PyFMI says of the same plant FMU with needsExecutionTool edited back to "true"."""
+def _refusal(py: str, fmu: Path) -> str:
+    """What PyFMI says of ``fmu`` with needsExecutionTool edited back to "true"."""
     import zipfile
 
-    from fmus.build import build_fmu
-    from tests.conftest import STRUCTURES
-
-    src = build_fmu("plant", STRUCTURES["T"], work / "flag")
-    dst = work / "flag" / "true.fmu"
-    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
+    dst = fmu.with_name("needs_tool_" + fmu.name)
+    with zipfile.ZipFile(fmu) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
         for item in zin.infolist():
             data = zin.read(item.filename)
             if item.filename == "modelDescription.xml":
                 data = data.replace(b'needsExecutionTool="false"', b'needsExecutionTool="true"')
             zout.writestr(item, data)
     r = subprocess.run([py, "-c", "import sys; from pyfmi import load_fmu; load_fmu(sys.argv[1], kind='CS')",
-                        str(dst)], capture_output=True, text=True, cwd=work, stdin=subprocess.DEVNULL)
+                        str(dst)], capture_output=True, text=True, cwd=fmu.parent, stdin=subprocess.DEVNULL)
     last = (r.stderr.strip().splitlines() or ["(nothing on stderr)"])[-1]
     return f"rc {r.returncode}: {last}"
 
@@ -222,7 +218,8 @@ def main(argv=None) -> int:
                   f"(objects moved up to {res['moved_m']:.3g} m); PyFMI stepping {res['pyfmi_step_wall_s']:.2f} s "
                   f"wall, whole PyFMI process {res['process_wall_s']:.2f} s; needsExecutionTool as PyFMI "
                   f"read it: {res['needsExecutionTool']}")
-        print(f"check_pyfmi: the plant FMU with needsExecutionTool=\"true\" in PyFMI: {_refusal(py, Path(d))}")
+        print("check_pyfmi: scenario A's plant FMU with needsExecutionTool edited to \"true\", loaded in PyFMI: "
+              f"{_refusal(py, Path(d) / 'scenario_A_plant.fmu')}")
     print(f"check_pyfmi: load {open('/proc/loadavg').read().split()[:3]}; {'all within' if ok else 'NOT within'} "
           f"{TOL:g} m")
     return 0 if ok else 1

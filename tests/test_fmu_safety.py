@@ -3,10 +3,13 @@ need glibc 2.17 at most and carry no path of this machine; a serialised FMU stat
 (a crafted one carrying a pickle payload is refused and runs nothing, a NaN clock too); FMUs
 whose bundled code differs each run their own in one process and leave sys.path as they found
 it; a plant step that would cost more than its budget answers fmi2Error within a second; the
-documentation every FMU carries; the Windows DLL loaded by a C host under Wine fails cleanly.
+documentation every FMU carries; the Windows DLL loaded by a C host under Wine fails cleanly
+without a Python, refuses a 3.8 by name, and with the embeddable Windows CPython 3.13 and numpy
+steps a tilted masked plant to the linux64 values.
 
 References: the ELF headers (readelf/objdump, independent of our build), hand-derived
-expectations (a doubled travel, the state header layout of docs/fmi.md), twin instances.
+expectations (a doubled travel, the state header layout of docs/fmi.md), twin instances, and
+for the win64 DLL the linux64 binary run by the build Python in a Linux C host.
 """
 from __future__ import annotations
 
@@ -251,8 +254,7 @@ def test_a_plant_step_that_would_cost_too_much_answers_fmi2error_within_a_second
 def test_the_windows_dll_fails_cleanly_in_a_c_host_under_wine(fmu_paths, tmp_path):
     """tests/fmi_c_host.c cross-compiled for 64-bit Windows loads the actuator FMU's win64 DLL
     under Wine (which has no Python): fmi2Instantiate returns NULL after one message saying
-    that no Python was found. (Whether the DLL runs its model with a Windows CPython is
-    untested: no Windows CPython can be had on this machine.)"""
+    that no Python was found. (With a Windows CPython it runs: the tests below.)"""
     wine = shutil.which("wine64") or next((p for p in ("/usr/lib/wine/wine64",) if os.path.exists(p)), None)
     assert wine, "wine64 is installed by scripts/install_test_deps.sh"
     exe = tmp_path / "host.exe"

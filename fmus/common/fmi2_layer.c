@@ -8,7 +8,9 @@
  * locations, whose version is checked before it is started (all 25 are exported by every
  * CPython 3.9-3.13; Py_SetProgramName is deprecated since 3.11). fmi2Instantiate then imports the
  * FMU's bundled model code from its resources (numpy first) without touching sys.path; if
- * anything is missing it returns NULL with one log message naming it and how to provide it.
+ * anything is missing it returns NULL with one message, to the logger and to stderr, naming it,
+ * every candidate Python refused and how to provide it. A host that reads outputs from that
+ * NULL anyway (Ecos does) gets NaN from fmi2GetReal, never a plausible number.
  *
  * Each instance holds one Python callable, its BlockRuntime's ``fmi`` method
  * (fmus/common/runtime.py), which catches every exception itself and answers a string, and
