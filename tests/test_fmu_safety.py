@@ -278,6 +278,44 @@ def test_the_windows_dll_fails_cleanly_in_a_c_host_under_wine(fmu_paths, tmp_pat
     assert len(logs) == 1 and logs[0].startswith("LOG 3 chost: fmi2Instantiate: no Python found"), logs
 
 
+_NULL_HOST = """
+import ctypes, math, sys
+lib = ctypes.CDLL(sys.argv[1])
+LOG = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_char_p)
+log = LOG(lambda env, name, status, cat, msg: print("LOG", status, msg.decode()))
+class CB(ctypes.Structure):
+    _fields_ = [("logger", LOG), ("a", ctypes.c_void_p), ("f", ctypes.c_void_p), ("s", ctypes.c_void_p),
+                ("e", ctypes.c_void_p)]
+lib.fmi2Instantiate.restype = ctypes.c_void_p
+c = lib.fmi2Instantiate(b"x", 1, b"{not-this-fmu}", sys.argv[2].encode(), ctypes.byref(CB(log, None, None, None, None)), 0, 0)
+vr = (ctypes.c_uint * 3)(0, 1, 2)
+val = (ctypes.c_double * 3)(0.25, 0.5, 0.75)
+for _ in range(2):
+    print("GET", lib.fmi2GetReal(ctypes.c_void_p(c), vr, ctypes.c_size_t(3), val), [math.isnan(v) for v in val])
+"""
+
+
+def test_reading_from_the_null_of_a_failed_instantiate_gives_nan_and_says_why_on_stderr(fmu_paths, tmp_path):
+    """A host that ignores fmi2Instantiate's NULL (Ecos) and reads Reals from it: fmi2Error and
+    NaN in every slot (they held 0.25, 0.5, 0.75), the instantiation's reason on stderr, and
+    the NULL call said once there, not per call."""
+    with zipfile.ZipFile(fmu_paths("actuators", "T")) as z:
+        z.extractall(tmp_path / "f")
+    so = tmp_path / "f" / "binaries" / "linux64" / "MorphsurfActuators.so"
+    r = subprocess.run([sys.executable, "-c", _NULL_HOST, str(so), (tmp_path / "f" / "resources").as_uri()],
+                       capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith("LOG 3 fmi2Instantiate: GUID {not-this-fmu} does not match this FMU's "), lines
+    assert lines[1:] == ["GET 3 [True, True, True]"] * 2, lines
+    err = r.stderr.splitlines()
+    assert len(err) == 2, err
+    assert err[0].startswith("morphsurf FMU x: fmi2Instantiate failed: GUID {not-this-fmu} does not match"), err
+    assert err[1].startswith("morphsurf FMU: fmi2GetReal called without an instance (fmi2Instantiate failed: "
+                             "GUID {not-this-fmu} does not match"), err
+    assert err[1].endswith("): every Real read from it is NaN"), err
+
+
 def _wine_prefix() -> Path:
     """One Wine prefix per machine, kept (creating it takes seconds)."""
     p = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "morphsurf" / "wine"
