@@ -408,7 +408,8 @@ def test_under_wine_a_python_3_8_is_refused_in_one_sentence_naming_every_candida
     """A Windows CPython is judged by the python3X.dll beside its python.exe (the FMU loads
     nothing it refuses, so the two folders hold empty files of those names): MORPHSURF_FMU_PYTHON
     naming a 3.8 is refused by name; with PATH (WINEPATH) holding a 3.8 and then a folder
-    without any python3X.dll, the one message names both and why."""
+    without any python3X.dll, the one message names both and why; with the 3.8 and then the
+    embeddable 3.13, the 3.8 is passed over and the model runs."""
     winpy, fmu, exe, native, rest = windows_plant
     old, bare = tmp_path / "py38", tmp_path / "bare"
     for d, files in ((old, ("python.exe", "python38.dll")), (bare, ("python.exe",))):
@@ -429,6 +430,10 @@ def test_under_wine_a_python_3_8_is_refused_in_one_sentence_naming_every_candida
     assert logs[0].startswith("LOG 3 chost: fmi2Instantiate: no Python found: "), logs
     assert f"(looked at: {refused}; {_winpath(bare / 'python.exe')} has no python3X.dll beside it " in logs[0], logs
     assert logs[0].count("(") == logs[0].count(")"), logs
+    # the 3.8 first on PATH, the embeddable 3.13 next: passed over, and the model runs
+    r = _under_wine(exe, args, tmp_path, WINEPATH=f"{_winpath(old)};{_winpath(winpy)}")
+    assert r.returncode == 0 and "DONE" in r.stdout, (r.stdout + r.stderr)[-3000:]
+    assert len(_outs(r.stdout)) == len(rest) - 5 - 30
 
 
 @pytest.mark.parametrize("engine", ["point", "mujoco"])
