@@ -91,6 +91,29 @@ class ActuatorBlock(Block):
         buf[self._itr] = 0.0
         buf[self._ierr] = 0.0
 
+    def _load_state(self, a: dict[str, np.ndarray], reached=None) -> None:
+        """The actuators' state is their outputs (no arrays): heights and the error within the
+        stroke (every step clips to it), the travel at most one stroke per node and step
+        (before the first step: 0, every node at z_start)."""
+        if reached is None:
+            return
+        buf, stroke = reached.buf, self.params.stroke
+        z = buf[self._z]
+        bad = np.flatnonzero(~((z >= 0.0) & (z <= stroke)))
+        if bad.size:
+            k = self._z.start + int(bad[0])
+            raise ValueError(f"{self.vars[k].name} = {buf[k]!r} is beyond the stroke [0, {stroke:g}]")
+        err, travel = float(buf[self._ierr]), float(buf[self._itr])
+        if not 0.0 <= err <= stroke:
+            raise ValueError(f"max_error = {err!r} is beyond the stroke [0, {stroke:g}]")
+        top = reached.steps * z.size * stroke
+        if not 0.0 <= travel <= top * (1 + 1e-12):
+            raise ValueError(f"travel = {travel!r} is beyond {top:g}, one stroke per node in each "
+                             f"of the {reached.steps} steps taken")
+        if reached.steps == 0 and (travel != 0.0 or (z != self.param(buf, "z_start")).any()
+                                   or buf[self._v].any()):
+            raise ValueError("actuator outputs moved before the first step")
+
     def initial_dependencies(self) -> dict[int, list[int]]:
         # initialisation puts every node at z_start (checked against the stroke); the speeds,
         # travel and error start at 0

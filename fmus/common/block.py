@@ -11,7 +11,7 @@ import numpy as np
 
 from . import params as _table
 
-__all__ = ["Var", "Block", "BlockError", "units_for"]
+__all__ = ["Var", "Block", "BlockError", "Reached", "units_for"]
 
 
 class BlockError(ValueError):
@@ -36,6 +36,19 @@ class Var:
     #: largest |value| fmi2SetReal accepts (None: any finite value for a parameter, the
     #: block's ``input_limit`` for an input)
     limit: float | None = None
+
+
+@dataclass(frozen=True)
+class Reached:
+    """What a run had reached when its FMU state was taken, as the state's own header and
+    buffer say: start ``t0``, clock ``t`` (the next step's start), ``steps`` taken since
+    initialisation and the value buffer ``buf``; a restored state's counters, sample clocks and
+    outputs are checked against it (:meth:`Block.load_state`)."""
+
+    t0: float
+    t: float
+    steps: int
+    buf: np.ndarray
 
 
 def units_for(length: str) -> dict[str, tuple[str, dict]]:
@@ -172,9 +185,11 @@ class Block:
         float64, int64 or bool (the FMU state; never code). Default: none."""
         return {}
 
-    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+    def load_state(self, arrays: dict[str, np.ndarray], reached: Reached | None = None) -> None:
         """Restore :meth:`state_arrays` into a block just initialised from the state's buffer;
-        ValueError names the first array that is missing, of the wrong size or out of range."""
+        ValueError names the first array that is missing, of the wrong size or out of range,
+        or (with ``reached``) inconsistent with the buffer or beyond what the run could have
+        reached; nothing of the block is changed before every check has passed."""
         own = self.state_arrays()
         if set(arrays) != set(own):
             raise ValueError(f"state arrays {sorted(arrays)}, expected {sorted(own)}")
@@ -186,10 +201,11 @@ class Block:
             if b.dtype.kind == "f" and np.isinf(b).any():  # NaN may mean "not yet" (a block checks)
                 raise ValueError(f"state array {name} holds an infinite value")
             shaped[name] = b.reshape(a.shape)
-        self._load_state(shaped)
+        self._load_state(shaped, reached)
 
-    def _load_state(self, arrays: dict[str, np.ndarray]) -> None:
-        """Assign checked state arrays (subclasses check their ranges here)."""
+    def _load_state(self, arrays: dict[str, np.ndarray], reached: Reached | None = None) -> None:
+        """Check the state arrays as a whole (ranges, agreement with ``reached.buf``, counters
+        within ``reached``), then assign them (subclasses; ValueError names what is wrong)."""
 
     def initial_dependencies(self) -> dict[int, list[int] | None] | None:
         """For the model description: output index -> indices of the parameters and inputs

@@ -1150,7 +1150,10 @@ EXPORT fmi2Status fmi2SetFMUstate(fmi2Component comp, fmi2FMUstate FMUstate)
     PyObject *bytes = py.BytesFromStringAndSize(st->blob, (ptrdiff_t)st->blob_size);
     py.GILRelease(g);
     if (!bytes) return refuse(c, "fmi2SetFMUstate: out of memory");
-    int rc = rt_call(c, &msg, NULL, NULL, "(sOd)", "set_state", bytes, st->t0);
+    /* the header's clock and FMI state travel along: the model part is checked against them
+     * as a whole (initialised exactly in step mode or terminated; counters, sample clocks and
+     * outputs within what the steps from t0 to t could have reached) */
+    int rc = rt_call(c, &msg, NULL, NULL, "(sOddi)", "set_state", bytes, st->t0, st->t, (int)st->state);
     g = py.GILEnsure();
     py.DecRef(bytes);
     py.GILRelease(g);

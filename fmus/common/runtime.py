@@ -16,14 +16,18 @@ import traceback
 
 import numpy as np
 
-from .block import Block
+from .block import Block, Reached
 
 __all__ = ["BlockRuntime", "STATE_FORMAT"]
 
 _CAUSALITY = {"parameter": 0, "input": 1, "output": 2}
-#: version of the serialised state's Python part (the C header carries its own)
-STATE_FORMAT = 1
-_HEAD = struct.Struct("<4sIII")          # magic, format, initialised, number of arrays
+#: version of the serialised state's Python part (the C header carries its own); 2 added
+#: the number of steps since initialisation (the bound of what a run could have reached)
+STATE_FORMAT = 2
+_HEAD = struct.Struct("<4sIIIQ")         # magic, format, initialised, number of arrays, steps
+#: the C layer's FMI states (fmi2_layer.c): instantiated and initialization mode have no
+#: initialised model, step mode and terminated have one
+_ST_INSTANTIATED, _ST_INIT, _ST_STEP, _ST_TERMINATED = 1, 2, 3, 4
 _ENTRY = struct.Struct("<24scQ")         # name, dtype char, element count
 _DTYPES = {"d": np.float64, "q": np.int64, "?": np.bool_}
 _CODES = {np.dtype(v): k.encode() for k, v in _DTYPES.items()}
@@ -36,6 +40,8 @@ class BlockRuntime:
         self._cls, self._structure = block_cls, structure
         self.block = block = block_cls(structure)
         self.initialized = False
+        #: doSteps since initialisation (kept in the FMU state: counters are bounded by it)
+        self.steps = 0
         self.buf = np.ascontiguousarray(block.start_values(), dtype=np.float64)
         self._start = self.buf.copy()
         n = len(block.vars)
@@ -112,6 +118,7 @@ class BlockRuntime:
         if why is not None:
             return why
         self.initialized = True
+        self.steps = 0
         self.buf[:] = work
         return None
 
@@ -119,6 +126,7 @@ class BlockRuntime:
         # the inputs were checked when they were set: fmi2SetReal refuses a value that is not
         # finite or beyond its limit, so each value is checked once (issue 21)
         self.block.step(self.buf, t, h)
+        self.steps += 1
         out = self.buf[self._out_view]
         # one reduction: the sum of finite outputs is finite unless it overflows (then look)
         if not math.isfinite(float(np.add.reduce(out))):
@@ -131,12 +139,13 @@ class BlockRuntime:
     def _op_reset(self):
         self.buf[:] = self._start
         self.block, self.initialized = self._cls(self._structure), False
+        self.steps = 0
         return None
 
     # --- FMU state: the buffer and the block's declared state arrays, as plain bytes ------
     def _op_get_state(self):
         arrays = self.block.state_arrays() if self.initialized else {}
-        parts = [_HEAD.pack(b"MSPY", STATE_FORMAT, int(self.initialized), len(arrays)),
+        parts = [_HEAD.pack(b"MSPY", STATE_FORMAT, int(self.initialized), len(arrays), self.steps),
                  self.buf.tobytes()]
         for name, a in arrays.items():
             a = np.ascontiguousarray(a)
@@ -144,28 +153,47 @@ class BlockRuntime:
             parts.append(a.tobytes())
         return b"".join(parts)
 
-    def _op_set_state(self, blob: bytes, t0: float):
+    def _op_set_state(self, blob: bytes, t0: float, t: float | None = None, fmi_state: int | None = None):
+        """Restore a state as a whole or refuse it, changing nothing: its bytes parse, its
+        model part agrees with the C header (``fmi_state``: an initialised model exactly in
+        step mode or terminated; the clock ``t`` moved only by steps) and the block finds its
+        arrays consistent with the buffer and within what ``steps`` steps from ``t0`` to ``t``
+        could have reached (:meth:`~.block.Block.load_state`)."""
         try:
-            buf, arrays, init = self._parse_state(bytes(blob))
+            buf, arrays, init, steps = self._parse_state(bytes(blob))
         except ValueError as e:
             return f"not a state of this FMU: {e}"
+        t = float(t0) if t is None else float(t)
+        if fmi_state is not None:
+            stepping = int(fmi_state) in (_ST_STEP, _ST_TERMINATED)
+            if stepping and not init:
+                return ("not a state of this FMU: its C header is in step mode or terminated, "
+                        "its model part is not initialised")
+            if init and not stepping:
+                return ("not a state of this FMU: its model part is initialised, its C header "
+                        "is before initialisation")
+        if not init and steps:
+            return f"not a state of this FMU: {steps} steps in the state of an uninitialised instance"
+        if init and steps == 0 and t != float(t0):
+            return (f"not a state of this FMU: no step taken, the clock at t = {t!r} from "
+                    f"t0 = {float(t0)!r} (it moves only by steps)")
         block = self._cls(self._structure)
         if init:
             work = buf.copy()
             try:
                 block.initialize(work, float(t0))
-                block.load_state(arrays)
+                block.load_state(arrays, Reached(float(t0), t, steps, buf))
             except ValueError as e:
                 return f"not a state of this FMU: {e}"
         self.buf[:] = buf
-        self.block, self.initialized = block, bool(init)
+        self.block, self.initialized, self.steps = block, bool(init), steps
         return None
 
     def _parse_state(self, blob: bytes):
-        """(buffer, arrays, initialised) from a state's bytes, checked: ValueError names why."""
+        """(buffer, arrays, initialised, steps) from a state's bytes, checked: ValueError names why."""
         if len(blob) < _HEAD.size:
             raise ValueError(f"{len(blob)} bytes, shorter than its header")
-        magic, fmt, init, count = _HEAD.unpack_from(blob)
+        magic, fmt, init, count, steps = _HEAD.unpack_from(blob)
         if magic != b"MSPY" or fmt != STATE_FORMAT or init not in (0, 1):
             raise ValueError(f"unknown format ({magic!r}, version {fmt})")
         pos = _HEAD.size
@@ -202,4 +230,6 @@ class BlockRuntime:
             raise ValueError(f"{len(blob) - pos} bytes after the last array")
         if not init and arrays:
             raise ValueError("arrays in the state of an uninitialised instance")
-        return buf, arrays, init
+        if steps >= 2**53:
+            raise ValueError(f"{steps} steps is beyond any run")
+        return buf, arrays, init, int(steps)

@@ -84,13 +84,49 @@ class ControllerBlock(Block):
                 "last_t": np.array([last[0] if last else 0.0]),
                 "last_cmd": last[1] if last else np.zeros_like(self.z_hat)}
 
-    def _load_state(self, a: dict[str, np.ndarray]) -> None:
-        if a["sample"][0] < 0 or np.isnan(a["z_hat"]).any() or np.isnan(a["last_cmd"]).any() \
+    def _load_state(self, a: dict[str, np.ndarray], reached=None) -> None:
+        k, stroke = int(a["sample"][0]), self.params.stroke
+        if k < 0 or np.isnan(a["z_hat"]).any() or np.isnan(a["last_cmd"]).any() \
                 or not np.isfinite(a["last_t"]).all():
             raise ValueError("controller state out of range (negative sample count or NaN)")
-        self.sampler.k = int(a["sample"][0])
+        for name in ("z_hat", "last_cmd"):
+            bad = ~((a[name] >= 0.0) & (a[name] <= stroke))
+            if bad.any():
+                raise ValueError(f"controller {name} = {a[name][bad][0]!r} is beyond the stroke [0, {stroke:g}]")
+        has_last = bool(a["has_last"][0])
+        if has_last != (k >= 1):
+            raise ValueError(f"controller state: next sample {k} and {'a' if has_last else 'no'} last sample disagree")
+        if reached is not None:
+            self._check_reached(a, k, has_last, reached)
+        self.sampler.k = k
         self.z_hat = a["z_hat"].copy()
-        self._last = (float(a["last_t"][0]), a["last_cmd"].copy()) if a["has_last"][0] else None
+        self._last = (float(a["last_t"][0]), a["last_cmd"].copy()) if has_last else None
+
+    def _check_reached(self, a, k: int, has_last: bool, r) -> None:
+        """The sample clock and the outputs of a restored state against the run it claims:
+        every step samples when due, so a stepped controller has sampled (k >= 1) and the next
+        instant k follows from the last sample's time exactly (:meth:`core.Sampler.due`); k is
+        at most the instant after the clock t; the samples output counts at most k samples,
+        one per step at most; the commands held are the last sample's."""
+        smp = self.sampler
+        if (k >= 1) != (r.steps >= 1):
+            raise ValueError(f"controller state: next sample {k} after {r.steps} steps")
+        top = int(np.floor((r.t - smp.start) / smp.period + smp.TOL)) + 1
+        if k > max(top, 0):
+            raise ValueError(f"controller state: next sample {k} is due at t = "
+                             f"{smp.start + k * smp.period:g} s, beyond sample {top} after the "
+                             f"clock t = {r.t:g} s")
+        samples = float(r.buf[self._is])
+        if not 0 <= samples <= min(k, r.steps) or (samples >= 1) != (k >= 1):
+            raise ValueError(f"controller output samples = {samples:g} after {r.steps} steps with next sample {k}")
+        if has_last:
+            lt = float(a["last_t"][0])
+            if not smp.start <= lt <= r.t or int(np.floor((lt - smp.start) / smp.period + smp.TOL)) + 1 != k:
+                raise ValueError(f"controller state: last sample at t = {lt!r} does not lead to next sample {k} "
+                                 f"(clock t = {r.t!r})")
+            cmd = a["last_cmd"][self._ia, self._ja]
+            if not np.array_equal(cmd, r.buf[self._cmd]):
+                raise ValueError("controller state: the commands output are not the last sample's")
 
     def initial_dependencies(self) -> dict[int, list[int]]:
         # commands are 0 until the first sample, taken by the first step

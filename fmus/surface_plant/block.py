@@ -130,7 +130,7 @@ class PlantBlock(Block):
                    Z=self.Z, Z0=self.Z0, first=np.array([self._first]))
         return out
 
-    def _load_state(self, a: dict[str, np.ndarray]) -> None:
+    def _load_state(self, a: dict[str, np.ndarray], reached=None) -> None:
         g = self.model.grid
         ok = g.mask[a["ci"].clip(0, g.n - 1), a["cj"].clip(0, g.m - 1)]
         ok &= (a["ci"] >= 0) & (a["ci"] < g.n) & (a["cj"] >= 0) & (a["cj"] < g.m)
@@ -150,6 +150,7 @@ class PlantBlock(Block):
         if (a["counts"] < 0).any() or not (np.isfinite(a["Z"]).all() and np.isfinite(a["Z0"]).all()
                                            and np.isfinite(a["zdot"]).all()):
             raise ValueError("plant state out of range (negative counts or non-finite heights)")
+        self._check_whole(a, reached)
         s = self.state
         for f in self._FLOATS:
             setattr(s, f, a[f].copy())
@@ -160,6 +161,63 @@ class PlantBlock(Block):
         s.zdot = a["zdot"].copy() if a["has_zdot"][0] else None
         self.Z, self.Z0 = a["Z"].copy(), a["Z0"].copy()
         self._first = bool(a["first"][0])
+
+    #: how far (a fraction of the cell size) a position may lie beyond its cell's lines: the
+    #: event loop puts an object that crosses a line onto it, to rounding
+    CELL_TOL = 1e-9
+
+    def _check_whole(self, a: dict[str, np.ndarray], reached) -> None:
+        """A restored plant state as a whole: each object inside the cell its indices name,
+        heights within the inputs' limit (the plant has no stroke of its own: its heights are
+        the actuators'), and with ``reached`` its outputs equal to its arrays, deliveries
+        within the run's clock and counters within the passes the event loop could have taken
+        in the steps the run took. ValueError names the first thing wrong."""
+        g, lim = self.model.grid, self.input_limit
+        tol = self.CELL_TOL * max(g.W, g.L)
+        ci, cj = a["ci"], a["cj"]
+        for f, idx, size in (("x", ci, g.W), ("y", cj, g.L)):
+            off = (a[f] < idx * size - tol) | (a[f] > (idx + 1) * size + tol)
+            if off.any():
+                k = int(np.flatnonzero(off)[0])
+                raise ValueError(f"obj[{k + 1}].{f} = {a[f][k]!r} is not in its cell C({ci[k] + 1},{cj[k] + 1}) "
+                                 f"({idx[k] * size:g} to {(idx[k] + 1) * size:g})")
+        for f in ("Z", "Z0", "z"):
+            bad = np.abs(a[f]) > lim
+            if bad.any():
+                raise ValueError(f"plant height {f} = {a[f][bad][0]!r} is beyond the inputs' limit of {lim:g}")
+        if reached is None:
+            return
+        buf, o = reached.buf, self._out
+        for f in ("x", "y", "vx", "vy"):
+            if not np.array_equal(buf[o[f]], a[f]):
+                k = int(np.flatnonzero(buf[o[f]] != a[f])[0])
+                raise ValueError(f"obj[{k + 1}].{f}: output {buf[o[f]][k]!r} and state {a[f][k]!r} disagree")
+        act = a["active"]
+        if not np.array_equal(buf[o["delivered"]], (~act).astype(float)) \
+                or not np.array_equal(buf[o["t_delivered"]], np.where(act, -1.0, a["t_delivered"])):
+            raise ValueError("plant outputs delivered/t_delivered and its state disagree")
+        td = a["t_delivered"][~act]
+        if not ((td >= reached.t0) & (td <= reached.t)).all():
+            raise ValueError(f"a delivery at t = {td[~((td >= reached.t0) & (td <= reached.t))][0]!r} "
+                             f"is outside the run's [{reached.t0!r}, {reached.t!r}]")
+        counts = a["counts"]
+        if float(buf[self._iimp]) != float(counts[1]):
+            raise ValueError(f"plant output impacts = {buf[self._iimp]!r} and state {counts[1]} disagree")
+        if bool(a["first"][0]) != (reached.steps == 0) or (a["has_zdot"][0] and reached.steps == 0):
+            raise ValueError(f"plant state: first-step flags after {reached.steps} steps")
+        # each call of the event loop takes at most passes + 1 passes, one per step or per
+        # collision chunk (at least _COLLIDE_CHUNK·h_max long, one more per step); a pass
+        # counts at most two events per object, collisions at most one per pair
+        p, K = self.model.params, self.K
+        chunks = reached.steps
+        if p.radius > 0 and K > 1:
+            chunks += reached.steps + (reached.t - reached.t0) / (core._COLLIDE_CHUNK * p.h_max)
+        top = chunks * (core.DEFAULT_BUDGET.passes + 1) * 2 * K * K
+        names = ("events", "impacts", "flights", "collisions")
+        for name, v in zip(names, counts):
+            if v > top:
+                raise ValueError(f"plant {name} = {v} is beyond the {top:.3g} the event loop could "
+                                 f"count in {reached.steps} steps")
 
     def initial_dependencies(self) -> dict[int, list[int] | None]:
         # object k's initial state comes from its own start values and the scalar parameters;
