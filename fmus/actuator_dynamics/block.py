@@ -102,7 +102,7 @@ class ActuatorBlock(Block):
         bad = np.flatnonzero(~((z >= 0.0) & (z <= stroke)))
         if bad.size:
             k = self._z.start + int(bad[0])
-            raise ValueError(f"{self.vars[k].name} = {buf[k]!r} is beyond the stroke [0, {stroke:g}]")
+            raise ValueError(f"{self.vars[k].name} = {float(buf[k])!r} is beyond the stroke [0, {stroke:g}]")
         err, travel = float(buf[self._ierr]), float(buf[self._itr])
         if not 0.0 <= err <= stroke:
             raise ValueError(f"max_error = {err!r} is beyond the stroke [0, {stroke:g}]")

@@ -92,7 +92,7 @@ class ControllerBlock(Block):
         for name in ("z_hat", "last_cmd"):
             bad = ~((a[name] >= 0.0) & (a[name] <= stroke))
             if bad.any():
-                raise ValueError(f"controller {name} = {a[name][bad][0]!r} is beyond the stroke [0, {stroke:g}]")
+                raise ValueError(f"controller {name} = {float(a[name][bad][0])!r} is beyond the stroke [0, {stroke:g}]")
         has_last = bool(a["has_last"][0])
         if has_last != (k >= 1):
             raise ValueError(f"controller state: next sample {k} and {'a' if has_last else 'no'} last sample disagree")

@@ -140,12 +140,12 @@ class PlantBlock(Block):
         for f in self._FLOATS[:-1]:
             bad = ~np.isfinite(a[f]) | ((np.abs(a[f]) > lim) if f in ("vx", "vy", "vz") else False)
             if bad.any():
-                raise ValueError(f"obj[{int(np.flatnonzero(bad)[0]) + 1}].{f} = {a[f][bad][0]!r} "
+                raise ValueError(f"obj[{int(np.flatnonzero(bad)[0]) + 1}].{f} = {float(a[f][bad][0])!r} "
                                  "is not finite or beyond the speed limit")
         for f, hi in (("x", g.n * g.W), ("y", g.m * g.L)):
             bad = (a[f] < -1e-9 * hi) | (a[f] > hi * (1 + 1e-9))
             if bad.any():
-                raise ValueError(f"obj[{int(np.flatnonzero(bad)[0]) + 1}].{f} = {a[f][bad][0]!r} "
+                raise ValueError(f"obj[{int(np.flatnonzero(bad)[0]) + 1}].{f} = {float(a[f][bad][0])!r} "
                                  f"is off the surface [0, {hi:g}]")
         if (a["counts"] < 0).any() or not (np.isfinite(a["Z"]).all() and np.isfinite(a["Z0"]).all()
                                            and np.isfinite(a["zdot"]).all()):
@@ -179,30 +179,30 @@ class PlantBlock(Block):
             off = (a[f] < idx * size - tol) | (a[f] > (idx + 1) * size + tol)
             if off.any():
                 k = int(np.flatnonzero(off)[0])
-                raise ValueError(f"obj[{k + 1}].{f} = {a[f][k]!r} is not in its cell C({ci[k] + 1},{cj[k] + 1}) "
+                raise ValueError(f"obj[{k + 1}].{f} = {float(a[f][k])!r} is not in its cell C({ci[k] + 1},{cj[k] + 1}) "
                                  f"({idx[k] * size:g} to {(idx[k] + 1) * size:g})")
         for f in ("Z", "Z0", "z"):
             bad = np.abs(a[f]) > lim
             if bad.any():
-                raise ValueError(f"plant height {f} = {a[f][bad][0]!r} is beyond the inputs' limit of {lim:g}")
+                raise ValueError(f"plant height {f} = {float(a[f][bad][0])!r} is beyond the inputs' limit of {lim:g}")
         if reached is None:
             return
         buf, o = reached.buf, self._out
         for f in ("x", "y", "vx", "vy"):
             if not np.array_equal(buf[o[f]], a[f]):
                 k = int(np.flatnonzero(buf[o[f]] != a[f])[0])
-                raise ValueError(f"obj[{k + 1}].{f}: output {buf[o[f]][k]!r} and state {a[f][k]!r} disagree")
+                raise ValueError(f"obj[{k + 1}].{f}: output {float(buf[o[f]][k])!r} and state {float(a[f][k])!r} disagree")
         act = a["active"]
         if not np.array_equal(buf[o["delivered"]], (~act).astype(float)) \
                 or not np.array_equal(buf[o["t_delivered"]], np.where(act, -1.0, a["t_delivered"])):
             raise ValueError("plant outputs delivered/t_delivered and its state disagree")
         td = a["t_delivered"][~act]
         if not ((td >= reached.t0) & (td <= reached.t)).all():
-            raise ValueError(f"a delivery at t = {td[~((td >= reached.t0) & (td <= reached.t))][0]!r} "
+            raise ValueError(f"a delivery at t = {float(td[~((td >= reached.t0) & (td <= reached.t))][0])!r} "
                              f"is outside the run's [{reached.t0!r}, {reached.t!r}]")
         counts = a["counts"]
         if float(buf[self._iimp]) != float(counts[1]):
-            raise ValueError(f"plant output impacts = {buf[self._iimp]!r} and state {counts[1]} disagree")
+            raise ValueError(f"plant output impacts = {float(buf[self._iimp]):g} and state {int(counts[1])} disagree")
         if bool(a["first"][0]) != (reached.steps == 0) or (a["has_zdot"][0] and reached.steps == 0):
             raise ValueError(f"plant state: first-step flags after {reached.steps} steps")
         # each call of the event loop takes at most passes + 1 passes, one per step or per
@@ -216,7 +216,7 @@ class PlantBlock(Block):
         names = ("events", "impacts", "flights", "collisions")
         for name, v in zip(names, counts):
             if v > top:
-                raise ValueError(f"plant {name} = {v} is beyond the {top:.3g} the event loop could "
+                raise ValueError(f"plant {name} = {int(v)} is beyond the {top:.3g} the event loop could "
                                  f"count in {reached.steps} steps")
 
     def initial_dependencies(self) -> dict[int, list[int] | None]:

@@ -244,11 +244,26 @@ class MujocoPlantBlock(Block):
                 "touch": np.concatenate([touch, np.zeros(2 * len(self._wall_ids) * self.K - touch.size,
                                                          np.int64)])}
 
-    def _load_state(self, a: dict[str, np.ndarray]) -> None:
+    def _load_state(self, a: dict[str, np.ndarray], reached=None) -> None:
         nt = int(a["n_touch"][0])
         if not (0 <= nt <= a["touch"].size // 2) or a["impacts"][0] < 0 \
                 or any(np.isnan(a[k]).any() for k in ("qpos", "qvel", "qacc_warmstart", "time", "Z")):
             raise ValueError("MuJoCo plant state out of range (NaN or bad counts)")
+        if (np.abs(a["Z"]) > self.input_limit).any():
+            raise ValueError(f"plant heights beyond the inputs' limit of {self.input_limit:g}")
+        if reached is not None:
+            # the outputs are the state's; a wall contact starts an impact at most once per
+            # wall, object and MuJoCo substep (at most (t - t0)/timestep + 1 of them a step)
+            imp = int(a["impacts"][0])
+            if float(reached.buf[self._iimp]) != imp:
+                raise ValueError(f"plant output impacts = {float(reached.buf[self._iimp]):g} and state {imp} disagree")
+            subs = reached.steps + (reached.t - reached.t0) / float(self.mjm.opt.timestep)
+            top = subs * max(1, len(self._wall_ids)) * self.K
+            if imp > top:
+                raise ValueError(f"plant impacts = {imp} is beyond the {top:.3g} contacts the "
+                                 f"{reached.steps} steps could start")
+            if not reached.t0 <= float(a["time"][1]) <= reached.t:
+                raise ValueError(f"plant time {float(a['time'][1])!r} is outside the run's [{reached.t0!r}, {reached.t!r}]")
         d = self.mjd
         d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = a["qpos"], a["qvel"], a["qacc_warmstart"]
         d.time, self.t = float(a["time"][0]), float(a["time"][1])
