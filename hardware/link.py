@@ -18,7 +18,7 @@ import numpy as np
 import serial
 
 from . import protocol as P
-from .status_check import check_law_reply, check_status
+from .status_check import Plausibility, check_law_reply, check_status
 
 __all__ = ["LinkError", "LinkTimeout", "HandshakeError", "BoardRejected", "BoardReset", "BoardFault",
            "InvalidCommand", "LinkCounters", "SerialLink", "check_status"]
@@ -143,6 +143,8 @@ class SerialLink:
         self.boot_id: int | None = None
         self.check_replies = True    # STATUS replies checked by check_status (BoardFault)
         self._last_status = None     # the last STATUS of this boot (counters only grow)
+        self.plausibility = Plausibility()  # STATUS against commands and the time on the wire
+        self._sent_bytes = self._reply_bytes = 0  # wire sizes of the last request and reply
         self._last_law: dict = {}    # the last LAW_ACK and LAW_OUTPUT since START_LAW
         self._law_stroke = None      # the stroke the last START_LAW sent (None: the compiled one)
 
@@ -210,6 +212,7 @@ class SerialLink:
                 old, self.boot_id = self.boot_id, reply.boot_id
                 if old != reply.boot_id:
                     self._last_status = None  # a new boot counts from zero
+                    self.plausibility.reset()
                     self._last_law = {}
                 if old is not None and old != reply.boot_id:
                     self.counters.board_resets += 1
@@ -233,7 +236,9 @@ class SerialLink:
             raise LinkError("link not open")
         if seq is None:
             self._seq = seq = (self._seq + 1) & 0xFF
-        self._ser.write(P.encode(msg, seq))
+        frame = P.encode(msg, seq)
+        self._ser.write(frame)
+        self._sent_bytes = len(frame)
         self.counters.frames_sent += 1
         return seq
 
@@ -254,6 +259,7 @@ class SerialLink:
                     self.counters.stale += 1
                     continue
                 self.counters.replies += 1
+                self._reply_bytes = len(P.encode(msg, ev.seq))  # its size on the wire
                 return msg
         raise LinkTimeout(f"no reply to seq {seq}")
 
@@ -267,6 +273,7 @@ class SerialLink:
         self.counters.requests += 1
         last: Exception | None = None
         seq = None
+        noise = (self.counters.stale, self.counters.corrupted)
         for attempt in range(self.retries + 1):
             if attempt:
                 self.counters.retries += 1
@@ -300,27 +307,36 @@ class SerialLink:
                     continue
                 raise BoardRejected(reply)
             if isinstance(reply, expect):
+                # clean: answered at the first attempt with nothing stale or damaged read, so its
+                # request and the reply before it crossed the wire one after the other
+                clean = attempt == 0 and (self.counters.stale, self.counters.corrupted) == noise
+                self.plausibility.exchanged(self._sent_bytes, clean)
                 self._check_boot(reply)
                 if isinstance(reply, P.Status):
-                    self._check_status(reply)
+                    self._check_status(reply, msg, clean)
                 elif isinstance(reply, (P.LawAck, P.LawOutput)):
                     self._check_law(reply)
+                self.plausibility.replied(self._reply_bytes, clean)
                 return reply
             self.counters.stale += 1
             last = LinkError(f"expected {expect.__name__}, got {type(reply).__name__}")
         raise LinkTimeout(f"{type(msg).__name__}: no valid reply after {self.retries + 1} attempts ({last})")
 
-    def _check_status(self, st) -> None:
+    def _check_status(self, st, msg=None, clean: bool = False) -> None:
         prev = self._last_status
         if self.pong is not None and (st.fw_major, st.fw_minor) != (self.pong.fw_major, self.pong.fw_minor):
             why = (f"firmware {st.fw_major}.{st.fw_minor}, the handshake said "
                    f"{self.pong.fw_major}.{self.pong.fw_minor}")
         else:
             why = check_status(st, prev)
+        if why is None:
+            why = self.plausibility.check(st, msg, clean)
         if why is not None and self.check_replies:
             raise BoardFault(why, st)
         if why is None:
             self._last_status = st
+        else:  # not trusted, not checked (the end's blind stop): start the comparisons afresh
+            self.plausibility.reset()
 
     def _check_law(self, reply) -> None:
         kind = type(reply)
@@ -336,6 +352,7 @@ class SerialLink:
         if boot is not None and self.boot_id is not None and boot != self.boot_id:
             old, self.boot_id = self.boot_id, boot
             self._last_status = None
+            self.plausibility.reset()
             self._last_law = {}
             self.counters.board_resets += 1
             raise BoardReset(old, boot, reply)
