@@ -204,6 +204,10 @@ SLOW_TESTS = {
         "test_hil_prototype_t_with_the_law_on_the_board_is_delivered_as_with_the_pc_law",
         "test_run_prototype_t_with_the_firmware_as_controller_writes_the_board_block"],
     "tests/hardware/test_hw_board_fault.py": ["test_check_status_accepts_the_real_boards_replies_and_names_each_impossibility"],
+    # issue 28's board that answers plausibly but wrongly: whole `hil` runs (1.3-2.2 s each)
+    "tests/hardware/test_hw_board_plausibility.py": [
+        "test_hil_against_a_board_that_answers_plausibly_but_wrongly_ends_rc_2_levelled",
+        "test_hil_through_the_same_man_in_the_middle_passing_every_reply_completes"],
     "tests/hardware/test_hw_law.py": ["test_positions_blocks_assemble_a_set_and_bad_ones_are_refused",
                                       "test_scenario_a_runs_on_the_mega_stepped_and_equals_sil",
                                       "test_the_law_on_the_board_is_the_sil_law_bit_for_bit"],
