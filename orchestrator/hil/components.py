@@ -633,6 +633,27 @@ class HilVision(ArrayComponent):
             self._run = True
             self._thread = threading.Thread(target=self._grab, name="hil-camera", daemon=True)
             self._thread.start()
+            self._locate_camera()
+
+    #: how long set-up waits for the camera's first frame (real time)
+    first_frame_timeout = 10.0
+
+    def _locate_camera(self) -> None:
+        """Real time: the camera's pose from the first frame grabbed, during set-up, so that the
+        first paced tick does not pay for it (tens of ms against a 13 ms tick); the frame stays
+        the latest for that tick. A tracker without ``locate``, or no frame in time: the first
+        tick's update finds the pose as before."""
+        locate = getattr(self.tracker, "locate", None)
+        if locate is None:
+            return
+        deadline = time.monotonic() + self.first_frame_timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                got = self._latest
+            if got is not None and got[0]:
+                locate(got[1])
+                return
+            time.sleep(0.005)
 
     def step(self, t: float, h: float) -> None:
         K = self.K

@@ -108,6 +108,8 @@ class SimulatedRig:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+        if self.camera is not None and hasattr(self.camera, "release"):
+            self.camera.release()     # its renderer process too (real time)
         if self.board is not None:
             self.board.close()
             self.board = None

@@ -25,6 +25,7 @@ from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, Observer, 
 from orchestrator.cosim.pacing import RealTimePacer
 from orchestrator.hil.backtoback import board_law_config
 from orchestrator.hil.components import UNIT_MM, HilActuators, HilBoardLaw, HilVision
+from orchestrator.hil.realtime import realtime_scheduling
 from orchestrator.hil.rig import RigClock, SimulatedRig
 from orchestrator.scenarios.schema import Scenario, initial_positions, timing
 from orchestrator.scenarios.system import RunResult, measure, parameters_of, structure_of
@@ -69,6 +70,10 @@ class HilOptions:
     link_retries: int = 3
     open_timeout: float = 5.0
     observers: list = field(default_factory=list)
+    realtime_priority: bool = True
+    """In real time, run the loop (and the link, camera and simulated rig it starts) under
+    SCHED_FIFO where the system allows it (orchestrator/hil/realtime.py); the summary's
+    ``realtime`` says what was set or why not."""
     board_control: bool = False
     """The paper's architecture: the board runs the scenario's law (START_LAW at the start),
     the PC sends the tracked objects' states (POSITIONS, at every camera frame) and the board's
@@ -256,6 +261,12 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
     ``extra['error']``); Ctrl-C propagates after the files are written.
     """
     o = options or HilOptions()
+    realtime = o.realtime or not o.simulated
+    with realtime_scheduling(realtime and o.realtime_priority) as note:
+        return _run_hil(sc, o, seed, out_dir, note if realtime else None)
+
+
+def _run_hil(sc: Scenario, o: HilOptions, seed, out_dir, scheduling: str | None) -> RunResult:
     seed = sc["run.seed"] if seed is None else seed
     x0, y0 = initial_positions(sc, seed)
     tm = timing(sc)
@@ -392,6 +403,7 @@ def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None
                       f"ran to the stop time, {tm.stop_time:g} s" if status == "completed" else None),
             "error": error, "events": act.events, "link": act.link.counters.as_dict(),
             "pacing": pacer.report.as_dict() if pacer else None,
+            "realtime": scheduling,
             "rig": {"log": rig.log, "final_positions_mm": rig_final, "vision": "perspective",
                     "frames": rig.camera.frames, "dropped": rig.camera.dropped} if rig else None,
             "video": str(out / "camera.avi") if sink is not None and sink.frames else None,

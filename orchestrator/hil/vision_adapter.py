@@ -20,8 +20,12 @@ class RigVirtualCamera:
     the rig holds at that instant), with the rig's fault windows: ``drop`` [(t0, t1)] returns no
     frame, ``occlude`` [(t0, t1, k)] hides object k. ``fps`` > 0 blocks like a device."""
 
-    def __init__(self, scene: Callable[[], SceneState], vc, scale: float = 1.0, fps: float = 0.0):
+    def __init__(self, scene: Callable[[], SceneState], vc, scale: float = 1.0, fps: float = 0.0,
+                 renderer=None):
         self.scene, self.vc, self.scale = scene, vc, float(scale)
+        #: a render_process.RenderProcess drawing the frames in a process of its own (real
+        #: time), or None: ``vc`` draws them here
+        self.renderer = renderer
         self.drop: list = []
         self.occlude: list = []
         self.frames = 0
@@ -34,6 +38,9 @@ class RigVirtualCamera:
 
     def release(self) -> None:
         self.vc.release()
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
 
     def get(self, prop: int) -> float:
         return self.vc.get(prop)
@@ -55,8 +62,16 @@ class RigVirtualCamera:
         for a, b, k in self.occlude:
             if a <= s.t < b:
                 visible[k] = False
-        self.vc.set_state(s.t, s.z * self.scale, np.column_stack([s.x, s.y]) * self.scale, visible)
-        ok, frame = self.vc.read()
+        state = (s.t, s.z * self.scale, np.column_stack([s.x, s.y]) * self.scale, visible)
+        if self.renderer is not None and self.vc.isOpened():
+            self.vc.set_state(*state)      # this side's timestamp and counts, as a read keeps them
+            self.vc.timestamp = s.t
+            frame = self.renderer.render(*state)
+            self.vc.frames_read += 1
+            ok = True
+        else:
+            self.vc.set_state(*state)
+            ok, frame = self.vc.read()
         if ok:
             self.frames += 1
         else:
@@ -87,6 +102,18 @@ class VisionTracker:
         self.clock = clock
         self.processing_s: list[float] = []
         self._fix: dict[int, tuple[float, float]] = {}
+
+    def locate(self, frame) -> None:
+        """The camera's pose from ``frame``'s markers, if not known yet (the first update would
+        find it otherwise); markers not found: left to that update."""
+        from hardware.vision import VisionError
+        intr = getattr(self.tracker, "intrinsics", None)
+        if getattr(self.tracker, "pose", True) is None and intr is not None \
+                and frame.shape[1::-1] == tuple(intr.size):   # a wrong size: the update says so
+            try:
+                self.tracker.locate_camera(frame)
+            except VisionError:
+                pass
 
     def update(self, frame, t: float, heights) -> Measurement:
         m = self.tracker.update(frame, t, np.asarray(heights, float) * self.scale)
@@ -131,10 +158,15 @@ def perspective_rig_vision(rig, sc, x0, y0, seed: int = 0, realtime: bool = Fals
     K = len(x0)
     colors = ["orange"] * K
     vc = VirtualCamera(geom, intr, pose, n_objects=K, colors=colors, seed=seed)
-    # in real time the camera renders on the grabber thread, in this process: 14 frames a
-    # second (twice the 7 Hz vision rate) instead of a webcam's 30 halves the renderer's share
-    # of the two cores, the newest frame is then at most 71 ms old
-    cam = RigVirtualCamera(rig.scene, vc, scale, fps=14.0 if realtime else 0.0)
+    # in real time the camera renders 14 frames a second (twice the 7 Hz vision rate) instead
+    # of a webcam's 30: half the renderer's share of the two cores, the newest frame at most
+    # 71 ms old
+    # in real time the frames are drawn in a process of their own: off the loop's interpreter
+    renderer = None
+    if realtime:
+        from orchestrator.hil.render_process import RenderProcess
+        renderer = RenderProcess((geom, intr, pose), {"n_objects": K, "colors": colors, "seed": seed})
+    cam = RigVirtualCamera(rig.scene, vc, scale, fps=14.0 if realtime else 0.0, renderer=renderer)
     tr = Tracker(geom, intr, initial=np.column_stack([x0, y0]) * scale, colors=colors,
                  config=rig_tracker_config())
     return cam, VisionTracker(tr, K, scale, x0, y0, sc.grid(), sc["surface.exits"], 2.5 * 20.0 / scale,
