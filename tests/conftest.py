@@ -204,6 +204,10 @@ SLOW_TESTS = {
         "test_hil_prototype_t_with_the_law_on_the_board_is_delivered_as_with_the_pc_law",
         "test_run_prototype_t_with_the_firmware_as_controller_writes_the_board_block"],
     "tests/hardware/test_hw_board_fault.py": ["test_check_status_accepts_the_real_boards_replies_and_names_each_impossibility"],
+    # issue 28's real-time loop under SCHED_FIFO: whole real-time `hil` runs (2.8-5.2 s)
+    "tests/hardware/test_hw_realtime_load.py": [
+        "test_a_realtime_run_runs_its_loop_and_the_rig_under_sched_fifo_and_keeps_every_tick",
+        "test_without_asking_for_it_the_run_stays_at_normal_priority"],
     # issue 28's board that answers plausibly but wrongly: whole `hil` runs (1.3-2.2 s each)
     "tests/hardware/test_hw_board_plausibility.py": [
         "test_hil_against_a_board_that_answers_plausibly_but_wrongly_ends_rc_2_levelled",

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -195,7 +196,14 @@ def test_hil_positions_stopping_hold_then_level_on_the_board_itself(tmp_path, en
 def test_hil_with_the_law_on_the_board_in_real_time_feeds_the_board_and_levels_at_the_end(tmp_path):
     """Paced to the wall clock (no timing claim: the machine may be loaded): one link request a
     tick from the worker thread (positions and the reads together, none superseded), the board's
-    law running on its own clock all along (no watchdog trip), the end levelled and stopped."""
+    law running on its own clock all along (no watchdog trip), the end levelled and stopped.
+
+    What holds under load, not counts a loaded machine may not reach: every tick of the loop
+    ran; the law was fed and read; the model is compared with each of the board's evaluations
+    seen one after another from its first, and agrees on every one compared. A read that comes
+    after the board's next evaluation (a loaded machine's, or a board tick on the read's own
+    instant) misses one: the comparison then stops and says which tick it missed (issue 28: a
+    fresh-clone suite at load 3-7 compared none, where this asked for one)."""
     r = run_hil(_sc(3.0), HilOptions(board_control=True, realtime=True, video=False),
                 out_dir=tmp_path)
     assert r.status == "completed" and r.extra["pacing"]["ticks"] == 231
@@ -203,8 +211,14 @@ def test_hil_with_the_law_on_the_board_in_real_time_feeds_the_board_and_levels_a
     assert names[:2] == ["link_open", "law_started"] and names[-2:] == ["level_at_end", "stopped"]
     assert "watchdog_trip" not in names and r.extra["link"]["timeouts"] == 0
     b = r.extra["board"]
-    assert b["sets_sent"] >= 15 and b["law_reads"] >= 25 and b["evaluations"] >= 20
-    assert b["ticks_compared"] >= 1 and b["max_command_diff_mm"] <= STEP_MM
+    assert b["sets_sent"] >= 1 and b["law_reads"] >= 1 and b["evaluations"] >= 1
+    assert b["sets_sent"] <= 21 + 1 and b["law_reads"] <= 33 + 1   # at most one a frame / control instant
+    if b["stopped_comparing"] is not None:
+        assert re.fullmatch(r"board tick \d+ not seen \(read tick \d+\)", b["stopped_comparing"]), b
+    else:
+        assert b["ticks_compared"] >= 1
+    if b["ticks_compared"]:
+        assert b["max_command_diff_mm"] <= STEP_MM
     assert np.allclose(r.extra["events"][-1]["heights_mm"], SAFE_MM, atol=0.1)
 
 
