@@ -204,6 +204,8 @@ SLOW_TESTS = {
         "test_hil_prototype_t_with_the_law_on_the_board_is_delivered_as_with_the_pc_law",
         "test_run_prototype_t_with_the_firmware_as_controller_writes_the_board_block"],
     "tests/hardware/test_hw_board_fault.py": ["test_check_status_accepts_the_real_boards_replies_and_names_each_impossibility"],
+    # issue 28's restored states: every state of seven closed-loop runs restored
+    "tests/test_state_checks.py": ["test_every_state_of_closed_loop_runs_is_accepted"],
     # issue 28's real-time loop under SCHED_FIFO: whole real-time `hil` runs (2.8-5.2 s)
     "tests/hardware/test_hw_realtime_load.py": [
         "test_a_realtime_run_runs_its_loop_and_the_rig_under_sched_fifo_and_keeps_every_tick",

@@ -197,7 +197,7 @@ def test_every_state_of_closed_loop_runs_is_accepted():
 
     blocks = {"plant": PlantBlock, "act": ActuatorBlock, "ctl": ControllerBlock}
     runs = [("S56", {}), ("S1_10", {}), ("S11", {"mu_s": 0.2, "mu_k": 0.1}), ("T", {}),
-            ("S56", {"radius": 0.3, "moving_surface": 1}), ("T", {"radius": 0.04, "restitution": 0.5}),
+            ("S56", {"moving_surface": 1}), ("T", {"radius": 0.04, "restitution": 0.5, "moving_surface": 1}),
             ("T", {"physics": 1})]
     seen = np.zeros(4, np.int64)
     delivered = 0
