@@ -241,6 +241,11 @@ class LawConfig:
         merged = {**start, **dict(params)}
         law = merged["law"]
         name = _LAW_NAMES.get(int(law)) if not isinstance(law, str) else law
+        if float(merged.get("plan", 0.0)) != 0.0:
+            # the planning track (fmus/controller/plan.py) is not ported to the board's C law
+            raise LawError("law 'track' with planning (controller plan = 1, designed where friction "
+                           "dominates, e.g. the paper's units) does not run on the board, which runs "
+                           "track with plan = 0 (docs/control.md)")
         return cls(layout, name, int(merged["Ir"]), int(merged["Jr"]), int(merged["exit_side"]),
                    int(merged["shape"]), {k: float(merged[k]) for k in PARAMS})
 

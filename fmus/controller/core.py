@@ -107,6 +107,12 @@ class ControlParams:
     boost_rate: float = table.start("controller", "boost_rate")
     boost_from: float = table.start("controller", "boost_from")
     edge_gain: float = table.start("controller", "edge_gain")
+    plan: float = table.start("controller", "plan")
+    g: float = table.start("controller", "g")
+    b: float = table.start("controller", "b")
+    mass: float = table.start("controller", "mass")
+    tau: float = table.start("controller", "tau")
+    period: float = table.start("controller", "period")
 
     def validate(self, grid: Grid) -> None:
         """Raise ValueError naming the parameter that is out of range for ``grid``."""
@@ -413,6 +419,11 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
     leans towards it by ``EXIT_LEAN``·l, and takes its whole share once every object on it is
     on the exit's row (column). ``exit_tilt`` is not used by this law. Returns (Z, dz1, dz2).
     """
+    if p.plan > 0 and not p.exit_side:
+        from .plan import planned
+        return planned(grid, p, x, y, vx, vy, active,
+                       np.zeros(grid.n) if dz1_hat is None else dz1_hat,
+                       np.zeros(grid.m) if dz2_hat is None else dz2_hat)
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     act = np.ones(x.shape, bool) if active is None else np.asarray(active, bool)

@@ -14,7 +14,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 __all__ = ["AxisModel", "Gains", "model_of", "closed_loop", "loop_gain", "spectral_radius",
-           "margins", "lqr_gains", "simulate", "settling_time", "designed_gains", "is_stable"]
+           "margins", "lqr_gains", "simulate", "settling_time", "designed_gains", "is_stable",
+           "plan_regime"]
 
 
 def _ct():
@@ -244,6 +245,25 @@ TRACK_EDGE_GAIN = 2.0
 #: units (100 times weaker gravity, b·W = 20 cm/s) they are ten times the dynamic ones, where
 #: the dynamic scale alone left track at 306 s (docs/control.md)
 TRACK_FRICTION = (1.5, 3.0, 2.5)
+#: law 'track' plans (fmus/controller/plan.py) where friction dominates: where the terminal
+#: speed A/b of an axis share is below this many times the speed b·W at which an object still
+#: comes to rest within a cell (:func:`plan_regime`; the paper's units 1.2, SI 116)
+TRACK_PLAN_BELOW = 10.0
+
+
+def plan_regime(sc) -> float:
+    """The friction number of a scenario: the terminal speed A/b at the axis share's slope over
+    b·W, the speed from which friction alone stops an object within one cell. Small (about 1,
+    the paper's units): objects are friction-limited, the stroke's span is what limits, and
+    law 'track' plans; large (SI): inertia dominates and the LQR design steers. inf without
+    viscous friction or with an exit (the plan needs both a friction endpoint and a box)."""
+    s, o, c = (sc.data[k] for k in ("surface", "objects", "controller"))
+    b = o["b"] / o["mass"]
+    if b <= 0 or s["exits"]:
+        return math.inf
+    W = min(s["W"], s["L"])
+    share = min(c["a"], 1.0 - c["a"]) * s["stroke"]
+    return axis_accel(o["g"], share / W) / b / (b * W)
 
 
 def designed_gains(sc) -> dict:
@@ -271,6 +291,8 @@ def designed_gains(sc) -> dict:
         out.update(boost=max(vb * math.sqrt(o["g"] * W), fb * b * W),
                    boost_rate=max(rb * math.sqrt(o["g"] / W), fr * b),
                    boost_from=db * W, edge_gain=TRACK_EDGE_GAIN)
+        if plan_regime(sc) < TRACK_PLAN_BELOW:
+            out["plan"] = 1.0
     return out
 
 
