@@ -196,8 +196,10 @@ def test_track_speeds_in_friction_units_halve_scenario_a_in_paper_units(monkeypa
     # scenario A in the paper's units (gravity 100 times weaker than in SI, so friction
     # dominates), two layouts no tuning saw (seeds 20, 21): the design with speeds in friction
     # units against the dynamic scale alone (TRACK_FRICTION = 0), which is what the design
-    # gave before; at most 0.6 times its time (20 layouts: 133.1 s against about 306 s)
+    # gave before; at most 0.6 times its time (20 layouts: 133.1 s against about 306 s). The
+    # LQR path: planning (plan = 1, tests/test_control_plan.py) is switched off here
     from orchestrator.design import control_design as cd
+    monkeypatch.setattr(cd, "TRACK_PLAN_BELOW", 0.0)
     base = load("paper_grid").with_overrides({"controller.law": "track", "run.stop_time": 400.0})
     times = {}
     for name, scales in (("friction", cd.TRACK_FRICTION), ("dynamic", (0.0, 0.0, 0.0))):
