@@ -11,12 +11,14 @@ xi moves only with the slope (xi' = g·s/(1+s²)/b). So
 - every other line brings its objects to the reference line's edge at most at the entry speed
   v_in = b·(room - margin) (room: the reference cell's extent, twice it against an elastic
   wall), following the time-optimal braking curve from where they are predicted to be one
-  actuator lag ahead; the line takes the command of its most constrained object (the one
-  that must brake, else the one that needs the most push): a group pushed together stays
-  together, and its leader brakes it;
+  actuator lag ahead; the line takes the command of its most constrained object (the least
+  push, or the hardest braking): a group pushed together stays together, and its leader
+  brakes it;
 - the profile's span (the axis share of the stroke) is allocated in order of need: braking
   lines first, then the reference line, then pushing lines by the distance of their
-  farthest object (the wave's rule), each taking what is left of the span.
+  farthest object (the wave's rule), each taking what is left of the span;
+- the stroke is split between the axes by need: in proportion to each axis's farthest
+  object's distance to the reference cell, each keeping at least ``SPLIT``·l.
 """
 from __future__ import annotations
 
@@ -97,13 +99,13 @@ def axis_demand(pos, vel, line, count, r, W, share, g, b, horizon, hat, walls=(F
     sigma = np.where(p < lo, 1.0, np.where(p > hi, -1.0, 0.0))
     off = line != r
     # non-reference lines: the braking curve to the entry speed at the reference line's edge
-    room_lo = (2.0 if walls[0] else 1.0) * W     # entering from below (towards +)
-    room_hi = (2.0 if walls[1] else 1.0) * W
-    v_in = np.where(sigma > 0, entry_speed(b, room_hi if walls[1] else W, W),
-                    entry_speed(b, room_lo if walls[0] else W, W))
+    # entering at the low edge (towards +) the room runs to the high edge, doubled by a wall
+    # there; entering at the high edge, likewise
+    v_in = np.where(sigma > 0, entry_speed(b, (2.0 if walls[1] else 1.0) * W, W),
+                    entry_speed(b, (2.0 if walls[0] else 1.0) * W, W))
     dist = np.where(sigma > 0, lo - p, p - hi)
     w = sigma * v                                # speed towards the reference line
-    vref = np.where(sigma != 0, _curve(dist, BRAKE * A, b, v_in), 0.0)
+    vref = np.where(sigma != 0, braking_speed(dist, BRAKE * A, b, v_in), 0.0)
     # the acceleration that tracks the curve within a horizon, friction included
     gain = 1.0 / max(horizon, 1e-3)
     a_want = b * w + gain * (vref - w)
@@ -139,10 +141,6 @@ def axis_demand(pos, vel, line, count, r, W, share, g, b, horizon, hat, walls=(F
             demand[r] = float(np.clip(slope_for(np.array([a]), g)[0] * W, -share, share))
             reach[r] = 0.0
     return demand, brake, reach
-
-
-def _curve(dist, A, b, v_in):
-    return braking_speed(dist, A, b, v_in)
 
 
 def allocate_span(demand, brake, reach, share, r):
