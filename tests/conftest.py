@@ -197,7 +197,8 @@ SLOW_MODULES = {
 #: mode (FAST_END_TO_END) and the contract and closed-form tests
 SLOW_TESTS = {
     # scenario A in the paper's units on ten unseen layouts, track and the wave (about 60 s)
-    "tests/test_control_plan.py": ["test_planning_track_beats_the_wave_within_60_s_in_paper_units_on_unseen_layouts"],
+    "tests/test_control_plan.py": ["test_planning_track_beats_the_wave_within_60_s_in_paper_units_on_unseen_layouts",
+                                   "test_the_controller_fmu_runs_the_planning_law_as_in_process"],
     # issue 20's command-line tests of the law on the board (a minute of PIL for scenario A,
     # the real-time loop)
     "tests/hardware/test_hw_board_control.py": [

@@ -81,3 +81,20 @@ def test_planning_track_beats_the_wave_within_60_s_in_paper_units_on_unseen_layo
         times[law] = float(np.mean(t))
     assert times["track"] <= 60.0, times
     assert times["track"] < times["wave"], times
+
+
+def test_the_controller_fmu_runs_the_planning_law_as_in_process(tmp_path):
+    # scenario A in the paper's units through the three FMUs (the controller FMU bundles
+    # fmus/controller/plan.py) against the in-process blocks: every recorded position within
+    # 1e-9 (bit for bit in fact), with plan = 1 designed (a bundled module imported only when
+    # first used was once missing inside the FMU)
+    sc = load("paper_grid").with_overrides({"controller.law": "track", "run.stop_time": 20.0})
+    assert system.parameters_of(sc, *system.initial_positions(sc, 4))["controller"]["plan"] == 1.0
+    paths = system.build_fmus(sc, tmp_path / "fmu")
+    a = system.run(sc, seed=4, mode="fmu", fmu_paths=paths)
+    b = system.run(sc, seed=4, mode="inprocess")
+    assert a.status == b.status == "completed"
+    assert np.max(np.abs(a.x - b.x)) <= 1e-9 and np.max(np.abs(a.y - b.y)) <= 1e-9
+    assert np.max(np.abs(a.z - b.z)) <= 1e-9
+    # and the objects moved: the law acted (at least one object 1 cell from its start)
+    assert np.max(np.hypot(a.x[-1] - a.x[0], a.y[-1] - a.y[0])) > 200.0

@@ -14,6 +14,7 @@ import numpy as np
 from ..common import params as table
 from ..common.geometry import Grid, clip, separable_heights
 from ..common.lag import lag_slew
+from .plan import planned
 
 __all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave", "blend",
            "single_cell", "track", "command", "OCCUPANCY_LAWS", "occupancy", "occupancy_command",
@@ -420,7 +421,7 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
     on the exit's row (column). ``exit_tilt`` is not used by this law. Returns (Z, dz1, dz2).
     """
     if p.plan > 0 and not p.exit_side:
-        from .plan import planned
+        # imported with the module: an FMU's bundled package may not import later
         return planned(grid, p, x, y, vx, vy, active,
                        np.zeros(grid.n) if dz1_hat is None else dz1_hat,
                        np.zeros(grid.m) if dz2_hat is None else dz2_hat)
