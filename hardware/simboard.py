@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import select
+import signal
 import subprocess
 import tempfile
 import time
@@ -14,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from fmus.common.procs import preexec_die_with_parent
 
 from .build import MARKER_PIN, MCUS, build
 
@@ -113,8 +116,10 @@ class SimBoard:
         if self.link:
             cmd += ["--link", str(self.link)]
         self._log = tempfile.TemporaryFile()
+        # the harness dies with this process (a SIGKILLed command leaves no board running)
         self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                      stderr=self._log, bufsize=0)
+                                      stderr=self._log, bufsize=0,
+                                      preexec_fn=preexec_die_with_parent(signal.SIGKILL))
         reply = self._readline(self.timeout)
         if not reply.startswith("ready pty="):
             self.close()

@@ -217,6 +217,13 @@ SLOW_TESTS = {
                                  "test_hil_ends_when_every_object_is_delivered_and_keeps_going_with_full_time",
                                  "test_sigint_to_a_compare_on_a_real_dask_scheduler",
                                  "test_two_hil_runs_into_one_folder_one_lock"],
+    # issue 28: SIGKILL of each kind of command, then its rerun (a minute in all)
+    "tests/test_sigkill.py": ["test_sigkilled_sweep_on_the_pool_leaves_no_worker_and_its_rerun_completes",
+                              "test_sigkilled_compare_on_the_pool_resumes",
+                              "test_sigkilled_sweep_on_a_local_dask_cluster_leaves_no_cluster",
+                              "test_sigkilled_fmu_run_leaves_nothing_and_the_folder_is_free",
+                              "test_sigkilled_simulated_hil_leaves_no_board",
+                              "test_a_lock_whose_holder_is_gone_is_taken_over_with_one_line"],
     "tests/test_control_design.py": ["test_track_law_beats_the_funnel_on_unseen_layouts",
                                      "test_track_predicted_stability_holds_in_simulation"],
     "tests/test_control_exit.py": ["test_far_field_boost_and_edge_gain_speed_up_scenario_a_on_unseen_layouts",

@@ -9,7 +9,6 @@ import ctypes
 import itertools
 import logging
 import shutil
-import tempfile
 import weakref
 from collections import deque
 from pathlib import Path
@@ -28,6 +27,7 @@ from fmpy.fmi2 import (
     fmi2ValueReference,
 )
 
+from fmus.common.procs import owned_tempdir
 from orchestrator.cosim.component import Component
 from orchestrator.cosim.errors import ConfigError, MorphsurfError, StepError, UnknownVariableError
 
@@ -193,7 +193,8 @@ class FmuComponent(Component):
         if self._fmu is not None:
             raise ConfigError(f"component {self.name!r} is already set up")
         md = self.model_description
-        self._unzipdir = tempfile.mkdtemp(prefix=f"morphsurf_{self.name}_")
+        # a folder naming its owner: those of a killed command are removed by the next one
+        self._unzipdir = str(owned_tempdir(f"morphsurf_{self.name}_"))
         try:
             extract(str(self.path), self._unzipdir)
             self._env = next(_next_env)

@@ -11,7 +11,7 @@ import signal
 import threading
 
 __all__ = ["Interrupted", "STOP_SIGNALS", "install", "held", "deferred", "requested", "StopObserver", "worker_init",
-           "exit_code"]
+           "exit_code", "note", "is_deferred"]
 
 _state = {"signum": None, "defer": 0}
 
@@ -72,9 +72,20 @@ def install():
         _state["signum"] = None  # a later co-simulation in this process starts unstopped
 
 
-def _worker_handler(signum, frame):
+def note(signum: int) -> None:
+    """Note a stop signal without raising (a worker's handler; its run stops at the next tick)."""
     if _state["signum"] is None:
         _state["signum"] = signum
+
+
+def is_deferred() -> bool:
+    """Whether a co-simulation (or a store write) is running in a :func:`held` block, where a
+    signal must only be noted."""
+    return _state["defer"] > 0
+
+
+def _worker_handler(signum, frame):
+    note(signum)
 
 
 def worker_init() -> None:

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
+from fmus.common.procs import owned_tempdir
 from fmus.surface_plant.block import PlantBlock
 from hardware.simboard import SimBoard
 from orchestrator.cosim.component import ArrayComponent
@@ -76,7 +75,7 @@ class SimulatedRig:
         W, L = self.plant_params["W"], self.plant_params["L"]
         self.grid = Grid(int(st["n"]), int(st["m"]), W, L, st.get("mask"))
         self.perm = node_map(self.grid)
-        self._dir = Path(tempfile.mkdtemp(prefix="morphsurf-rig-"))
+        self._dir = owned_tempdir("morphsurf-rig-")  # a killed command's is removed by the next
         self.port = str(self._dir / "ttyRIG")
         self.board = self._new_board()
         self.plant = BlockComponent(PlantBlock(st), "rig_plant")

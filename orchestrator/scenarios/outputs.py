@@ -4,14 +4,14 @@ to a temporary file in the same folder, fsync'd, renamed). docs/outputs.md expla
 """
 from __future__ import annotations
 
-import errno
-import fcntl
 import io
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 
+from fmus.common.procs import HolderLock, LockHeld
 from orchestrator.cosim.errors import MorphsurfError
 
 __all__ = ["OutputError", "OutputDir", "atomic_write", "describe_oserror"]
@@ -87,7 +87,7 @@ class OutputDir:
         self.option = option
         self.files: list[str] = []
         self.replaced: list[str] = []
-        self._lock_fd: int | None = None
+        self._lock: HolderLock | None = None
 
     def _fail(self, what: str) -> OutputError:
         return OutputError(f"{self.option} {self.path}: {what}")
@@ -96,25 +96,20 @@ class OutputDir:
         p = self.path
         if p.exists() and not p.is_dir():
             raise self._fail("exists and is not a folder; give a folder for the results")
+        lock = HolderLock(p / LOCK)
         try:
             p.mkdir(parents=True, exist_ok=True)
-            fd = os.open(p / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+            lock.acquire()
+        except LockHeld as e:
+            raise self._fail(f"another morphsurf command (pid {e.pid or '?'}) is writing there; "
+                             "wait for it or choose another folder") from None
         except OSError as e:
             raise self._fail(describe_oserror(e)) from None
+        if lock.took_over is not None:
+            print(f"morphsurf: note: {self.option} {p}: took over the lock of pid {lock.took_over}, "
+                  "which is gone (a killed command); its files are replaced", file=sys.stderr)
+        self._lock = lock
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as e:
-            if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                os.close(fd)
-                raise self._fail(describe_oserror(e)) from None
-            other = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
-            os.close(fd)
-            raise self._fail(f"another morphsurf command (pid {other}) is writing there; wait "
-                             "for it or choose another folder") from None
-        self._lock_fd = fd
-        try:
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
             self._remove_previous()
             (p / "traceback.txt").unlink(missing_ok=True)  # of an earlier command's crash
             self._write_manifest()
@@ -171,12 +166,9 @@ class OutputDir:
         return self.write_bytes(name, buf.getvalue())
 
     def close(self) -> None:
-        if self._lock_fd is not None:
-            try:
-                fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            finally:
-                os.close(self._lock_fd)
-                self._lock_fd = None
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     def __enter__(self) -> "OutputDir":
         return self.open()

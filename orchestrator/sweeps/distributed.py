@@ -27,6 +27,7 @@ from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
 
+from fmus.common.procs import owned_tempdir, preexec_die_with_parent
 from orchestrator.cosim import signals
 from orchestrator.cosim.errors import MorphsurfError, require
 from orchestrator.cosim.progress import Progress, runs
@@ -231,7 +232,9 @@ def _exit_when_orphaned(every: float = 0.5) -> None:
     def watch():
         while True:
             time.sleep(every)
-            if os.getppid() != parent:
+            if os.getppid() != parent:  # the run in flight stops at its next tick, then exit
+                signals.note(signal.SIGTERM)
+                time.sleep(0.5)
                 os._exit(0)
     threading.Thread(target=watch, name="orphan-watch", daemon=True).start()
 
@@ -378,7 +381,8 @@ class LocalDask:
     Ctrl-C on the terminal reaches only the sweep's process (not the workers, whose logs, tasks
     and run processes would otherwise end in a burst of tracebacks), and :meth:`close` ends them
     all, run processes included: SIGTERM to each process group, SIGKILL after ``grace`` s. Their
-    logs go to a temporary folder, removed at close (and quoted when they fail to start).
+    logs go to a temporary folder, removed at close (and quoted when they fail to start). They
+    die with the sweep's process (a SIGKILLed sweep leaves no cluster; the next one removes the folder).
     """
 
     def __init__(self, n: int, settings: dict, grace: float = 2.0, start_timeout: float = 90.0):
@@ -393,7 +397,8 @@ class LocalDask:
         with open(self.dir / log, "wb") as f:
             p = subprocess.Popen([sys.executable, "-m", "dask", *args], stdin=subprocess.DEVNULL,
                                  stdout=f, stderr=subprocess.STDOUT, env=env, cwd=self.dir,
-                                 start_new_session=True, close_fds=True)
+                                 start_new_session=True, close_fds=True,
+                                 preexec_fn=preexec_die_with_parent(signal.SIGKILL))
         self.procs.append(p)
         return p
 
@@ -410,11 +415,9 @@ class LocalDask:
 
     def start(self):
         """Start the scheduler and the workers; return a connected Client."""
-        import tempfile
-
         from distributed import Client
 
-        self.dir = Path(tempfile.mkdtemp(prefix="morphsurf-dask-"))
+        self.dir = owned_tempdir("morphsurf-dask-")  # and those of killed commands removed
         try:
             sched = self.dir / "scheduler.json"
             self._spawn(["scheduler", "--host", "127.0.0.1", "--port", "0", "--scheduler-file",

@@ -1,12 +1,23 @@
 """The one local process pool of the sweeps (experiments, the runner, the stability map), with
 the signal handling: its workers stop their runs cleanly on SIGINT or SIGTERM, and a signal or
-an error in the parent ends them before it goes on up (orchestrator/cosim/signals.py)."""
+an error in the parent ends them before it goes on up (orchestrator/cosim/signals.py).
+
+Workers die with their parent: each asks for SIGHUP when its parent dies (Linux
+``prctl(PR_SET_PDEATHSIG)``, fmus/common/procs.py) and watches its parent from a thread
+elsewhere; an orphaned worker stops its run at the next tick (its FMUs terminated, their
+folders removed) and exits instead of waiting on the pool's pipe for good, so a SIGKILLed
+sweep leaves no process and no held lock behind (tests/test_signals.py)."""
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 
+from fmus.common.procs import die_with_parent
 from orchestrator.cosim import signals
 
 __all__ = ["process_pool"]
@@ -25,6 +36,70 @@ class _Pool(ProcessPoolExecutor):
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
+    def submit(self, fn, /, *args, **kwargs):
+        return super().submit(partial(_in_worker, fn), *args, **kwargs)
+
+
+#: the worker's parent pid and whether a task runs (set in each worker by _worker_start)
+_worker = {"parent": None, "busy": False}
+
+
+def _orphaned() -> bool:
+    return _worker["parent"] is not None and os.getppid() != _worker["parent"]
+
+
+def _on_signal(signum, frame):
+    """A worker's SIGINT/SIGTERM: noted (its run stops at the next tick); an orphan's ends it:
+    at once when idle, by unwinding a task outside a run, at the next tick inside one."""
+    signals.note(signum)
+    if not _orphaned():
+        return
+    if not _worker["busy"]:
+        os._exit(128 + signum)
+    if not signals.is_deferred():
+        raise signals.Interrupted(signum)
+
+
+def _on_parent_death(signum, frame):
+    """SIGHUP, the parent-death signal asked for: a stop like SIGTERM when the parent is gone;
+    ignored otherwise (the kernel also sends it when the thread that forked the worker ends)."""
+    if _orphaned():
+        _on_signal(signal.SIGTERM, frame)
+
+
+def _watch_parent(every: float = 0.25) -> None:
+    """Where the kernel sends no parent-death signal: note it from a thread (the run stops at the
+    next tick), and end an idle orphan."""
+    while True:
+        time.sleep(every)
+        if _orphaned():
+            signals.note(signal.SIGTERM)
+            if not _worker["busy"]:
+                os._exit(128 + signal.SIGTERM)
+
+
+def _worker_start(parent: int) -> None:
+    """Pool initializer: the signal handling of :func:`signals.worker_init`, plus death with
+    the parent."""
+    _worker["parent"] = parent
+    signals.worker_init()
+    for s in signals.STOP_SIGNALS:
+        signal.signal(s, _on_signal)
+    signal.signal(signal.SIGHUP, _on_parent_death)
+    if not die_with_parent(signal.SIGHUP, parent):
+        threading.Thread(target=_watch_parent, name="orphan-watch", daemon=True).start()
+
+
+def _in_worker(fn, *args, **kwargs):
+    """A task in a worker; an orphan exits after it (nobody reads its result)."""
+    _worker["busy"] = True
+    try:
+        return fn(*args, **kwargs)
+    finally:
+        _worker["busy"] = False
+        if _orphaned():
+            os._exit(128 + signal.SIGTERM)
+
 
 @contextlib.contextmanager
 def process_pool(workers: int):
@@ -36,7 +111,7 @@ def process_pool(workers: int):
     workers are sent SIGTERM, which stops them the same way, the tasks not started are dropped
     and the pool is shut down before the exception goes on; no process is left behind. A block
     that ends normally shuts the pool down once its tasks are done (pending ones cancelled)."""
-    pool = _Pool(workers, initializer=signals.worker_init)
+    pool = _Pool(workers, initializer=_worker_start, initargs=(os.getpid(),))
     try:
         yield pool
     except BaseException:

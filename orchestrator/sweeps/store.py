@@ -6,12 +6,12 @@ docs/sweeps.md for the layout, the columns and example queries.
 """
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
 import re
 import subprocess
+import sys
 import time
 import uuid
 from functools import lru_cache
@@ -20,6 +20,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from fmus.common.procs import HolderLock, LockHeld
 from orchestrator.cosim.errors import MorphsurfError
 
 __all__ = ["StoreError", "Store", "code_version", "run_key", "flatten"]
@@ -190,29 +191,24 @@ class Store:
 
     # -- locking: one sweep writes a store at a time (two would run the same missing keys) ----
     def lock(self) -> "Store":
+        lock = HolderLock(self.path / ".lock")
         try:
-            f = open(self.path / ".lock", "a+")
+            lock.acquire()
+        except LockHeld as e:
+            holder = f"pid {e.pid}" if e.pid else "another process"
+            raise StoreError(f"store {self.path}: in use by {holder} (one sweep per store at a time)") from None
         except OSError as e:
             raise StoreError(f"store {self.path}: cannot open its lock file "
                              f"({e.strerror or e})") from None
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            f.seek(0)
-            holder = f.read().strip() or "another process"
-            f.close()
-            raise StoreError(f"store {self.path}: in use by {holder} (one sweep per store at a time)")
-        f.seek(0)
-        f.truncate()
-        f.write(f"pid {os.getpid()}")
-        f.flush()
-        self._lock = f
+        if lock.took_over is not None:
+            print(f"morphsurf: note: store {self.path}: took over the lock of pid {lock.took_over}, "
+                  "which is gone (a killed command); its finished runs are kept", file=sys.stderr)
+        self._lock = lock
         return self
 
     def unlock(self) -> None:
         if self._lock is not None:
-            fcntl.flock(self._lock, fcntl.LOCK_UN)
-            self._lock.close()
+            self._lock.release()
             self._lock = None
 
     def __enter__(self):
