@@ -266,3 +266,31 @@ def test_an_unexpected_exception_is_one_line_rc_70_and_the_traceback_is_kept(tmp
     assert cli(["run", "single_cell", "--inprocess", "--set", "run.stop_time=2.0", "run.snapshots=[0.0]",
                 "--out", str(out)]) == 0
     assert not (out / "traceback.txt").exists()   # an earlier crash's file does not linger
+
+
+def test_a_non_finite_output_is_named_as_its_components_in_process(monkeypatch):
+    """In process as through the FMU (fmus/common/runtime.py): a plant whose step yields a NaN
+    is the plant's error, naming the output, not the controller's on reading it (issue 28:
+    objects.mass = 1e-320 ran, and the NaN was blamed on the controller's input obj[1].vx)."""
+    from fmus.surface_plant.block import PlantBlock
+    from orchestrator.cosim.errors import StepError
+    from orchestrator.cosim.inprocess import BlockComponent
+    from orchestrator.scenarios import system
+    from orchestrator.scenarios.schema import initial_positions, load
+
+    sc = load("single_cell")
+    block = PlantBlock(system.structure_of(sc))
+    plant = BlockComponent(block, "plant")
+    plant.set_parameters(system.parameters_of(sc, *initial_positions(sc, 0))["plant"])
+    plant.setup(0.0, None)
+    plant.do_step(0.0, 0.01)  # a finite step passes
+    k = block.index("obj[1].vx")
+    real = block.step
+
+    def nan_step(buf, t, h):
+        real(buf, t, h)
+        buf[k] = float("nan")
+    monkeypatch.setattr(block, "step", nan_step)
+    with pytest.raises(StepError) as e:
+        plant.do_step(0.01, 0.01)
+    assert str(e.value) == "component 'plant' failed to step at t = 0.01: output obj[1].vx = nan is not finite"

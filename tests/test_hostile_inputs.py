@@ -16,6 +16,7 @@ import zipfile
 from pathlib import Path
 
 import hostile_corpus as hc
+import hostile_corpus28 as hc28
 import pytest
 from hypothesis import HealthCheck, given, seed, settings
 from hypothesis import strategies as st
@@ -257,3 +258,10 @@ def test_fuzzed_archives_run_correctly_or_are_refused_in_one_line(tmp_path_facto
         lines = res.stderr.strip().splitlines()
         assert res.rc == 2 and len(lines) == 1, (m[:3], res.rc, res.stderr)
         assert lines[0].startswith(f"morphsurf: error: {path}"), (m[:3], lines[0])
+
+
+# -- issue 28's cases (tests/hostile_corpus28.py) ----------------------------------------------------
+@pytest.mark.parametrize("case", hc28.CASES, ids=[f"{c.kind}/{c.name}" for c in hc28.CASES])
+def test_issue_28_input_is_refused_or_survived_in_one_line(tmp_path, bases, case):
+    res = hc.run_case(case, tmp_path / "case", bases)
+    assert hc.problems(res) == [], res.stderr[-2000:]

@@ -218,12 +218,14 @@ def test_build_validation_refuses_out_of_range_starts(comp, name, bad):
 
 
 def test_cli_options_take_the_tables_range(capsys):
-    """``morphsurf build --tau`` refuses -1 (>= 0) and takes 0; --stroke refuses 0 (> 0)."""
+    """``morphsurf build --tau`` refuses -1 and 1e-7 (0 or in [1e-06, 1e+06]) and takes 0;
+    --stroke refuses 0 and 2e6 (in [1e-06, 1e+06])."""
     from orchestrator.cli.main import build_parser
 
     p = build_parser()
     assert p.parse_args(["build", "--tau", "0", "--out", "x"]).tau == 0.0
-    for opt, bad, rng in (("--tau", "-1", ">= 0"), ("--stroke", "0", "> 0")):
+    for opt, bad, rng in (("--tau", "-1", "0 or in [1e-06, 1e+06]"), ("--tau", "1e-7", "0 or in [1e-06, 1e+06]"),
+                          ("--stroke", "0", "in [1e-06, 1e+06]"), ("--stroke", "2e6", "in [1e-06, 1e+06]")):
         with pytest.raises(SystemExit):
             p.parse_args(["build", opt, bad, "--out", "x"])
         assert f"argument {opt}: '{bad}' is not a number {rng}" in capsys.readouterr().err

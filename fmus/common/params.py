@@ -46,7 +46,9 @@ class Param:
     of :data:`FMI_UNITS` (the FMI unit) or, for a scenario-only field, the unit as docs write it;
     ``default``: the scenario default (None: none, see ``required``); ``start``: the FMI start
     value where it is not the default's (fields without a scenario default); ``lo``/``hi``
-    (``lo_open``/``hi_open``: excluded) or ``choices``: the range; ``codes``: a named choice ->
+    (``lo_open``/``hi_open``: excluded; ``or_zero``: 0 too, an "off") or ``choices``: the
+    range, bounded on both sides for every number so that what is derived from it (periods,
+    steps, rates, counts of steps) stays finite; ``codes``: a named choice ->
     its FMI integer; ``reciprocal``: the FMI value is 1 / the field's (a rate -> a period);
     ``to``: the components; ``doc``: one line; ``doc_unit``/``doc_default``: how the docs
     table writes unit and default where the row's own would mislead.
@@ -62,6 +64,7 @@ class Param:
     hi: Optional[float] = None
     lo_open: bool = False
     hi_open: bool = False
+    or_zero: bool = False
     choices: Tuple = ()
     codes: Dict[str, int] = field(default_factory=dict)
     reciprocal: bool = False
@@ -102,9 +105,21 @@ def _r(key, fmi="", type="float", unit=None, default=None, **kw) -> Param:
     return Param(key, fmi, type, unit, default, **kw)
 
 
-_POS = dict(lo=0.0, lo_open=True)
 _NONNEG = dict(lo=0.0)
 _UNIT = dict(lo=0.0, hi=1.0)
+# Both ends of every number's range are finite (issue 28): a length of 1e-320 made slopes and
+# speeds infinite, a rate of 1e-300 a period that divided by zero. The bounds are far beyond any
+# conveyor in any length unit (m, cm, mm) and keep what is derived from them finite.
+#: a length, a mass, a speed, a gain [1e-6, 1e6] (gravity goes to 1e16: its squares stay finite)
+_SPAN = dict(lo=1e-6, hi=1e6)
+#: a length, a gain or a time that may also be 0 ("none")
+_SPAN0 = dict(lo=1e-6, hi=1e6, or_zero=True)
+#: a non-negative value up to 1e6
+_UP = dict(lo=0.0, hi=1e6)
+#: a rate [Hz]: at least 1e-3 (a period of at most 1000 s, rates are p/q with q <= 1000)
+_RATE = dict(lo=1e-3, hi=1e6)
+#: a duration of the run [s]
+_DUR = dict(lo=0.0, hi=1e9)
 _P, _A, _C, _M = "plant", "actuators", "controller", "mujoco"
 
 #: the table, in the scenario schema's order (the FMUs declare their rows in this order)
@@ -117,11 +132,11 @@ TABLE: Tuple[Param, ...] = (
        doc="the unit of every length (the FMUs' units follow it)"),
     _r("surface.cols", type="int", required=True, lo=1, doc="columns (x) of cells"),
     _r("surface.rows", type="int", required=True, lo=1, doc="rows (y) of cells"),
-    _r("surface.W", "W", unit="length", start=1.0, required=True, **_POS, to=(_P, _M, _C),
+    _r("surface.W", "W", unit="length", start=1.0, required=True, **_SPAN, to=(_P, _M, _C),
        doc="cell width along x"),
-    _r("surface.L", "L", unit="length", start=1.0, required=True, **_POS, to=(_P, _M, _C),
+    _r("surface.L", "L", unit="length", start=1.0, required=True, **_SPAN, to=(_P, _M, _C),
        doc="cell length along y"),
-    _r("surface.stroke", "stroke", unit="length", start=1.0, required=True, **_POS, to=(_A, _C),
+    _r("surface.stroke", "stroke", unit="length", start=1.0, required=True, **_SPAN, to=(_A, _C),
        doc="actuator stroke l: heights in [0, l]"),
     _r("surface.mask", type="list", doc_default="all present",
        doc="rows north to south, each of `cols` booleans (`true`/`false` or `1`/`0` only)"),
@@ -142,18 +157,18 @@ TABLE: Tuple[Param, ...] = (
        doc="y positions for layout `explicit`"),
     _r("objects.margin", unit="fraction of a cell", default=0.0, **_NONNEG,
        doc="kept free on each side of a cell by random layouts, `< 0.5`"),
-    _r("objects.mass", "mass", unit="mass", default=1.0, **_POS, to=(_P, _M), doc="object mass"),
-    _r("objects.b", "b", unit="friction", default=0.1, **_NONNEG, to=(_P, _M),
+    _r("objects.mass", "mass", unit="mass", default=1.0, **_SPAN, to=(_P, _M), doc="object mass"),
+    _r("objects.b", "b", unit="friction", default=0.1, **_UP, to=(_P, _M),
        doc="viscous friction coefficient b_f (F = -b v)"),
-    _r("objects.g", "g", unit="accel", default=9.81, **_POS, to=(_P, _M),
+    _r("objects.g", "g", unit="accel", default=9.81, lo=1e-6, hi=1e16, to=(_P, _M),
        doc="gravity, in the scenario's length unit"),
-    _r("objects.mu_s", "mu_s", unit="one", default=0.0, **_NONNEG, to=(_P, _M, _C),
+    _r("objects.mu_s", "mu_s", unit="one", default=0.0, lo=0.0, hi=1e3, to=(_P, _M, _C),
        doc="static Coulomb friction coefficient (0: none; the track law compensates it)"),
-    _r("objects.mu_k", "mu_k", unit="one", default=0.0, **_NONNEG, to=(_P, _M, _C),
+    _r("objects.mu_k", "mu_k", unit="one", default=0.0, lo=0.0, hi=1e3, to=(_P, _M, _C),
        doc="kinetic Coulomb friction coefficient, `<= mu_s` (0: none; the track law compensates it)"),
-    _r("objects.h_max", "h_max", unit="time", default=1e-3, **_POS, to=(_P, _M),
+    _r("objects.h_max", "h_max", unit="time", default=1e-3, lo=1e-6, hi=1e3, to=(_P, _M),
        doc="largest internal step on warped or moving cells, with Coulomb friction, in flight"),
-    _r("objects.radius", "radius", unit="length", default=0.0, **_NONNEG, to=(_P, _M),
+    _r("objects.radius", "radius", unit="length", default=0.0, **_UP, to=(_P, _M),
        doc="object radius (0: points); disks collide with walls and each other"),
     _r("objects.shape", type="str", default="sphere", choices=("sphere", "box"),
        doc="the MuJoCo plant's object shape"),
@@ -173,21 +188,21 @@ TABLE: Tuple[Param, ...] = (
        doc="normal restitution of wall impacts and object collisions (1: elastic)"),
     _r("plant.landing_restitution", "landing_restitution", unit="one", default=0.0, **_UNIT,
        to=(_P,), doc="normal restitution when a flying object lands (0: lands and slides)"),
-    _r("actuators.tau", "tau", unit="time", default=0.0, **_NONNEG, to=(_A, _C),
+    _r("actuators.tau", "tau", unit="time", default=0.0, **_SPAN0, to=(_A, _C),
        doc="time constant of the actuators' first-order lag (0: ideal); the controller models it"),
-    _r("actuators.v_max", "v_max", unit="speed", default=0.0, **_NONNEG, to=(_A, _C),
+    _r("actuators.v_max", "v_max", unit="speed", default=0.0, **_SPAN0, to=(_A, _C),
        doc="actuator slew limit (0: none); the controller models it"),
-    _r("actuators.z_start", "z_start", unit="length", default=0.0, **_NONNEG, to=(_A, _C),
+    _r("actuators.z_start", "z_start", unit="length", default=0.0, **_UP, to=(_A, _C),
        doc="initial height of every node, in [0, stroke]"),
     _r("actuators.model", "model", type="str", default="lag", choices=("lag", "firmware"),
        codes={"lag": 0, "firmware": 1}, to=(_A,),
        doc="lag (tau, v_max per node) or firmware (the prototype firmware's motion law: all "
            "nodes on a straight line, docs/hil.md)"),
-    _r("actuators.slew", "slew", unit="speed", default=0.0, **_NONNEG, to=(_A,),
+    _r("actuators.slew", "slew", unit="speed", default=0.0, **_SPAN0, to=(_A,),
        doc="firmware model: speed of the farthest-moving actuator (0: none)"),
-    _r("actuators.update_period", "update_period", unit="time", default=0.02, **_POS, to=(_A,),
+    _r("actuators.update_period", "update_period", unit="time", default=0.02, lo=1e-6, hi=1e3, to=(_A,),
        doc="firmware model: control tick (positions change at multiples of it)"),
-    _r("actuators.resolution", "resolution", unit="length", default=0.0, **_NONNEG, to=(_A,),
+    _r("actuators.resolution", "resolution", unit="length", default=0.0, **_SPAN0, to=(_A,),
        doc="firmware model: command resolution, positions in 1/256 of it (0: exact)"),
     _r("controller.law", "law", type="str", default="wave",
        choices=("funnel", "distributed", "wave", "single_cell", "blend", "track"),
@@ -202,19 +217,19 @@ TABLE: Tuple[Param, ...] = (
        doc="exit on the reference cell: 0 none, 1 W, 2 E, 3 S, 4 N (from surface.exits)"),
     _r("controller.a", "a", unit="one", default=0.5, **_UNIT, to=(_C,),
        doc="share of the stroke for x (b = 1 - a for y)"),
-    _r("controller.rate_hz", "period", unit="time", default=11.0, **_POS, reciprocal=True,
+    _r("controller.rate_hz", "period", unit="time", default=11.0, **_RATE, reciprocal=True,
        to=(_C,), doc_unit="Hz", doc="control rate; the controller FMU's parameter is its sample period, 1 / rate"),
-    _r("controller.Kx", "Kx", unit="one", default=0.25, **_NONNEG, to=(_C,),
+    _r("controller.Kx", "Kx", unit="one", default=0.25, **_UP, to=(_C,),
        doc="single-cell/track laws: position gain x"),
-    _r("controller.Ky", "Ky", unit="one", default=0.25, **_NONNEG, to=(_C,),
+    _r("controller.Ky", "Ky", unit="one", default=0.25, **_UP, to=(_C,),
        doc="single-cell/track laws: position gain y"),
-    _r("controller.Mx", "Mx", unit="length", default=1.0, **_NONNEG, to=(_C,),
+    _r("controller.Mx", "Mx", unit="length", default=1.0, **_UP, to=(_C,),
        doc="single-cell/track laws: saturation of the x error"),
-    _r("controller.My", "My", unit="length", default=1.0, **_NONNEG, to=(_C,),
+    _r("controller.My", "My", unit="length", default=1.0, **_UP, to=(_C,),
        doc="single-cell/track laws: saturation of the y error"),
-    _r("controller.Dx", "Dx", unit="time", default=0.0, **_NONNEG, to=(_C,),
+    _r("controller.Dx", "Dx", unit="time", default=0.0, **_UP, to=(_C,),
        doc="single-cell/track laws: velocity gain x"),
-    _r("controller.Dy", "Dy", unit="time", default=0.0, **_NONNEG, to=(_C,),
+    _r("controller.Dy", "Dy", unit="time", default=0.0, **_UP, to=(_C,),
        doc="single-cell/track laws: velocity gain y"),
     _r("", "xr", type="real", unit="length", start=0.5, to=(_C,),
        doc="single-cell/track laws: reference point x (from controller.target_point)"),
@@ -226,15 +241,15 @@ TABLE: Tuple[Param, ...] = (
        doc="single-cell target `[x, y]` (there are no `xr`/`yr` fields)"),
     _r("controller.blend", "blend", unit="one", default=0.5, **_UNIT, to=(_C,),
        doc="law 'blend': share of the stroke laid out as the static funnel (rest: wave)"),
-    _r("controller.predict", "predict", unit="time", default=0.0, **_NONNEG, to=(_C,),
+    _r("controller.predict", "predict", unit="time", default=0.0, lo=0.0, hi=1e3, to=(_C,),
        doc="look-ahead horizon of the occupancy of distributed/wave/blend (0: the paper's laws)"),
-    _r("controller.target_tolerance", unit="length", default=0.0, **_NONNEG,
+    _r("controller.target_tolerance", unit="length", default=0.0, **_UP,
        doc_default="2 % of the cell", doc="single-cell \"at the goal\" radius (0: the default)"),
-    _r("controller.Fx", "Fx", unit="one", default=0.0, to=(_C,),
+    _r("controller.Fx", "Fx", unit="one", default=0.0, lo=-1e6, hi=1e6, to=(_C,),
        doc="single-cell/track laws: feedback of the estimated actual dZ1"),
-    _r("controller.Fy", "Fy", unit="one", default=0.0, to=(_C,),
+    _r("controller.Fy", "Fy", unit="one", default=0.0, lo=-1e6, hi=1e6, to=(_C,),
        doc="single-cell/track laws: feedback of the estimated actual dZ2"),
-    _r("controller.band", "band", unit="length", default=0.0, **_NONNEG, to=(_C,),
+    _r("controller.band", "band", unit="length", default=0.0, **_UP, to=(_C,),
        doc="track law: half-width of the target box about (xr, yr), 0 inside it"),
     _r("", "boost", type="real", unit="speed", start=0.0, **_NONNEG, to=(_C,),
        doc="track law: extra approach speed far from the target (0: none; designed)"),
@@ -248,11 +263,11 @@ TABLE: Tuple[Param, ...] = (
        doc="1: command shaping keeps cells planar under the slew limit (any law)"),
     _r("controller.design", type="str", default="auto", choices=("auto", "none", "lqr"),
        doc="the gain design (docs/control.md)"),
-    _r("measurement.rate_hz", unit="Hz", default=0.0, **_NONNEG,
+    _r("measurement.rate_hz", unit="Hz", default=0.0, **_RATE, or_zero=True,
        doc="camera model rate (0: the controller reads the plant)"),
-    _r("measurement.noise", unit="length", default=0.0, **_NONNEG,
+    _r("measurement.noise", unit="length", default=0.0, **_UP,
        doc="camera position noise (standard deviation)"),
-    _r("run.stop_time", unit="s", default=300.0, **_POS,
+    _r("run.stop_time", unit="s", default=300.0, **_DUR, lo_open=True,
        doc="a whole number of base steps, at least one control period (refused otherwise, "
            "with the two nearest valid values)"),
     _r("run.plant_substeps", type="int", default=1, lo=1, doc="plant steps per control period"),
@@ -263,9 +278,9 @@ TABLE: Tuple[Param, ...] = (
        doc="CSV rows every this many base steps"),
     _r("run.snapshots", type="list", unit="s", default=[0.0, 10.0, 30.0, 60.0],
        doc="surface.png times, `>= 0`; times after the stop are skipped and said so"),
-    _r("run.hold_time", unit="s", default=5.0, **_NONNEG,
+    _r("run.hold_time", unit="s", default=5.0, **_DUR,
        doc="at the goal and at rest this long to converge (docs/metrics.md)"),
-    _r("run.speed_bound", unit="length/s", **_POS, doc_default="1 % of the smaller cell side per s",
+    _r("run.speed_bound", unit="length/s", lo=0.0, lo_open=True, hi=1e6, doc_default="1 % of the smaller cell side per s",
        doc="\"at rest\" below this speed (docs/metrics.md)"),
     _r("run.settle_note", type="str", default="", doc="free text on the settling"),
 )
@@ -326,22 +341,32 @@ def _choice_text(choices: Tuple) -> str:
     return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " or " + words[-1]
 
 
-def range_text(p: Param, fmi: bool = False) -> str:
-    """The row's range as messages say it: '>= 0', '> 0', 'in [0, 1)', "'a' or 'b'"; for the
-    FMI variable (``fmi``) of a named choice, its codes' span."""
-    lo, hi, lo_open, hi_open = p.lo, p.hi, p.lo_open, p.hi_open
+def _bounds(p: Param, fmi: bool):
+    """(lo, hi, lo_open, hi_open) of the row's value, or of its FMI value (a reciprocal's
+    period: [1 / hi, 1 / lo])."""
     if fmi and p.codes:
-        lo, hi, lo_open, hi_open = min(p.codes.values()), max(p.codes.values()), False, False
-    elif fmi and p.reciprocal:
-        hi = None
-    elif p.choices:
+        return min(p.codes.values()), max(p.codes.values()), False, False
+    if fmi and p.reciprocal:
+        lo = 1.0 / p.hi if p.hi else 0.0
+        hi = 1.0 / p.lo if p.lo else None
+        return lo, hi, p.hi is None or p.hi_open, p.lo_open
+    return p.lo, p.hi, p.lo_open, p.hi_open
+
+
+def range_text(p: Param, fmi: bool = False) -> str:
+    """The row's range as messages say it: '>= 0', '> 0', 'in [0, 1)', '0 or in [1e-06, 1e+06]',
+    "'a' or 'b'"; for the FMI variable (``fmi``) of a named choice, its codes' span, of a
+    reciprocal, the period's range."""
+    if p.choices and not (fmi and p.codes):
         return _choice_text(p.choices)
+    lo, hi, lo_open, hi_open = _bounds(p, fmi)
+    zero = "0 or " if p.or_zero else ""
     if lo is not None and hi is not None:
-        return f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        return f"{zero}in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
     if lo is not None:
-        return f"{'>' if lo_open else '>='} {lo:g}"
+        return f"{zero}{'>' if lo_open else '>='} {lo:g}"
     if hi is not None:
-        return f"{'<' if hi_open else '<='} {hi:g}"
+        return f"{zero}{'<' if hi_open else '<='} {hi:g}"
     return ""
 
 
@@ -353,9 +378,12 @@ def in_range(p: Param, v, fmi: bool = False) -> bool:
         return v in p.choices
     if isinstance(v, float) and not math.isfinite(v):
         return False
-    if p.lo is not None and (v <= p.lo if p.lo_open else v < p.lo):
+    if p.or_zero and v == 0:
+        return True
+    lo, hi, lo_open, hi_open = _bounds(p, fmi)
+    if lo is not None and (v <= lo if lo_open else v < lo):
         return False
-    if p.hi is not None and not (fmi and p.reciprocal) and (v >= p.hi if p.hi_open else v > p.hi):
+    if hi is not None and (v >= hi if hi_open else v > hi):
         return False
     return True
 

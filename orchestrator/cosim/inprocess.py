@@ -6,11 +6,13 @@ the last bit.
 """
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
 
 from fmus.common.block import Block, BlockError
+from fmus.surface_plant.core import SimulationError
 from orchestrator.cosim.component import ArrayComponent, Component
 from orchestrator.cosim.errors import ConfigError, StepError, UnknownVariableError
 
@@ -26,6 +28,7 @@ class BlockComponent(Component):
         self.buf = block.start_values()
         self._index = {v.name: k for k, v in enumerate(block.vars)}
         self._caus = {v.name: v.causality for v in block.vars}
+        self._outs = np.array([k for k, v in enumerate(block.vars) if v.causality == "output"], dtype=np.intp)
 
     def input_names(self) -> list[str]:
         return self.block.names("input")
@@ -44,6 +47,22 @@ class BlockComponent(Component):
             self.block.initialize(self.buf, start_time)
         except BlockError as e:
             raise ConfigError(f"{self.name}: {e}") from None
+        bad = self._not_finite()
+        if bad:
+            raise ConfigError(f"{self.name}: {bad} at initialisation")
+
+    def _not_finite(self) -> str | None:
+        """'output NAME = nan is not finite' for the first non-finite output (as the FMUs say
+        it, fmus/common/runtime.py), else None: a NaN is named where it arises, not where it
+        is read."""
+        out = self.buf[self._outs]
+        if math.isfinite(float(np.add.reduce(out))):  # one reduction while all is well
+            return None
+        bad = np.flatnonzero(~np.isfinite(out))
+        if not bad.size:
+            return None
+        k = int(self._outs[bad[0]])
+        return f"output {self.block.vars[k].name} = {float(self.buf[k])!r} is not finite"
 
     def _resolve(self, names: Sequence[str], allowed: tuple[str, ...]) -> np.ndarray:
         out = []
@@ -69,8 +88,11 @@ class BlockComponent(Component):
         try:
             self.block.check_inputs(self.buf)
             self.block.step(self.buf, t, h)
-        except BlockError as e:
+        except (BlockError, SimulationError) as e:  # the plant's step budget too, as in its FMU
             raise StepError(self.name, t, str(e)) from None
+        bad = self._not_finite()
+        if bad:
+            raise StepError(self.name, t, bad)
 
     def terminate(self) -> None:
         pass

@@ -90,6 +90,10 @@ def check_fields(data: dict, fail) -> None:
     if not o["margin"] < 0.5:
         fail(f"objects.margin = {o['margin']!r} must be < 0.5 (a fraction of the cell kept free "
              "on each side)")
+    a = data["actuators"]
+    if a["z_start"] > s["stroke"]:
+        fail(f"actuators.z_start = {a['z_start']!r} must be <= surface.stroke = {s['stroke']!r} "
+             "(heights are in [0, stroke])")
     snaps = r["snapshots"]
     if not all(_number(v) for v in snaps):
         fail(f"run.snapshots = {snaps!r} must be numbers (s)")
