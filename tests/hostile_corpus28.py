@@ -6,7 +6,9 @@ stated by hand with the one line it must give; run by tests/test_hostile_inputs.
 """
 from __future__ import annotations
 
-from hostile_corpus import SHORT, Case
+import re
+
+from hostile_corpus import SHORT, Case, _a, _ssd, _ssd_edit, rezip
 
 
 def _set(name, scenario, assignment, names, **kw):
@@ -38,4 +40,55 @@ VALUES = [
          "actuators.resolution = 1e-320 must be 0 or in [1e-06, 1e+06]"),
 ]
 
-CASES = VALUES
+
+
+def _two_from_one_source(root, b):
+    """The archive with a second actuators component from the same FMU source, unconnected."""
+    s = _ssd(b.ssp())
+    comp = re.search(r'<ssd:Component name="actuators".*?</ssd:Component>', s, re.S).group(0)
+    s = s.replace(comp, comp + comp.replace('name="actuators"', 'name="actuators2"'), 1)
+    return rezip(b.ssp(), root / "a.ssp", {"SystemStructure.ssd": s.encode()})
+
+
+def _same_rows_as_the_archive(root, res):
+    """The run with the extra component has the rows of the archive's own run (the extra
+    component is connected to nothing)."""
+    import subprocess
+    import sys
+
+    ref = root / "ref"
+    p = subprocess.run([sys.executable, "-m", "orchestrator.cli.main", "run", str(root / "base.ssp"),
+                        "--out", str(ref)], capture_output=True, text=True)
+    if p.returncode != 0:
+        return [f"the archive's own run failed: {p.stderr[-300:]}"]
+    same = (res.out / "results.csv").read_bytes() == (ref / "results.csv").read_bytes()
+    return [] if same else ["results.csv differs from the archive's own run"]
+
+
+def _keep_base(fn):
+    def make(root, b):
+        import shutil
+        shutil.copy(b.ssp(), root / "base.ssp")
+        return fn(root, b)
+    return make
+
+
+_EXP = 'DefaultExperiment startTime="0.0" stopTime="2.0"'
+_BASE_STEP = 'baseStepSize="0.09090909090909091"'
+TIMES = [
+    # before: rc 0, "run" at 1e17 s over rows of 5 distinct times
+    _a("start-time-1e17", _ssd_edit(_EXP, 'DefaultExperiment startTime="1e17" stopTime="100000000000000064"'),
+       "ROOT/a.ssp: ssd:DefaultExperiment: startTime 1e+17 s and stopTime 1.0000000000000006e+17 s "
+       "cannot be resolved at a step of 0.0909091 s: floats there are 16 s apart"),
+    # before: rc 0, the base step silently ignored
+    _a("base-step-1e-9", _ssd_edit(_BASE_STEP, 'baseStepSize="1e-9"'),
+       "ROOT/a.ssp: osp:FixedStepAlgorithm/@baseStepSize = 1e-09 s is not the base step of the archive's scenario"),
+    _a("base-step-1e6", _ssd_edit(_BASE_STEP, 'baseStepSize="1e6"'),
+       "ROOT/a.ssp: osp:FixedStepAlgorithm/@baseStepSize = 1000000.0 s is not the base step"),
+    # before: "cannot extract member 'resources/MorphsurfActuators.fmu' ... (File exists)"
+    Case("archive", "two-components-one-source", _keep_base(lambda root, b: ["run", str(_two_from_one_source(root, b)),
+                                                                            "--out", "OUT"]),
+         "", rc=0, lines=0, then=_same_rows_as_the_archive),
+]
+
+CASES = VALUES + TIMES

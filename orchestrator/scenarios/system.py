@@ -213,7 +213,8 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
                                  f"{Path(p).relative_to(ssp.workdir).as_posix()}")
                  for n, p in ssp.fmus.items()}
         conns, params, dec = ssp.connections, ssp.parameters, ssp.decimation(tm.base_step)
-        order = [n for n in ssp.meta.get("order", []) if n in comps] or list(comps)
+        order = [n for n in ssp.meta.get("order", []) if n in comps]
+        order += [n for n in comps if n not in order]  # components the SSD adds, in its order
     for name, p in params.items():
         comps[name].set_parameters(p)
     K = len(x0)

@@ -235,10 +235,12 @@ def _open(z: SafeZip, path: Path, parameter_set) -> SspSystem:
     meta = _meta(z, path)
     work = Path(tempfile.mkdtemp(prefix="morphsurf_ssp_"))
     try:  # only now is anything written: the referenced FMUs, each checked as an FMU
-        fmus, mds = {}, {}
-        for name, member in sources.items():
-            fmus[name] = z.extract(member, work) if member not in fmus.values() else fmus[name]
-            mds[name] = check_fmu(fmus[name], f"{path}: member {member}")
+        fmus, mds, done = {}, {}, {}
+        for name, member in sources.items():  # one FMU may serve several components
+            if member not in done:
+                done[member] = (z.extract(member, work), None)
+                done[member] = (done[member][0], check_fmu(done[member][0], f"{path}: member {member}"))
+            fmus[name], mds[name] = done[member]
         _check_variables(path, sources, mds, conns, params)
         return SspSystem(path, work, fmus, conns, params, steps, base, start, stop, meta,
                          coupling["method"], coupling["transfer"])
@@ -317,10 +319,38 @@ def _positive(text, where: str) -> float:
     return _number(text, where, lambda v: math.isfinite(v) and v > 0, "must be a positive finite number")
 
 
+#: the finest fraction of a step the times of a run must resolve: t = start + k * step is
+#: refused where the float spacing of the times is coarser (a start of 1e17 s has a spacing of
+#: 16 s, and 705 rows of a 64 s run had 5 distinct times)
+TIME_RESOLUTION = 1e-6
+
+
+def _check_resolution(start: float, stop: float | None, step: float, where: str) -> None:
+    """Refuse start and stop times whose float spacing is coarser than TIME_RESOLUTION of
+    ``step``: the run's times could not be told apart."""
+    far = max(abs(start), abs(stop if stop is not None else start))
+    if math.ulp(far) > TIME_RESOLUTION * step:
+        raise SspError(f"{where}: startTime {start!r} s and stopTime {stop!r} s cannot be resolved "
+                       f"at a step of {step:.6g} s: floats there are {math.ulp(far):.3g} s apart, "
+                       f"more than {TIME_RESOLUTION:g} of a step; start the experiment nearer 0 "
+                       f"(at most {TIME_RESOLUTION * step * 2**52:.3g} s away)")
+
+
+def _check_base_step(ssp: SspSystem, base: float) -> None:
+    """The SSD's ``baseStepSize`` is the step the archive's scenario gives (``base``), or refused:
+    our master steps the archive's FMUs at the scenario's base step (the controller's period
+    and the plant's substeps are parameters of its FMUs)."""
+    if ssp.base_step is not None and abs(ssp.base_step - base) > 1e-9 * base:
+        raise SspError(f"{ssp.path}: osp:FixedStepAlgorithm/@baseStepSize = {ssp.base_step!r} s is not "
+                       f"the base step of the archive's scenario ({base!r} s, from its "
+                       "controller.rate_hz, measurement.rate_hz and run.plant_substeps), which "
+                       "this runner steps at; export the archive again with 'morphsurf ssp'")
+
+
 def scenario_of(ssp: SspSystem):
     """The scenario bundled by ``morphsurf ssp`` (validated again), with the archive's seed,
     its SSD's coupling method and its duration (stopTime - startTime)."""
-    from orchestrator.scenarios.schema import validate
+    from orchestrator.scenarios.schema import timing, validate
 
     if ssp.meta is None or "scenario" not in ssp.meta:
         raise SspError(f"{ssp.path}: no {SCENARIO_RESOURCE} in the archive, so no scenario to "
@@ -329,4 +359,8 @@ def scenario_of(ssp: SspSystem):
     over = [f"run.seed={ssp.meta['seed']}", f"run.method='{ssp.method}'"]
     if ssp.stop_time is not None:
         over.append(f"run.stop_time={ssp.stop_time - ssp.start_time!r}")
-    return sc.with_overrides(over)
+    sc = sc.with_overrides(over)
+    base = timing(sc).base_step
+    _check_base_step(ssp, base)
+    _check_resolution(ssp.start_time, ssp.stop_time, base, f"{ssp.path}: ssd:DefaultExperiment")
+    return sc
