@@ -294,3 +294,51 @@ def test_a_non_finite_output_is_named_as_its_components_in_process(monkeypatch):
     with pytest.raises(StepError) as e:
         plant.do_step(0.01, 0.01)
     assert str(e.value) == "component 'plant' failed to step at t = 0.01: output obj[1].vx = nan is not finite"
+
+
+# -- issue 28: the cost of the whole command, a full disk --------------------------------------------
+def test_the_plots_of_many_objects_are_thinned_and_say_so(tmp_path, capsys):
+    """300 objects on one cell: positions.png and velocities.png draw 200 of them, evenly spaced
+    (the first and the last among them), and the run says so in one line (20 000 objects
+    plotted for 45 s after a 0.8 s simulation before the plots were bounded)."""
+    from orchestrator.cli.main import main as cli
+    from orchestrator.scenarios.plots import MAX_LINES, drawn
+
+    assert MAX_LINES == 200
+    ks = drawn(20_000)
+    assert len(ks) == 200 and ks[0] == 0 and ks[-1] == 19_999 and list(drawn(7)) == list(range(7))
+    out = tmp_path / "o"
+    assert cli(["run", "single_cell", "--inprocess", "--set", "objects.count=300", "objects.layout='random'",
+                "run.stop_time=1.0", "run.snapshots=[0.0]", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert ("positions.png, velocities.png: 200 of 300 objects drawn, evenly spaced (the plots are "
+            "bounded; results.csv has everything)") in lines
+    assert (out / "positions.png").stat().st_size > 0 and (out / "velocities.png").stat().st_size > 0
+
+
+def test_a_full_disk_while_storing_names_the_part_and_leaves_no_temporary_file(tmp_path, monkeypatch):
+    """pyarrow says a full disk as 'error writing bytes to file. Detail: [errno 28] No space
+    left on device' with no file name (issue 28: that was the whole line); the store's write now
+    raises the OSError of errno 28 naming the part, and the command's line names it under --out."""
+    import argparse
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from orchestrator.cli.support import _oserror_line
+    from orchestrator.sweeps.store import Store
+
+    def full(table, where, **kw):
+        Path(where).write_bytes(b"PAR1")  # a start of the file, as a real write leaves it
+        raise pa.ArrowIOError("error writing bytes to file. Detail: [errno 28] No space left on device")
+    monkeypatch.setattr(pq, "write_table", full)
+    st = Store(tmp_path / "o" / "store")
+    with pytest.raises(OSError) as e:
+        st.append([{"key": "a", "status": "ok"}])
+    assert e.value.errno == 28 and e.value.strerror == "No space left on device"
+    name = Path(e.value.filename).name
+    assert Path(e.value.filename).parent == st.runs and name.startswith("part-") and name.endswith(".parquet")
+    assert os.listdir(st.runs) == []                               # the temporary file removed
+    line = _oserror_line(e.value, argparse.Namespace(out=str(tmp_path / "o")))
+    assert line == (f"--out {tmp_path / 'o'}: no space left on device (writing store/runs/{name}; "
+                    "files already written are whole)")

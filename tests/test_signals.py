@@ -151,3 +151,26 @@ def test_a_workers_interrupt_reaches_the_parent_whole():
     for sig in (signal.SIGINT, signal.SIGTERM):
         e = pickle.loads(pickle.dumps(Interrupted(sig)))
         assert type(e) is Interrupted and e.signum == sig and str(e) == str(Interrupted(sig))
+
+
+def test_sigterm_while_plotting_many_objects_ends_the_command(tmp_path):
+    """20 000 objects on one cell for 1 s (issue 28: the plots ran past 45 s and SIGTERM took
+    9.3 s to end the command): SIGTERM once summary.json is written, as the plots start, ends
+    it with 143 and the one line; the plots written whole or not at all. (How fast: within 2 s,
+    benchmarks/sigkill_cleanup.py.)"""
+    out = tmp_path / "out"
+    p, tmpdir = _start(["run", "single_cell", "--inprocess", "--set", "objects.count=20000",
+                        "objects.layout='random'", "run.stop_time=1.0", "--out", str(out)], tmp_path)
+    t0 = time.monotonic()
+    while not (out / "summary.json").exists():
+        assert p.poll() is None, p.communicate()
+        assert time.monotonic() - t0 < 300
+        time.sleep(0.02)
+    p.send_signal(signal.SIGTERM)
+    _, stderr = p.communicate(timeout=120)
+    assert p.returncode == 143, stderr.decode()
+    assert stderr.decode().strip().splitlines()[-1] == f"interrupted: partial results in {out}"
+    assert not (out / "surface.png").exists()    # the last plot: the signal ended the plotting
+    assert not [f for f in os.listdir(out) if ".tmp" in f]         # no half-written plot
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"
+    assert sorted(os.listdir(tmpdir)) == []

@@ -108,7 +108,7 @@ def cmd_run(a) -> int:
 
 
 def _run(a, ssp) -> int:
-    from orchestrator.scenarios.plots import plot_run
+    from orchestrator.scenarios.plots import plot_run, thinning_note
     from orchestrator.ssp.run import scenario_of
 
     sc = scenario_of(ssp) if ssp else _scenario(a)
@@ -149,6 +149,9 @@ def _run(a, ssp) -> int:
     b = r.extra.get("board")
     if b:
         print(_board_line(a.board_control, b))
+    thin = thinning_note(r.x.shape[1], len(r.time))
+    if thin:
+        print(thin)
     skipped = [t for t in sc["run.snapshots"] if t > r.simulated_time]
     if skipped:
         print(f"surface.png: snapshots after the stop time not drawn: "

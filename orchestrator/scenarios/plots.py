@@ -11,7 +11,37 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_run", "plot_distributions", "plot_lag_sweep"]
+__all__ = ["plot_run", "plot_distributions", "plot_lag_sweep", "MAX_LINES", "MAX_POINTS", "drawn",
+           "thinning_note"]
+
+#: most objects drawn as lines in positions.png and velocities.png, and most samples per line:
+#: beyond them the plots thin (evenly spaced objects, every n-th sample), so their cost is
+#: bounded whatever the objects and rows (20 000 objects took 45 s of plotting, issue 28)
+MAX_LINES = 200
+MAX_POINTS = 4000
+
+
+def drawn(objects: int) -> np.ndarray:
+    """The indices of the objects drawn as lines: all up to MAX_LINES, else MAX_LINES evenly
+    spaced ones (the first and the last among them)."""
+    if objects <= MAX_LINES:
+        return np.arange(objects)
+    return np.unique(np.linspace(0, objects - 1, MAX_LINES).round().astype(int))
+
+
+def _stride(samples: int) -> int:
+    return max(1, -(-samples // MAX_POINTS))
+
+
+def thinning_note(objects: int, samples: int) -> str | None:
+    """One line on what positions.png and velocities.png leave out (None: everything drawn)."""
+    parts = []
+    if objects > MAX_LINES:
+        parts.append(f"{len(drawn(objects))} of {objects} objects drawn, evenly spaced")
+    if _stride(samples) > 1:
+        parts.append(f"every {_stride(samples)}th of {samples} samples")
+    return "positions.png, velocities.png: " + ", ".join(parts) + " (the plots are bounded; results.csv has everything)" \
+        if parts else None
 
 
 def _save(fig, path: Path) -> Path:
@@ -48,18 +78,24 @@ def plot_run(result, grid, ref, out_dir: Path, snapshots=(), unit="m") -> list[P
     m = result.metrics
     head = f"{result.scenario['name']} — law {result.scenario['controller']['law']}"
     dl = np.asarray(result.delivered, bool).reshape(len(t), -1) if len(t) else np.zeros((0, 0), bool)
+    ks, step = drawn(dl.shape[1]), _stride(len(t))  # bounded: MAX_LINES objects, MAX_POINTS samples
+    rows = np.unique(np.r_[np.arange(0, len(t), step), len(t) - 1]) if len(t) else np.arange(0)
+    t_all, t = t, t[rows]
+    dl_all, dl = dl, dl[np.ix_(rows, ks)]
+    every = f"{len(ks)} of {dl_all.shape[1]} drawn" if len(ks) < dl_all.shape[1] else "one line each"
     fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True, layout="constrained")
     for a, data, lo, hi, lab in ((ax[0], result.x, (I - 1) * grid.W, I * grid.W, "x"),
                                  (ax[1], result.y, (J - 1) * grid.L, J * grid.L, "y")):
         a.axhspan(lo, hi, color="tab:green", alpha=0.15, label=f"reference cell C({I},{J})")
-        shown = _until_delivered(data, dl)
+        shown = _until_delivered(np.asarray(data)[np.ix_(rows, ks)], dl)
         lines = a.plot(t, shown, lw=0.8)
-        lines[0].set_label(f"objects ({data.shape[1]}, one line each)")
-        k_at = [int(np.argmax(dl[:, k])) for k in range(dl.shape[1]) if dl[:, k].any()]
-        if k_at:  # where and when each delivered object left through the exit
-            ks = [k for k in range(dl.shape[1]) if dl[:, k].any()]
-            a.plot([t[i] for i in k_at], [data[i, k] for i, k in zip(k_at, ks)], "kx", ms=7,
-                   label=f"delivered through the exit ({len(ks)})")
+        lines[0].set_label(f"objects ({data.shape[1]}, {every})")
+        gone = dl_all.any(axis=0)
+        at = np.argmax(dl_all, axis=0) if dl_all.size else np.zeros(0, int)
+        d = [k for k in ks if gone[k]]
+        if d:  # where and when each delivered object (of those drawn) left through the exit
+            a.plot(t_all[at[d]], np.asarray(data)[at[d], d], "kx", ms=7,
+                   label=f"delivered through the exit ({int(gone.sum())})")
         if m.convergence_time_s is not None:
             a.axvline(m.convergence_time_s, color="k", ls="--", lw=0.8,
                       label=f"converged at {m.convergence_time_s:.1f} s")
@@ -74,8 +110,8 @@ def plot_run(result, grid, ref, out_dir: Path, snapshots=(), unit="m") -> list[P
 
     fig, ax = plt.subplots(2, 1, figsize=(10, 5), sharex=True, layout="constrained")
     for a, v, lab in ((ax[0], result.vx, "vx"), (ax[1], result.vy, "vy")):
-        lines = a.plot(t, _until_delivered(v, dl), lw=0.7)
-        lines[0].set_label(f"objects ({v.shape[1]}, one line each)")
+        lines = a.plot(t, _until_delivered(np.asarray(v)[np.ix_(rows, ks)], dl), lw=0.7)
+        lines[0].set_label(f"objects ({v.shape[1]}, {every})")
         a.set_ylabel(f"{lab} [{unit}/s]")
         a.grid(alpha=0.3)
     ax[0].axhline(m.speed_bound, color="k", ls=":", lw=0.8,
@@ -86,6 +122,7 @@ def plot_run(result, grid, ref, out_dir: Path, snapshots=(), unit="m") -> list[P
     ax[1].set_xlabel("time [s]")
     paths.append(_save(fig, out_dir / "velocities.png"))
 
+    t = t_all
     snaps = [s for s in snapshots if s <= t[-1]] if len(t) else []
     skipped = [s for s in snapshots if s not in snaps]
     if len(result.z_time) and snaps:

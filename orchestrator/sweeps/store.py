@@ -158,6 +158,23 @@ def _sql_list(files) -> str:
     return "[" + ", ".join("'" + str(f).replace("'", "''") + "'" for f in files) + "]"
 
 
+def _write(table: pa.Table, path: Path) -> Path:
+    """Write ``table`` to ``path`` whole or not at all (a temporary name, then renamed); a
+    failure (a full disk) removes the temporary file and is an OSError naming ``path``."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        pq.write_table(table, tmp)
+        os.replace(tmp, path)
+    except (OSError, pa.ArrowException) as e:
+        tmp.unlink(missing_ok=True)
+        no = getattr(e, "errno", None)
+        if not no:  # pyarrow says it in its text: "... [errno 28] No space left on device"
+            m = re.search(r"\[errno (\d+)\]", str(e), re.IGNORECASE)
+            no = int(m.group(1)) if m else None
+        raise OSError(no, os.strerror(no) if no else str(e).splitlines()[0], str(path)) from None
+    return path
+
+
 class Store:
     """A directory of Parquet files, one row per run, appended as runs finish.
 
@@ -223,10 +240,7 @@ class Store:
         if not rows:
             return None
         name = f"part-{time.time_ns()}-{uuid.uuid4().hex[:8]}.parquet"
-        tmp = self.runs / f".{name}.tmp"
-        pq.write_table(_table(rows), tmp)
-        os.replace(tmp, self.runs / name)
-        return self.runs / name
+        return _write(_table(rows), self.runs / name)
 
     def files(self) -> list[Path]:
         return sorted(f for f in self.runs.glob("*.parquet") if f not in self._bad)
@@ -308,9 +322,7 @@ class Store:
                 best[r["key"]] = r
         keep = t.take([i for i, r in enumerate(rows) if best[r["key"]] is r])
         name = f"part-{time.time_ns()}-{uuid.uuid4().hex[:8]}.parquet"
-        tmp = self.runs / f".{name}.tmp"
-        pq.write_table(keep, tmp)
-        os.replace(tmp, self.runs / name)
+        _write(keep, self.runs / name)
         for f in files:  # a crash here leaves duplicates that the next compact() removes
             f.unlink()
 
@@ -326,9 +338,7 @@ class Store:
             t = pa.table({"experiment_id": [ident] * len(keys), "kind": [kind] * len(keys),
                           "label": [label] * len(keys), "created_at": [now] * len(keys),
                           "position": list(range(len(keys))), "key": list(keys)})
-            tmp = d / f".{p.name}.tmp"
-            pq.write_table(t, tmp)
-            os.replace(tmp, p)
+            _write(t, p)
         return ident
 
     def experiments(self) -> list[dict]:
