@@ -248,7 +248,10 @@ SLOW_TESTS = {
                               "test_stuck_actuator_is_visible_on_disk_and_the_rest_of_the_surface_levels"],
     "tests/test_hostile_inputs.py": ["test_fuzzed_archives_run_correctly_or_are_refused_in_one_line",
                                      "test_hostile_input_is_refused_where_it_enters",
-                                     "test_zip_bomb_is_refused_before_extraction_within_a_disk_bound"],
+                                     "test_zip_bomb_is_refused_before_extraction_within_a_disk_bound",
+                                     # issue 28's cases of a whole run (the fast ones stay)
+                                     "test_issue_28_input_is_refused_or_survived_in_one_line[cost/20000-objects-one-cell]",
+                                     "test_issue_28_input_is_refused_or_survived_in_one_line[archive/two-components-one-source]"],
     "tests/test_hosts.py": ["test_archive_declares_one_parameter_set_step_sizes_and_start_values_that_match",
                             "test_consecutive_processes_in_other_engines_do_not_crash",
                             "test_libcosim_matches_our_master_on_its_nanosecond_grid",

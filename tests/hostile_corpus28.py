@@ -91,4 +91,20 @@ TIMES = [
          "", rc=0, lines=0, then=_same_rows_as_the_archive),
 ]
 
-CASES = VALUES + TIMES
+
+
+def _says_thinned(root, res):
+    want = ("positions.png, velocities.png: 200 of 20000 objects drawn, evenly spaced (the plots are "
+            "bounded; results.csv has everything)")
+    bad = [] if want in res.stdout.splitlines() else [f"no line {want!r} in {res.stdout[-600:]!r}"]
+    return bad + [f"no {f}" for f in ("positions.png", "velocities.png", "surface.png") if not (res.out / f).is_file()]
+
+
+COSTS = [
+    # before: the cost check passed, the simulation took 0.8 s and the plots ran past 45 s
+    Case("cost", "20000-objects-one-cell", lambda root, b: [
+        "run", "single_cell", "--inprocess", "--set", "objects.count=20000", "objects.layout='random'",
+        "run.stop_time=1.0", "--out", "OUT"], "", rc=0, lines=0, then=_says_thinned),
+]
+
+CASES = VALUES + TIMES + COSTS
