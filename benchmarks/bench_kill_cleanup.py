@@ -11,8 +11,9 @@ Cases (the issue's, as stated):
 - ``sweep-dask``: the same with ``--cluster local --mode inprocess``, SIGKILL once a run is stored.
 - ``hil``: ``hil prototype_t --simulated --inprocess --no-video --full-time`` (600 s), SIGKILL
   once rows are written; then a 2 s run into the same folder.
-- ``plots-sigterm``: ``run single_cell`` with 20 000 objects for 1 s in-process, SIGTERM once
-  summary.json is written (the plots start): seconds to the command's end, its exit code.
+- ``plots-sigterm``: ``run single_cell`` with 20 000 objects for 1 s in-process, SIGTERM
+  ``--delay`` s (default 1) after summary.json is written (the plots start then): seconds to
+  the command's end, its exit code (0 if it finished first).
 
 Each command gets a TMPDIR of its own; "gone" means no live process carries that TMPDIR in its
 environment (the Dask processes run in sessions of their own). The tests that hold the same
@@ -92,6 +93,8 @@ def _case(work: Path, args, ready, sig, rerun=None, timeout=300.0):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--case", action="append", choices=["sweep-pool", "sweep-dask", "hil", "plots-sigterm"])
+    ap.add_argument("--delay", type=float, default=1.0,
+                    help="plots-sigterm: seconds after summary.json appears (into the plots) to send SIGTERM")
     a = ap.parse_args(argv)
     cases = a.case or ["sweep-pool", "sweep-dask", "hil", "plots-sigterm"]
     base = Path(tempfile.mkdtemp(prefix="bench-kill-"))
@@ -116,7 +119,13 @@ def main(argv=None) -> int:
             else:
                 args = ["run", "single_cell", "--inprocess", "--set", "objects.count=20000",
                         "objects.layout='random'", "run.stop_time=1.0", "--out", "P"]
-                r = _case(work, args, lambda p, t: (work / "P" / "summary.json").exists(), signal.SIGTERM)
+                seen = []
+
+                def plotting(p, t):
+                    if not seen and (work / "P" / "summary.json").exists():
+                        seen.append(t)
+                    return bool(seen) and t >= seen[0] + a.delay
+                r = _case(work, args, plotting, signal.SIGTERM)
             print(f"{name:14s} {r['seconds']:.2f} s from the signal to no process left ({r['left']} killed "
                   f"by the benchmark after 120 s), command rc {r['rc']}, rerun rc {r['rerun_rc']}, "
                   f"load {r['load']}", flush=True)
