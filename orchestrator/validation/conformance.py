@@ -217,9 +217,11 @@ def _refused_then_fixed(i, name, bad, good):
 
 
 def _model_failure(i, ctx):
-    """Plant with g = 1e300 under heights of 1e11: the step overflows to NaN, the instance
-    enters its error state (further steps refused), fmi2Reset makes it usable again."""
-    s1 = [i.set("g", 1e300), i.exit()]
+    """Plant with g = 1e16 (its largest) under heights of 1e11: the step would take an object
+    across more cell lines than its budget allows (g = 1e300 made it overflow to NaN before the
+    table bounded g, issue 28), the instance enters its error state (further steps refused),
+    fmi2Reset makes it usable again."""
+    s1 = [i.set("g", 1e16), i.exit()]
     zs = [v for n, v in i.fmu.vr.items() if i.fmu.vars[n].causality == "input"]
     s1 += [i.set_vr(vr, 1e11 * (k + 1) / len(zs)) for k, vr in enumerate(zs)]
     s = i.step(0.0, H)
@@ -319,9 +321,8 @@ CASES: list[Case] = [
          (), "step", _state_roundtrip),
     Case("reset", "init; doStep; fmi2Reset; init; doStep (then like a fresh instance)", OK, (), "step",
          lambda i, c: (max(i.dll.fmi2Reset(i.c), i.init(), i.step(0.0, H)), True)),
-    Case("model_failure", "g = 1e300, heights 1e11: doStep overflows; doStep again; fmi2Reset", ERROR,
-         # which object overflows first depends on the plant's flight rules: any obj[k].x
-         ("].x = nan", "not finite", "error state"), "init", _model_failure, ("plant",)),
+    Case("model_failure", "g = 1e16, heights 1e11: doStep over its step budget; doStep again; fmi2Reset",
+         ERROR, ("StepBudgetError", "step budget", "error state"), "init", _model_failure, ("plant",)),
     Case("fault_z_nan", "fmi2SetReal(fault_z[.] = NaN)", ERROR, ("fault_z", "nan"), "init",
          lambda i, c: (i.set(c["fault_z"], math.nan), True), ("actuators",)),
     Case("fault_time_nan", "fmi2SetReal(fault_time[.] = NaN)", ERROR, ("fault_time", "nan"), "init",
