@@ -141,10 +141,11 @@ def _bad_values(r: table.Param, fmi: bool = True) -> list:
     if fmi and r.codes:
         return [max(r.codes.values()) + 1, min(r.codes.values()) - 1]
     out = []
+    # one past a closed end, and at least one part in 1e9 of it (1e16 + 1 is 1e16 as a float)
     if r.lo is not None:
-        out.append(r.lo if r.lo_open else r.lo - 1)
+        out.append(r.lo if r.lo_open else r.lo - max(1, abs(r.lo) * 1e-9))
     if r.hi is not None and not (fmi and r.reciprocal):
-        out.append(r.hi if r.hi_open else r.hi + 1)
+        out.append(r.hi if r.hi_open else r.hi + max(1, abs(r.hi) * 1e-9))
     if fmi and r.fmi_kind == "real":
         out.append(math.nan)
     return out
