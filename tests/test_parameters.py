@@ -141,10 +141,11 @@ def _bad_values(r: table.Param, fmi: bool = True) -> list:
     if fmi and r.codes:
         return [max(r.codes.values()) + 1, min(r.codes.values()) - 1]
     out = []
+    # one past a closed end, and at least one part in 1e9 of it (1e16 + 1 is 1e16 as a float)
     if r.lo is not None:
-        out.append(r.lo if r.lo_open else r.lo - 1)
+        out.append(r.lo if r.lo_open else r.lo - max(1, abs(r.lo) * 1e-9))
     if r.hi is not None and not (fmi and r.reciprocal):
-        out.append(r.hi if r.hi_open else r.hi + 1)
+        out.append(r.hi if r.hi_open else r.hi + max(1, abs(r.hi) * 1e-9))
     if fmi and r.fmi_kind == "real":
         out.append(math.nan)
     return out
@@ -218,12 +219,14 @@ def test_build_validation_refuses_out_of_range_starts(comp, name, bad):
 
 
 def test_cli_options_take_the_tables_range(capsys):
-    """``morphsurf build --tau`` refuses -1 (>= 0) and takes 0; --stroke refuses 0 (> 0)."""
+    """``morphsurf build --tau`` refuses -1 and 1e-7 (0 or in [1e-06, 1e+06]) and takes 0;
+    --stroke refuses 0 and 2e6 (in [1e-06, 1e+06])."""
     from orchestrator.cli.main import build_parser
 
     p = build_parser()
     assert p.parse_args(["build", "--tau", "0", "--out", "x"]).tau == 0.0
-    for opt, bad, rng in (("--tau", "-1", ">= 0"), ("--stroke", "0", "> 0")):
+    for opt, bad, rng in (("--tau", "-1", "0 or in [1e-06, 1e+06]"), ("--tau", "1e-7", "0 or in [1e-06, 1e+06]"),
+                          ("--stroke", "0", "in [1e-06, 1e+06]"), ("--stroke", "2e6", "in [1e-06, 1e+06]")):
         with pytest.raises(SystemExit):
             p.parse_args(["build", opt, bad, "--out", "x"])
         assert f"argument {opt}: '{bad}' is not a number {rng}" in capsys.readouterr().err

@@ -6,12 +6,12 @@ docs/sweeps.md for the layout, the columns and example queries.
 """
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
 import re
 import subprocess
+import sys
 import time
 import uuid
 from functools import lru_cache
@@ -20,6 +20,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from fmus.common.procs import HolderLock, LockHeld
 from orchestrator.cosim.errors import MorphsurfError
 
 __all__ = ["StoreError", "Store", "code_version", "run_key", "flatten"]
@@ -157,6 +158,23 @@ def _sql_list(files) -> str:
     return "[" + ", ".join("'" + str(f).replace("'", "''") + "'" for f in files) + "]"
 
 
+def _write(table: pa.Table, path: Path) -> Path:
+    """Write ``table`` to ``path`` whole or not at all (a temporary name, then renamed); a
+    failure (a full disk) removes the temporary file and is an OSError naming ``path``."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        pq.write_table(table, tmp)
+        os.replace(tmp, path)
+    except (OSError, pa.ArrowException) as e:
+        tmp.unlink(missing_ok=True)
+        no = getattr(e, "errno", None)
+        if not no:  # pyarrow says it in its text: "... [errno 28] No space left on device"
+            m = re.search(r"\[errno (\d+)\]", str(e), re.IGNORECASE)
+            no = int(m.group(1)) if m else None
+        raise OSError(no, os.strerror(no) if no else str(e).splitlines()[0], str(path)) from None
+    return path
+
+
 class Store:
     """A directory of Parquet files, one row per run, appended as runs finish.
 
@@ -190,29 +208,24 @@ class Store:
 
     # -- locking: one sweep writes a store at a time (two would run the same missing keys) ----
     def lock(self) -> "Store":
+        lock = HolderLock(self.path / ".lock")
         try:
-            f = open(self.path / ".lock", "a+")
+            lock.acquire()
+        except LockHeld as e:
+            holder = f"pid {e.pid}" if e.pid else "another process"
+            raise StoreError(f"store {self.path}: in use by {holder} (one sweep per store at a time)") from None
         except OSError as e:
             raise StoreError(f"store {self.path}: cannot open its lock file "
                              f"({e.strerror or e})") from None
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            f.seek(0)
-            holder = f.read().strip() or "another process"
-            f.close()
-            raise StoreError(f"store {self.path}: in use by {holder} (one sweep per store at a time)")
-        f.seek(0)
-        f.truncate()
-        f.write(f"pid {os.getpid()}")
-        f.flush()
-        self._lock = f
+        if lock.took_over is not None:
+            print(f"morphsurf: note: store {self.path}: took over the lock of pid {lock.took_over}, "
+                  "which is gone (a killed command); its finished runs are kept", file=sys.stderr)
+        self._lock = lock
         return self
 
     def unlock(self) -> None:
         if self._lock is not None:
-            fcntl.flock(self._lock, fcntl.LOCK_UN)
-            self._lock.close()
+            self._lock.release()
             self._lock = None
 
     def __enter__(self):
@@ -227,10 +240,7 @@ class Store:
         if not rows:
             return None
         name = f"part-{time.time_ns()}-{uuid.uuid4().hex[:8]}.parquet"
-        tmp = self.runs / f".{name}.tmp"
-        pq.write_table(_table(rows), tmp)
-        os.replace(tmp, self.runs / name)
-        return self.runs / name
+        return _write(_table(rows), self.runs / name)
 
     def files(self) -> list[Path]:
         return sorted(f for f in self.runs.glob("*.parquet") if f not in self._bad)
@@ -312,9 +322,7 @@ class Store:
                 best[r["key"]] = r
         keep = t.take([i for i, r in enumerate(rows) if best[r["key"]] is r])
         name = f"part-{time.time_ns()}-{uuid.uuid4().hex[:8]}.parquet"
-        tmp = self.runs / f".{name}.tmp"
-        pq.write_table(keep, tmp)
-        os.replace(tmp, self.runs / name)
+        _write(keep, self.runs / name)
         for f in files:  # a crash here leaves duplicates that the next compact() removes
             f.unlink()
 
@@ -330,9 +338,7 @@ class Store:
             t = pa.table({"experiment_id": [ident] * len(keys), "kind": [kind] * len(keys),
                           "label": [label] * len(keys), "created_at": [now] * len(keys),
                           "position": list(range(len(keys))), "key": list(keys)})
-            tmp = d / f".{p.name}.tmp"
-            pq.write_table(t, tmp)
-            os.replace(tmp, p)
+            _write(t, p)
         return ident
 
     def experiments(self) -> list[dict]:
