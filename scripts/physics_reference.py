@@ -16,8 +16,14 @@ JSON record of
 
 ``--tree DIR`` runs the code of another source tree, e.g. an export of the commit the record
 was made at (``git archive 5e2f983 | tar -x -C DIR``): the record in
-tests/reference/physics_5e2f983.json is this script's output there, and
+tests/reference/physics_5e2f983*.json are this script's output there, and
 tests/test_physics_reference.py holds the current code to it.
+
+Bit-level digests depend on the machine's floating-point kernels as well as on the code:
+5e2f983's own code gives other trajectory bits (not other verdicts or times) on a machine
+whose CPU takes other SIMD paths in numpy and OpenBLAS. Each record therefore carries
+``numerics``, a digest of a fixed set of such kernels (:func:`numerics`) on the machine that
+made it, and the test compares with the record of the machine it runs on.
 """
 from __future__ import annotations
 
@@ -63,6 +69,24 @@ def _sha(*arrays) -> str:
     for a in arrays:
         h.update(a.tobytes())
     return h.hexdigest()
+
+
+def numerics() -> str:
+    """A digest of the floating-point kernels this machine runs: numpy's element-wise
+    transcendental functions (dispatched by CPU feature), reductions and OpenBLAS's dot and
+    matrix products (their kernels are chosen by CPU type) on fixed inputs. Two machines with
+    the same digest give the same bits to the plant's and the controller's arithmetic."""
+    import numpy as np
+
+    x = np.linspace(-40.0, 40.0, 4099)
+    y = np.linspace(0.001, 7.0, 4099)
+    a = np.sin(np.arange(64 * 64, dtype=float)).reshape(64, 64)
+    parts = [np.exp(x / 8), np.sin(x), np.cos(x), np.tan(x / 30), np.log(y), np.log1p(y),
+             np.expm1(x / 10), np.arctan2(x, y), np.hypot(x, y), np.sqrt(y), np.power(y, 1.7),
+             np.tanh(x / 9), np.arcsin(x / 41), np.cbrt(x),
+             np.array([x.sum(), (x * y).sum(), np.dot(x, y), np.linalg.norm(x)]),
+             a @ a, a @ x[:64], np.linalg.solve(a + 64 * np.eye(64), x[:64])]
+    return _sha(*(np.ascontiguousarray(p) for p in parts))[:16]
 
 
 def _modules():
@@ -139,7 +163,8 @@ def record(tree: Path | None, workers: int, seeds: int = SEEDS) -> dict:
         # the long scenes first, so that the pool's two ends finish together
         res = list(pool.map(_any, [("scene", n) for n in SCENES] + tasks))
     scenes, runs = res[:len(SCENES)], res[len(SCENES):]
-    return {"units": list(UNITS), "laws": list(LAWS), "stop_time_s": STOP, "seeds": seeds,
+    return {"numerics": numerics(),
+            "units": list(UNITS), "laws": list(LAWS), "stop_time_s": STOP, "seeds": seeds,
             "csv_seeds": CSV_SEEDS,
             "csv": {k: c for k, _, c in runs if c is not None},
             "layouts": {k: r for k, r, _ in runs},
