@@ -26,16 +26,17 @@ TABLE_STOP = {"paper_grid": 330.0, "paper_grid_si": 160.0}
 #: the slowest settled layout of the tables as measured (20 layouts, issue 18's run at commit
 #: 56b624b): paper units funnel 214.5 s, SI wave 121.5 s (README quotes them)
 SLOWEST_S = {"paper_grid": 214.5, "paper_grid_si": 121.5}
-#: the main job's wall time as measured, s, set-up done, 2 cores (./scripts/main.sh in a fresh
-#: clone, 21 Dec, commit b9fb985): 38 at load 0.6-1.4, 69 with the fast test tier running beside
-#: it (load 1.3-3.3); it was 179-266 s before issue 21 (commit 56b624b); --help and README quote it
-MEASURED_S = (38, 69)
+#: the main job's wall time as measured, s, set-up done, 2 cores (./scripts/main.sh, 25 Dec,
+#: after issue 27's planning law: 94 at load 1.7-1.8, the law's co-simulated runs in the paper's
+#: units take 4.5 s of it); it was 38-69 s at commit b9fb985 (21 Dec) and 179-266 s before
+#: issue 21 (commit 56b624b); --help and README quote it
+MEASURED_S = (94, 94)
 
 
 def measured() -> str:
     """The main job's measured time as help and README state it."""
     lo, hi = MEASURED_S
-    return f"{lo}-{hi} s on 2 cores (measured)"
+    return f"{lo} s on 2 cores (measured)" if lo == hi else f"{lo}-{hi} s on 2 cores (measured)"
 #: the paper's convergence times of scenario A, s
 PAPER = {"wave": 70.0, "distributed": 130.0, "funnel": 200.0}
 #: the laws the main job runs: the paper's three, then the designed law (docs/control.md)
