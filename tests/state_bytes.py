@@ -4,6 +4,7 @@ part are read: 1 (no step count) and 2 (with it), so a crafted state can be give
 built from an older checkout as well."""
 from __future__ import annotations
 
+import ctypes
 import struct
 from dataclasses import dataclass, field
 
@@ -14,6 +15,21 @@ C_HEADER = 112
 _STATE_AT, _T_AT, _T0_AT, _SIZE_AT = 12, 88, 96, 104
 _ENTRY = struct.Struct("<24scQ")
 _DTYPES = {b"d": np.float64, b"q": np.int64, b"?": np.bool_}
+
+
+def serialized_state(i) -> bytes:
+    """The serialised FMU state of ``i`` (an instance with ``dll`` and component ``c``), taken
+    through fmi2GetFMUstate and fmi2SerializeFMUstate; every call must answer fmi2OK."""
+    from fmpy.fmi2 import fmi2FMUstate, fmi2OK
+
+    st = fmi2FMUstate()
+    assert i.dll.fmi2GetFMUstate(i.c, ctypes.byref(st)) == fmi2OK
+    size = ctypes.c_size_t()
+    assert i.dll.fmi2SerializedFMUstateSize(i.c, st, ctypes.byref(size)) == fmi2OK
+    buf = (ctypes.c_char * size.value)()
+    assert i.dll.fmi2SerializeFMUstate(i.c, st, buf, size) == fmi2OK
+    i.dll.fmi2FreeFMUstate(i.c, ctypes.byref(st))
+    return bytes(buf)
 
 
 @dataclass

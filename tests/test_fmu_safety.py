@@ -30,6 +30,7 @@ import numpy as np
 import pytest
 
 from orchestrator.validation.conformance import ERROR, OK, Fmu
+from tests.state_bytes import serialized_state
 
 ROOT = Path(__file__).resolve().parent.parent
 KINDS = ("plant", "actuators", "controller")
@@ -93,17 +94,7 @@ def test_every_fmu_documents_its_requirements_variables_and_an_example(fmu_paths
             assert f"<td>{unit}</td>" in doc
 
 
-def _state_bytes(i) -> bytes:
-    from fmpy.fmi2 import fmi2FMUstate
-
-    st = fmi2FMUstate()
-    assert i.dll.fmi2GetFMUstate(i.c, ctypes.byref(st)) == OK
-    size = ctypes.c_size_t()
-    assert i.dll.fmi2SerializedFMUstateSize(i.c, st, ctypes.byref(size)) == OK
-    buf = (ctypes.c_char * size.value)()
-    assert i.dll.fmi2SerializeFMUstate(i.c, st, buf, size) == OK
-    i.dll.fmi2FreeFMUstate(i.c, ctypes.byref(st))
-    return bytes(buf)
+_state_bytes = serialized_state
 
 
 def _restore(i, blob: bytes):

@@ -17,23 +17,13 @@ import numpy as np
 import pytest
 
 from orchestrator.validation.conformance import ERROR, OK, Fmu
-from tests.state_bytes import StateBytes
+from tests.state_bytes import StateBytes, serialized_state
 
 H = 0.05
 ST_INSTANTIATED, ST_STEP = 1, 3   # fmi2_layer.c's FMI states
 
 
-def _get(i) -> bytes:
-    from fmpy.fmi2 import fmi2FMUstate
-
-    st = fmi2FMUstate()
-    assert i.dll.fmi2GetFMUstate(i.c, ctypes.byref(st)) == OK
-    size = ctypes.c_size_t()
-    assert i.dll.fmi2SerializedFMUstateSize(i.c, st, ctypes.byref(size)) == OK
-    buf = (ctypes.c_char * size.value)()
-    assert i.dll.fmi2SerializeFMUstate(i.c, st, buf, size) == OK
-    i.dll.fmi2FreeFMUstate(i.c, ctypes.byref(st))
-    return bytes(buf)
+_get = serialized_state
 
 
 def _restore(i, blob: bytes) -> int:
