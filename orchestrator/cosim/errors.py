@@ -7,11 +7,9 @@ import difflib
 import importlib
 from typing import Iterable
 
+from fmus.common.errors import MorphsurfError
+
 __all__ = ["MorphsurfError", "UnknownVariableError", "StepError", "ConfigError", "MissingExtra", "require"]
-
-
-class MorphsurfError(Exception):
-    """Base class of all morphsurf errors."""
 
 
 class UnknownVariableError(MorphsurfError, KeyError):
