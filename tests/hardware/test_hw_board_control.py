@@ -62,12 +62,14 @@ def test_run_prototype_t_with_the_firmware_as_controller_writes_the_board_block(
 
 
 def test_run_scenario_a_with_the_firmware_as_controller_converges_as_the_fmu_law(tmp_path):
-    """Scenario A (paper_grid_si, layouts 0-2) through ``morphsurf run --board-control pil`` (the
-    Mega 2560, stepped: the layout does not fit the Uno) against the controller FMU's law: every
-    layout converges, the mean convergence time within 5 %; every command within one step."""
+    """Scenario A (paper_grid_si, layout 0) through ``morphsurf run --board-control pil`` (the
+    Mega 2560, stepped: the layout does not fit the Uno) against the controller FMU's law: the
+    layout converges, its convergence time within 5 %; every command within one step. One layout
+    is the command's path (about 100 s of simavr per layout); the laws on the board over all of
+    scenario A's layouts are test_hw_backtoback.py's whole-run PIL tests."""
     times = {"fmu": [], "pil": []}
-    sets = ["--set", "run.stop_time=120"]          # every object at rest by 106 s on these layouts
-    for seed in (0, 1, 2):
+    sets = ["--set", "run.stop_time=120"]          # every object at rest by 106 s on this layout
+    for seed in (0,):
         for kind, extra in (("fmu", []), ("pil", ["--board-control", "pil"])):
             out = tmp_path / f"{kind}{seed}"
             assert main(["run", "paper_grid_si", "--seed", str(seed), *extra, *sets, "--out", str(out)]) == 0
