@@ -31,7 +31,8 @@ sys.path.insert(0, str(ROOT))
 
 from orchestrator.scenarios import system  # noqa: E402
 from orchestrator.scenarios.schema import load  # noqa: E402
-from orchestrator.sweeps.distributed import Runner, dask_env  # noqa: E402
+from orchestrator.sweeps.localdask import dask_env  # noqa: E402
+from orchestrator.sweeps.runner import Runner  # noqa: E402
 
 BIN = Path(sys.executable).parent
 
@@ -185,7 +186,7 @@ def idle_cores(workers: int, seconds: float, settings: dict) -> dict:
 
 
 def main_idle(workers: int, seconds: float) -> None:
-    from orchestrator.sweeps.distributed import DASK_SETTINGS
+    from orchestrator.sweeps.localdask import DASK_SETTINGS
 
     load0 = os.getloadavg()
     print(f"an idle LocalCluster of {workers} workers, {seconds:g} s each; load average before "
@@ -224,7 +225,7 @@ def main() -> None:
                         "1.0: one at a time)")
     p.add_argument("--idle", type=float, default=0.0, metavar="SECONDS",
                    help="only this: the CPU of an idle LocalCluster with Dask's defaults and with ours "
-                        "(orchestrator.sweeps.distributed.DASK_SETTINGS), SECONDS each")
+                        "(orchestrator.sweeps.localdask.DASK_SETTINGS), SECONDS each")
     a = p.parse_args()
     if a.idle:
         return main_idle(a.workers, a.idle)

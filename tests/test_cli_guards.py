@@ -196,7 +196,8 @@ def test_a_sweep_with_no_worker_left_says_so(tmp_path, dask_processes):
     import sweep_hooks
 
     from orchestrator.scenarios.schema import load
-    from orchestrator.sweeps.distributed import Runner, SweepError
+    from orchestrator.sweeps.runner import Runner
+    from orchestrator.sweeps.specs import SweepError
 
     address, workers = dask_processes
     sc = load("single_track_si").with_overrides({"run.stop_time": 20.0})

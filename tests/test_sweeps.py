@@ -23,7 +23,9 @@ from orchestrator.scenarios import system
 from orchestrator.scenarios.metrics import Metrics
 from orchestrator.scenarios.schema import load
 from orchestrator.sweeps import experiments as ex
-from orchestrator.sweeps.distributed import DASK_SETTINGS, Runner, SweepError, dask_env, make_specs
+from orchestrator.sweeps.localdask import DASK_SETTINGS, dask_env
+from orchestrator.sweeps.runner import Runner
+from orchestrator.sweeps.specs import SweepError, make_specs
 from orchestrator.sweeps.store import Store, code_version, run_key
 
 TESTS = Path(__file__).resolve().parent

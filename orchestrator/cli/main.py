@@ -275,7 +275,7 @@ def _cluster_extra(a) -> None:
 
 def _runner(a, out: Path, experiment: str):
     """The store runner of compare/sweep: --store (default OUT/store), --cluster, --retries."""
-    from orchestrator.sweeps.distributed import Runner
+    from orchestrator.sweeps.runner import Runner
 
     return Runner(a.store or out / "store", cluster=a.cluster, workers=a.workers, retries=a.retries,
                   experiment=experiment, retry_failed=a.retry_failed)

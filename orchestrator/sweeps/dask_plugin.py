@@ -14,7 +14,7 @@ class ShipFmus(WorkerPlugin):
     scheduler keeps the plugin and sends it to workers that join or restart later).
 
     ``install(bundle, folder, nthreads)`` (a module-level function, pickled by reference) does
-    the work on the worker: :func:`orchestrator.sweeps.distributed.install_bundle`.
+    the work on the worker: :func:`orchestrator.sweeps.child.install_bundle`.
     """
 
     idempotent = True

@@ -1,7 +1,9 @@
 """Many-run experiments: controllers over random layouts, and the actuator-lag sweep.
 
-Runs go to a process pool (one co-simulation per task; FMUs are built once by the caller).
-Single layouts are chaotic, so laws are compared on means and spreads over layouts.
+Runs go to the runner's backends (orchestrator/sweeps/backends.py): to the process pool by
+:func:`run_many`, or to a :class:`~orchestrator.sweeps.runner.Runner` (a store, the pool or Dask)
+passed as ``runner``; one co-simulation per run, the FMUs built once by the caller. Single
+layouts are chaotic, so laws are compared on means and spreads over layouts.
 """
 from __future__ import annotations
 
@@ -10,16 +12,15 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from orchestrator.cosim.progress import runs
 from orchestrator.scenarios import system
 from orchestrator.scenarios.schema import Scenario
-from orchestrator.sweeps.pool import process_pool
+from orchestrator.sweeps.backends import cap_workers, default_workers, run_in_order
+from orchestrator.sweeps.specs import RESULT, make_specs
 
 __all__ = ["LAW_ORDER", "Stats", "Probe", "probe", "duration", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table", "compare_table",
            "format_table", "num"]
@@ -65,30 +66,6 @@ class Stats:
                 "max_settled_s": float(max(c)) if c else math.nan,
                 "ratio_to_wave": self.mean() / ref_mean if ref_mean else math.nan,
                 "max_nonplanarity": self.nonplanarity}
-
-
-def _task(args):
-    sc, seed, mode, paths = args
-    r = system.run(sc, seed=seed, mode=mode, fmu_paths=paths, record_z=False)
-    m = r.metrics
-    return m.convergence_time_s, m.max_nonplanarity, r.wall_time, m.entry_time_s
-
-
-def default_workers() -> int:
-    """Worker processes when none are asked for: every core of this machine."""
-    return os.cpu_count() or 1
-
-
-def cap_workers(asked: int | None, runs: int, stream=None) -> int:
-    """Worker processes for ``runs`` runs: ``asked`` (default every core), but never more than
-    the cores or the runs, which would only add processes that wait; says so when it caps."""
-    cores = default_workers()
-    n = max(1, min(asked or cores, cores, runs))
-    if asked is not None and asked > n:
-        (stream or sys.stderr).write(f"--workers {asked}: using {n} (no more than the {runs} "
-                                     f"run{'s' if runs != 1 else ''} to do and the {cores} "
-                                     f"core{'s' if cores != 1 else ''} here)\n")
-    return n
 
 
 @dataclass
@@ -143,39 +120,33 @@ def duration(seconds: float) -> str:
 
 
 def run_many(tasks, workers: int | None = None, label: str = "runs"):
-    """Run ``(scenario, seed, mode, fmu_paths)`` tasks in a process pool of ``workers``
-    processes (default every core); returns the results in task order (see :func:`_task`).
+    """Run ``(scenario, seed, mode, fmu_paths)`` tasks on the process pool backend with
+    ``workers`` processes (default every core); per task, in task order,
+    ``(convergence_time_s, max_nonplanarity, wall_time_s, entry_time_s)``.
 
     Progress (cosim.progress.runs) goes to stderr on a terminal, or with MORPHSURF_PROGRESS
-    set, a line every 5 s. On SIGINT/SIGTERM (orchestrator/cosim/signals.py) the
-    workers stop their runs between ticks, pending tasks are dropped, and the
-    :class:`~orchestrator.cosim.signals.Interrupted` raised here carries the finished results
-    (None for the others) as ``partial``. This is the in-process pool behind ``compare`` and
-    ``lag_sweep``; orchestrator/sweeps/distributed.py plugs in as their ``runner`` instead.
+    set, a line every 5 s. A run's exception is raised here. On SIGINT/SIGTERM
+    (orchestrator/cosim/signals.py) the workers stop their runs between ticks, pending tasks are
+    dropped, and the :class:`~orchestrator.cosim.signals.Interrupted` raised here carries the
+    finished results (None for the others) as ``partial``. This is the store-less runner of
+    ``compare`` and ``lag_sweep``; a :class:`~orchestrator.sweeps.runner.Runner` plugs in as
+    their ``runner`` instead (docs/sweeps.md).
     """
-    workers = cap_workers(workers, len(tasks))
-    out = [None] * len(tasks)
     show = sys.stderr.isatty() or os.environ.get("MORPHSURF_PROGRESS")
-    prog = runs(label, len(tasks), every=5.0 if show else None)
+    jobs = [(spec, t[3]) for spec, t in zip(make_specs(tasks), tasks)]
     try:
-        with process_pool(workers) as pool:
-            futs = {pool.submit(_task, t): i for i, t in enumerate(tasks)}
-            for f in as_completed(futs):
-                out[futs[f]] = f.result()
-                prog.update(1)
-    except KeyboardInterrupt as e:  # the pool's workers are stopped (sweeps/pool.py)
-        e.partial = out
+        res = run_in_order(jobs, workers, label, every=5.0 if show else None)
+    except KeyboardInterrupt as e:
+        e.partial = [None if r is None else tuple(r[k] for k in RESULT) for r in e.partial]
         raise
-    finally:
-        prog.close()
-    return out
+    return [tuple(r[k] for k in RESULT) for r in res]
 
 
 def compare(sc: Scenario, seeds, mode: str = "inprocess", fmu_paths=None, laws=LAW_ORDER,
             workers=None, runner=None) -> list[Stats]:
     """Convergence statistics of each law over the layouts of ``seeds``.
 
-    ``runner`` (an :class:`orchestrator.sweeps.distributed.Runner`) runs the tasks into a results store,
+    ``runner`` (an :class:`orchestrator.sweeps.runner.Runner`) runs the tasks into a results store,
     on a pool or on Dask; its failed runs (None) are left out of the statistics."""
     tasks = [(sc.with_overrides({"controller.law": law}), s, mode, fmu_paths) for law in laws for s in seeds]
     res = (runner or (lambda t, label: run_many(t, workers, label)))(tasks, f"compare {sc.name}")

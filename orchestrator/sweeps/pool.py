@@ -6,10 +6,17 @@ Workers die with their parent: each asks for SIGHUP when its parent dies (Linux
 ``prctl(PR_SET_PDEATHSIG)``, fmus/common/procs.py) and watches its parent from a thread
 elsewhere; an orphaned worker stops its run at the next tick (its FMUs terminated, their
 folders removed) and exits instead of waiting on the pool's pipe for good, so a SIGKILLed
-sweep leaves no process and no held lock behind (tests/test_signals.py)."""
+sweep leaves no process and no held lock behind (tests/test_signals.py).
+
+Only public API of the standard library: the pool's processes come from a ``multiprocessing``
+context of our own (``mp_context``, :class:`_Context`), the fork context whose ``Process``
+starts each worker with the stop signals blocked and keeps it, so that the pool can be ended
+with ``Process.terminate`` (tests/test_layout.py scans the project for private attributes of
+the standard library's executors and processes)."""
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
 import signal
 import threading
@@ -23,21 +30,59 @@ from orchestrator.cosim import signals
 __all__ = ["process_pool"]
 
 
-class _Pool(ProcessPoolExecutor):
-    """Forks its workers with SIGINT and SIGTERM blocked: a forked worker inherits the parent's
-    handler (the CLI's, which raises), so a Ctrl-C between the fork and ``signals.worker_init``
-    raised in the worker's bootstrap and printed "Process ForkProcess-N:" on the terminal. Blocked,
-    the signal waits until worker_init has put the worker's own handler in place and unblocks."""
+_FORK = multiprocessing.get_context("fork")
 
-    def _spawn_process(self):
+
+class _Worker(_FORK.Process):
+    """A pool process forked with SIGINT and SIGTERM blocked: a forked worker inherits the
+    parent's handler (the CLI's, which raises), so a Ctrl-C between the fork and
+    ``signals.worker_init`` raised in the worker's bootstrap and printed "Process ForkProcess-N:"
+    on the terminal. Blocked, the signal waits until worker_init has put the worker's own handler
+    in place and unblocks."""
+
+    def start(self):
         old = signal.pthread_sigmask(signal.SIG_BLOCK, signals.STOP_SIGNALS)
         try:
-            super()._spawn_process()
+            super().start()
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
+
+class _Context:
+    """The pool's ``mp_context``: the fork context (everything else is its own), whose
+    ``Process`` is a :class:`_Worker` recorded in ``started``."""
+
+    def __init__(self):
+        self.started: list[_Worker] = []
+
+    def __getattr__(self, name):
+        return getattr(_FORK, name)
+
+    def Process(self, *args, **kwargs):  # noqa: N802 - the context's API
+        p = _Worker(*args, **kwargs)
+        self.started.append(p)
+        return p
+
+
+class _Pool(ProcessPoolExecutor):
+    """The executor on a :class:`_Context`, each task run by :func:`_in_worker`."""
+
+    def __init__(self, workers: int):
+        self.context = _Context()
+        super().__init__(workers, mp_context=self.context, initializer=_worker_start,
+                         initargs=(os.getpid(),))
+
     def submit(self, fn, /, *args, **kwargs):
         return super().submit(partial(_in_worker, fn), *args, **kwargs)
+
+    def terminate(self) -> None:
+        """SIGTERM to every live process of the pool."""
+        for p in self.context.started:
+            try:
+                if p.is_alive():
+                    p.terminate()
+            except (OSError, ValueError, AssertionError):  # already gone or reaped
+                pass
 
 
 #: the worker's parent pid and whether a task runs (set in each worker by _worker_start)
@@ -111,17 +156,13 @@ def process_pool(workers: int):
     workers are sent SIGTERM, which stops them the same way, the tasks not started are dropped
     and the pool is shut down before the exception goes on; no process is left behind. A block
     that ends normally shuts the pool down once its tasks are done (pending ones cancelled)."""
-    pool = _Pool(workers, initializer=_worker_start, initargs=(os.getpid(),))
+    pool = _Pool(workers)
     try:
         yield pool
     except BaseException:
         while True:
             try:
-                for p in list((getattr(pool, "_processes", None) or {}).values()):
-                    try:
-                        p.terminate()
-                    except Exception:  # noqa: BLE001 - already gone
-                        pass
+                pool.terminate()
                 pool.shutdown(wait=True, cancel_futures=True)
                 break
             except KeyboardInterrupt:  # a second signal while stopping them: stop them all the same

@@ -14,11 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.cosim.progress import runs
 from orchestrator.design import control_design as cd
-from orchestrator.scenarios import system
 from orchestrator.scenarios.schema import Scenario
-from orchestrator.sweeps.pool import process_pool
+from orchestrator.sweeps.backends import run_in_order
+from orchestrator.sweeps.specs import make_specs
 
 __all__ = ["MapPoint", "nominal_gains", "predict_point", "simulate_point", "stability_map",
            "write_map", "plot_map"]
@@ -81,40 +80,45 @@ def scenario_at(sc: Scenario, gains: dict, scale: float, tau: float, rate_hz: fl
     return sc.with_overrides(over)
 
 
-def _run(args):
-    sc, seed = args
-    r = system.run(sc, seed=seed, mode="inprocess", record_z=False)
-    return r.metrics.convergence_time_s
-
-
-def simulate_point(sc: Scenario, gains: dict, point: MapPoint, seeds, pool=None) -> MapPoint:
-    """Run the point's scenario over ``seeds``; fills settled/runs/mean_time_s."""
+def _tasks(sc: Scenario, gains: dict, point: MapPoint, seeds) -> list:
     s2 = scenario_at(sc, gains, point.scale, point.tau, point.rate_hz)
-    tasks = [(s2, s) for s in seeds]
-    res = list(pool.map(_run, tasks)) if pool is not None else [_run(t) for t in tasks]
-    ok = [t for t in res if t is not None]
-    point.settled, point.runs = len(ok), len(res)
+    return [(s2, s, "inprocess", None) for s in seeds]
+
+
+def _fill(point: MapPoint, times: list) -> MapPoint:
+    ok = [t for t in times if t is not None]
+    point.settled, point.runs = len(ok), len(times)
     point.mean_time_s = float(np.mean(ok)) if ok else None
     return point
 
 
+def simulate_point(sc: Scenario, gains: dict, point: MapPoint, seeds, workers: int | None = None) -> MapPoint:
+    """Run the point's scenario over ``seeds`` (in-process, on the pool backend); fills
+    settled/runs/mean_time_s."""
+    tasks = _tasks(sc, gains, point, seeds)
+    jobs = [(spec, None) for spec in make_specs(tasks)]
+    return _fill(point, [r["convergence_time_s"] for r in run_in_order(jobs, workers, "stability map", None)])
+
+
 def stability_map(sc: Scenario, scales, taus, rates, seeds=(), workers: int | None = None):
     """Two maps around the nominal design: gain scale x tau (at the scenario's rate) and rate x
-    tau (gains at scale 1). Returns (gains, [MapPoint], [MapPoint]); simulated where ``seeds``."""
+    tau (gains at scale 1). Returns (gains, [MapPoint], [MapPoint]); simulated where ``seeds``,
+    every point's runs together on the pool backend (``workers`` processes, default 2 or the
+    cores if fewer)."""
     gains = nominal_gains(sc)
     rate0 = sc["controller.rate_hz"]
     gmap = [predict_point(sc, gains, s, t, rate0) for s in scales for t in taus]
     rmap = [predict_point(sc, gains, 1.0, t, r) for r in rates for t in taus]
+    seeds = list(seeds)
     if seeds:
-        workers = workers or min(2, os.cpu_count() or 1)
-        prog = runs("stability map", len(gmap + rmap) * len(seeds))
-        try:
-            with process_pool(workers) as pool:  # a Ctrl-C stops its runs (sweeps/pool.py)
-                for p in gmap + rmap:
-                    simulate_point(sc, gains, p, seeds, pool)
-                    prog.update(len(seeds))
-        finally:
-            prog.close()
+        points = gmap + rmap
+        tasks = [t for p in points for t in _tasks(sc, gains, p, seeds)]
+        # a Ctrl-C stops the pool's runs (sweeps/pool.py)
+        res = run_in_order([(spec, None) for spec in make_specs(tasks)],
+                           workers or min(2, os.cpu_count() or 1), "stability map")
+        n = len(seeds)
+        for k, p in enumerate(points):
+            _fill(p, [r["convergence_time_s"] for r in res[k * n:(k + 1) * n]])
     return gains, gmap, rmap
 
 
