@@ -299,7 +299,8 @@ SLOW_TESTS = {
                              "test_report_reproduces_the_compare_table_of_scenario_a",
                              "test_retry_failed_flag_reruns_a_failed_run_and_stores_it_once_as_ok",
                              "test_run_that_segfaults_its_worker_is_failed_after_retries_and_the_sweep_goes_on",
-                             "test_sigint_stops_a_cli_sweep_with_130_and_the_rerun_does_exactly_the_missing_runs"],
+                             "test_sigint_stops_a_cli_sweep_with_130_and_the_rerun_does_exactly_the_missing_runs",
+                             "test_the_same_specs_give_the_same_results_on_the_pool_and_on_a_local_dask_cluster"],
 }
 #: the end-to-end test of each mode that the fast tier keeps (never in SLOW_TESTS)
 FAST_END_TO_END = {

@@ -191,6 +191,35 @@ def test_dask_workers_one_killed_mid_sweep_every_run_stored_once_as_the_pool_giv
             assert rows[k][m] == ref[k][m], (k, m)  # tolerance 0: same FMUs, same parameters
 
 
+# -- the runner's two backends ------------------------------------------------------------------------
+def test_the_same_specs_give_the_same_results_on_the_pool_and_on_a_local_dask_cluster(tiny, tiny_fmus):
+    """The backends behind the runner's one interface (orchestrator/sweeps/backends.py): the same
+    six jobs through the FMUs on the process pool and on a LocalDask of two workers (the FMUs
+    shipped to them as a bundle, runs in run processes) give every metric and both start
+    positions bit for bit (tolerance 0: the same FMUs and parameters), each run by its own
+    backend's workers; reference for one of them: the same run in this process (system.run)."""
+    from orchestrator.sweeps.backends import DaskBackend, PoolBackend
+
+    jobs = [(s, tiny_fmus) for s in make_specs(tasks_of(tiny, ("wave", "funnel"), range(3), "fmu", tiny_fmus))]
+    got = {}
+    for name, backend in (("pool", PoolBackend(2)), ("dask", DaskBackend("local", 2, stream=io.StringIO()))):
+        with backend:
+            assert backend.start(jobs) == 2
+            got[name] = {i: r for batch in backend.results(jobs) for i, r in batch}
+    assert sorted(got["pool"]) == sorted(got["dask"]) == list(range(6))
+    assert {r["status"] for b in got.values() for r in b.values()} == {"ok"}
+    assert all(r["worker"].startswith("pool:") for r in got["pool"].values())
+    assert all(r["worker"].startswith("tcp://127.0.0.1:") for r in got["dask"].values())
+    for i in range(6):
+        for m in (*METRICS, "initial.x", "initial.y"):
+            assert got["dask"][i][m] == got["pool"][i][m], (i, m)
+    spec = jobs[4][0]  # funnel, seed 1
+    r = system.run(tiny.with_overrides({"controller.law": "funnel"}), seed=spec.seed, mode="fmu",
+                   fmu_paths=tiny_fmus, record_z=False)
+    assert got["pool"][4]["convergence_time_s"] == r.metrics.convergence_time_s
+    assert got["pool"][4]["initial.x"] == json.dumps(r.x0.tolist())
+
+
 # -- the LocalCluster's settings, the last rows ----------------------------------------------------------
 def _intervals_ms(dask_scheduler=None, dask_worker=None):
     """A server's periodic callbacks: name -> interval in ms (run on the scheduler, workers, nannies)."""
