@@ -1,5 +1,5 @@
-"""The one local process pool of the sweeps (experiments, the runner, the stability map), with
-the signal handling: its workers stop their runs cleanly on SIGINT or SIGTERM, and a signal or
+"""The process pool of the runner's pool backend (orchestrator/sweeps/backends.py), with the
+signal handling: its workers stop their runs cleanly on SIGINT or SIGTERM, and a signal or
 an error in the parent ends them before it goes on up (orchestrator/cosim/signals.py).
 
 Workers die with their parent: each asks for SIGHUP when its parent dies (Linux
