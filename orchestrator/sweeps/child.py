@@ -10,14 +10,19 @@ released), and a run that segfaults kills only that child, not the worker with i
 The protocol is the standard library's: :func:`multiprocessing.Pipe` makes the socket pair, and
 its :class:`multiprocessing.connection.Connection` frames and pickles the messages both ways
 (``send``/``recv``; ``recv`` raises ``EOFError`` once the other end is gone). The child's end
-reaches it as an inherited file descriptor, wrapped there again as a ``Connection``. Why a
-process of our own (``subprocess.Popen`` of ``python -c``) rather than a
-``concurrent.futures.ProcessPoolExecutor`` of one process per worker thread: the Dask worker is
-a threaded server, so a pool must not fork it (the fork start method copies its event loop's
-locks mid-use), and the spawn and forkserver start methods re-import the worker's ``__main__``
-(the ``dask`` command); a fresh interpreter with this process's ``sys.path`` starts clean, is
-ready once it has imported the master (its first message), and its exit status names the
-signal that killed a run (the segfault tests), which a broken pool does not tell.
+reaches it as an inherited file descriptor (``pass_fds``), wrapped there again as a
+``Connection``. Only the process itself is ours (``subprocess.Popen`` of ``python -c``), not a
+``concurrent.futures.ProcessPoolExecutor`` or a ``multiprocessing.Process``, because:
+
+- Dask's nanny starts each worker as a daemonic ``multiprocessing`` process (the setting
+  ``distributed.worker.daemon``, true by default), and ``multiprocessing`` refuses to start a
+  child of a daemonic process ("daemonic processes are not allowed to have children"), which
+  both of those would do; and on a scheduler with workers started by hand, the setting is
+  theirs, not the sweep's;
+- the worker is a threaded server (its event loop, the comm threads), which a pool's fork start
+  method must not copy mid-use;
+- a broken pool tells neither which run crashed nor how; the exit status of our process names
+  the signal, which a crashed run's row reports (``killed by SIGSEGV``, tests/test_sweeps.py).
 """
 from __future__ import annotations
 
