@@ -23,7 +23,9 @@ from orchestrator.scenarios import system
 from orchestrator.scenarios.metrics import Metrics
 from orchestrator.scenarios.schema import load
 from orchestrator.sweeps import experiments as ex
-from orchestrator.sweeps.distributed import DASK_SETTINGS, Runner, SweepError, dask_env, make_specs
+from orchestrator.sweeps.localdask import DASK_SETTINGS, dask_env
+from orchestrator.sweeps.runner import Runner
+from orchestrator.sweeps.specs import SweepError, make_specs
 from orchestrator.sweeps.store import Store, code_version, run_key
 
 TESTS = Path(__file__).resolve().parent
@@ -187,6 +189,35 @@ def test_dask_workers_one_killed_mid_sweep_every_run_stored_once_as_the_pool_giv
     for k in keys:
         for m in METRICS:
             assert rows[k][m] == ref[k][m], (k, m)  # tolerance 0: same FMUs, same parameters
+
+
+# -- the runner's two backends ------------------------------------------------------------------------
+def test_the_same_specs_give_the_same_results_on_the_pool_and_on_a_local_dask_cluster(tiny, tiny_fmus):
+    """The backends behind the runner's one interface (orchestrator/sweeps/backends.py): the same
+    six jobs through the FMUs on the process pool and on a LocalDask of two workers (the FMUs
+    shipped to them as a bundle, runs in run processes) give every metric and both start
+    positions bit for bit (tolerance 0: the same FMUs and parameters), each run by its own
+    backend's workers; reference for one of them: the same run in this process (system.run)."""
+    from orchestrator.sweeps.backends import DaskBackend, PoolBackend
+
+    jobs = [(s, tiny_fmus) for s in make_specs(tasks_of(tiny, ("wave", "funnel"), range(3), "fmu", tiny_fmus))]
+    got = {}
+    for name, backend in (("pool", PoolBackend(2)), ("dask", DaskBackend("local", 2, stream=io.StringIO()))):
+        with backend:
+            assert backend.start(jobs) == 2
+            got[name] = {i: r for batch in backend.results(jobs) for i, r in batch}
+    assert sorted(got["pool"]) == sorted(got["dask"]) == list(range(6))
+    assert {r["status"] for b in got.values() for r in b.values()} == {"ok"}
+    assert all(r["worker"].startswith("pool:") for r in got["pool"].values())
+    assert all(r["worker"].startswith("tcp://127.0.0.1:") for r in got["dask"].values())
+    for i in range(6):
+        for m in (*METRICS, "initial.x", "initial.y"):
+            assert got["dask"][i][m] == got["pool"][i][m], (i, m)
+    spec = jobs[4][0]  # funnel, seed 1
+    r = system.run(tiny.with_overrides({"controller.law": "funnel"}), seed=spec.seed, mode="fmu",
+                   fmu_paths=tiny_fmus, record_z=False)
+    assert got["pool"][4]["convergence_time_s"] == r.metrics.convergence_time_s
+    assert got["pool"][4]["initial.x"] == json.dumps(r.x0.tolist())
 
 
 # -- the LocalCluster's settings, the last rows ----------------------------------------------------------
