@@ -293,11 +293,11 @@ def _finish_archive(raw: Path, dest: Path, model: str, module: str, lib: str,
 
 def build_all(structure: dict, out_dir: str | Path,
               step_sizes: dict[str, float] | None = None,
-              stop_time: float | None = None) -> dict[str, Path]:
-    """Build the plant, actuator and controller FMUs; returns kind -> path.
+              stop_time: float | None = None, kinds=tuple(KINDS)) -> dict[str, Path]:
+    """Build the plant, actuator and controller FMUs (those of ``kinds``); returns kind -> path.
 
     ``step_sizes`` (kind -> s) and ``stop_time`` go into each DefaultExperiment."""
     validate(structure)
     steps = step_sizes or {}
     return {kind: build_fmu(kind, structure, out_dir, step_size=steps.get(kind), stop_time=stop_time)
-            for kind in KINDS}
+            for kind in KINDS if kind in kinds}

@@ -304,17 +304,20 @@ def test_rig_camera_and_tracker_recover_rendered_positions_to_a_fraction_of_a_pi
     tracked floor position against the rendered one (reference: the scene's own position), 40
     places in the middle cell, the track seeded 42 mm off. Tolerance: mean 0.25 mm, max 0.5 mm
     (measured 0.145 and 0.398 mm; a pixel there is about 1.5 mm)."""
+    from dataclasses import replace
     from types import SimpleNamespace
 
     from orchestrator.hil.camera import SceneState
     from orchestrator.hil.vision_adapter import perspective_rig_vision
-    sc = load("prototype_t")
+    from orchestrator.hil.wiring import CameraArgs
+    from orchestrator.scenarios.system import resolve
+    view = CameraArgs.of(resolve(load("prototype_t")))
     rng = np.random.default_rng(1)
     err = []
     for x, y in rng.uniform(30.0, 220.0, (40, 2)) + 250.0:
         s = SceneState(0.0, np.array([x]), np.array([y]), np.array([True]), np.full(10, 50.0))
-        cam, tracker = perspective_rig_vision(SimpleNamespace(scene=lambda: s, now=lambda: 0.0), sc,
-                                              [x + 30.0], [y - 30.0])
+        cam, tracker = perspective_rig_vision(SimpleNamespace(scene=lambda: s, now=lambda: 0.0),
+                                              replace(view, x0=[x + 30.0], y0=[y - 30.0]))
         ok, frame = cam.read()
         m = tracker.update(frame, 0.1, s.z)
         err.append(np.hypot(m.x[0] - x, m.y[0] - y))

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from orchestrator.cli.support import command_line, fmus_summary
-from orchestrator.cosim.errors import ConfigError, require
+from orchestrator.cosim.errors import ConfigError, MorphsurfError, require
 from orchestrator.cosim.observers import Observer
 from orchestrator.cosim.progress import Progress
 
@@ -120,24 +120,25 @@ def cmd_hil(a) -> int:
         over.append(f"controller.law='{a.controller}'")
     if over:
         sc = sc.with_overrides(over)
+    rs = system.resolve(sc, a.seed)  # once: every part of the run reads this value
     if a.board_control:  # before anything is written: a law the board runs, and the tools
         if a.inprocess:
             raise ConfigError("--board-control runs no controller on the PC: --inprocess does not apply")
         from orchestrator.hil.backtoback import board_law_config, check_board_control
         if a.simulated:   # the firmware in simavr, and an AVR it fits
-            check_board_control(sc, "pil")
+            check_board_control(rs, "pil")
         else:             # the board's own firmware: the law and its layout (checked at the handshake)
-            board_law_config(sc)
+            board_law_config(rs)
     with OutputDir(a.out) as od:
         out = od.path
         for f in _FILES:
             od.file(f)
         paths = None
+        seed = rs.seed
         if not a.inprocess and not a.board_control:
             od.file("fmus")
-            seed = sc["run.seed"] if a.seed is None else a.seed
             paths = system.build_fmus(
-                sc, out / "fmus", seed, command=command_line(a, seed, "run"),
+                rs, out / "fmus", command=command_line(a, seed, "run"),
                 runs=("In this command only `MorphsurfController.fmu` ran, against the rig through its camera "
                       "(vision); the plant and actuator FMUs are the co-simulated counterpart of that rig, "
                       "with the same start values (`morphsurf run` with the same arguments runs them)."))
@@ -149,7 +150,7 @@ def cmd_hil(a) -> int:
         opts.observers = [_Live(sc["objects.count"])]
         # Ctrl-C and SIGTERM stop the run between ticks; the surface is levelled and stopped,
         # and the files written so far are kept (run_command prints the one line)
-        r = run_hil(sc, opts, seed=a.seed, out_dir=out)
+        r = run_hil(rs, opts, out_dir=out)
         summary = r.summary()
         if paths is not None:
             summary["fmus"] = fmus_summary(sc, seed)
@@ -185,5 +186,5 @@ def cmd_hil(a) -> int:
     return 0
 
 
-class HilRunError(ConfigError):
-    """A HIL run that ended with an error of the board or the link."""
+class HilRunError(MorphsurfError, RuntimeError):
+    """A HIL run that ended with an error of the board or the link (rc 2, one line)."""

@@ -122,11 +122,17 @@ def _run(a, ssp) -> int:
     from orchestrator.ssp.run import scenario_of
 
     sc = scenario_of(ssp) if ssp else _scenario(a)
-    replace = None
+    replace, kinds, runs = None, ("plant", "actuators", "controller"), None
     if a.board_control:  # checked before anything is written: the law, the tools, the MCU
-        from orchestrator.hil.backtoback import check_board_control
-        check_board_control(sc, a.board_control)
-        replace = {"controller": ("controller_board", {"board_control": a.board_control})}
+        from orchestrator.hil.backtoback import BoardControlArgs, check_board_control, make_board_controller
+        rs = system.resolve(sc, a.seed)
+        check_board_control(rs, a.board_control)
+        # the board's law is the controller: no controller FMU is built or loaded
+        replace = {"controller": make_board_controller(BoardControlArgs(rs.structure, a.board_control))}
+        kinds = ("plant", "actuators")
+        runs = (f"In this command the controller was the board's law (--board-control {a.board_control}), "
+                "so no controller FMU was built; `morphsurf run` with the same arguments without "
+                "--board-control builds and runs it.")
     t_start = time.perf_counter()
     with OutputDir(a.out) as od:
         out = od.path
@@ -134,7 +140,8 @@ def _run(a, ssp) -> int:
         seed = sc["run.seed"] if a.seed is None else a.seed
         if not a.inprocess and ssp is None:  # the FMUs with this run's start values, a README beside
             od.file("fmus")
-            paths = system.build_fmus(sc, out / "fmus", seed, command=command_line(a, seed))
+            paths = system.build_fmus(sc, out / "fmus", seed, command=command_line(a, seed), runs=runs,
+                                      kinds=kinds)
         od.file("results.csv")
         od.file("summary.json")
         try:

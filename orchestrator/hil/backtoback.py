@@ -18,7 +18,6 @@ from fmus.controller.block import ControllerBlock
 from hardware.boardlaw import Comparison, ModelLaw, PilLaw, SilLaw, choose_mcu
 from hardware.build import missing_tools
 from hardware.lawspec import LawConfig, LawError
-from orchestrator.cosim import registry
 from orchestrator.cosim.errors import ConfigError
 from orchestrator.cosim.inprocess import BlockComponent
 from orchestrator.cosim.master import CosimConfig, Cosimulation
@@ -27,7 +26,8 @@ from orchestrator.scenarios import schema as S
 from orchestrator.scenarios import system
 
 __all__ = ["Recording", "record", "replay", "compare", "random_inputs", "BoardController",
-           "BoardControllerComponent", "BOARD_MODES", "board_law_config", "check_board_control"]
+           "BoardControllerComponent", "BOARD_MODES", "board_law_config", "check_board_control",
+           "BoardControlArgs", "make_board_controller"]
 
 
 @dataclass
@@ -242,23 +242,22 @@ class BoardControllerComponent(BlockComponent):
 BOARD_MODES = ("pil", "sil")
 
 
-def board_law_config(sc: S.Scenario) -> LawConfig:
-    """The LawConfig of a scenario's controller (its structure and parameters, as the FMU gets
-    them); a ConfigError naming what the board cannot run (a law, a layout)."""
-    x0, y0 = S.initial_positions(sc, sc["run.seed"])
+def board_law_config(rs: system.ResolvedScenario) -> LawConfig:
+    """The LawConfig of a resolved scenario's controller (its structure and parameters, as the
+    FMU gets them); a ConfigError naming what the board cannot run (a law, a layout)."""
     try:
-        return LawConfig.from_controller(system.structure_of(sc), system.parameters_of(sc, x0, y0)["controller"])
+        return LawConfig.from_controller(rs.structure, rs.params["controller"])
     except LawError as e:
         raise ConfigError(f"--board-control: {e}") from None
 
 
-def check_board_control(sc: S.Scenario, mode: str) -> LawConfig:
+def check_board_control(rs: system.ResolvedScenario, mode: str) -> LawConfig:
     """Everything ``--board-control MODE`` needs, checked before anything runs: a law the board
     runs, the tools (hardware/install_debian_deps.sh), and for PIL an AVR the firmware fits.
     One-line ConfigErrors naming what is wrong."""
     if mode not in BOARD_MODES:
         raise ConfigError(f"--board-control must be one of {', '.join(BOARD_MODES)}, got {mode!r}")
-    config = board_law_config(sc)
+    config = board_law_config(rs)
     missing = missing_tools(firmware=mode == "pil")
     if missing:
         raise ConfigError(f"--board-control {mode} needs {', '.join(missing)}, not found on this machine "
@@ -271,19 +270,29 @@ def check_board_control(sc: S.Scenario, mode: str) -> LawConfig:
     return config
 
 
-@registry.register("controller_board")
-def _make_board_controller(ctx: dict) -> BoardControllerComponent:
-    """ctx: ``structure``, ``board_control`` (one of BOARD_MODES); optional ``link_path``."""
-    mode = ctx["board_control"]
-    if mode == "pil":
+@dataclass(frozen=True)
+class BoardControlArgs:
+    """The board's law as a co-simulation's controller (``morphsurf run --board-control``):
+    the FMUs' ``structure`` (system.structure_of), ``mode`` (one of BOARD_MODES) and, for PIL,
+    the pty path of the simulated board's link (default: one of its own)."""
+    structure: dict
+    mode: str
+    link_path: str | None = None
+    name: str = "controller"
+
+
+def make_board_controller(a: BoardControlArgs) -> BoardControllerComponent:
+    """The controller component running the board's law (PIL: the firmware in simavr over its
+    serial bytes; SIL: the same C law on the host in float32), the model law alongside."""
+    if a.mode == "pil":
         def make(config):
-            return PilLaw(config, link_path=ctx.get("link_path"))
-    elif mode == "sil":
+            return PilLaw(config, link_path=a.link_path)
+    elif a.mode == "sil":
         def make(config):
             return SilLaw(config, "float")
     else:
-        raise ConfigError(f"board_control must be one of {', '.join(BOARD_MODES)}, got {mode!r}")
-    return BoardControllerComponent(BoardController(ctx["structure"], make), ctx.get("name", "controller"))
+        raise ConfigError(f"board_control must be one of {', '.join(BOARD_MODES)}, got {a.mode!r}")
+    return BoardControllerComponent(BoardController(a.structure, make), a.name)
 
 
 def _differences(grid, cmd):

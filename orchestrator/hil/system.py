@@ -17,22 +17,39 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from hardware.link import SerialLink
-from orchestrator.cosim import registry, signals
+from orchestrator.cosim import signals
 from orchestrator.cosim.errors import ConfigError, MorphsurfError, StepError
-from orchestrator.cosim.master import Connection, CosimConfig, Cosimulation
+from orchestrator.cosim.master import CosimConfig, Cosimulation
 from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, Observer, ProgressBar
 from orchestrator.cosim.pacing import RealTimePacer
 from orchestrator.hil.backtoback import board_law_config
-from orchestrator.hil.components import UNIT_MM, HilActuators, HilBoardLaw, HilVision
+from orchestrator.hil.components import UNIT_MM
 from orchestrator.hil.realtime import realtime_scheduling
-from orchestrator.hil.rig import RigClock, SimulatedRig
-from orchestrator.scenarios.schema import Scenario, initial_positions, timing
-from orchestrator.scenarios.system import RunResult, measure, parameters_of, structure_of
+from orchestrator.hil.rig import SimulatedRig
+from orchestrator.hil.wiring import (
+    FIELDS,
+    ActuatorArgs,
+    BoardLawArgs,
+    CameraArgs,
+    LinkArgs,
+    Loop,
+    PcLawArgs,
+    RigArgs,
+    VisionArgs,
+    make_actuators,
+    make_board_law,
+    make_camera,
+    make_link,
+    make_pc_law,
+    make_rig,
+    make_vision,
+    wire_board_law,
+    wire_pc_law,
+)
+from orchestrator.scenarios.schema import Scenario
+from orchestrator.scenarios.system import ResolvedScenario, RunResult, measure, resolve
 
-__all__ = ["HilOptions", "run_hil", "VideoSink"]
-
-_FIELDS = ("x", "y", "vx", "vy", "delivered")
+__all__ = ["HilOptions", "run_hil", "assemble", "VideoSink"]
 
 
 @dataclass
@@ -198,48 +215,8 @@ class _Interrupt(Observer):
             raise KeyboardInterrupt
 
 
-# -- component kinds ---------------------------------------------------------------------------
-def _link(ctx: dict) -> SerialLink:
-    o: HilOptions = ctx["options"]
-    return SerialLink(ctx["port"], timeout=o.link_timeout, retries=o.link_retries,
-                      open_timeout=o.open_timeout, seed=ctx["seed"])
-
-
-@registry.register("hil_board_law")
-def _make_board_law(ctx: dict) -> HilBoardLaw:
-    return HilBoardLaw(_link(ctx), ctx["grid"], ctx["law"], ctx["unit"], "actuators", asynchronous=ctx["realtime"],
-                       wait=ctx["wait"], law_timing=ctx.get("law_timing"))
-
-
-def _board_law_loop(comps: dict, ctx: dict, K: int, g, tm):
-    """The loop of a run with the law on the board: vision -> actuators (HilBoardLaw, stepped
-    every base tick: POSITIONS at each frame, STATUS and GET_LAW at each control instant)."""
-    comps = {"vision": comps["vision"], "actuators": registry.create("hil_board_law", ctx)}
-    conns = [Connection(f"vision.obj[{k}].{f}", f"actuators.obj[{k}].{f}") for f in _FIELDS for k in range(1, K + 1)]
-    conns += [Connection("vision.fix_age", "actuators.meas_age"), Connection("vision.frames", "actuators.frames")]
-    conns += [Connection(f"actuators.z[{i},{j}]", f"vision.z[{i},{j}]") for i, j in g.nodes]
-    return comps, ["vision", "actuators"], conns, {"vision": tm.dec_camera, "actuators": 1}
-
-
-@registry.register("hil_actuators")
-def _make_actuators(ctx: dict) -> HilActuators:
-    o: HilOptions = ctx["options"]
-    link = _link(ctx)
-    a = HilActuators(link, ctx["grid"], ctx["unit"], "actuators", asynchronous=ctx["realtime"],
-                     wait=ctx["wait"])
-    a.set_parameters({"hold_after": o.hold_after, "level_after": o.level_after})
-    return a
-
-
-@registry.register("hil_vision")
-def _make_vision(ctx: dict) -> HilVision:
-    return HilVision(ctx["capture"], ctx["tracker"], ctx["objects"], ctx["grid"], "vision",
-                     frame_time=ctx.get("frame_time"), on_frame=ctx.get("on_frame"),
-                     grabber=ctx["realtime"])
-
-
 def _names(K: int, grid, simulated_stepped: bool) -> list[str]:
-    n = [f"vision.obj[{k}].{f}" for f in _FIELDS for k in range(1, K + 1)]
+    n = [f"vision.obj[{k}].{f}" for f in FIELDS for k in range(1, K + 1)]
     n += [f"vision.lost[{k}]" for k in range(1, K + 1)] + [f"vision.seen[{k}]" for k in range(1, K + 1)]
     n += ["vision.age", "vision.latency"]
     n += [f"actuators.z[{i},{j}]" for i, j in grid.nodes]
@@ -251,188 +228,211 @@ def _names(K: int, grid, simulated_stepped: bool) -> list[str]:
     return n
 
 
-def run_hil(sc: Scenario, options: HilOptions | None = None, *, seed: int | None = None,
+def run_hil(sc: Scenario | ResolvedScenario, options: HilOptions | None = None, *, seed: int | None = None,
             out_dir: str | Path | None = None) -> RunResult:
     """Run ``sc`` in the loop with the prototype (real or simulated); see :class:`HilOptions`.
 
-    Returns a RunResult whose positions are the tracker's; ``extra`` holds the pacing report
-    (real time), the actuator events, link counters and, on the simulated rig, its log. A lost
-    link, a board reset or another step error ends the run with status "error" (the message in
-    ``extra['error']``); Ctrl-C propagates after the files are written.
+    ``sc`` is a scenario (resolved here for layout ``seed``, default ``run.seed``) or one the
+    command resolved already (system.resolve; its own seed). Returns a RunResult whose positions
+    are the tracker's; ``extra`` holds the pacing report (real time), the actuator events, link
+    counters and, on the simulated rig, its log. A lost link, a board reset or another step
+    error ends the run with status "error" (the message in ``extra['error']``); Ctrl-C
+    propagates after the files are written.
     """
     o = options or HilOptions()
-    realtime = o.realtime or not o.simulated
-    with realtime_scheduling(realtime and o.realtime_priority) as note:
-        return _run_hil(sc, o, seed, out_dir, note if realtime else None)
-
-
-def _run_hil(sc: Scenario, o: HilOptions, seed, out_dir, scheduling: str | None) -> RunResult:
-    seed = sc["run.seed"] if seed is None else seed
-    x0, y0 = initial_positions(sc, seed)
-    tm = timing(sc)
-    st = structure_of(sc)
-    g = sc.grid()
-    K = len(x0)
-    params = parameters_of(sc, x0, y0)
+    rs = _resolved(sc, seed)
     realtime = o.realtime or not o.simulated
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    rig = None
-    sink = None
-    law = board_law_config(sc) if o.board_control else None
-    try:
-        if o.simulated:
-            rig = SimulatedRig(st, params["plant"], sc["length_unit"], sc["actuators.z_start"],
-                               realtime=realtime, law=law).start()
-            from orchestrator.hil.vision_adapter import perspective_rig_vision
-            capture, tracker = perspective_rig_vision(rig, sc, x0, y0, seed=seed, realtime=realtime)
-            rig.camera = capture  # the one the faults act on
-            if o.faults is not None:
-                o.faults(rig)
-            port = rig.port  # after the faults, which may put a man in the middle of the link
-            frame_time, wait = rig.now, rig.wait
-        else:
-            if o.port is None or o.camera is None:
-                raise ConfigError("a real rig needs --port and --camera")
-            if o.calibration is None:
-                raise ConfigError("--camera needs --calibration FILE (morphsurf calibrate writes one)")
-            from orchestrator.hil.vision_adapter import real_vision
-            port = o.port
-            capture, tracker = real_vision(sc, o.camera, o.calibration, x0, y0)
-            frame_time, wait = None, time.sleep
-        if out is not None and o.video:
-            sink = VideoSink(out / "camera.avi", sc["measurement.rate_hz"], tracker.draw)
-        ctx = {"options": o, "port": port, "grid": g, "unit": sc["length_unit"], "seed": seed,
-               "realtime": realtime, "wait": wait, "capture": capture, "tracker": tracker,
-               "objects": K, "frame_time": frame_time, "on_frame": sink, "structure": st,
-               "scenario": sc, "fmu_paths": o.fmu_paths,
-               "law": law, "law_timing": rig.law_timing if rig is not None else None}
-        comps = {"vision": registry.create("hil_vision", ctx),
-                 "controller": registry.create(f"controller_{o.controller}", ctx)}
-        comps["controller"].set_parameters(params["controller"])
-        order = ["vision", "controller"]
-        conns = [Connection(f"vision.obj[{k}].{f}", f"controller.obj[{k}].{f}")
-                 for f in _FIELDS for k in range(1, K + 1)]
-        src = "controller"
-        dec = {"vision": tm.dec_camera, "controller": tm.dec_controller, "actuators": tm.dec_controller}
-        if o.interpose is not None:
-            comps["filter"] = o.interpose(g)
-            order.append("filter")
-            dec["filter"] = tm.dec_controller
-            conns += [Connection(f"controller.z_cmd[{i},{j}]", f"filter.z_cmd[{i},{j}]") for i, j in g.nodes]
-            src = "filter"
-        comps["actuators"] = registry.create("hil_actuators", ctx)
-        order.append("actuators")
-        conns += [Connection(f"{src}.z_cmd[{i},{j}]", f"actuators.z_cmd[{i},{j}]") for i, j in g.nodes]
-        conns += [Connection("vision.age", "actuators.meas_age")]
-        conns += [Connection(f"actuators.z[{i},{j}]", f"vision.z[{i},{j}]") for i, j in g.nodes]
-        if o.board_control:
-            comps, order, conns, dec = _board_law_loop(comps, ctx, K, g, tm)
-        stepped_rig = rig is not None and not realtime
-        if stepped_rig:
-            comps["rig"] = RigClock(rig)
-            order.append("rig")
-        cfg = CosimConfig(base_step=tm.base_step, stop_time=tm.stop_time, decimation=dec, order=order,
-                          method="gauss-seidel")
-        names = _names(K, g, stepped_rig)
-        rec = MemoryRecorder(names, every=tm.dec_controller)
-        observers = [rec]
-        if out is not None:
-            observers.append(QuotedCsvRecorder(out / "results.csv", names, every=sc["run.record_every"],
-                                         flush_seconds=0.0 if realtime else 0.2))
-        if o.progress:
-            observers.append(ProgressBar(min_seconds=0.5))
-        observers += list(o.observers)
-        if o.interrupt_at is not None:
-            observers.append(_Interrupt(o.interrupt_at))
-        vbound = sc.speed_bound
-        watch = _EndWatch(K, g.nodes, tm.dec_controller, sc["run.hold_time"], vbound,
-                          STILL_MM / UNIT_MM[sc["length_unit"]]) if o.stop_when_done else None
-        if watch is not None:
-            observers.append(watch)
-        # a signal stops the run between ticks, never inside a link request (signals.py)
-        observers.append(signals.StopObserver())
-        pacer = RealTimePacer(tm.base_step) if realtime else None
-        cosim = Cosimulation([comps[n] for n in order], conns, cfg, observers, pacer=pacer)
-        status, error, interrupted = None, None, None
-        t1 = time.perf_counter()
-        try:
-            with signals.deferred():
-                cosim.setup()
-                t1 = time.perf_counter()
-                if watch is None:
-                    status = cosim.run()
-                else:  # one control period at a time, until nothing can happen any more
-                    while cosim.tick < cosim.stop_tick and watch.done is None:
-                        cosim.step_ticks(tm.dec_controller)
-                    cosim.close("completed")
-                    status = cosim.status
-        except StepError as e:
-            status, error = "error", str(e)
-        except KeyboardInterrupt as e:
-            status, interrupted = "interrupted", e
-        wall = time.perf_counter() - t1
-        status = cosim.status or status
-        act = comps["actuators"]
-        if status == "error" and not len(rec.time):  # failed in set-up: no sample to report
-            cosim.close("error")  # levels and stops the surface (components terminated)
-            if out is not None:
-                (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
-            raise MorphsurfError(f"{error} (nothing run; the events are in "
-                                 f"{out / 'hil_events.json' if out is not None else 'the log'})")
-        rig_final = None
-        if rig is not None and rig.board is not None:
-            try:
-                rig_final = [round(float(v), 2) for v in rig.board.positions()]
-            except Exception as e:  # a dead harness: say so, keep the rest
-                rig_final = f"unavailable: {e}"
-        if sink is not None:
-            sink.close()  # all queued frames written before the summary counts them
-        # the tracker's velocities, and non-planarity and travel from the board's reported
-        # heights: no plant output is needed
-        result = measure(sc, seed, x0, y0, rec, source="vision", nonplanarity="actuators.max_nonplanarity",
-                         decimation={"vision": tm.dec_camera, "controller": tm.dec_controller,
-                                     "actuators": tm.dec_controller},
-                         z_time=rec.time, z=rec.values[:, [rec.variables.index(f"actuators.z[{i},{j}]")
-                                                           for i, j in g.nodes]],
-                         wall=wall, mode="hil-realtime" if realtime else "hil-stepped",
-                         status=status or "error")
-        result.extra.update({
-            "ended": (watch.why if watch is not None and watch.done is not None else
-                      f"ran to the stop time, {tm.stop_time:g} s" if status == "completed" else None),
-            "error": error, "events": act.events, "link": act.link.counters.as_dict(),
-            "pacing": pacer.report.as_dict() if pacer else None,
-            "realtime": scheduling,
-            "rig": {"log": rig.log, "final_positions_mm": rig_final, "vision": "perspective",
-                    "frames": rig.camera.frames, "dropped": rig.camera.dropped} if rig else None,
-            "video": str(out / "camera.avi") if sink is not None and sink.frames else None,
-            "video_error": sink.error if sink is not None else None,
-            "tracker_processing_s": _stats(getattr(tracker, "processing_s", None)),
-            "board": act.board_block() if o.board_control else None,
-            "hil": {"simulated": o.simulated, "realtime": realtime, "port": o.port if not o.simulated else None,
-                    "camera": o.camera if not o.simulated else "simulated (perspective)",
-                    "hold_after_s": o.hold_after, "level_after_s": o.level_after,
-                    "board_control": o.board_control}})
-        if out is not None:
-            (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
+    with realtime_scheduling(realtime and o.realtime_priority) as note, _Devices(rs, o, realtime, out) as dev:
+        loop = assemble(rs, o, dev, realtime)
+        watch, rec, observers, pacer = _observers(rs, o, loop, realtime, out)
+        cosim = Cosimulation([loop.components[n] for n in loop.order], loop.connections,
+                             CosimConfig(base_step=rs.timing.base_step, stop_time=rs.timing.stop_time,
+                                         decimation=loop.decimation, order=loop.order, method="gauss-seidel"),
+                             observers, pacer=pacer)
+        status, error, interrupted, wall = _step(cosim, watch, rs.timing.dec_controller)
+        result = _report(rs, o, dev, loop, cosim, rec, watch, pacer, status, error, wall, realtime, out,
+                         note if realtime else None)
         if interrupted is not None:
             result.extra["interrupted"] = True
-            _finish(sink, rig)
-            sink = rig = None
+            dev.close()
             if out is not None:
                 (out / "summary.json").write_text(json.dumps(result.summary(), indent=2))
             raise interrupted
         return result
-    finally:
-        _finish(sink, rig)
 
 
-def _finish(sink, rig) -> None:
+def _resolved(sc, seed) -> ResolvedScenario:
+    if not isinstance(sc, ResolvedScenario):
+        return resolve(sc, seed)
+    if seed is not None and seed != sc.seed:
+        raise ConfigError(f"seed {seed} given for a scenario resolved with seed {sc.seed}")
+    return sc
+
+
+class _Devices:
+    """What the loop reaches outside this process, opened before it is wired: the simulated rig
+    (started, the faults scheduled) or a real one's port and camera; the camera's tracker, the
+    video; the law the board runs (``--board-control``). Closed (the video written, the rig
+    stopped) on every way out, once."""
+
+    def __init__(self, rs: ResolvedScenario, o: HilOptions, realtime: bool, out: Path | None):
+        self.rig: SimulatedRig | None = None
+        self.sink: VideoSink | None = None
+        self.law = board_law_config(rs) if o.board_control else None
+        view = CameraArgs.of(rs, realtime)
+        try:
+            if o.simulated:
+                self.rig = make_rig(RigArgs(rs.structure, rs.params["plant"], rs.unit,
+                                            rs.scenario["actuators.z_start"], realtime, self.law))
+                self.capture, self.tracker = make_camera(view, rig=self.rig)
+                if o.faults is not None:
+                    o.faults(self.rig)
+                self.port = self.rig.port  # after the faults, which may put a man in the middle of the link
+                self.frame_time, self.wait, self.law_timing = self.rig.now, self.rig.wait, self.rig.law_timing
+            else:
+                if o.port is None or o.camera is None:
+                    raise ConfigError("a real rig needs --port and --camera")
+                if o.calibration is None:
+                    raise ConfigError("--camera needs --calibration FILE (morphsurf calibrate writes one)")
+                self.port = o.port
+                self.capture, self.tracker = make_camera(view, device=o.camera, calibration=o.calibration)
+                self.frame_time, self.wait, self.law_timing = None, time.sleep, None
+            if out is not None and o.video:
+                self.sink = VideoSink(out / "camera.avi", rs.scenario["measurement.rate_hz"], self.tracker.draw)
+        except BaseException:
+            self.close()
+            raise
+
+    def __enter__(self) -> "_Devices":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        sink, rig, self.sink, self.rig = self.sink, self.rig, None, None
+        if sink is not None:
+            sink.close()
+        if rig is not None:
+            rig.close()
+
+
+def assemble(rs: ResolvedScenario, o: HilOptions, dev: _Devices, realtime: bool) -> Loop:
+    """The run's loop, its shape chosen here once: the law on the board (``o.board_control``:
+    vision -> HilBoardLaw) or on the PC (vision -> controller [-> interpose] -> HilActuators);
+    one link to the board either way, and the stepped rig's clock last."""
+    g, K, tm = rs.grid, rs.objects, rs.timing
+    link = make_link(LinkArgs(dev.port, o.link_timeout, o.link_retries, o.open_timeout, rs.seed))
+    vision = make_vision(VisionArgs(dev.capture, dev.tracker, K, g, dev.frame_time, dev.sink, grabber=realtime))
+    if o.board_control:
+        board = make_board_law(BoardLawArgs(link, g, rs.unit, dev.law, realtime, dev.wait, dev.law_timing))
+        loop = wire_board_law(vision, board, g, K, tm.dec_camera)
+    else:
+        controller = make_pc_law(PcLawArgs(o.controller, rs.structure, rs.params["controller"], o.fmu_paths))
+        actuators = make_actuators(ActuatorArgs(link, g, rs.unit, realtime, dev.wait, o.hold_after, o.level_after))
+        loop = wire_pc_law(vision, controller, actuators, g, K, tm.dec_camera, tm.dec_controller,
+                           o.interpose(g) if o.interpose is not None else None)
+    if dev.rig is not None and not realtime:
+        loop.add_rig_clock(dev.rig)
+    return loop
+
+
+def _observers(rs: ResolvedScenario, o: HilOptions, loop: Loop, realtime: bool, out: Path | None):
+    """(end watch or None, memory recorder, every observer, pacer or None) of the run."""
+    sc, tm, K, g = rs.scenario, rs.timing, rs.objects, rs.grid
+    names = _names(K, g, "rig" in loop.components)
+    rec = MemoryRecorder(names, every=tm.dec_controller)
+    observers = [rec]
+    if out is not None:
+        observers.append(QuotedCsvRecorder(out / "results.csv", names, every=sc["run.record_every"],
+                                           flush_seconds=0.0 if realtime else 0.2))
+    if o.progress:
+        observers.append(ProgressBar(min_seconds=0.5))
+    observers += list(o.observers)
+    if o.interrupt_at is not None:
+        observers.append(_Interrupt(o.interrupt_at))
+    watch = _EndWatch(K, g.nodes, tm.dec_controller, sc["run.hold_time"], sc.speed_bound,
+                      STILL_MM / UNIT_MM[rs.unit]) if o.stop_when_done else None
+    if watch is not None:
+        observers.append(watch)
+    # a signal stops the run between ticks, never inside a link request (signals.py)
+    observers.append(signals.StopObserver())
+    return watch, rec, observers, RealTimePacer(tm.base_step) if realtime else None
+
+
+def _step(cosim: Cosimulation, watch, period_ticks: int):
+    """Set up and run the loop: (status, step error or None, KeyboardInterrupt or None, wall s)."""
+    status, error, interrupted = None, None, None
+    t1 = time.perf_counter()
+    try:
+        with signals.deferred():
+            cosim.setup()
+            t1 = time.perf_counter()
+            if watch is None:
+                status = cosim.run()
+            else:  # one control period at a time, until nothing can happen any more
+                while cosim.tick < cosim.stop_tick and watch.done is None:
+                    cosim.step_ticks(period_ticks)
+                cosim.close("completed")
+                status = cosim.status
+    except StepError as e:
+        status, error = "error", str(e)
+    except KeyboardInterrupt as e:
+        status, interrupted = "interrupted", e
+    return cosim.status or status, error, interrupted, time.perf_counter() - t1
+
+
+def _report(rs, o, dev, loop, cosim, rec, watch, pacer, status, error, wall, realtime, out, scheduling) -> RunResult:
+    """The run's result (metrics from the tracker's positions and the board's heights) with the
+    HIL blocks in ``extra``; hil_events.json written. A run that failed in set-up raises."""
+    tm, g, rig, sink = rs.timing, rs.grid, dev.rig, dev.sink
+    act = loop.components["actuators"]
+    if status == "error" and not len(rec.time):  # failed in set-up: no sample to report
+        cosim.close("error")  # levels and stops the surface (components terminated)
+        if out is not None:
+            (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
+        raise MorphsurfError(f"{error} (nothing run; the events are in "
+                             f"{out / 'hil_events.json' if out is not None else 'the log'})")
+    rig_final = None
+    if rig is not None and rig.board is not None:
+        try:
+            rig_final = [round(float(v), 2) for v in rig.board.positions()]
+        except Exception as e:  # a dead harness: say so, keep the rest
+            rig_final = f"unavailable: {e}"
     if sink is not None:
-        sink.close()
-    if rig is not None:
-        rig.close()
+        sink.close()  # all queued frames written before the summary counts them
+    # the tracker's velocities, and non-planarity and travel from the board's reported
+    # heights: no plant output is needed
+    result = measure(rs.scenario, rs.seed, rs.x0, rs.y0, rec, source="vision",
+                     nonplanarity="actuators.max_nonplanarity",
+                     decimation={"vision": tm.dec_camera, "controller": tm.dec_controller,
+                                 "actuators": tm.dec_controller},
+                     z_time=rec.time, z=rec.values[:, [rec.variables.index(f"actuators.z[{i},{j}]")
+                                                       for i, j in g.nodes]],
+                     wall=wall, mode="hil-realtime" if realtime else "hil-stepped",
+                     status=status or "error")
+    result.extra.update({
+        "ended": (watch.why if watch is not None and watch.done is not None else
+                  f"ran to the stop time, {tm.stop_time:g} s" if status == "completed" else None),
+        "error": error, "events": act.events, "link": act.link.counters.as_dict(),
+        "pacing": pacer.report.as_dict() if pacer else None,
+        "realtime": scheduling,
+        "rig": {"log": rig.log, "final_positions_mm": rig_final, "vision": "perspective",
+                "frames": rig.camera.frames, "dropped": rig.camera.dropped} if rig else None,
+        "video": str(out / "camera.avi") if sink is not None and sink.frames else None,
+        "video_error": sink.error if sink is not None else None,
+        "tracker_processing_s": _stats(getattr(dev.tracker, "processing_s", None)),
+        "board": act.board_block() if o.board_control else None,
+        "hil": {"simulated": o.simulated, "realtime": realtime, "port": o.port if not o.simulated else None,
+                "camera": o.camera if not o.simulated else "simulated (perspective)",
+                "hold_after_s": o.hold_after, "level_after_s": o.level_after,
+                "board_control": o.board_control}})
+    if out is not None:
+        (out / "hil_events.json").write_text(json.dumps(act.events, indent=1))
+    return result
 
 
 def _stats(v):

@@ -147,51 +147,51 @@ class VisionTracker:
         return self.tracker.draw(frame, m.raw) if m.raw is not None else frame.copy()
 
 
-def perspective_rig_vision(rig, sc, x0, y0, seed: int = 0, realtime: bool = False):
+def perspective_rig_vision(rig, a):
     """The rig's webcam (``default_view``: 640x480 above the south side) rendering the rig's state,
-    and a tracker that finds its own pose from the markers on the first frame."""
-    from hardware.vision import SurfaceGeometry, Tracker, VirtualCamera, default_view
+    and a tracker that finds its own pose from the markers on the first frame; ``a`` is the
+    scenario's view (wiring.CameraArgs)."""
+    from hardware.vision import Tracker, VirtualCamera, default_view
     from orchestrator.hil.components import UNIT_MM
-    scale = UNIT_MM[sc["length_unit"]]
-    geom = SurfaceGeometry.from_grid(_grid_mm(sc), sc["surface.stroke"] * scale, sc["surface.exits"])
+    scale = UNIT_MM[a.unit]
+    geom = _geometry(a)
     intr, pose = default_view(geom)
-    K = len(x0)
+    K = len(a.x0)
     colors = ["orange"] * K
-    vc = VirtualCamera(geom, intr, pose, n_objects=K, colors=colors, seed=seed)
+    vc = VirtualCamera(geom, intr, pose, n_objects=K, colors=colors, seed=a.seed)
     # in real time the camera renders 14 frames a second (twice the 7 Hz vision rate) instead
     # of a webcam's 30: half the renderer's share of the two cores, the newest frame at most
     # 71 ms old
     # in real time the frames are drawn in a process of their own: off the loop's interpreter
     renderer = None
-    if realtime:
+    if a.realtime:
         from orchestrator.hil.render_process import RenderProcess
-        renderer = RenderProcess((geom, intr, pose), {"n_objects": K, "colors": colors, "seed": seed})
-    cam = RigVirtualCamera(rig.scene, vc, scale, fps=14.0 if realtime else 0.0, renderer=renderer)
-    tr = Tracker(geom, intr, initial=np.column_stack([x0, y0]) * scale, colors=colors,
+        renderer = RenderProcess((geom, intr, pose), {"n_objects": K, "colors": colors, "seed": a.seed})
+    cam = RigVirtualCamera(rig.scene, vc, scale, fps=14.0 if a.realtime else 0.0, renderer=renderer)
+    tr = Tracker(geom, intr, initial=np.column_stack([a.x0, a.y0]) * scale, colors=colors,
                  config=rig_tracker_config())
-    return cam, VisionTracker(tr, K, scale, x0, y0, sc.grid(), sc["surface.exits"], 2.5 * 20.0 / scale,
-                              clock=rig.now)
+    return cam, VisionTracker(tr, K, scale, a.x0, a.y0, a.grid, a.exits, 2.5 * 20.0 / scale, clock=rig.now)
 
 
-def real_vision(sc, device, calibration: str, x0, y0):
+def real_vision(a, device, calibration: str):
     """A capture device at the calibration's frame size and the calibrated tracker for a real
     prototype (markers at the default places of ``SurfaceGeometry``; the pose comes from them on
-    the first frame). ConfigError naming the option for a bad file or device."""
-    from hardware.vision import CameraIntrinsics, SurfaceGeometry, Tracker, VisionError
+    the first frame); ``a`` is the scenario's view (wiring.CameraArgs). ConfigError naming the
+    option for a bad file or device."""
+    from hardware.vision import CameraIntrinsics, Tracker, VisionError
     from hardware.vision.capture import open_capture
     from orchestrator.cosim.errors import ConfigError
     from orchestrator.hil.components import UNIT_MM
-    scale = UNIT_MM[sc["length_unit"]]
+    scale = UNIT_MM[a.unit]
     try:
         intr = CameraIntrinsics.load(calibration)
         cap = open_capture(device, intr.size, "--camera")
     except VisionError as e:
         raise ConfigError(f"--calibration {calibration} / --camera {device}: {e}") from None
-    geom = SurfaceGeometry.from_grid(_grid_mm(sc), sc["surface.stroke"] * scale, sc["surface.exits"])
-    K = len(x0)
-    tr = Tracker(geom, intr, initial=np.column_stack([x0, y0]) * scale, colors=["orange"] * K,
+    K = len(a.x0)
+    tr = Tracker(_geometry(a), intr, initial=np.column_stack([a.x0, a.y0]) * scale, colors=["orange"] * K,
                  config=rig_tracker_config())
-    return cap, VisionTracker(tr, K, scale, x0, y0, sc.grid(), sc["surface.exits"], 2.5 * 20.0 / scale)
+    return cap, VisionTracker(tr, K, scale, a.x0, a.y0, a.grid, a.exits, 2.5 * 20.0 / scale)
 
 
 def rig_tracker_config():
@@ -203,9 +203,21 @@ def rig_tracker_config():
     return TrackerConfig(gate_mm=150.0)
 
 
-def _grid_mm(sc):
+def _geometry(a):
+    """The surface's geometry in mm (markers, stroke, exits) for the camera and the tracker."""
+    from hardware.vision import SurfaceGeometry
+    from orchestrator.hil.components import UNIT_MM
+    return SurfaceGeometry.from_grid(grid_mm(a.grid, a.unit), a.stroke * UNIT_MM[a.unit], a.exits)
+
+
+def grid_mm(g, unit: str):
+    """A surface ``g`` in scenario ``unit`` as the same surface in mm."""
     from fmus.common.geometry import Grid
     from orchestrator.hil.components import UNIT_MM
-    g = sc.grid()
-    f = UNIT_MM[sc["length_unit"]]
+    f = UNIT_MM[unit]
     return Grid(g.n, g.m, g.W * f, g.L * f, g.mask)
+
+
+def _grid_mm(sc):
+    """The surface of scenario ``sc`` in mm."""
+    return grid_mm(sc.grid(), sc["length_unit"])

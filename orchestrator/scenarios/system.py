@@ -25,9 +25,9 @@ from orchestrator.cosim.master import Connection, CosimConfig, Cosimulation
 from orchestrator.cosim.observers import CsvRecorder, MemoryRecorder, ProgressBar
 from orchestrator.scenarios.fmu_readme import fmu_steps, write_readme
 from orchestrator.scenarios.metrics import Metrics, compute_metrics, inside_cell, near_point
-from orchestrator.scenarios.schema import Scenario, _exit_side, initial_positions, timing
+from orchestrator.scenarios.schema import Scenario, Timing, _exit_side, initial_positions, timing
 
-__all__ = ["structure_of", "parameters_of", "experiment_structure", "fmu_steps", "plant_block", "build_fmus", "assemble", "RunResult", "run",
+__all__ = ["ResolvedScenario", "resolve", "structure_of", "parameters_of", "experiment_structure", "fmu_steps", "plant_block", "build_fmus", "assemble", "RunResult", "run",
            "measure", "target_point"]
 
 _FIELDS = ("x", "y", "vx", "vy", "delivered")
@@ -64,17 +64,50 @@ def parameters_of(sc: Scenario, x0, y0) -> dict[str, dict[str, float]]:
     return out
 
 
-def experiment_structure(sc: Scenario, seed: int | None = None) -> dict:
+@dataclass(frozen=True)
+class ResolvedScenario:
+    """A scenario resolved once for one run (layout ``seed``): what every part of the run reads
+    from it, computed here and nowhere else: the start positions, the timing, the FMUs'
+    structure, the surface and every component's parameters (:func:`parameters_of`). A command
+    resolves its scenario once (:func:`resolve`) and passes this value down."""
+
+    scenario: Scenario
+    seed: int
+    x0: np.ndarray
+    y0: np.ndarray
+    timing: Timing
+    structure: dict
+    grid: object
+    params: dict
+
+    @property
+    def unit(self) -> str:
+        return self.scenario["length_unit"]
+
+    @property
+    def objects(self) -> int:
+        return len(self.x0)
+
+
+def resolve(sc: Scenario, seed: int | None = None) -> ResolvedScenario:
+    """``sc`` resolved for layout ``seed`` (default ``run.seed``)."""
+    seed = sc["run.seed"] if seed is None else seed
+    x0, y0 = initial_positions(sc, seed)
+    return ResolvedScenario(sc, seed, x0, y0, timing(sc), structure_of(sc), sc.grid(), parameters_of(sc, x0, y0))
+
+
+def experiment_structure(sc: Scenario | ResolvedScenario, seed: int | None = None) -> dict:
     """The build-time structure of a scenario's FMUs with every start value of one run: each
     parameter of :func:`parameters_of` (one value per name: a name two components share has
     one value) and the start positions of layout ``seed`` (default ``run.seed``), so that the
-    FMUs loaded with no parameter set run that experiment (docs/fmi.md, "Start values")."""
-    seed = sc["run.seed"] if seed is None else seed
-    x0, y0 = initial_positions(sc, seed)
-    st = structure_of(sc)
-    st["x0"], st["y0"] = [float(v) for v in x0], [float(v) for v in y0]
+    FMUs loaded with no parameter set run that experiment (docs/fmi.md, "Start values").
+    ``sc`` may be already resolved (its own seed then)."""
+    rs = sc if isinstance(sc, ResolvedScenario) else resolve(sc, seed)
+    sc = rs.scenario
+    st = dict(rs.structure)
+    st["x0"], st["y0"] = [float(v) for v in rs.x0], [float(v) for v in rs.y0]
     merged: dict = {}
-    for comp, p in parameters_of(sc, x0, y0).items():
+    for comp, p in rs.params.items():
         for k, v in p.items():
             if k.startswith("obj["):  # the positions: x0/y0 above
                 continue
@@ -86,18 +119,20 @@ def experiment_structure(sc: Scenario, seed: int | None = None) -> dict:
     return st
 
 
-def build_fmus(sc: Scenario, out_dir, seed: int | None = None, *, command: str | None = None,
-               runs: str | None = None) -> dict[str, Path]:
-    """Build the scenario's three FMUs into ``out_dir`` as the experiment of one run: start
-    values from :func:`experiment_structure` (layout ``seed``, default ``run.seed``), each
-    DefaultExperiment with the scenario's stop time and that component's step. With
-    ``command`` (the command line that builds them), also write ``out_dir/README.md``: what the
-    files hold and what they cannot (the coupling); ``runs`` says what else the command runs
-    with them (e.g. other layouts), when it does."""
-    tm = timing(sc)
-    seed = sc["run.seed"] if seed is None else seed
-    paths = build_all(experiment_structure(sc, seed), out_dir, step_sizes=fmu_steps(sc),
-                      stop_time=tm.stop_time)
+def build_fmus(sc: Scenario | ResolvedScenario, out_dir, seed: int | None = None, *,
+               command: str | None = None, runs: str | None = None,
+               kinds=("plant", "actuators", "controller")) -> dict[str, Path]:
+    """Build the scenario's FMUs (``kinds``, default the three) into ``out_dir`` as the
+    experiment of one run: start values from :func:`experiment_structure` (layout ``seed``,
+    default ``run.seed``; a resolved scenario brings its own), each DefaultExperiment with the
+    scenario's stop time and that component's step. With ``command`` (the command line that
+    builds them), also write ``out_dir/README.md``: what the files hold and what they cannot
+    (the coupling); ``runs`` says what else the command runs with them (e.g. other layouts),
+    when it does."""
+    rs = sc if isinstance(sc, ResolvedScenario) else resolve(sc, seed)
+    sc, seed, tm = rs.scenario, rs.seed, rs.timing
+    paths = build_all(experiment_structure(rs), out_dir, step_sizes=fmu_steps(sc),
+                      stop_time=tm.stop_time, kinds=kinds)
     if command is not None:
         write_readme(sc, seed, Path(out_dir), paths, command, runs)
     return paths
@@ -146,9 +181,11 @@ def _camera(ctx: dict) -> Camera:
     return Camera("camera", ctx["structure"]["objects"], sc["measurement.noise"], sc["run.seed"])
 
 
-def assemble(sc: Scenario, mode: str = "fmu", fmu_paths: dict | None = None):
+def assemble(sc: Scenario, mode: str = "fmu", fmu_paths: dict | None = None, given: dict | None = None):
     """Components (controller, actuators, plant[, camera]) and their connections; the
-    components are made by their kinds' factories in orchestrator/cosim/registry.py."""
+    components are made by their kinds' factories in orchestrator/cosim/registry.py, but for
+    those ``given`` (name -> component), which are used as they are (nothing else is made)."""
+    given = given or {}
     st = structure_of(sc)
     K = st["objects"]
     if mode not in ("fmu", "inprocess"):
@@ -156,7 +193,8 @@ def assemble(sc: Scenario, mode: str = "fmu", fmu_paths: dict | None = None):
     if mode == "fmu" and fmu_paths is None:
         raise ConfigError("mode 'fmu' needs fmu_paths (see build_fmus)")
     ctx = {"scenario": sc, "structure": st, "fmu_paths": fmu_paths}
-    comps = {k: registry.create(f"{k}_{mode}", ctx) for k in ("controller", "actuators", "plant")}
+    comps = {k: given[k] if k in given else registry.create(f"{k}_{mode}", ctx)
+             for k in ("controller", "actuators", "plant")}
     g = sc.grid()
     conns = [Connection(f"controller.z_cmd[{i},{j}]", f"actuators.z_cmd[{i},{j}]") for i, j in g.nodes]
     conns += [Connection(f"actuators.z[{i},{j}]", f"plant.z[{i},{j}]") for i, j in g.nodes]
@@ -222,18 +260,16 @@ def run(sc: Scenario, *, seed: int | None = None, mode: str = "fmu", fmu_paths: 
     With ``ssp`` (an :class:`~orchestrator.ssp.run.SspSystem` whose ``meta`` holds ``sc``), the
     archive's FMUs, connections, parameter set and step sizes are run instead of the scenario's
     own assembly (mode "ssp"); ``transfer`` is the master's transfer rule (see CosimConfig).
-    ``replace`` maps a component's name to ``(kind, ctx)``: that component is made by the
-    registry's factory of ``kind`` instead (ctx gets the structure and the name), with the same
-    connections and parameters (``morphsurf run --board-control``). A component with a
+    ``replace`` maps a component's name to a component used in its place (the one of ``mode``
+    is then not made), with the same connections and parameters (``morphsurf run
+    --board-control``: the board's law as the controller, no controller FMU). A component with a
     ``summary_blocks()`` method adds what it returns, after the run, to the result's extra.
     """
     seed = sc["run.seed"] if seed is None else seed
     x0, y0 = initial_positions(sc, seed)
     tm = timing(sc)
     if ssp is None:
-        comps, conns, order = assemble(sc, mode, fmu_paths)
-        for name, (kind, ctx) in (replace or {}).items():
-            comps[name] = registry.create(kind, {**ctx, "structure": structure_of(sc), "name": name})
+        comps, conns, order = assemble(sc, mode, fmu_paths, given=replace)
         params = parameters_of(sc, x0, y0)
         dec = {"controller": tm.dec_controller, "actuators": tm.dec_plant, "plant": tm.dec_plant}
         if "camera" in comps:
