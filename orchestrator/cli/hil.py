@@ -144,7 +144,7 @@ def cmd_hil(a) -> int:
                       "with the same start values (`morphsurf run` with the same arguments runs them)."))
         opts = HilOptions(simulated=a.simulated, realtime=a.realtime, port=a.port,
                           camera=int(a.camera) if a.camera and a.camera.isdigit() else a.camera,
-                          calibration=a.calibration, controller="inprocess" if a.inprocess or a.board_control else "fmu",
+                          calibration=a.calibration, controller="inprocess" if a.inprocess else "fmu",
                           fmu_paths=paths, video=not a.no_video, progress=False,
                           stop_when_done=not a.full_time, board_control=a.board_control)
         opts.observers = [_Live(sc["objects.count"])]

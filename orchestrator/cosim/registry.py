@@ -16,7 +16,7 @@ _FACTORIES: dict[str, Callable[[dict], Component]] = {}
 
 
 def register(kind: str):
-    """Decorator: ``@register("hil_actuators") def make(ctx): ...``."""
+    """Decorator: ``@register("plant_inprocess") def make(ctx): ...``."""
     def deco(factory):
         if kind in _FACTORIES and _FACTORIES[kind] is not factory:
             raise ConfigError(f"component kind {kind!r} is registered twice")

@@ -58,7 +58,8 @@ class HilOptions:
 
     ``simulated``: the simulated rig (else ``port`` and ``camera`` name a real one).
     ``realtime``: pace the master to the wall clock (always on for a real rig).
-    ``controller``: ``"fmu"`` (the built controller FMU, ``fmu_paths`` needed) or ``"inprocess"``.
+    ``controller``: ``"fmu"`` (the built controller FMU, ``fmu_paths`` needed) or ``"inprocess"``
+    (neither is made with ``board_control``: the loop has no controller on the PC).
     ``faults``: ``faults(rig)`` is called after the rig starts (schedule resets, cuts, stuck
     actuators, camera drops or occlusions). ``interpose``: factory of a component put between
     the controller and the actuators (inputs and outputs ``z_cmd[...]``), for fault tests.
@@ -94,7 +95,8 @@ class HilOptions:
     board_control: bool = False
     """The paper's architecture: the board runs the scenario's law (START_LAW at the start),
     the PC sends the tracked objects' states (POSITIONS, at every camera frame) and the board's
-    own stale-position rules hold and level the surface (HilBoardLaw); no controller on the PC."""
+    own stale-position rules hold and level the surface (HilBoardLaw); no controller on the PC.
+    Chosen once, at assembly (:func:`assemble`: wiring.wire_board_law, else wire_pc_law)."""
 
 
 class VideoSink:

@@ -245,3 +245,79 @@ def test_hil_with_the_law_on_the_board_a_cut_link_or_a_board_reset_ends_the_run_
     assert 1.5 <= d["time"][-1] <= 1.5 + PERIOD + 1 / 77 + 1e-9     # every row up to the tick that saw it
     assert np.allclose(r.extra["rig"]["final_positions_mm"], SAFE_MM, atol=0.3)
     assert r.extra["board"]["ticks_compared"] >= 15 and r.extra["board"]["max_command_diff_mm"] <= STEP_MM
+
+
+# -- what each command builds: board control chosen at assembly (issue 29) -----------------------
+def test_run_board_control_builds_and_loads_no_controller_fmu(tmp_path, monkeypatch):
+    """``run --board-control`` builds only what it runs: OUT/fmus holds the plant and actuator
+    FMUs and their README (which says why there is no controller FMU), and only those two are
+    loaded; the controller is the board's law (SIL here), compared at every control instant.
+    References: the two FMUs a loop with the board's law needs, by hand; 1 s at 11 Hz is the
+    instants 0, 1/11, ..., 10/11: eleven ticks."""
+    from pathlib import Path
+
+    from orchestrator.cosim import fmu_component
+    loaded = []
+    init = fmu_component.FmuComponent.__init__
+
+    def spy(self, path, *a, **k):
+        loaded.append(Path(path).name)
+        init(self, path, *a, **k)
+
+    monkeypatch.setattr(fmu_component.FmuComponent, "__init__", spy)
+    out = tmp_path / "sil"
+    assert main(["run", "prototype_t", "--board-control", "sil", "--set", "run.stop_time=1",
+                 "--out", str(out)]) == 0
+    assert sorted(p.name for p in (out / "fmus").iterdir()) == ["MorphsurfActuators.fmu", "MorphsurfPlant.fmu",
+                                                                 "README.md"]
+    assert sorted(loaded) == ["MorphsurfActuators.fmu", "MorphsurfPlant.fmu"]
+    assert "no controller FMU was built" in (out / "fmus" / "README.md").read_text()
+    b = json.loads((out / "summary.json").read_text())["board"]
+    assert (b["mode"], b["ticks_compared"]) == ("sil", 11) and b["max_command_diff_mm"] <= STEP_MM
+
+
+@pytest.mark.parametrize("board", [False, True])
+def test_hil_wires_one_loop_over_one_link_for_either_law(tmp_path, monkeypatch, board):
+    """The loop's shape is chosen once, at assembly: with the law on the board, one serial link
+    and one actuators component (the board's law), no controller on the PC, and the loop that
+    runs is vision, actuators, rig; with the law on the PC the controller's block sits between
+    them, over the same one link. References: the two loop shapes of docs/hil.md, by hand."""
+    from hardware.link import SerialLink
+    from orchestrator.cosim.fmu_component import FmuComponent
+    from orchestrator.cosim.inprocess import BlockComponent
+    from orchestrator.cosim.observers import Observer
+    from orchestrator.hil.components import HilActuators
+
+    made = {"links": 0, "actuators": 0, "controllers": 0}
+
+    def count(cls, key, named=None):
+        init = cls.__init__
+
+        def spy(self, *a, **k):
+            if named is None or named in a or named in k.values():
+                made[key] += 1
+            init(self, *a, **k)
+        monkeypatch.setattr(cls, "__init__", spy)
+
+    count(SerialLink, "links")
+    count(HilActuators, "actuators")
+    # a controller component, in-process or an FMU (the model law that the board's evaluations
+    # are compared with is neither: a block inside HilBoardLaw, not in the loop)
+    count(BlockComponent, "controllers", "controller")
+    count(FmuComponent, "controllers", "controller")
+
+    class Loop(Observer):
+        def on_start(self, cosim):
+            self.seen = [(n, type(cosim.components[n]).__name__) for n in cosim.order]
+
+    loop = Loop()
+    r = run_hil(_sc(1.0), HilOptions(board_control=board, controller="inprocess", video=False,
+                                     observers=[loop]), out_dir=tmp_path)
+    assert r.status == "completed"
+    if board:
+        assert made == {"links": 1, "actuators": 1, "controllers": 0}
+        assert loop.seen == [("vision", "HilVision"), ("actuators", "HilBoardLaw"), ("rig", "RigClock")]
+    else:
+        assert made == {"links": 1, "actuators": 1, "controllers": 1}
+        assert loop.seen == [("vision", "HilVision"), ("controller", "BlockComponent"),
+                             ("actuators", "HilActuators"), ("rig", "RigClock")]
