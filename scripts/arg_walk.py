@@ -27,6 +27,9 @@ walk stops (that call raises, the run is abandoned).
   distinct files of the steps; a *return* is a stay in a file that an earlier stay was in
   (so returns = stays - files). ``schema entries`` counts the stays in
   orchestrator/scenarios/schema.py.
+- With ``--all`` every call of a function of the tree's packages on the main thread is a step,
+  carrier or not (the walk of the control, not of the arguments; a check that the typed
+  arguments did not merely hide the walk from the definition above).
 
 Prints one line of figures (and with ``-v`` the walk, one stay a line with its steps).
 """
@@ -70,7 +73,7 @@ def _is_carrier(v, roots, depth: int = 2, seen=None) -> bool:
     return any(_is_carrier(x, roots, depth - 1, seen) for x in items)
 
 
-def walk(tree: Path, argv: list[str]) -> dict:
+def walk(tree: Path, argv: list[str], every: bool = False) -> dict:
     """The walk in this process (``tree`` must be the one on sys.path)."""
     import orchestrator
     from orchestrator.cli import hil as cli_hil
@@ -99,7 +102,7 @@ def walk(tree: Path, argv: list[str]) -> dict:
         n += bool(code.co_flags & 0x04) + bool(code.co_flags & 0x08)   # *args, **kwargs
         names = [a for a in code.co_varnames[:n] if a not in ("self", "cls")]
         loc = frame.f_locals
-        if any(_is_carrier(loc.get(a), roots) for a in names):
+        if every or any(_is_carrier(loc.get(a), roots) for a in names):
             steps.append((os.path.relpath(f, tree), code.co_name))
 
     def setup(self, *a, **k):
@@ -138,16 +141,17 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tree", type=Path, default=ROOT, help="the checkout to measure (default this one)")
     p.add_argument("-v", action="store_true", help="print the walk")
+    p.add_argument("--all", action="store_true", help="every call of the tree's functions is a step")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("hil", nargs="*", help="the hil command's arguments (default: prototype_t --simulated)")
     a = p.parse_args()
     argv = a.hil or DEFAULT
     if a.child:
-        print(json.dumps(walk(a.tree, argv)))
+        print(json.dumps(walk(a.tree, argv, a.all)))
         return 0
     env = dict(os.environ, PYTHONPATH=str(a.tree.resolve()))
     r = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", "--tree", str(a.tree),
-                        "--", *argv], env=env, cwd=a.tree, capture_output=True, text=True)
+                        *(["--all"] if a.all else []), "--", *argv], env=env, cwd=a.tree, capture_output=True, text=True)
     if r.returncode != 0:
         sys.stderr.write(r.stderr[-4000:])
         return r.returncode
@@ -155,7 +159,7 @@ def main() -> int:
     if a.v:
         for f, fns in w["walk"]:
             print(f"  {f}: {', '.join(fns)}")
-    print(f"hil {' '.join(argv)} [{a.tree}]: {w['stays']} stays in {w['files']} files, {w['returns']} returns "
+    print(f"hil {' '.join(argv)} [{a.tree}]{' (--all)' if a.all else ''}: {w['stays']} stays in {w['files']} files, {w['returns']} returns "
           f"to a file already left, the scenario schema entered {w['schema_entries']} times "
           f"({w['steps']} steps; loop reached: {w['reached_the_loop']})")
     return 0
