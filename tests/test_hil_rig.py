@@ -360,3 +360,16 @@ def test_cli_hil_simulated_writes_the_run_files_and_names_bad_options(tmp_path, 
     assert "give --simulated, or both --port and --camera" in err
     assert "--simulated takes no --port or --camera" in err
     assert "--calibration" in err and "no such file" in err
+
+
+def test_a_resolved_scenario_is_run_with_its_own_seed_and_another_is_one_line(tmp_path):
+    """run_hil takes the scenario the command resolved once (system.resolve): its seed is the
+    run's; another seed beside it is refused in one line before any device is opened (no rig
+    started, nothing written). Reference: the seeds as given, by hand."""
+    from orchestrator.cosim.errors import ConfigError
+    rs = system.resolve(_sc(3.0), 1)
+    assert rs.seed == 1 and rs.objects == 1 and rs.params["controller"]["Ir"] == rs.scenario["controller.reference"][0]
+    with pytest.raises(ConfigError) as e:
+        run_hil(rs, HilOptions(), seed=2, out_dir=tmp_path / "o")
+    assert str(e.value) == "seed 2 given for a scenario resolved with seed 1"
+    assert not (tmp_path / "o").exists()
