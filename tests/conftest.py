@@ -206,7 +206,10 @@ SLOW_TESTS = {
         "test_run_scenario_a_with_the_firmware_as_controller_converges_as_the_fmu_law",
         "test_hil_with_the_law_on_the_board_in_real_time_feeds_the_board_and_levels_at_the_end",
         "test_hil_prototype_t_with_the_law_on_the_board_is_delivered_as_with_the_pc_law",
-        "test_run_prototype_t_with_the_firmware_as_controller_writes_the_board_block"],
+        "test_run_prototype_t_with_the_firmware_as_controller_writes_the_board_block",
+        # issue 29: what run --board-control builds, and the loop hil wires (2-4 s each)
+        "test_run_board_control_builds_and_loads_no_controller_fmu",
+        "test_hil_wires_one_loop_over_one_link_for_either_law"],
     "tests/hardware/test_hw_board_fault.py": ["test_check_status_accepts_the_real_boards_replies_and_names_each_impossibility"],
     # issue 28's restored states: every state of seven closed-loop runs restored
     "tests/test_state_checks.py": ["test_every_state_of_closed_loop_runs_is_accepted"],
