@@ -72,7 +72,8 @@ def scenario_fields() -> str:
     for p in params.TABLE:
         if not p.key:
             continue
-        default = p.doc_default or ("required" if p.required else
+        default = p.doc_default or (params.cell_share_text(p) if p.cell_share else
+                                    "required" if p.required else
                                     "-" if p.default is None else _value(p.default))
         fmi = "-"
         if p.fmi:
@@ -88,6 +89,25 @@ def scenario_fields() -> str:
         if p.fmi and not p.key:
             out.append(f"| `{p.fmi}` ({', '.join(p.to)}) | {_unit(p, params)} | {_value(p.start)} "
                        f"| {params.range_text(p, fmi=True) or '-'} | {p.doc} |")
+    return "\n".join(out) + "\n"
+
+
+def metrics_defaults() -> str:
+    """docs/metrics.md's table of the fields of convergence, their defaults from the table."""
+    params = _table()
+    out = ["| field | unit | default |", "|---|---|---|"]
+    for key, unit, note in (("controller.target_tolerance", "length unit", ""),
+                            ("run.hold_time", "s", "a run shorter than this cannot converge"),
+                            ("run.speed_bound", "length unit / s", "")):
+        p = params.row(key)
+        if p.cell_share:
+            u = " per second" if p.unit == "length/s" else ""
+            m, cm = params.cell_default(key, 2.0, 2.0), params.cell_default(key, 200.0, 200.0)
+            default = (f"{params.cell_share_text(p)} ({m:g} m{'/s' if u else ''} for 2 m cells, "
+                       f"{cm:g} cm{'/s' if u else ''} for the paper's 200 cm cells)")
+        else:
+            default = _value(p.default)
+        out.append(f"| `{key}` | {unit} | {default}{f' ({note})' if note else ''} |")
     return "\n".join(out) + "\n"
 
 
@@ -110,6 +130,7 @@ def fmu_parameters(component: str):
 
 SECTIONS = {"layout": ("docs/layout.md", layout),
             "scenario_fields": ("docs/scenarios.md", scenario_fields),
+            "metrics_defaults": ("docs/metrics.md", metrics_defaults),
             "plant_parameters": ("fmus/surface_plant/README.md", fmu_parameters("plant")),
             "actuator_parameters": ("fmus/actuator_dynamics/README.md", fmu_parameters("actuators")),
             "controller_parameters": ("fmus/controller/README.md", fmu_parameters("controller"))}

@@ -58,7 +58,7 @@ def test_bad_option_is_one_line_and_writes_nothing(tmp_path, capsys, args, line)
 def test_objects_margin_is_named(tmp_path, capsys):
     out = tmp_path / "o"
     assert cli(["run", "paper_grid_si", *FAST, "objects.margin=0.7", "--out", str(out)]) == 2
-    assert "objects.margin = 0.7 must be < 0.5" in _err(capsys)
+    assert "objects.margin = 0.7 must be in [0, 0.5)" in _err(capsys)
     assert not out.exists()
 
 

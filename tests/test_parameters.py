@@ -145,7 +145,8 @@ def _bad_values(r: table.Param, fmi: bool = True) -> list:
     if r.lo is not None:
         out.append(r.lo if r.lo_open else r.lo - max(1, abs(r.lo) * 1e-9))
     if r.hi is not None and not (fmi and r.reciprocal):
-        out.append(r.hi if r.hi_open else r.hi + max(1, abs(r.hi) * 1e-9))
+        # an int bound exactly (a seed's 2**63 - 1 + 1 is no float's)
+        out.append(r.hi if r.hi_open else r.hi + 1 if isinstance(r.hi, int) else r.hi + max(1, abs(r.hi) * 1e-9))
     if fmi and r.fmi_kind == "real":
         out.append(math.nan)
     return out
@@ -207,7 +208,8 @@ def test_scenario_range_refused_naming_the_field(key, bad):
         data.setdefault(sec, {})[k] = value
     else:
         data[key] = value
-    with pytest.raises(ScenarioError, match=rf"{re.escape(key)} = {re.escape(repr(value))} must be"):
+    # (an int beyond the 64 bits of a seed is refused by the schema's integer guard first)
+    with pytest.raises(ScenarioError, match=rf"{re.escape(key)} = {re.escape(repr(value))} (must be|is out of range)"):
         validate_scenario(data)
 
 
@@ -300,7 +302,7 @@ def test_docs_are_generated_from_the_table_and_fresh():
     assert keys == list(_SCHEMA)
     for key, row in zip(keys, rows):
         default = _SCHEMA[key][1]
-        if isinstance(default, (int, float)) and not table.row(key).doc_default:  # (worded)
+        if isinstance(default, (int, float)) and not (table.row(key).doc_default or table.row(key).cell_share):  # (worded)
             assert float(row[2]) == pytest.approx(default, rel=1e-6), key
     for comp, path in (("plant", "fmus/surface_plant/README.md"),
                        ("actuators", "fmus/actuator_dynamics/README.md"),

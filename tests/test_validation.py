@@ -46,8 +46,8 @@ def _refused(tmp_path, capsys, sets, fragment, scenario="single_cell"):
     (["surface.mask=[[true, true]]"], "surface.mask row 1 must list surface.cols = 1 cells, got 2"),
     (["surface.mask=[[false]]"], "surface.mask has no present cell"),
     # fields that used to give tracebacks or be ignored
-    (["run.seed=-1"], "run.seed = -1 must be >= 0"),
-    (["objects.margin=0.7"], "objects.margin = 0.7 must be < 0.5"),
+    (["run.seed=-1"], "run.seed = -1 must be in [0, 9223372036854775807] (seeds are stored as signed 64-bit"),
+    (["objects.margin=0.7"], "objects.margin = 0.7 must be in [0, 0.5)"),
     (["controller.xr=0.3"], "--set controller.xr: unknown field (the single-cell law's target is "
                             "controller.target_point = [x, y])"),
     (["controller.target_point=[1.0]"], "controller.target_point = [1.0] must be [x, y]"),

@@ -21,7 +21,7 @@ from typing import Any, Dict, Optional, Tuple
 
 __all__ = ["Param", "TABLE", "SCENARIO", "FMI_ROWS", "COMPONENTS", "ParamError", "row", "fmi_rows",
            "fmi_row", "start", "default", "codes", "check", "in_range", "scenario_check", "range_text",
-           "fmi_value", "FMI_UNITS", "DOC_UNITS"]
+           "fmi_value", "FMI_UNITS", "DOC_UNITS", "cell_default", "cell_share_text"]
 
 #: the components a row may go to: the three FMUs, and the MuJoCo plant (another plant block)
 COMPONENTS = ("plant", "mujoco", "actuators", "controller")
@@ -50,6 +50,9 @@ class Param:
     range, bounded on both sides for every number so that what is derived from it (periods,
     steps, rates, counts of steps) stays finite; ``codes``: a named choice ->
     its FMI integer; ``reciprocal``: the FMI value is 1 / the field's (a rate -> a period);
+    ``cell_share``: a value of 0 (or none given) means this share of the smaller cell side (per
+    s for a speed), see :func:`cell_default`; a list's range is its elements'; ``why``: the
+    reason of the range, said by the scenario's message when a value is outside it;
     ``to``: the components; ``doc``: one line; ``doc_unit``/``doc_default``: how the docs
     table writes unit and default where the row's own would mislead.
     """
@@ -73,6 +76,8 @@ class Param:
     required: bool = False
     doc_unit: str = ""
     doc_default: str = ""
+    cell_share: Optional[float] = None
+    why: str = ""
 
     @property
     def name(self) -> str:
@@ -155,8 +160,9 @@ TABLE: Tuple[Param, ...] = (
        doc="x positions for layout `explicit`"),
     _r("objects.y0", type="list", doc_unit="length", doc_default="-",
        doc="y positions for layout `explicit`"),
-    _r("objects.margin", unit="fraction of a cell", default=0.0, **_NONNEG,
-       doc="kept free on each side of a cell by random layouts, `< 0.5`"),
+    _r("objects.margin", unit="fraction of a cell", default=0.0, lo=0.0, hi=0.5, hi_open=True,
+       why="a fraction of the cell kept free on each side: half of it would leave no room",
+       doc="kept free on each side of a cell by random layouts"),
     _r("objects.mass", "mass", unit="mass", default=1.0, **_SPAN, to=(_P, _M, _C), doc="object mass"),
     _r("objects.b", "b", unit="friction", default=0.1, **_UP, to=(_P, _M, _C),
        doc="viscous friction coefficient b_f (F = -b v)"),
@@ -243,8 +249,8 @@ TABLE: Tuple[Param, ...] = (
        doc="law 'blend': share of the stroke laid out as the static funnel (rest: wave)"),
     _r("controller.predict", "predict", unit="time", default=0.0, lo=0.0, hi=1e3, to=(_C,),
        doc="look-ahead horizon of the occupancy of distributed/wave/blend (0: the paper's laws)"),
-    _r("controller.target_tolerance", unit="length", default=0.0, **_UP,
-       doc_default="2 % of the cell", doc="single-cell \"at the goal\" radius (0: the default)"),
+    _r("controller.target_tolerance", unit="length", default=0.0, **_UP, cell_share=0.02,
+       doc="single-cell \"at the goal\" radius (0: the default)"),
     _r("controller.Fx", "Fx", unit="one", default=0.0, lo=-1e6, hi=1e6, to=(_C,),
        doc="single-cell/track laws: feedback of the estimated actual dZ1"),
     _r("controller.Fy", "Fy", unit="one", default=0.0, lo=-1e6, hi=1e6, to=(_C,),
@@ -275,14 +281,15 @@ TABLE: Tuple[Param, ...] = (
     _r("run.plant_substeps", type="int", default=1, lo=1, doc="plant steps per control period"),
     _r("run.method", type="str", default="gauss-seidel", choices=("gauss-seidel", "jacobi"),
        doc="the master's coupling"),
-    _r("run.seed", type="int", default=0, doc="layout seed, `>= 0`"),
+    _r("run.seed", type="int", default=0, lo=0, hi=2**63 - 1, doc="layout seed",
+       why="seeds are stored as signed 64-bit integers: the results store, summary.json"),
     _r("run.record_every", type="int", unit="ticks", default=1, lo=1,
        doc="CSV rows every this many base steps"),
-    _r("run.snapshots", type="list", unit="s", default=[0.0, 10.0, 30.0, 60.0],
-       doc="surface.png times, `>= 0`; times after the stop are skipped and said so"),
+    _r("run.snapshots", type="list", unit="s", default=[0.0, 10.0, 30.0, 60.0], lo=0.0,
+       doc="surface.png times; times after the stop are skipped and said so"),
     _r("run.hold_time", unit="s", default=5.0, **_DUR,
        doc="at the goal and at rest this long to converge (docs/metrics.md)"),
-    _r("run.speed_bound", unit="length/s", lo=0.0, lo_open=True, hi=1e6, doc_default="1 % of the smaller cell side per s",
+    _r("run.speed_bound", unit="length/s", lo=0.0, lo_open=True, hi=1e6, cell_share=0.01,
        doc="\"at rest\" below this speed (docs/metrics.md)"),
     _r("run.settle_note", type="str", default="", doc="free text on the settling"),
 )
@@ -316,6 +323,18 @@ def start(component: str, name: str):
 def default(key: str):
     """The scenario default of ``key``."""
     return SCENARIO[key].default
+
+
+def cell_default(key: str, W: float, L: float) -> float:
+    """The value of ``key`` when it is 0 or not given: its row's share of the smaller cell side
+    (the single-cell target radius, the "at rest" speed bound per s)."""
+    return SCENARIO[key].cell_share * min(W, L)
+
+
+def cell_share_text(p: Param) -> str:
+    """How the docs say a row's cell share: '2 % of the smaller cell side' ('... per s')."""
+    per = " per s" if p.unit == "length/s" else ""
+    return f"{100 * p.cell_share:g} % of the smaller cell side{per}"
 
 
 def codes(key: str) -> Dict[str, int]:
@@ -364,12 +383,17 @@ def range_text(p: Param, fmi: bool = False) -> str:
     lo, hi, lo_open, hi_open = _bounds(p, fmi)
     zero = "0 or " if p.or_zero else ""
     if lo is not None and hi is not None:
-        return f"{zero}in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        return f"{zero}in {'(' if lo_open else '['}{_num(lo)}, {_num(hi)}{')' if hi_open else ']'}"
     if lo is not None:
-        return f"{zero}{'>' if lo_open else '>='} {lo:g}"
+        return f"{zero}{'>' if lo_open else '>='} {_num(lo)}"
     if hi is not None:
-        return f"{zero}{'<' if hi_open else '<='} {hi:g}"
+        return f"{zero}{'<' if hi_open else '<='} {_num(hi)}"
     return ""
+
+
+def _num(v) -> str:
+    """A bound as messages write it: an int exactly (a seed's 2**63 - 1), a float with %g."""
+    return str(v) if isinstance(v, int) else f"{v:g}"
 
 
 def in_range(p: Param, v, fmi: bool = False) -> bool:
@@ -391,10 +415,11 @@ def in_range(p: Param, v, fmi: bool = False) -> bool:
 
 
 def scenario_check(p: Param):
-    """The schema's check of row ``p``: value -> None, or what is wrong ('must be > 0')."""
-    if not (p.choices or p.lo is not None or p.hi is not None):
+    """The schema's check of row ``p``: value -> None, or what is wrong ('must be > 0'). A
+    list's elements are checked where the list is (orchestrator.scenarios.guards)."""
+    if p.type == "list" or not (p.choices or p.lo is not None or p.hi is not None):
         return None
-    text = "must be " + range_text(p)
+    text = "must be " + range_text(p) + (f" ({p.why})" if p.why else "")
     return lambda v: None if in_range(p, v) else text
 
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import math
 
+from fmus.common import params as table
+
 __all__ = ["LIMITS", "MAX_DEPTH", "MAX_INT", "MAX_SEED", "check_depth", "check_top_level", "check_mask", "check_fields", "min_cover",
            "estimate", "check_cost"]
 
@@ -26,8 +28,9 @@ TOP_LEVEL = ("name", "description", "units", "length_unit")
 MAX_DEPTH = 8
 #: largest magnitude of an integer field (counts, factors): 2**53, exact as a float too
 MAX_INT = 2**53
-#: largest layout seed: seeds are stored as 64-bit integers (the results store, summary.json)
-MAX_SEED = 2**63 - 1
+#: largest layout seed: the table's (seeds are stored as 64-bit integers: the results store,
+#: summary.json)
+MAX_SEED = table.row("run.seed").hi
 
 
 def check_depth(data, fail, limit: int = MAX_DEPTH) -> None:
@@ -83,13 +86,9 @@ def _number(v) -> bool:
 
 
 def check_fields(data: dict, fail) -> None:
-    """Field values whose check needs more than one field or a list's elements."""
+    """Field values whose check needs more than one field or a list's elements (a list's range
+    is its row's in the table of parameters)."""
     r, o, c, s = data["run"], data["objects"], data["controller"], data["surface"]
-    if not 0 <= r["seed"] <= MAX_SEED:
-        fail(f"run.seed = {r['seed']!r} must be >= 0 and <= {MAX_SEED}")
-    if not o["margin"] < 0.5:
-        fail(f"objects.margin = {o['margin']!r} must be < 0.5 (a fraction of the cell kept free "
-             "on each side)")
     a = data["actuators"]
     if a["z_start"] > s["stroke"]:
         fail(f"actuators.z_start = {a['z_start']!r} must be <= surface.stroke = {s['stroke']!r} "
@@ -97,10 +96,11 @@ def check_fields(data: dict, fail) -> None:
     snaps = r["snapshots"]
     if not all(_number(v) for v in snaps):
         fail(f"run.snapshots = {snaps!r} must be numbers (s)")
-    bad = [v for v in snaps if v < 0]
+    row = table.row("run.snapshots")
+    bad = [v for v in snaps if not table.in_range(row, v)]
     if bad:
-        fail(f"run.snapshots = {snaps!r}: {bad[0]!r} s is before the start (times >= 0 s; times "
-             "after run.stop_time are skipped and said so)")
+        fail(f"run.snapshots = {snaps!r}: {bad[0]!r} s is before the start (times "
+             f"{table.range_text(row)} s; times after run.stop_time are skipped and said so)")
     if len(snaps) > 12:
         fail(f"run.snapshots lists {len(snaps)} times; at most 12 fit one surface.png")
     tp = c.get("target_point")

@@ -11,10 +11,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from fmus.common import params as table
 from fmus.common.geometry import Grid
 
 __all__ = ["verdict_of", "Metrics", "Convergence", "settle_time", "convergence", "inside_cell", "near_point",
-           "compute_metrics", "default_speed_bound"]
+           "compute_metrics", "default_speed_bound", "default_target_tolerance"]
 
 #: relative tolerance on sample times when comparing a stretch with the hold time
 _T_TOL = 1e-9
@@ -114,8 +115,15 @@ def near_point(x, y, point, tol) -> np.ndarray:
 
 
 def default_speed_bound(W: float, L: float) -> float:
-    """Default ``run.speed_bound``: 1 % of the smaller cell side per second (length unit / s)."""
-    return 0.01 * min(W, L)
+    """Default ``run.speed_bound``: the table's share of the smaller cell side per second
+    (length unit / s; 1 %, docs/metrics.md quotes it)."""
+    return table.cell_default("run.speed_bound", W, L)
+
+
+def default_target_tolerance(W: float, L: float) -> float:
+    """Default ``controller.target_tolerance`` (the single-cell "at the goal" radius): the
+    table's share of the smaller cell side (length unit; 2 %, docs/metrics.md quotes it)."""
+    return table.cell_default("controller.target_tolerance", W, L)
 
 
 def compute_metrics(t, inside, delivered, nonplanarity, travel, *, vx, vy, hold_time: float,

@@ -308,8 +308,8 @@ def measure(sc: Scenario, seed: int, x0, y0, rec, *, source: str, nonplanarity: 
     instants) with ``{source}.obj[k].{x,y,vx,vy,delivered}`` for every object (``source``:
     "plant" in a co-simulation, "vision" in the loop), ``nonplanarity`` (the name of the
     maximum non-planarity column) and ``actuators.travel``. An object is at its goal inside the
-    reference cell, or for the single-cell law within controller.target_tolerance (default 2 %
-    of the smaller cell side, written into the resolved scenario) of :func:`target_point`."""
+    reference cell, or for the single-cell law within controller.target_tolerance (default the
+    table's share of the smaller cell side, written into the resolved scenario) of :func:`target_point`."""
     K = len(x0)
     V = rec.values
     idx = {v: i for i, v in enumerate(rec.variables)}
@@ -322,7 +322,7 @@ def measure(sc: Scenario, seed: int, x0, y0, rec, *, source: str, nonplanarity: 
     resolved["run"]["decimation"] = decimation
     resolved["run"]["stop_time"] = tm.stop_time
     if sc["controller.law"] == "single_cell":
-        tol = sc["controller.target_tolerance"] or 0.02 * min(g.W, g.L)
+        tol = sc["controller.target_tolerance"] or table.cell_default("controller.target_tolerance", g.W, g.L)
         resolved["controller"]["target_tolerance"] = tol
         inside = near_point(cols["x"], cols["y"], target_point(sc), tol)
     else:
