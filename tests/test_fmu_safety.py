@@ -21,7 +21,6 @@ import struct
 import subprocess
 import sys
 import textwrap
-import time
 import xml.etree.ElementTree as ET
 import zipfile
 from pathlib import Path
@@ -214,11 +213,13 @@ def test_two_fmus_with_different_bundled_code_each_run_their_own_and_leave_sys_p
     assert libs.count("_lib") == 2, libs  # two packages, one per code digest
 
 
-def test_a_plant_step_that_would_cost_too_much_answers_fmi2error_within_a_second(fmu_paths, tmp_path):
+def test_a_plant_step_that_would_cost_too_much_answers_fmi2error_on_its_speed(fmu_paths, tmp_path):
     """An initial speed of 1e12 m/s is refused when set (beyond 1 km/s, the bound), and so is a
     position of 1e300; with g = 1e16 on a cell tilted 1:1 an object reaches ~1e13 m/s within a
-    step of 1 ms: the step returns fmi2Error within a second, naming the object and its speed,
-    and the instance is in its error state (the next step is refused, fmi2Reset recovers)."""
+    step of 1 ms: the step returns fmi2Error refused by the speed estimate (the cell lines it
+    would cross: a count, not the step's 30 s clock, whose message says "event passes"),
+    naming the object and its speed, and the instance is in its error state (the next step is
+    refused, fmi2Reset recovers)."""
     f = Fmu(fmu_paths("plant", "S11"), tmp_path / "x")
     i = f.instance()
     try:
@@ -231,11 +232,10 @@ def test_a_plant_step_that_would_cost_too_much_answers_fmi2error_within_a_second
         for n, v in z.items():
             assert i.set(n, v) == OK
         mark = i.mark()
-        t0 = time.monotonic()
         assert i.step(0.0, 1e-3) == ERROR
-        assert time.monotonic() - t0 < 1.0
         msg = i.since(mark)
         assert "obj[1]" in msg and "speed" in msg and "step budget" in msg and "error state" in msg, msg
+        assert "cell lines" in msg and "event passes" not in msg, msg
         assert i.step(0.0, 1e-3) == ERROR
         assert i.dll.fmi2Reset(i.c) == OK and i.init() == OK and i.step(0.0, 0.1) == OK
     finally:

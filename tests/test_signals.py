@@ -20,12 +20,13 @@ from orchestrator.sweeps.store import Store
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _start(args, tmp_path):
+def _start(args, tmp_path, session=False):
     tmpdir = tmp_path / "tmp"      # the child's TMPDIR: its extracted FMUs go there
     tmpdir.mkdir()
     env = dict(os.environ, TMPDIR=str(tmpdir), PYTHONUNBUFFERED="1")
     p = subprocess.Popen([sys.executable, "-m", "orchestrator.cli.main", *args], cwd=ROOT, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                         start_new_session=session)
     return p, tmpdir
 
 
@@ -69,10 +70,15 @@ def test_fmu_run_stops_cleanly(tmp_path, sig, code):
 def test_pool_experiment_stops_cleanly_on_sigterm(tmp_path):
     """compare on the process pool, SIGTERM to the parent only: the command ends with 143 and
     the one line; runs finished before the signal stay in the store, no table is written and
-    no worker is left behind."""
+    no worker is left behind.
+
+    The signal lands while the command is at work by construction, not by the poll's timing
+    (which raced a loaded machine): once a run is stored, the whole command (parent and pool)
+    is stopped (SIGSTOP to its session), the runs stored counted, SIGTERM queued for the parent
+    and the session continued; the parent takes the signal as it resumes, with 17 runs left."""
     out = tmp_path / "out"
     p, tmpdir = _start(["compare", "paper_grid_si", "--mode", "inprocess", "--seeds", "6",
-                        "--workers", "2", "--out", str(out)], tmp_path)
+                        "--workers", "2", "--out", str(out)], tmp_path, session=True)
     runs = out / "store" / "runs"
     t0 = time.monotonic()
     # the pool is at work: its processes started, a run finished and was stored (a Parquet
@@ -81,14 +87,19 @@ def test_pool_experiment_stops_cleanly_on_sigterm(tmp_path):
         assert p.poll() is None, p.communicate()
         assert time.monotonic() - t0 < 300
         time.sleep(0.05)
-    p.send_signal(signal.SIGTERM)
+    os.killpg(p.pid, signal.SIGSTOP)
+    try:
+        stored = len(Store(out / "store", create=False).keys())
+        p.send_signal(signal.SIGTERM)
+    finally:
+        os.killpg(p.pid, signal.SIGCONT)
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 143, stderr.decode()
     err = stderr.decode().strip().splitlines()
     assert err[-1].startswith(f"interrupted: partial results in {out}"), stderr.decode()
     assert "Traceback" not in stderr.decode()
     assert not (out / "compare.csv").exists()
-    assert 1 <= len(Store(out / "store", create=False).keys()) < 18   # the runs stored stay
+    assert 1 <= stored <= len(Store(out / "store", create=False).keys()) < 18   # the runs stored stay
     assert sorted(os.listdir(tmpdir)) == []
     r = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True)
     assert r.stdout == b""

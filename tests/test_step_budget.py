@@ -8,8 +8,6 @@ budget's own arithmetic (|vx| + |vy|) * h / min(W, L) computed by hand.
 """
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -27,13 +25,14 @@ def _fold(x, length):
     return np.where(r <= length, r, 2 * length - r)
 
 
-def test_an_object_at_1e12_m_per_s_is_refused_within_a_second_naming_it_and_its_speed():
+def test_an_object_at_1e12_m_per_s_is_refused_before_its_first_pass_naming_it_and_its_speed():
+    """Refused by the speed estimate before the first event pass (by count, not by the clock:
+    the step's time budget is out of reach, no event is done and no object has moved)."""
     m = _model()
     s = P.initial_state(m, [1.0, 3.0], [1.0, 3.0], [0.0, 1e12], [0.0, 3e11])
-    t0 = time.monotonic()
     with pytest.raises(P.StepBudgetError) as e:
-        P.step(m, s, np.zeros((6, 7)), 0.0, 0.01)
-    assert time.monotonic() - t0 < 1.0
+        P.step(m, s, np.zeros((6, 7)), 0.0, 0.01, budget=P.StepBudget(seconds=1e9))
+    assert s.events == 0 and list(s.x) == [1.0, 3.0] and list(s.y) == [1.0, 3.0]
     msg = str(e.value)
     # (1e12 + 3e11) * 0.01 / 2 = 6.5e9 cell lines, by hand
     assert "obj[2]" in msg and "1e+12" in msg and "6.5e+09 cell lines" in msg, msg
@@ -72,11 +71,11 @@ def test_the_pass_and_time_budgets_stop_a_step_that_the_speed_estimate_allows():
 
 def test_a_speed_gained_within_the_step_is_caught_by_the_check_every_64_passes():
     """g = 1e16 on a cell tilted 1:2 accelerates an object at rest to ~1e13 m/s within a step
-    of 1 ms: the first check (at rest) passes, a later one refuses, well within a second."""
+    of 1 ms: the first check (at rest) passes, the one after 64 passes refuses on the speed
+    (counted: at most 64 events done, one a pass; the step's time budget out of reach)."""
     m = P.PlantModel(Grid(1, 1, 2.0, 2.0), P.PlantParams(g=1e16))
     Z = np.array([[0.0, 0.0], [1.0, 1.0]])  # z rises by 1 along x over the cell
     s = P.initial_state(m, [1.0], [1.0])
-    t0 = time.monotonic()
-    with pytest.raises(P.StepBudgetError, match=r"obj\[1\]"):
-        P.step(m, s, Z, 0.0, 1e-3)
-    assert time.monotonic() - t0 < 1.0
+    with pytest.raises(P.StepBudgetError, match=r"obj\[1\].*would cross about .* cell lines"):
+        P.step(m, s, Z, 0.0, 1e-3, budget=P.StepBudget(seconds=1e9))
+    assert 0 < s.events <= 64

@@ -198,7 +198,8 @@ def test_hil_positions_stopping_hold_then_level_on_the_board_itself(tmp_path, en
 def test_hil_with_the_law_on_the_board_in_real_time_feeds_the_board_and_levels_at_the_end(tmp_path):
     """Paced to the wall clock (no timing claim: the machine may be loaded): one link request a
     tick from the worker thread (positions and the reads together, none superseded), the board's
-    law running on its own clock all along (no watchdog trip), the end levelled and stopped.
+    law running on its own clock all along (no watchdog trip unless the loop fell behind), the
+    end levelled and stopped.
 
     What holds under load, not counts a loaded machine may not reach: every tick of the loop
     ran; the law was fed and read; the model is compared with each of the board's evaluations
@@ -208,10 +209,16 @@ def test_hil_with_the_law_on_the_board_in_real_time_feeds_the_board_and_levels_a
     fresh-clone suite at load 3-7 compared none, where this asked for one)."""
     r = run_hil(_sc(3.0), HilOptions(board_control=True, realtime=True, video=False),
                 out_dir=tmp_path)
+    # every tick ran, by count (3 s at 77 Hz): the pacer starts a late tick at once and never
+    # drops one (orchestrator/cosim/pacing.py), so a loaded machine reaches it too
     assert r.status == "completed" and r.extra["pacing"]["ticks"] == 231
     names = [e["event"] for e in r.extra["events"]]
     assert names[:2] == ["link_open", "law_started"] and names[-2:] == ["level_at_end", "stopped"]
-    assert "watchdog_trip" not in names and r.extra["link"]["timeouts"] == 0
+    # the board's watchdog (500 ms of its own clock) and the link's timeout (0.5 s) are wall
+    # time: they may only fire when the loop fell behind (by half of them, or re-anchored), as
+    # its pacer saw
+    if r.extra["pacing"]["max_lateness_s"] < 0.25 and r.extra["pacing"]["skips"] == 0:
+        assert "watchdog_trip" not in names and r.extra["link"]["timeouts"] == 0, r.extra["pacing"]
     b = r.extra["board"]
     assert b["sets_sent"] >= 1 and b["law_reads"] >= 1 and b["evaluations"] >= 1
     assert b["sets_sent"] <= 21 + 1 and b["law_reads"] <= 33 + 1   # at most one a frame / control instant
