@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/crossval_plants.py [--no-t]
 
-Prints, for every scene of orchestrator/validation/crossval.py, the largest distance between the two
+Prints, for every scene of tests/support/crossval.py, the largest distance between the two
 trajectories over 5 s, the distance travelled, their ratio and, where the models differ,
 why; then the prototype T (closed loop, U-turn to the exit) with each plant, under each actuator
 model (the scenario's first).
@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from orchestrator.scenarios import system  # noqa: E402
 from orchestrator.scenarios.schema import load  # noqa: E402
-from orchestrator.validation import crossval as cv  # noqa: E402
+from tests.support import crossval as cv  # noqa: E402
 
 
 def main():

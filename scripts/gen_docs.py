@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-FOLDERS = ["cosim", "design", "scenarios", "sweeps", "ssp", "hil", "validation", "cli"]
+FOLDERS = ["cosim", "design", "scenarios", "sweeps", "ssp", "hil", "cli"]
 
 
 def folder_rule(folder: str) -> tuple[str, str]:

@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def child_fmpy(fmu_dir: Path, stop: float, misuse: bool) -> int:
-    from orchestrator.validation.conformance import Fmu, misuse_all, run_chain
+    from tests.support.conformance import Fmu, misuse_all, run_chain
 
     paths = {k: fmu_dir / f"{m}.fmu" for k, m in
              (("plant", "MorphsurfPlant"), ("actuators", "MorphsurfActuators"),
@@ -64,7 +64,7 @@ def _child_engine(engine: str):
         import numpy as np
 
         from orchestrator.ssp.hosts import record
-        from orchestrator.validation.conformance import Fmu, misuse_all
+        from tests.support.conformance import Fmu, misuse_all
 
         bad = []
         if misuse:

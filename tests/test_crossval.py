@@ -10,7 +10,7 @@ from fmpy.validation import validate_fmu  # noqa: E402
 from orchestrator.cli.main import main as cli  # noqa: E402
 from orchestrator.scenarios import system  # noqa: E402
 from orchestrator.scenarios.schema import load  # noqa: E402
-from orchestrator.validation import crossval as cv  # noqa: E402
+from tests.support import crossval as cv  # noqa: E402
 
 _SAME = [s for s in cv.SCENES if s.same]
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from orchestrator.validation.conformance import CASES, ERROR, OK, Fmu, format_table, run_table
+from tests.support.conformance import CASES, ERROR, OK, Fmu, format_table, run_table
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -69,7 +69,7 @@ def test_memory_is_flat_over_instantiate_free_cycles(fmu_paths):
     code = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(ROOT)!r})
-        from orchestrator.validation.conformance import memory_per_cycle
+        from tests.support.conformance import memory_per_cycle
         print("PER_CYCLE", memory_per_cycle({str(fmu_paths("plant", "S56"))!r}, 300, 60))
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)

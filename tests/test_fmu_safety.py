@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from orchestrator.validation.conformance import ERROR, OK, Fmu
 from tests.state_bytes import serialized_state
+from tests.support.conformance import ERROR, OK, Fmu
 
 ROOT = Path(__file__).resolve().parent.parent
 KINDS = ("plant", "actuators", "controller")

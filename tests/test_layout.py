@@ -41,3 +41,19 @@ def test_every_orchestrator_folder_is_listed_and_states_its_rule():
 
 def test_generated_docs_are_current():
     assert gen_docs.stale() == []
+
+
+def test_the_run_time_packages_never_import_the_test_support():
+    """tests/support (the conformance table, the cross-validation) is test support: no module
+    of fmus, hardware or orchestrator imports ``tests``, and orchestrator has no validation
+    folder left (it moved to tests/support, issue 29)."""
+    found = []
+    for pkg in ("fmus", "hardware", "orchestrator"):
+        for p in (ROOT / pkg).rglob("*.py"):
+            for node in ast.walk(ast.parse(p.read_text())):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                         [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+                found += [f"{p.relative_to(ROOT)}: {n}" for n in names if n == "tests" or n.startswith("tests.")]
+    assert found == []
+    assert not (ROOT / "orchestrator" / "validation").exists()
+    assert sorted(p.name for p in (ROOT / "tests" / "support").glob("*.py")) == ["__init__.py", "conformance.py", "crossval.py"]

@@ -16,8 +16,8 @@ import ctypes
 import numpy as np
 import pytest
 
-from orchestrator.validation.conformance import ERROR, OK, Fmu
 from tests.state_bytes import StateBytes, serialized_state
+from tests.support.conformance import ERROR, OK, Fmu
 
 H = 0.05
 ST_INSTANTIATED, ST_STEP = 1, 3   # fmi2_layer.c's FMI states
