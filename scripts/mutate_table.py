@@ -28,6 +28,7 @@ The mutations, one per entry of a row (docs/testing.md, "Mutation score of the t
 - ``lo_open``/``hi_open``/``or_zero`` (set): cleared (the end, or 0, refused or accepted the
   other way round).
 - ``choices``: the last choice dropped.
+- ``cell_share`` (the derived defaults' share of the cell): doubled.
 """
 from __future__ import annotations
 
@@ -111,6 +112,9 @@ def mutants(t) -> list[tuple[str, str, str, object, str]]:
             new = _scaled(t, p, v)
             if new is not None:
                 out.append((p.name, f, f, new, f"{f} {v!r} -> {new!r}"))
+        share = getattr(p, "cell_share", None)  # (a table from before issue 29 has none)
+        if share:
+            out.append((p.name, "cell_share", "cell_share", 2 * share, f"cell_share {share!r} -> {2 * share!r}"))
         if p.lo is not None:
             new = p.lo - max(1, abs(p.lo))
             out.append((p.name, "lo", "lo", new, f"lo {p.lo!r} -> {new!r}"))

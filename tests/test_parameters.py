@@ -3,7 +3,9 @@ model descriptions (parsed from the archives), the scenario schema's defaults an
 core dataclasses, the scenario -> FMU mapping, the SSP's ssv types, build validation, the
 CLI's options and the generated docs. Each view is read where it is used, not from the table's
 rendering of it; a few facts are stated by hand (the paper's 11 Hz, ideal actuators, the nine
-Integer parameters) so that a table that drifted with its views is caught too.
+Integer parameters) so that a table that drifted with its views is caught too. The table's
+values themselves are held by hand-stated facts in tests/test_table_facts.py (the mutation
+score of both, scripts/mutate_table.py, is in docs/testing.md).
 """
 from __future__ import annotations
 

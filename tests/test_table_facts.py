@@ -94,6 +94,12 @@ DEFAULTS = [
     # the paper, section 7: "20 initial locations randomly positioned": anywhere on a cell,
     # no margin kept free
     ("objects.margin", 0.0, 0.0),
+    # the paper, eq. 4: the actuators move continuously (a lag), so the heights move within a
+    # step ('moving'), not held between steps
+    ("plant.surface", "moving", None),
+    # docs/metrics.md: the single-cell goal radius is a share of the cell unless given: the
+    # field's 0 means "not given" (the share itself: test_the_derived_defaults_...)
+    ("controller.target_tolerance", 0.0, 0.0),
 ]
 
 
