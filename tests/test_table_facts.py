@@ -149,6 +149,8 @@ RANGES = [
     # the paper, section 7: surfaces S(5, 6) and S(1, 10); a surface has at least one cell
     ("surface.cols", [1, 5, 10], [0, -1]),
     ("surface.rows", [1, 6, 10], [0, -1]),
+    # the paper, section 7: 20 objects (and the single track's one a cell); a run has at least one
+    ("objects.count", [1, 10, 20], [0, -1]),
     # physics: a cell and a stroke have positive size (the paper's 200 cm, 100 cm; the
     # prototype's 250 mm cells and 100 mm stroke; in m, cm and mm)
     ("surface.W", *SI_LENGTHS), ("surface.L", *SI_LENGTHS), ("surface.stroke", [1.0, 100.0, 0.1], [0.0, -1.0]),
