@@ -24,6 +24,7 @@ import numpy as np
 
 from .common import params as table
 from .common.block import BlockError
+from .common.errors import BuildError
 from .common.geometry import GeometryError, Grid
 
 __all__ = ["KINDS", "BuildError", "normalize_structure", "validate", "build_fmu", "build_all"]
@@ -37,12 +38,8 @@ KINDS = {
     "actuators": ("actuator_dynamics", "ActuatorBlock", "MorphsurfActuators"),
     "controller": ("controller", "ControllerBlock", "MorphsurfController"),
 }
-_COMMON = ("__init__.py", "geometry.py", "lag.py", "params.py", "block.py", "slave.py", "runtime.py")
+_COMMON = ("__init__.py", "errors.py", "geometry.py", "lag.py", "params.py", "block.py", "slave.py", "runtime.py")
 _LAYER = "fmi2_layer.c"
-
-
-class BuildError(ValueError):
-    """A structure or parameter cannot be built; the message names it."""
 
 
 def normalize_structure(structure: dict) -> dict:

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fmus.common.errors import MorphsurfError
+
 from . import protocol as P
 from .build import MCUS, DoesNotFit, avr_size, build
 from .lawspec import LawConfig, LawError, LawLayout
@@ -80,7 +82,7 @@ class ModelLaw:
         pass
 
 
-class PilError(RuntimeError):
+class PilError(MorphsurfError):
     """The board did not run the tick the caller asked for (the message says what it did)."""
 
 

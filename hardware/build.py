@@ -19,6 +19,8 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+from fmus.common.errors import BuildError
+
 from .lawspec import LawConfig, LawLayout, default_config, generate_law_header
 from .spec import generate_header
 
@@ -45,10 +47,6 @@ MCUS = {
 }
 #: the spare pin the firmware raises while the law evaluates (the harness times it)
 MARKER_PIN = 12
-
-
-class BuildError(RuntimeError):
-    """make failed; the message holds the tail of its output."""
 
 
 class DoesNotFit(BuildError):

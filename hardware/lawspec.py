@@ -22,6 +22,7 @@ from typing import Mapping
 import numpy as np
 
 from fmus.common import params as table
+from fmus.common.errors import MorphsurfError
 from fmus.common.geometry import Grid
 from fmus.controller import core
 
@@ -42,7 +43,7 @@ LAWS: dict[str, int] = dict(_LAW["laws"])
 _LAW_NAMES = {v: k for k, v in core.LAWS.items()}
 
 
-class LawError(ValueError):
+class LawError(MorphsurfError, ValueError):
     """A layout or parameter the board's law cannot take; the message names it."""
 
 

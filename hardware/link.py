@@ -18,6 +18,7 @@ import numpy as np
 import serial
 
 from . import protocol as P
+from .link_errors import BoardFault, BoardRejected, BoardReset, HandshakeError, InvalidCommand, LinkError, LinkTimeout
 from .status_check import Plausibility, check_law_reply, check_status
 
 __all__ = ["LinkError", "LinkTimeout", "HandshakeError", "BoardRejected", "BoardReset", "BoardFault",
@@ -32,58 +33,13 @@ _REPLY_S = len(P.encode(P.Status(0, 0, 0, 0, (0,) * P.N_ACT, (0,) * P.N_ACT, 0, 
                                  (0,) * len(P.SPEC.reject), 0, 0, 0, 0), 0)) * 10 / _BAUD
 
 
-class LinkError(IOError):
-    """The board could not be reached or answered nonsense."""
-
-
-class LinkTimeout(LinkError):
-    """No valid reply within the timeout, after all retries."""
-
-
-class HandshakeError(LinkError):
-    """The board answered PING but follows another protocol or spec."""
-
-
-class InvalidCommand(ValueError):
-    """A command this side refuses to send (NaN or infinite height); nothing was sent."""
-
-
-class BoardReset(LinkError):
-    """The board rebooted since the handshake (its boot identifier changed): its targets are
-    the safe level again and the command in flight may not have been applied.
-
-    ``reply`` is the message that revealed it (already counted); the link has adopted the new
-    boot identifier, so the next request goes through.
-    """
-
-    def __init__(self, old: int, new: int, reply=None):
-        self.old, self.new, self.reply = old, new, reply
-        super().__init__(f"board rebooted behind the port (boot id {old} -> {new}): "
-                         "its targets are the safe level, the last command may be lost")
-
-
-class BoardRejected(LinkError):
-    """The firmware refused a well-formed command (e.g. NOT_FLAT); nothing moved."""
-
-    def __init__(self, reject: P.Reject):
-        self.reject = reject
-        if reject.reason_name == "LAW":
-            from .lawspec import law_detail_name
-            detail = f": {law_detail_name(reject.detail)}"
-        else:
-            detail = f", cell {reject.detail}" if reject.detail != 0xFF else ""
-        super().__init__(f"board rejected the frame: {reject.reason_name}{detail}")
-
-
-class BoardFault(LinkError):
-    """The board sent a STATUS, LAW_ACK or LAW_OUTPUT that no working board can send (heights
-    beyond the stroke, an actuator clamped low and high at once, a counter that went back or
-    jumped, a law mode the protocol does not define): its state is not to be trusted. ``reply``
-    is the reply as received, ``why`` what is impossible about it."""
-
-    def __init__(self, why: str, reply):
-        self.why, self.reply = why, reply
-        super().__init__(f"board fault: impossible {getattr(reply, 'NAME', 'reply')} ({why})")
+def _why(exc: BaseException) -> str:
+    """Why a port did not open, once: pyserial's message repeats the port and the OS error it
+    wraps (``could not open port X: [Errno 2] No such file or directory: 'X'``)."""
+    inner = exc.__context__ if isinstance(exc.__context__, OSError) else exc
+    if isinstance(inner, OSError) and inner.errno and inner.strerror:
+        return inner.strerror.lower()
+    return str(exc)
 
 
 @dataclass
@@ -165,7 +121,7 @@ class SerialLink:
             except (serial.SerialException, OSError) as exc:
                 self._ser = None
                 if time.monotonic() > deadline:
-                    raise LinkError(f"cannot open {self.url}: {exc}") from exc
+                    raise LinkError(f"cannot open {self.url}: {_why(exc)}") from exc
                 time.sleep(0.05)
         self._ser.reset_input_buffer()  # bytes of an earlier session are no answer
         self._parser.reset()

@@ -12,6 +12,8 @@ from typing import ClassVar, Iterable, Sequence, Union
 
 import numpy as np
 
+from fmus.common.errors import MorphsurfError
+
 from .spec import _CTYPES, load_spec
 
 __all__ = [
@@ -37,7 +39,7 @@ LAW_MODES: dict[int, str] = {code: name for name, code in SPEC["law"]["modes"].i
 LAW_CODES: dict[str, int] = dict(SPEC["law"]["laws"])
 
 
-class ProtocolError(ValueError):
+class ProtocolError(MorphsurfError, ValueError):
     """A frame or message that does not follow the protocol."""
 
 

@@ -15,6 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
+from fmus.common.errors import MorphsurfError
 from fmus.common.geometry import Grid
 from fmus.common.inputs import read_text_input
 
@@ -30,7 +31,7 @@ PROTOTYPE_BYTES = 256 * 1024
 MM_PER_UNIT = {"m": 1000.0, "cm": 10.0, "mm": 1.0}
 
 
-class PrototypeError(ValueError):
+class PrototypeError(MorphsurfError, ValueError):
     """The prototype file is inconsistent, or a vector does not fit it; the message says which."""
 
 

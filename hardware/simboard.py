@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fmus.common.errors import MorphsurfError
 from fmus.common.procs import preexec_die_with_parent
 
 from .build import MARKER_PIN, MCUS, build
@@ -23,7 +24,7 @@ from .build import MARKER_PIN, MCUS, build
 __all__ = ["SimBoardError", "BoardState", "LawTiming", "RamScan", "SimBoard"]
 
 
-class SimBoardError(RuntimeError):
+class SimBoardError(MorphsurfError):
     """The harness did not answer, answered an error, or the simulated CPU crashed."""
 
 

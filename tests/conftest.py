@@ -224,7 +224,14 @@ SLOW_TESTS = {
     "tests/hardware/test_hw_law_faults.py": ["test_a_board_reset_mid_run_is_detected"],
     "tests/hardware/test_hw_link.py": ["test_damaged_frames_are_counted_and_retried_both_ways"],
     "tests/hardware/test_hw_robustness.py": ["test_a_wrong_nonce_is_retried_with_backoff_not_flooded"],
-    "tests/test_cli_errors.py": ["test_a_rerun_replaces_the_old_runs_files"],
+    "tests/test_cli_errors.py": ["test_a_rerun_replaces_the_old_runs_files",
+                                 # issue 29: the link's row through `hil` (17 s: the camera's 10 s, the
+                                 # port's 5 s open timeout), the file system's row (a child run, 1.3 s)
+                                 "test_a_missing_serial_port_through_hil",
+                                 "test_each_row_of_the_error_table_through_a_real_command[OSError]"],
+    # issue 29: the scan of the whole source for exception classes, and the page against it (1.5-2 s)
+    "tests/test_error_family.py": ["test_every_exception_class_of_the_project_is_a_morphsurf_error",
+                                   "test_docs_errors_md_is_the_family_tree_and_the_cli_table"],
     "tests/test_cli_guards.py": ["test_a_sweep_with_no_worker_left_says_so",
                                  "test_the_plots_of_many_objects_are_thinned_and_say_so",
                                  "test_an_unexpected_exception_is_one_line_rc_70_and_the_traceback_is_kept",

@@ -1,11 +1,17 @@
-"""The CLI's errors (issue 9's list), called in-process: each asserts the exit code, the one
-line on stderr naming the option or field as written, and what is (or is not) on disk."""
+"""The CLI's errors (issue 9's list), called in-process, and the error table of docs/errors.md row
+by row through real commands in children (issue 29): each asserts the exit code, the one line on
+stderr naming the option, field or file as written, and what is (or is not) on disk."""
 from __future__ import annotations
 
+import argparse
 import errno
 import fcntl
 import json
 import os
+import resource
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -278,3 +284,102 @@ def test_full_disk_for_the_out_folder_itself(small_tmpfs, capsys):
     assert rc == 2
     line = _err(capsys)
     assert line.startswith(f"morphsurf: error: --out {out}: no space left on device"), line
+
+
+# --- the error table (docs/errors.md; orchestrator/cli/support.py ERRORS), row by row ------------
+def _child(args, cwd, preexec=None, code=None, env=None):
+    """``morphsurf ARGS`` in a child process (or ``python -c CODE ARGS``); rc and its stderr line."""
+    cmd = [sys.executable, "-c", code] if code else [sys.executable, "-m", "orchestrator.cli.main"]
+    r = subprocess.run(cmd + args, cwd=cwd, capture_output=True, text=True, timeout=300,
+                       preexec_fn=preexec, stdin=subprocess.DEVNULL, env=env)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    return r.returncode, lines[0]
+
+
+def _file_size_limit(limit: int):
+    """A child whose files cannot grow past ``limit`` bytes (RLIMIT_FSIZE): its writes beyond
+    fail with EFBIG, as on a file system with a file size limit (SIGXFSZ ignored)."""
+    def pre():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return pre
+
+
+#: a command with a bug put in (the build command divides by zero): the last row's case
+_BUG = ("import sys\nfrom orchestrator.cli import main as m\n"
+        "def cmd_build(a):\n    return 1 // 0\n"
+        "m.cmd_build = cmd_build\nsys.exit(m.main(sys.argv[1:]))\n")
+
+
+@pytest.mark.parametrize("row", ["MorphsurfError: mask file", "MorphsurfError: hardware's VisionError",
+                                 "OSError", "Exception"])
+def test_each_row_of_the_error_table_through_a_real_command(tmp_path, row):
+    """Reference: the rc and the line written by hand from docs/errors.md's table for each row
+    (exact match; the internal error's traceback path is the one file the line names). A bad mask
+    file is a MaskError naming the file and the line (no longer an FMU BuildError); calibrate's
+    VisionError is mapped by the table (it used to print its own line, and as a RuntimeError it
+    would have been an internal error)."""
+    if row == "MorphsurfError: mask file":
+        m = tmp_path / "m.mask"
+        m.write_text("11x\n010\n")
+        rc, line = _child(["build", "--cols", "3", "--rows", "2", "--objects", "1", "--mask", str(m),
+                           "--out", "fmus"], tmp_path)
+        assert (rc, line) == (2, f"morphsurf: error: --mask {m} line 1: unexpected characters 'x' "
+                                 "(cells are 1/0 or #/.)")
+        assert not (tmp_path / "fmus").exists()
+    elif row == "MorphsurfError: hardware's VisionError":
+        rc, line = _child(["calibrate", "--images", "no-such-folder", "--out", "c.json"], tmp_path)
+        assert (rc, line) == (2, "morphsurf: error: --images no-such-folder: not a folder")
+        assert not (tmp_path / "c.json").exists()
+    elif row == "OSError":   # single_cell for 60 s writes ~85 kB of CSV; 64 kB may be written
+        rc, line = _child(["run", "single_cell", "--inprocess", "--set", "run.stop_time=60.0", "--out", "o"],
+                          tmp_path, _file_size_limit(64 * 1024))
+        assert (rc, line) == (2, "morphsurf: error: --out o: file too large (writing results.csv; files "
+                                 "already written are whole)")
+        rows = (tmp_path / "o" / "results.csv").read_text().splitlines()
+        assert len(rows) > 10 and len({len(r.split(",")) for r in rows}) == 1   # whole rows only
+    else:   # the bug comes before --out is made: the traceback goes to the temporary folder
+        tmp = tmp_path / "tmp"
+        tmp.mkdir()
+        rc, line = _child(["build", "--cols", "1", "--rows", "1", "--objects", "1", "--out", "o"], tmp_path,
+                          code=_BUG, env={**os.environ, "TMPDIR": str(tmp)})
+        [tb] = tmp.iterdir()
+        assert (rc, line) == (70, "morphsurf: internal error: ZeroDivisionError: integer division or modulo by "
+                                  f"zero; the traceback is in {tb}, please report it")
+        assert tb.name.startswith("morphsurf-traceback-") and "in cmd_build\nZeroDivisionError" in tb.read_text()
+
+
+def test_a_missing_serial_port_is_the_links_row(tmp_path, capsys):
+    """A LinkError (an OSError too) from a real open of a port that does not exist takes the
+    link's row, not the file system's: reference, the line written by hand from docs/errors.md
+    (exact); rc 2."""
+    from hardware.link import SerialLink
+    from orchestrator.cli.support import run_command
+
+    port = str(tmp_path / "ttyNOPE0")
+    rc = run_command(lambda a: SerialLink(port, open_timeout=0.0).open(), argparse.Namespace())
+    assert rc == 2
+    assert _err(capsys) == f"morphsurf: error: board link: cannot open {port}: no such file or directory"
+
+
+def test_a_missing_serial_port_through_hil(tmp_path):
+    """``morphsurf hil --port`` naming no device, in a child, with a camera (a video file) and
+    a calibration that are fine: rc 2 and the link's line naming the port (reference: the line
+    written by hand, exact); no result written. About 17 s: the tracker waits 10 s for markers
+    on the black video, then the link retries the port for its 5 s open timeout."""
+    import cv2
+    import numpy as np
+
+    video = cv2.VideoWriter(str(tmp_path / "cam.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 7, (64, 48))
+    for _ in range(5):
+        video.write(np.zeros((48, 64, 3), np.uint8))
+    video.release()
+    (tmp_path / "cal.json").write_text(json.dumps({
+        "camera_matrix": [[50, 0, 32], [0, 50, 24], [0, 0, 1]], "dist_coeffs": [0, 0, 0, 0, 0],
+        "image_width": 64, "image_height": 48}))
+    port = str(tmp_path / "ttyNOPE0")
+    rc, line = _child(["hil", "prototype_t", "--port", port, "--camera", "cam.avi", "--calibration", "cal.json",
+                       "--inprocess", "--no-video", "--out", "o"], tmp_path)
+    assert (rc, line) == (2, f"morphsurf: error: board link: cannot open {port}: no such file or directory")
+    assert _files(tmp_path / "o") == [".morphsurf-files.json", ".morphsurf.lock"]

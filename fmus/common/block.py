@@ -10,11 +10,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import params as _table
+from .errors import MorphsurfError
 
 __all__ = ["Var", "Block", "BlockError", "Reached", "units_for"]
 
 
-class BlockError(ValueError):
+class BlockError(MorphsurfError, ValueError):
     """Bad parameter or input value of a block; the message names the variable."""
 
 

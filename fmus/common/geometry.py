@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import MorphsurfError
+
 __all__ = [
     "GeometryError",
     "Grid",
@@ -24,7 +26,7 @@ __all__ = [
 ]
 
 
-class GeometryError(ValueError):
+class GeometryError(MorphsurfError, ValueError):
     """A surface structure or geometric argument is invalid; the message names the parameter."""
 
 

@@ -19,6 +19,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
+from .errors import MorphsurfError
+
 __all__ = ["Param", "TABLE", "SCENARIO", "FMI_ROWS", "COMPONENTS", "ParamError", "row", "fmi_rows",
            "fmi_row", "start", "default", "codes", "check", "in_range", "scenario_check", "range_text",
            "fmi_value", "FMI_UNITS", "DOC_UNITS"]
@@ -32,7 +34,7 @@ DOC_UNITS = {"length": "length", "speed": "length/s", "accel": "length/s²", "ti
              "rate": "1/s", "mass": "kg", "friction": "kg/s", "one": "-"}
 
 
-class ParamError(ValueError):
+class ParamError(MorphsurfError, ValueError):
     """A value outside its row's range; the message names the parameter."""
 
 

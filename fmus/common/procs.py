@@ -20,6 +20,8 @@ import signal
 import sys
 from pathlib import Path
 
+from .errors import MorphsurfError
+
 __all__ = ["die_with_parent", "preexec_die_with_parent", "start_time", "alive", "holder_text",
            "HolderLock", "LockHeld", "owned_tempdir"]
 
@@ -127,7 +129,7 @@ def _read(p: Path) -> str:
         return ""
 
 
-class LockHeld(Exception):
+class LockHeld(MorphsurfError):
     """The lock is held by a live process: ``pid`` (None when the file names no holder)."""
 
     def __init__(self, pid: int | None):

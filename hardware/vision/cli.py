@@ -7,7 +7,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 
 __all__ = ["add_calibrate_parser", "cmd_calibrate"]
 
@@ -69,44 +68,40 @@ def cmd_calibrate(a) -> int:
     from .calibration import BoardSpec, board_texture, calibrate, images_from_device, images_from_folder
     from .geometry import VisionError
 
-    try:
-        if not a.print_board and not (a.images or a.device):
-            raise VisionError("calibrate needs --images DIR or --device DEV (or --print-board PNG)")
-        if not a.print_board and not a.out:
-            raise VisionError("calibrate needs --out FILE (.json, .yaml or .yml)")
-        if a.out and not str(a.out).lower().endswith((".json", ".yaml", ".yml")):
-            raise VisionError(f"--out {a.out}: suffix must be .json, .yaml or .yml")
-        spec = BoardSpec(a.board, a.cols, a.rows, a.square, a.marker)
-        if a.print_board:
-            img, _ = board_texture(spec, 100)
-            if not str(a.print_board).lower().endswith(".png"):
-                raise VisionError(f"--print-board {a.print_board}: give a .png file")
-            try:
-                ok = cv2.imwrite(a.print_board, img)
-            except cv2.error:
-                ok = False
-            if not ok:
-                raise VisionError(f"--print-board {a.print_board}: cannot write it (does its "
-                                  "folder exist?)")
-            print(f"wrote {a.print_board}: {spec.kind} {spec.cols}x{spec.rows} squares; print it so "
-                  f"a square measures {spec.square} mm")
-            return 0
-        if a.images:
-            images = images_from_folder(a.images)
-        else:
-            dev = int(a.device) if a.device.isdigit() else a.device
-            cap = cv2.VideoCapture(dev)
-            if not cap.isOpened():
-                raise VisionError(f"--device {a.device}: cannot open the capture device")
-            try:
-                images = images_from_device(cap, spec, a.views, a.interval, a.timeout, a.save_views)
-            finally:
-                cap.release()
-        intr, rep = calibrate(images, spec, a.min_views)
-        path = intr.save(a.out)
-    except VisionError as e:
-        print(f"morphsurf: error: {e}", file=sys.stderr)
-        return 2
+    if not a.print_board and not (a.images or a.device):
+        raise VisionError("calibrate needs --images DIR or --device DEV (or --print-board PNG)")
+    if not a.print_board and not a.out:
+        raise VisionError("calibrate needs --out FILE (.json, .yaml or .yml)")
+    if a.out and not str(a.out).lower().endswith((".json", ".yaml", ".yml")):
+        raise VisionError(f"--out {a.out}: suffix must be .json, .yaml or .yml")
+    spec = BoardSpec(a.board, a.cols, a.rows, a.square, a.marker)
+    if a.print_board:
+        img, _ = board_texture(spec, 100)
+        if not str(a.print_board).lower().endswith(".png"):
+            raise VisionError(f"--print-board {a.print_board}: give a .png file")
+        try:
+            ok = cv2.imwrite(a.print_board, img)
+        except cv2.error:
+            ok = False
+        if not ok:
+            raise VisionError(f"--print-board {a.print_board}: cannot write it (does its "
+                              "folder exist?)")
+        print(f"wrote {a.print_board}: {spec.kind} {spec.cols}x{spec.rows} squares; print it so "
+              f"a square measures {spec.square} mm")
+        return 0
+    if a.images:
+        images = images_from_folder(a.images)
+    else:
+        dev = int(a.device) if a.device.isdigit() else a.device
+        cap = cv2.VideoCapture(dev)
+        if not cap.isOpened():
+            raise VisionError(f"--device {a.device}: cannot open the capture device")
+        try:
+            images = images_from_device(cap, spec, a.views, a.interval, a.timeout, a.save_views)
+        finally:
+            cap.release()
+    intr, rep = calibrate(images, spec, a.min_views)
+    path = intr.save(a.out)
     K = intr.K
     print(f"board found in {rep['used']} of {rep['views']} views; RMS reprojection error {rep['rms_px']:.3f} px "
           f"(worst view {max(rep['per_view_rms_px']):.3f} px)")

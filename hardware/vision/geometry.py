@@ -9,12 +9,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fmus.common.errors import MorphsurfError
 from fmus.common.geometry import Grid
 
 __all__ = ["VisionError", "Marker", "ExitSegment", "SurfaceGeometry", "intersect_surface"]
 
 
-class VisionError(RuntimeError):
+class VisionError(MorphsurfError):
     """A camera, calibration or tracking problem; the message names what is wrong."""
 
 

@@ -14,6 +14,7 @@ from hardware.vision import cli as vision_cli
 from orchestrator.cli.support import (
     OUT_HELP,
     SET_HELP,
+    MaskError,
     Parser,
     cell_ref,
     cluster_address,
@@ -71,8 +72,8 @@ def cmd_build(a) -> int:
         if a.mask:
             mask = _read_mask(a.mask)
             if mask.shape != (a.cols, a.rows):
-                raise BuildError(f"--mask {a.mask} has {mask.shape[1]} rows of {mask.shape[0]} cells; "
-                                 f"--cols {a.cols} --rows {a.rows} need {a.rows} rows of {a.cols}")
+                raise MaskError(f"--mask {a.mask} has {mask.shape[1]} rows of {mask.shape[0]} cells; "
+                                f"--cols {a.cols} --rows {a.rows} need {a.rows} rows of {a.cols}")
             st["mask"] = mask.tolist()
         if a.ref:
             I, J = a.ref

@@ -1,6 +1,7 @@
 """What every ``morphsurf`` sub-command shares: an argument parser whose errors are one line,
 option types that name the option and the value, the mask file reader, and the wrapper that
-turns errors, full disks and signals into one line and an exit code (docs/cli.md).
+maps errors by type (:data:`ERRORS`), full disks and signals to one line and an exit code
+(docs/errors.md).
 """
 from __future__ import annotations
 
@@ -8,19 +9,19 @@ import argparse
 import math
 import sys
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from fmus.build import BuildError
 from fmus.common import params as table
-from fmus.common.geometry import GeometryError
+from hardware.link_errors import LinkError
 from orchestrator.cosim import signals
 from orchestrator.cosim.errors import MorphsurfError
 from orchestrator.scenarios.outputs import describe_oserror
 
 __all__ = ["SET_HELP", "OUT_HELP", "run_options", "Parser", "int_at_least", "float_at_least", "parameter_value", "float_list", "cell_ref", "cluster_address",
-           "read_mask",
-           "flat_sets", "run_command"]
+           "MaskError", "read_mask",
+           "flat_sets", "ERRORS", "INTERNAL_ERROR", "run_command"]
 
 
 SET_HELP = ("override scenario fields, e.g. --set actuators.tau=0.3 run.stop_time=120.0 "
@@ -145,19 +146,24 @@ cluster_address.__name__ = "address"
 MASK_BYTES = 4 * 2**20
 
 
+class MaskError(MorphsurfError):
+    """A mask file (``build --mask``) that cannot be read, is malformed, or does not fit the
+    grid of --cols and --rows; the message names the file, the line and what is wrong."""
+
+
 def read_mask(path: str, option: str = "--mask"):
     """Mask file: one line per row from north to south, ``1``/``#`` present, ``0``/``.`` absent
     (one notation per file); blank lines and lines starting with ``# `` followed by text are
     comments. Returns the mask indexed [I-1, J-1]."""
     from fmus.common.inputs import read_input
 
-    raw = read_input(path, f"{option} {path}", MASK_BYTES, BuildError)
+    raw = read_input(path, f"{option} {path}", MASK_BYTES, MaskError)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
-        raise BuildError(f"{option} {path}: not a text file (a mask is lines of 1/0 or #/.)") from None
+        raise MaskError(f"{option} {path}: not a text file (a mask is lines of 1/0 or #/.)") from None
     if "\0" in text:
-        raise BuildError(f"{option} {path}: not a text file (a mask is lines of 1/0 or #/.)")
+        raise MaskError(f"{option} {path}: not a text file (a mask is lines of 1/0 or #/.)")
     rows, kinds = [], set()
     for no, line in enumerate(text.splitlines(), 1):
         s = line.strip()
@@ -168,19 +174,19 @@ def read_mask(path: str, option: str = "--mask"):
             continue  # a comment: '#' then words
         bad = set(cells) - set("10#.")
         if bad:
-            raise BuildError(f"{option} {path} line {no}: unexpected characters "
+            raise MaskError(f"{option} {path} line {no}: unexpected characters "
                              f"{''.join(sorted(bad))!r} (cells are 1/0 or #/.)")
         kind = {c in "10" for c in cells}
         kinds |= kind
         if len(kind) > 1 or len(kinds) > 1:
-            raise BuildError(f"{option} {path} line {no}: mixes 1/0 with #/.; use one notation "
+            raise MaskError(f"{option} {path} line {no}: mixes 1/0 with #/.; use one notation "
                              "in a file")
         rows.append([c in "1#" for c in cells])
     if not rows:
-        raise BuildError(f"{option} {path}: no mask rows (lines of 1/0 or #/.)")
+        raise MaskError(f"{option} {path}: no mask rows (lines of 1/0 or #/.)")
     lengths = sorted({len(r) for r in rows})
     if len(lengths) != 1:
-        raise BuildError(f"{option} {path}: rows have different lengths {lengths}; every row "
+        raise MaskError(f"{option} {path}: rows have different lengths {lengths}; every row "
                          "needs one character per column")
     return np.array(rows[::-1], dtype=bool).T  # [I-1, J-1]
 
@@ -228,14 +234,45 @@ def _oserror_line(e: OSError, a) -> str:
             return f"--out {out}: {what} (writing {rel}; files already written are whole)"
         except (ValueError, OSError):
             pass
-    # no file named (a link's error, a write's EFBIG): the message as it is, no folder blamed
+    # no file named (a write's EFBIG): the message as it is, no folder blamed
     return f"{name}: {what}" if name else what
 
 
-def run_command(func, a) -> int:
-    """Run ``func(a)`` with SIGINT/SIGTERM handled; errors become one line on stderr.
+#: exit code of an unexpected exception (a bug): EX_SOFTWARE of sysexits.h
+INTERNAL_ERROR = 70
+TRACEBACK = "traceback.txt"
 
-    Returns the command's code, 2 for a handled error, 128 + signal for an interrupt.
+
+def _internal_line(e: BaseException, a) -> str:
+    where = _save_traceback(a)
+    text = str(e).splitlines()[0] if str(e) else ""
+    return (f"morphsurf: internal error: {type(e).__name__}{': ' + text if text else ''}; "
+            f"the traceback is in {where}, please report it")
+
+
+#: The CLI's errors by type: class -> (exit code, its one line on stderr). An exception takes the
+#: entry of the first class of its MRO that is here (the most specific), so the link's errors
+#: (a LinkError is an OSError too) have their own line, every other morphsurf error the root's,
+#: a file system's error names --out when its file is there, and anything else is a bug: rc 70
+#: and the traceback kept. docs/errors.md is this table; tests/test_cli_errors.py runs each row.
+ERRORS: dict[type, tuple[int, Callable[[BaseException, object], str]]] = {
+    LinkError: (2, lambda e, a: f"morphsurf: error: board link: {e}"),
+    MorphsurfError: (2, lambda e, a: f"morphsurf: error: {e}"),
+    OSError: (2, lambda e, a: f"morphsurf: error: {_oserror_line(e, a)}"),
+    Exception: (INTERNAL_ERROR, _internal_line),
+}
+
+
+def _entry(e: BaseException):
+    return next(ERRORS[c] for c in type(e).__mro__ if c in ERRORS)
+
+
+def run_command(func, a) -> int:
+    """Run ``func(a)`` with SIGINT/SIGTERM handled; errors become one line on stderr (the entry
+    of :data:`ERRORS` for their type).
+
+    Returns the command's code, the entry's code for an error (2, 70 for a bug), 128 + signal
+    for an interrupt.
     """
     with signals.install():
         try:
@@ -244,32 +281,13 @@ def run_command(func, a) -> int:
             signum = getattr(e, "signum", None) or signals.requested()
             _interrupted(a)
             return signals.exit_code(signum)
-        except (MorphsurfError, BuildError, GeometryError) as e:
-            if signals.requested():  # a command that turned the interrupt into its own error
-                _interrupted(a, str(e))
+        except Exception as e:  # noqa: BLE001 - mapped by type; the table's last row is the net for a bug
+            if signals.requested():  # a command that turned the interrupt into an error of its own
+                _interrupted(a, str(e) if isinstance(e, MorphsurfError) else None)
                 return signals.exit_code()
-            _line(f"morphsurf: error: {e}")
-            return 2
-        except OSError as e:
-            if signals.requested():
-                _interrupted(a)
-                return signals.exit_code()
-            _line(f"morphsurf: error: {_oserror_line(e, a)}")
-            return 2
-        except Exception as e:  # noqa: BLE001 - the last net: a bug, never an input's fault
-            if signals.requested():
-                _interrupted(a)
-                return signals.exit_code()
-            where = _save_traceback(a)
-            text = str(e).splitlines()[0] if str(e) else ""
-            _line(f"morphsurf: internal error: {type(e).__name__}{': ' + text if text else ''}; "
-                  f"the traceback is in {where}, please report it")
-            return INTERNAL_ERROR
-
-
-#: exit code of an unexpected exception (a bug): EX_SOFTWARE of sysexits.h
-INTERNAL_ERROR = 70
-TRACEBACK = "traceback.txt"
+            rc, line = _entry(e)
+            _line(line(e, a))
+            return rc
 
 
 def _save_traceback(a) -> str:

@@ -1,5 +1,6 @@
-"""The project's error types: every morphsurf error derives from :class:`MorphsurfError`, which the
-CLI turns into one line and rc 2 (docs/cli.md); the engine's own failures are the three below.
+"""The engine's error types, and the family's root re-exported: every morphsurf error derives from
+:class:`MorphsurfError` (fmus/common/errors.py), which the CLI maps by type to one line and an
+exit code (docs/errors.md).
 """
 from __future__ import annotations
 
