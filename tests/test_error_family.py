@@ -209,6 +209,7 @@ def test_every_exception_class_of_the_project_is_a_morphsurf_error(scan):
     outside = {c for c in exc if c not in EXPECTED_ROOTS and not _ancestors(exc, c) & EXPECTED_ROOTS}
     assert {c for c in outside if _short(c) not in ALLOWANCE} == SIGNALS, sorted(outside)
     for c in exc:   # the imported classes agree with the scan
+        assert "<locals>" not in c, f"{c}: an exception class defined in a function (define it in the module)"
         obj = _imported(scan, c)
         assert isinstance(obj, type) and issubclass(obj, BaseException), c
         assert issubclass(obj, MorphsurfError) == (c not in outside), c
