@@ -83,9 +83,16 @@ class _Module:
                         mod = _absolute(self.name, package, child.level, child.module)
                         for a in child.names:
                             self.imports[a.asname or a.name] = (mod, a.name)
+                elif isinstance(child, ast.Assign) and not prefix:
+                    # a module-level value (e.g. a multiprocessing context) whose attribute may
+                    # be a base: resolved by importing the module (_external)
+                    for t in child.targets:
+                        if isinstance(t, ast.Name):
+                            self.values.add(t.id)
                 else:
                     visit(child, prefix)
 
+        self.values: set[str] = set()
         visit(self.tree, "")
 
 
@@ -116,6 +123,8 @@ class _Scan:
             return ("external", module, name)
         if name in m.classes:
             return ("project", f"{module}.{name}")
+        if name in m.values:
+            return ("external", module, name)
         if name in m.imports:
             mod, attr = m.imports[name]
             if attr is None:
@@ -152,7 +161,7 @@ class _Scan:
                 elif b[0] == "builtin":
                     out |= isinstance(getattr(builtins, b[1]), type) and issubclass(getattr(builtins, b[1]), BaseException)
                 elif b[0] == "external":
-                    obj = getattr(importlib.import_module(b[1]), b[2])
+                    obj = _external(b[1], b[2])
                     out |= isinstance(obj, type) and issubclass(obj, BaseException)
                 else:
                     raise AssertionError(f"{cls}: a base is a module ({b[1]})")
@@ -162,6 +171,21 @@ class _Scan:
     def exceptions(self) -> dict[str, list[tuple]]:
         memo: dict = {}
         return {c: b for c, b in self.bases.items() if self.is_exception(c, memo)}
+
+
+def _external(dotted: str, name: str):
+    """The object ``dotted.name``: the longest importable prefix of ``dotted``, then attributes
+    (a base such as ``_FORK.Process``, with ``_FORK`` a module's value)."""
+    parts = dotted.split(".")
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        for attr in parts[i:] + [name]:
+            obj = getattr(obj, attr)
+        return obj
+    raise AssertionError(f"cannot import {dotted}.{name}")
 
 
 @pytest.fixture(scope="module")
@@ -229,6 +253,7 @@ def test_the_scan_sees_a_class_outside_the_family(tmp_path, monkeypatch):
         m = _Module.__new__(_Module)
         m.path, m.name, m.tree = p, name, ast.parse(text)
         m.classes = {n.name: n for n in m.tree.body if isinstance(n, ast.ClassDef)}
+        m.values = set()
         m.imports = {a.asname or a.name: (n.module, a.name) for n in m.tree.body
                      if isinstance(n, ast.ImportFrom) for a in n.names}
         s.mods[name] = m
