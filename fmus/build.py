@@ -37,7 +37,7 @@ KINDS = {
     "actuators": ("actuator_dynamics", "ActuatorBlock", "MorphsurfActuators"),
     "controller": ("controller", "ControllerBlock", "MorphsurfController"),
 }
-_COMMON = ("__init__.py", "geometry.py", "lag.py", "params.py", "block.py", "slave.py", "runtime.py")
+_COMMON = ("__init__.py", "errors.py", "geometry.py", "lag.py", "params.py", "block.py", "slave.py", "runtime.py")
 _LAYER = "fmi2_layer.c"
 
 
@@ -111,7 +111,7 @@ def validate(structure: dict) -> dict:
 
 def _code_files(kind: str) -> list[Path]:
     sub = KINDS[kind][0]
-    return [HERE / "common" / f for f in _COMMON] + sorted((HERE / sub).glob("*.py"))
+    return [HERE / "common" / f for f in _COMMON] + sorted((HERE / sub).rglob("*.py"))
 
 
 def _code_digest(kind: str) -> str:
@@ -135,8 +135,9 @@ def _stage_library(kind: str, dest: Path, variant: str = "") -> str:
     (root / "__init__.py").write_text('"""Bundled morphsurf model code."""\n')
     for f in _COMMON:
         shutil.copy2(HERE / "common" / f, root / "common" / f)
-    for f in sorted((HERE / sub).glob("*.py")):  # every block of the kind (e.g. the MuJoCo plant)
-        shutil.copy2(f, root / sub / f.name)
+    for f in sorted((HERE / sub).rglob("*.py")):  # every block of the kind (e.g. the MuJoCo plant)
+        (root / sub / f.relative_to(HERE / sub)).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(f, root / sub / f.relative_to(HERE / sub))
     return lib
 
 

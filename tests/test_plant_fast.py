@@ -1,7 +1,7 @@
 """The plant core's shortcuts (issue 21) against its vectorised event loop, bit for bit, over
 random scenes.
 
-``core.SPEC_ONLY = True`` steps with the vectorised event loop alone (the code of 5e2f983, kept
+``core.dispatch.SPEC_ONLY = True`` steps with the vectorised event loop alone (the code of 5e2f983, kept
 as the specification); the default path adds the step cache, the closed form on level cells,
 the rest test, the one-object passes and the memoised heights. Every scene is stepped both
 ways and every state array, the height outputs and the event counters must agree in every
@@ -97,7 +97,7 @@ def _scene(seed):
 
 
 def _run(model, init, h, Zs, spec):
-    P.SPEC_ONLY = spec
+    P.dispatch.SPEC_ONLY = spec
     try:
         s = P.initial_state(model, *init)
         cache = None if spec else P.StepCache(model)
@@ -114,7 +114,7 @@ def _run(model, init, h, Zs, spec):
             Zp = Z
         return out
     finally:
-        P.SPEC_ONLY = False
+        P.dispatch.SPEC_ONLY = False
 
 
 @pytest.mark.parametrize("seed", range(100))
