@@ -14,27 +14,48 @@ from . import dispatch
 _SERIES = 1e-2  # below c·t = 0.01 the series of G is used (5 terms: error < 1e-14 relative)
 
 
+def _series(t, ct):
+    """G(t) by its series, for c·t below _SERIES."""
+    return t * t * (0.5 - ct * (1 / 6 - ct * (1 / 24 - ct * (1 / 120 - ct / 720))))
+
+
 def _EG(c: float, t):
-    """E(t) = (1 - exp(-c t)) / c and G(t) = ∫0^t E = (t - E) / c (t and t²/2 when c = 0)."""
+    """E(t) = (1 - exp(-c t)) / c and G(t) = ∫0^t E = (t - E) / c (t and t²/2 when c = 0), of
+    one time (a Python float: E and G are floats) or of an array of times.
+
+    A float takes numpy's expm1 too (libm's differs in the last bit), so one time gives the
+    bits the array gives it."""
     if c == 0.0:
         return t, 0.5 * t * t
     ct = c * t
+    if not isinstance(ct, np.ndarray):
+        E = -float(np.expm1(-ct)) / c
+        return E, (_series(t, ct) if ct < _SERIES else (t - E) / c)
     E = -np.expm1(-ct) / c
     if ct.size and ct.max() < _SERIES:
-        G = t * t * (0.5 - ct * (1 / 6 - ct * (1 / 24 - ct * (1 / 120 - ct / 720))))
-    else:
-        G = (t - E) / c
-        small = ct < _SERIES
-        if small.any():
-            cs, ts = ct[small], t[small]
-            G[small] = ts * ts * (0.5 - cs * (1 / 6 - cs * (1 / 24 - cs * (1 / 120 - cs / 720))))
+        return E, _series(t, ct)
+    G = (t - E) / c
+    small = ct < _SERIES
+    if small.any():
+        G[small] = _series(t[small], ct[small])
     return E, G
 
 
+def _position(p0, v0, a, E, G):
+    """Position under constant a and viscous decay, given E and G of the time (:func:`_EG`)."""
+    return p0 + v0 * E + a * G
+
+
+def _velocity(v0, a, c, E):
+    """Velocity under constant a and viscous decay c, given E of the time (:func:`_EG`)."""
+    return v0 * (1.0 - c * E) + a * E
+
+
 def _advance(p0, v0, a, c, t):
-    """Position and velocity after time t under constant a and viscous decay c."""
+    """Position and velocity after time t (a float or an array) under constant a and viscous
+    decay c (floats or arrays)."""
     E, G = _EG(c, t)
-    return p0 + v0 * E + a * G, v0 * (1.0 - c * E) + a * E
+    return _position(p0, v0, a, E, G), _velocity(v0, a, c, E)
 
 
 def _turn_time(v0, a, c):
@@ -44,34 +65,15 @@ def _turn_time(v0, a, c):
     return np.where(opposite & np.isfinite(t) & (t > 0), t, np.inf)
 
 
-# Scalar twins of the closed form, for the few objects an event concerns: numpy's per-call
-# cost (~1 µs) makes a size-1 array expression dearer than the same Python float arithmetic.
-# They perform the same IEEE operations in the same order, take numpy's expm1 (libm's
-# differs in the last bit), and reproduce numpy's choices where operations tie: they give
-# the vectorised functions' results to the bit (tests/test_plant_fast.py).
-def _eg1(c: float, t: float):
-    """:func:`_EG` of one finite time."""
-    if c == 0.0:
-        return t, 0.5 * t * t
-    ct = c * t
-    E = -float(np.expm1(-ct)) / c
-    if ct < _SERIES:
-        return E, t * t * (0.5 - ct * (1 / 6 - ct * (1 / 24 - ct * (1 / 120 - ct / 720))))
-    return E, (t - E) / c
-
-
-def _advance1(p0: float, v0: float, a: float, c: float, t: float):
-    """:func:`_advance` of one finite time."""
-    E, G = _eg1(c, t)
-    return p0 + v0 * E + a * G, v0 * (1.0 - c * E) + a * E
-
-
+# The one-object forms below (the per-object passes of dispatch.per_object) perform the same
+# IEEE operations in the same order as the array forms and reproduce numpy's choices where
+# operations tie: they give the array forms' results to the bit (tests/test_plant_fast.py).
 def _root1(p0: float, v0: float, a: float, c: float, bound: float, ta: float, tb: float):
     """:func:`_root` of one object, on Python floats; None where it needs the vectorised
     one (a value that is not finite)."""
     lo, hi = ta, tb
-    fa = _advance1(p0, v0, a, c, lo)[0] - bound
-    fb = _advance1(p0, v0, a, c, hi)[0] - bound
+    fa = _advance(p0, v0, a, c, lo)[0] - bound
+    fb = _advance(p0, v0, a, c, hi)[0] - bound
     if not math.isfinite(fa + fb + lo + hi):
         return None
     sgn = 1.0 if fb > 0 else (-1.0 if fb < 0 else 0.0)
@@ -84,7 +86,7 @@ def _root1(p0: float, v0: float, a: float, c: float, bound: float, ta: float, tb
     for _ in range(60):
         if done:
             break
-        p, v = _advance1(p0, v0, a, c, t)
+        p, v = _advance(p0, v0, a, c, t)
         f = (p - bound) * sgn
         if f >= 0:   # at or past the bound -> root <= t
             hi = t
@@ -220,10 +222,9 @@ def _crossing1(cache, p0, v0, a, c, lo, hi, tau):
         ts = _turn1(v0, a, c)
     turn = ts < tau
     tsc = ts if turn else tau
-    pe = p0 + v0 * _eg(cache, c, tau)[0] + a * _eg(cache, c, tau)[1]
+    pe = _position(p0, v0, a, *_eg(cache, c, tau))
     if turn:
-        E, G = _eg(cache, c, tsc)
-        ps = p0 + v0 * E + a * G
+        ps = _position(p0, v0, a, *_eg(cache, c, tsc))
     else:
         ps = pe
     if ps < lo or ps > hi:
@@ -238,10 +239,10 @@ def _crossing1(cache, p0, v0, a, c, lo, hi, tau):
 
 
 def _eg(cache, c: float, t: float):
-    """:func:`_eg1`, remembered per time (most passes use the whole step)."""
+    """:func:`_EG` of one time, remembered per time (most passes use the whole step)."""
     r = cache.eg.get(t)
     if r is None:
         if len(cache.eg) > 64:
             cache.eg.clear()
-        r = cache.eg[t] = _eg1(c, t)
+        r = cache.eg[t] = _EG(c, t)
     return r

@@ -10,8 +10,24 @@ import numpy as np
 
 from . import dispatch
 from .model import PlantParams
-from .surface import _grad, _grad1_patch
+from .surface import _grad, _grad1
 from .walls import _open
+
+
+def _normal_force(g, W, L, z, r, u, v, vx, vy):
+    """The floor slope (gx, gy) of a patch with corner heights z at (u, v), its twist w, and
+    the effective gravity of the normal force, g_eff = g + vᵀHv + 2∇f_t·v (H the patch's
+    curvature; r the corners' rates, None on a static patch); floats or arrays."""
+    z1, z2, z3, z4 = z
+    w = z1 - z2 + z3 - z4
+    gx = ((z2 - z1) + w * v) / W
+    gy = ((z4 - z1) + w * u) / L
+    geff = g + (2.0 / (W * L)) * w * vx * vy
+    if r is not None:
+        r1, r2, r3, r4 = r
+        wr = r1 - r2 + r3 - r4
+        geff = geff + 2.0 * (((r2 - r1) + wr * v) / W * vx + ((r4 - r1) + wr * u) / L * vy)
+    return gx, gy, w, geff
 
 
 def _accel(model, P, x, y, vx, vy, T, hold):
@@ -22,17 +38,8 @@ def _accel(model, P, x, y, vx, vy, T, hold):
     sliding velocity (v, ∇f·v). ``hold`` (bit 1: on an x-line, bit 2: on a y-line) puts the
     object on a line: only the line's slope acts along it (on both: at rest in a corner)."""
     p = model.params
-    z1, z2, z3, z4 = P.corners(T)
-    u = (x - P.x0) / P.W
-    v = (y - P.y0) / P.L
-    w = z1 - z2 + z3 - z4
-    gx = ((z2 - z1) + w * v) / P.W
-    gy = ((z4 - z1) + w * u) / P.L
-    geff = p.g + (2.0 / (P.W * P.L)) * w * vx * vy
-    if P.r is not None:
-        r1, r2, r3, r4 = P.r
-        wr = r1 - r2 + r3 - r4
-        geff = geff + 2.0 * (((r2 - r1) + wr * v) / P.W * vx + ((r4 - r1) + wr * u) / P.L * vy)
+    gx, gy, _, geff = _normal_force(p.g, P.W, P.L, P.corners(T), P.r, (x - P.x0) / P.W,
+                                    (y - P.y0) / P.L, vx, vy)
     if hold is not None:
         gx = np.where(hold & 1, 0.0, gx)
         gy = np.where(hold & 2, 0.0, gy)
@@ -47,8 +54,20 @@ def _accel(model, P, x, y, vx, vy, T, hold):
 
 def _coulomb_3d(p, sx, sy, den, geff, vx, vy, ax, ay):
     """Kinetic friction μ_k·N along the 3-D sliding velocity (N = g_eff·cosα per unit mass,
-    horizontal part μ_k·N·v/|v_3D|); from rest stiction holds while the slope <= μ_s."""
+    horizontal part μ_k·N·v/|v_3D|); from rest stiction holds while the slope <= μ_s, else
+    friction opposes the fall line, horizontal part μ_k·g_eff/(1 + s²). Arrays, or one object
+    on Python floats (the same operations; numpy's where becomes a conditional)."""
     vz = sx * vx + sy * vy
+    if not isinstance(vz, np.ndarray):
+        sp = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if sp > 0:
+            f = p.mu_k * (geff / math.sqrt(den)) / sp
+            return ax - f * vx + 0.0 * sx, ay - f * vy + 0.0 * sy
+        slope = math.sqrt(sx * sx + sy * sy)
+        if slope <= p.mu_s:
+            return 0.0, 0.0
+        fs = p.mu_k * geff / den / (slope if slope > 0 else 1.0)
+        return ax - 0.0 * vx + fs * sx, ay - 0.0 * vy + fs * sy
     sp = np.sqrt(vx * vx + vy * vy + vz * vz)
     moving = sp > 0
     N = geff / np.sqrt(den)
@@ -56,7 +75,6 @@ def _coulomb_3d(p, sx, sy, den, geff, vx, vy, ax, ay):
     slope = np.sqrt(sx * sx + sy * sy)
     stuck = ~moving & (slope <= p.mu_s)
     start = ~moving & ~stuck
-    # from rest: friction opposes the fall line, horizontal part μ_k·g_eff/(1 + s²)
     fs = np.where(start, p.mu_k * geff / den / np.where(slope > 0, slope, 1.0), 0.0)
     ax = np.where(stuck, 0.0, ax - f * vx + fs * sx)
     ay = np.where(stuck, 0.0, ay - f * vy + fs * sy)
@@ -113,19 +131,12 @@ def _rk4(model, P, x, y, vx, vy, t, dt, hold):
 
 
 def _accel1(p, W, L, z, r, x, y, vx, vy, d, hold):
-    """:func:`_accel` plus the viscous term for one object, on Python floats (a size-1 numpy
-    expression costs ~1 µs an operation; this whole function costs about as much)."""
-    z1, z2, z3, z4 = z
+    """:func:`_accel` plus the viscous term for one object, on Python floats, in cell-local
+    coordinates (x, y) at time d from the step's start (a size-1 numpy expression costs ~1 µs
+    an operation; this whole function costs about as much)."""
     if r is not None:
-        z1, z2, z3, z4 = z1 + r[0] * d, z2 + r[1] * d, z3 + r[2] * d, z4 + r[3] * d
-    u, v = x / W, y / L
-    w = z1 - z2 + z3 - z4
-    gx = ((z2 - z1) + w * v) / W
-    gy = ((z4 - z1) + w * u) / L
-    geff = p.g + 2.0 / (W * L) * w * vx * vy
-    if r is not None:
-        wr = r[0] - r[1] + r[2] - r[3]
-        geff += 2.0 * (((r[1] - r[0]) + wr * v) / W * vx + ((r[3] - r[0]) + wr * u) / L * vy)
+        z = (z[0] + r[0] * d, z[1] + r[1] * d, z[2] + r[2] * d, z[3] + r[3] * d)
+    gx, gy, _, geff = _normal_force(p.g, W, L, z, r, x / W, y / L, vx, vy)
     if hold & 1:
         gx = 0.0
     if hold & 2:
@@ -134,6 +145,9 @@ def _accel1(p, W, L, z, r, x, y, vx, vy, d, hold):
     q = geff / den
     ax, ay = -q * gx, -q * gy
     if p.coulomb:
+        # Coulomb friction as the Runge-Kutta float form has always rounded it (μ_k·g_eff/√den
+        # over |v_3D|, |∇f| by hypot): other last bits than _coulomb_3d's, which the physics
+        # digests hold (tests/test_physics_reference.py, scene prototype_t)
         vz = gx * vx + gy * vy
         sp = math.sqrt(vx * vx + vy * vy + vz * vz)
         if sp > 0:
@@ -201,7 +215,7 @@ def _rest1(model, surf, x, y, vx, vy, ax, ay, i, j, lo_x, hi_x, lo_y, hi_y, t):
             if not model.pad[ni + 1, nj + 1]:   # a wall (not an exit): rest against it
                 held = not _open(model, i, j, axis, side, x, y)
             else:                                # a neighbour pushing back: rest in the crease
-                held = _grad1_patch(model, surf, x, y, ni, nj, t)[axis] * side > 0
+                held = _grad1(model, surf, x, y, ni, nj, t)[axis] * side > 0
             if held:
                 if axis == 0:
                     x, vx = bnd, 0.0

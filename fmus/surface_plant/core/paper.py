@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from . import dispatch
-from .closed import _EG, _advance, _crossing1, _eg, _turn_time
+from .closed import _EG, _advance, _crossing1, _eg, _position, _turn_time, _velocity
 from .crossings import _closed, _on_line
 from .friction import _rest, _rest1
 
@@ -67,8 +67,8 @@ def _paper_pass(model, s, surf, live, t0, el, rem, cache):
     TAU = np.concatenate((tau, tau))
     # _crossing's tests, with the closed form at the end of the pass kept for the step
     E, Gc = _EG(c, TAU)
-    Pe = P0 + V0 * E + A * Gc
-    Ve = V0 * (1.0 - c * E) + A * E
+    Pe = _position(P0, V0, A, E, Gc)
+    Ve = _velocity(V0, A, c, E)
     out = (Pe < LO) | (Pe > HI)
     ts = _turn_time(V0, A, c)
     turn = ts < TAU
@@ -146,8 +146,8 @@ def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
             tau_eg = tau
             E_t, G_t = _eg(cache, c, tau)
         # _crossing1 inline for the common case: no turn within tau and the end inside
-        xe = x + vx * E_t + ax * G_t
-        ye = y + vy * E_t + ay * G_t
+        xe = _position(x, vx, ax, E_t, G_t)
+        ye = _position(y, vy, ay, E_t, G_t)
         if (vx * ax < 0 or vy * ay < 0 or xe < lo_x or xe > hi_x or ye < lo_y or ye > hi_y):
             tx, sx = _crossing1(cache, x, vx, ax, c, lo_x, hi_x, tau)
             ty, sy = _crossing1(cache, y, vy, ay, c, lo_y, hi_y, tau)
@@ -163,8 +163,8 @@ def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
             xn, yn = xe, ye
         else:
             E, G = _eg(cache, c, te)
-            xn, yn = x + vx * E + ax * G, y + vy * E + ay * G
-        vxn, vyn = vx * (1.0 - c * E) + ax * E, vy * (1.0 - c * E) + ay * E
+            xn, yn = _position(x, vx, ax, E, G), _position(y, vy, ay, E, G)
+        vxn, vyn = _velocity(vx, ax, c, E), _velocity(vy, ay, c, E)
         if not math.isfinite(xn + yn + vxn + vyn):
             left.append(k)
             continue

@@ -10,7 +10,7 @@ from . import dispatch
 from .closed import _hermite_root
 from .crossings import _closed, _on_line
 from .flight import _launch
-from .friction import _accel, _accel1, _coulomb_paper, _rest, _rest1, _rk4_1, _rk4_any, _stop
+from .friction import _accel, _accel1, _coulomb_3d, _coulomb_paper, _normal_force, _rest, _rest1, _rk4_1, _rk4_any, _stop
 from .paper import _paper_pass
 from .surface import _grad, _Patch
 
@@ -105,33 +105,13 @@ def _slide_few(model, s, surf, live, t0, el, rem) -> bool:
         d = t - surf.t0
         z1, z2, z3, z4 = zs if rs is None else [zc + rc * d for zc, rc in zip(zs, rs)]
         # _accel (hold None)
-        u = (x - i * W) / W
-        v = (y - j * L) / L
-        w = z1 - z2 + z3 - z4
-        gx = ((z2 - z1) + w * v) / W
-        gy = ((z4 - z1) + w * u) / L
-        geff = p.g + (2.0 / (W * L)) * w * vx * vy
-        if rs is not None:
-            r1, r2, r3, r4 = rs
-            wr = r1 - r2 + r3 - r4
-            geff = geff + 2.0 * (((r2 - r1) + wr * v) / W * vx + ((r4 - r1) + wr * u) / L * vy)
+        gx, gy, w, geff = _normal_force(p.g, W, L, (z1, z2, z3, z4), rs, (x - i * W) / W,
+                                        (y - j * L) / L, vx, vy)
         den = 1.0 + gx * gx + gy * gy
         q = geff / den
         ax, ay = -q * gx, -q * gy
         if p.coulomb:
-            # _coulomb_3d
-            vz = gx * vx + gy * vy
-            sp = math.sqrt(vx * vx + vy * vy + vz * vz)
-            moving = sp > 0
-            N = geff / math.sqrt(den)
-            f = p.mu_k * N / sp if moving else 0.0
-            slope = math.sqrt(gx * gx + gy * gy)
-            stuck = not moving and slope <= p.mu_s
-            fs = p.mu_k * geff / den / (slope if slope > 0 else 1.0) if (not moving and not stuck) else 0.0
-            if stuck:
-                ax = ay = 0.0
-            else:
-                ax, ay = ax - f * vx + fs * gx, ay - f * vy + fs * gy
+            ax, ay = _coulomb_3d(p, gx, gy, den, geff, vx, vy, ax, ay)
         lift = geff < -1e-6 * p.g
         rough = abs(w) > model.flat_tol or p.coulomb
         if R is not None:

@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from . import dispatch
+from .closed import _EG
 from .collisions import _COLLIDE_CHUNK, _collide, _free_time, _steepest_slope
 from .flight import _fly, _surface_impulse
 from .model import DEFAULT_BUDGET, PlantModel, PlantState, StepBudget, StepBudgetError
@@ -76,7 +77,7 @@ class StepCache:
         self.bounds_l = (self.lo_x.tolist(), self.hi_x.tolist(), self.lo_y.tolist(), self.hi_y.tolist())
         self.W, self.L = g.W, g.L
         self.wl = {}  # n -> [W]*n + [L]*n
-        self.eg = {}  # t -> (E(t), G(t)) on floats (_eg1)
+        self.eg = {}  # t -> (E(t), G(t)) on floats (closed._EG)
         self.far = {}  # tau -> a bound on the turn times beyond tau (_far_turn)
         self.closed_form = not model.params.coulomb
         self.flat_tol = model.flat_tol
@@ -158,11 +159,8 @@ class StepCache:
         """(E(h), 1 - c·E(h)) as :func:`_EG` and :func:`_advance` compute them."""
         d = self.decay.get(h)
         if d is None:
-            if c == 0.0:
-                d = (h, 1.0)
-            else:
-                E = -np.expm1(-(c * h)) / c
-                d = (E, 1.0 - c * E)
+            E = _EG(c, h)[0]
+            d = (E, 1.0 - c * E)
             if len(self.decay) > 8:
                 self.decay.clear()
             self.decay[h] = d

@@ -159,23 +159,6 @@ class _Patch:
         return tuple(zc + rc * d for zc, rc in zip(self.z, self.r))
 
 
-def _grad1_patch(model, surf, x, y, i, j, t):
-    """:func:`_grad` of one point on Python floats: patch_gradient of cell (i, j)'s corners at
-    time t (the same operations; :func:`_grad1` groups them otherwise)."""
-    g = model.grid
-    Z = surf.Z0
-    z = [float(Z[i, j]), float(Z[i + 1, j]), float(Z[i + 1, j + 1]), float(Z[i, j + 1])]
-    if surf.moving:
-        R, d = surf.Zd, t - surf.t0
-        z = [z[0] + float(R[i, j]) * d, z[1] + float(R[i + 1, j]) * d,
-             z[2] + float(R[i + 1, j + 1]) * d, z[3] + float(R[i, j + 1]) * d]
-    z1, z2, z3, z4 = z
-    u = (x - i * g.W) / g.W
-    v = (y - j * g.L) / g.L
-    return (((z2 - z1) * (1 - v) + (z3 - z4) * v) / g.W,
-            ((z4 - z1) * (1 - u) + (z3 - z2) * u) / g.L)
-
-
 def _grad1(model, surf, x, y, i, j, t):
     """Floor gradient (gx, gy) of cell (i, j)'s patch at one point and time, on Python floats
     (an event touches one object: size-1 numpy expressions cost ~1 µs an operation)."""
