@@ -106,14 +106,9 @@ def _stop(vx0, vy0, vx1, vy1):
     return np.where(rev, 0.0, vx1), np.where(rev, 0.0, vy1)
 
 
-def _rk4(model, P, x, y, vx, vy, t, dt, hold):
-    """One classical Runge-Kutta step of the sliding motion on fixed cells (vectorised)."""
-    c = model.params.c
-
-    def f(X, Y, VX, VY, T):
-        ax, ay, _ = _accel(model, P, X, Y, VX, VY, T, hold)
-        return ax - c * VX, ay - c * VY
-
+def _rk4_increments(f, x, y, vx, vy, t, dt):
+    """The classical Runge-Kutta step of dp/dt = v, dv/dt = f(p, v, t): the increments (dx, dy,
+    dvx, dvy) over dt; floats or arrays (f takes and gives the same)."""
     a1x, a1y = f(x, y, vx, vy, t)
     h2 = 0.5 * dt
     v2x, v2y = vx + h2 * a1x, vy + h2 * a1y
@@ -123,11 +118,20 @@ def _rk4(model, P, x, y, vx, vy, t, dt, hold):
     v4x, v4y = vx + dt * a3x, vy + dt * a3y
     a4x, a4y = f(x + dt * v3x, y + dt * v3y, v4x, v4y, t + dt)
     s = dt / 6.0
-    xn = x + s * (vx + 2 * v2x + 2 * v3x + v4x)
-    yn = y + s * (vy + 2 * v2y + 2 * v3y + v4y)
-    vxn = vx + s * (a1x + 2 * a2x + 2 * a3x + a4x)
-    vyn = vy + s * (a1y + 2 * a2y + 2 * a3y + a4y)
-    return xn, yn, vxn, vyn
+    return (s * (vx + 2 * v2x + 2 * v3x + v4x), s * (vy + 2 * v2y + 2 * v3y + v4y),
+            s * (a1x + 2 * a2x + 2 * a3x + a4x), s * (a1y + 2 * a2y + 2 * a3y + a4y))
+
+
+def _rk4(model, P, x, y, vx, vy, t, dt, hold):
+    """One Runge-Kutta step of the sliding motion on fixed cells (arrays)."""
+    c = model.params.c
+
+    def f(X, Y, VX, VY, T):
+        ax, ay, _ = _accel(model, P, X, Y, VX, VY, T, hold)
+        return ax - c * VX, ay - c * VY
+
+    dx, dy, dvx, dvy = _rk4_increments(f, x, y, vx, vy, t, dt)
+    return x + dx, y + dy, vx + dvx, vy + dvy
 
 
 def _accel1(p, W, L, z, r, x, y, vx, vy, d, hold):
@@ -166,24 +170,20 @@ def _accel1(p, W, L, z, r, x, y, vx, vy, d, hold):
 
 
 def _rk4_1(model, P, q, x, y, vx, vy, t, dt, hold):
-    """:func:`_rk4` for object q of the patch set P, on Python floats (cell-local coordinates)."""
+    """:func:`_rk4` for object q of the patch set P, on Python floats (the stages in cell-local
+    coordinates and time from the step's start, as :func:`_accel1` takes them)."""
     p = model.params
     z = tuple(float(c[q]) for c in P.z)
     r = None if P.r is None else tuple(float(c[q]) for c in P.r)
     x0, y0 = float(P.x0[q]), float(P.y0[q])
-    x, y, d = x - x0, y - y0, t - P.t0
+    x, y = x - x0, y - y0
     W, L = P.W, P.L
-    a1x, a1y = _accel1(p, W, L, z, r, x, y, vx, vy, d, hold)
-    h2 = 0.5 * dt
-    v2x, v2y = vx + h2 * a1x, vy + h2 * a1y
-    a2x, a2y = _accel1(p, W, L, z, r, x + h2 * vx, y + h2 * vy, v2x, v2y, d + h2, hold)
-    v3x, v3y = vx + h2 * a2x, vy + h2 * a2y
-    a3x, a3y = _accel1(p, W, L, z, r, x + h2 * v2x, y + h2 * v2y, v3x, v3y, d + h2, hold)
-    v4x, v4y = vx + dt * a3x, vy + dt * a3y
-    a4x, a4y = _accel1(p, W, L, z, r, x + dt * v3x, y + dt * v3y, v4x, v4y, d + dt, hold)
-    s = dt / 6.0
-    return (x0 + x + s * (vx + 2 * v2x + 2 * v3x + v4x), y0 + y + s * (vy + 2 * v2y + 2 * v3y + v4y),
-            vx + s * (a1x + 2 * a2x + 2 * a3x + a4x), vy + s * (a1y + 2 * a2y + 2 * a3y + a4y))
+
+    def f(X, Y, VX, VY, D):
+        return _accel1(p, W, L, z, r, X, Y, VX, VY, D, hold)
+
+    dx, dy, dvx, dvy = _rk4_increments(f, x, y, vx, vy, t - P.t0, dt)
+    return x0 + x + dx, y0 + y + dy, vx + dvx, vy + dvy
 
 
 def _rk4_any(model, P, x, y, vx, vy, t, dt, hold):
