@@ -26,6 +26,14 @@ The laws, by module (each imports only the ones above it):
 - :mod:`.sliding`: which sliding objects take the closed form, which Runge-Kutta;
 - :mod:`.collisions`: disk collisions (broad phase, impulses in the surface metric);
 - :mod:`.stepping`: :func:`step`, its cache, the shortcuts of a held surface, the event loop.
+
+Where the code for few objects differs: a numpy operation costs 1-2 µs whatever its size, the
+same on Python floats ~50 ns, so a pass over a few objects runs them one by one on floats.
+That choice is made in one place, :func:`.dispatch.per_object`, which every such pass asks.
+The laws are written once for floats and arrays where one expression serves both (``_EG``,
+``_position``, ``_velocity``, ``_normal_force``, ``_coulomb_3d``, ``_rk4_increments``); the
+passes whose control flow differs keep a float form beside the array form (docs/physics.md,
+"The code", lists them and the tests that hold them to each other or to the digests).
 """
 from __future__ import annotations
 

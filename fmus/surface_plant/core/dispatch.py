@@ -3,9 +3,11 @@
 A numpy operation costs 1-2 µs whatever its size, the same operation on Python floats some
 50 ns: for the few objects an event or a pass concerns, float code is several times faster.
 Every pass that has both forms asks :func:`per_object` which to run; the thresholds are in
-:data:`FEW`. The float forms are written with the same operations in the same order as the
-array forms and give their results to the bit (tests/test_plant_fast.py; the physics digests,
-tests/test_physics_reference.py, hold the choice itself).
+:data:`FEW`. The float forms use the laws the array forms use where one expression serves
+both, and otherwise the same operations in the same order: they give the array forms'
+results to the bit (tests/test_plant_fast.py), except the one-object Runge-Kutta pass
+(sliding._rough1, friction._accel1), a law of its own that the physics digests hold
+(tests/test_physics_reference.py), as they hold every choice made here.
 """
 from __future__ import annotations
 
