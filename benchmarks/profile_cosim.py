@@ -8,7 +8,7 @@ code of ``--tree`` (default this checkout; e.g. an export of 5e2f983), in-proces
 the FMUs (the FMUs' Python runs in this process, so cProfile sees it). Prints the stepping
 time without and with the profiler and the functions with the most own time (calls, own
 time, cumulative time), file paths folded to the repository's (an FMU's bundled copy of
-fmus/surface_plant/core.py is listed as that file).
+fmus/surface_plant/core/stepping.py is listed as that file).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The plant step's cost budget (fmus/surface_plant/core.py, StepBudget): a step that would take
+"""The plant step's cost budget (fmus/surface_plant/core/, StepBudget): a step that would take
 more than its budget raises StepBudgetError at once, naming the object and its speed; a step
 inside the budget runs as before.
 
