@@ -31,7 +31,7 @@ Where the code for few objects differs: a numpy operation costs 1-2 µs whatever
 same on Python floats ~50 ns, so a pass over a few objects runs them one by one on floats.
 That choice is made in one place, :func:`.dispatch.per_object`, which every such pass asks.
 The laws are written once for floats and arrays where one expression serves both (``_EG``,
-``_position``, ``_velocity``, ``_normal_force``, ``_coulomb_3d``, ``_rk4_increments``); the
+``_closed_form``, ``_normal_force``, ``_coulomb_3d``, ``_rk4_increments``); the
 passes whose control flow differs keep a float form beside the array form (docs/physics.md,
 "The code", lists them and the tests that hold them to each other or to the digests).
 """

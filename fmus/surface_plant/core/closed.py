@@ -41,21 +41,16 @@ def _EG(c: float, t):
     return E, G
 
 
-def _position(p0, v0, a, E, G):
-    """Position under constant a and viscous decay, given E and G of the time (:func:`_EG`)."""
-    return p0 + v0 * E + a * G
-
-
-def _velocity(v0, a, c, E):
-    """Velocity under constant a and viscous decay c, given E of the time (:func:`_EG`)."""
-    return v0 * (1.0 - c * E) + a * E
+def _closed_form(p0, v0, a, c, E, G):
+    """Position and velocity under constant a and viscous decay c, given E and G of the time
+    (:func:`_EG`); floats or arrays."""
+    return p0 + v0 * E + a * G, v0 * (1.0 - c * E) + a * E
 
 
 def _advance(p0, v0, a, c, t):
     """Position and velocity after time t (a float or an array) under constant a and viscous
     decay c (floats or arrays)."""
-    E, G = _EG(c, t)
-    return _position(p0, v0, a, E, G), _velocity(v0, a, c, E)
+    return _closed_form(p0, v0, a, c, *_EG(c, t))
 
 
 def _turn_time(v0, a, c):
@@ -222,9 +217,9 @@ def _crossing1(cache, p0, v0, a, c, lo, hi, tau):
         ts = _turn1(v0, a, c)
     turn = ts < tau
     tsc = ts if turn else tau
-    pe = _position(p0, v0, a, *_eg(cache, c, tau))
+    pe = _closed_form(p0, v0, a, c, *_eg(cache, c, tau))[0]
     if turn:
-        ps = _position(p0, v0, a, *_eg(cache, c, tsc))
+        ps = _closed_form(p0, v0, a, c, *_eg(cache, c, tsc))[0]
     else:
         ps = pe
     if ps < lo or ps > hi:

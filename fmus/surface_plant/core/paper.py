@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from . import dispatch
-from .closed import _EG, _advance, _crossing1, _eg, _position, _turn_time, _velocity
+from .closed import _EG, _advance, _closed_form, _crossing1, _eg, _turn_time
 from .crossings import _closed, _on_line
 from .friction import _rest, _rest1
 
@@ -67,8 +67,7 @@ def _paper_pass(model, s, surf, live, t0, el, rem, cache):
     TAU = np.concatenate((tau, tau))
     # _crossing's tests, with the closed form at the end of the pass kept for the step
     E, Gc = _EG(c, TAU)
-    Pe = _position(P0, V0, A, E, Gc)
-    Ve = _velocity(V0, A, c, E)
+    Pe, Ve = _closed_form(P0, V0, A, c, E, Gc)
     out = (Pe < LO) | (Pe > HI)
     ts = _turn_time(V0, A, c)
     turn = ts < TAU
@@ -146,8 +145,8 @@ def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
             tau_eg = tau
             E_t, G_t = _eg(cache, c, tau)
         # _crossing1 inline for the common case: no turn within tau and the end inside
-        xe = _position(x, vx, ax, E_t, G_t)
-        ye = _position(y, vy, ay, E_t, G_t)
+        xe, vxe = _closed_form(x, vx, ax, c, E_t, G_t)
+        ye, vye = _closed_form(y, vy, ay, c, E_t, G_t)
         if (vx * ax < 0 or vy * ay < 0 or xe < lo_x or xe > hi_x or ye < lo_y or ye > hi_y):
             tx, sx = _crossing1(cache, x, vx, ax, c, lo_x, hi_x, tau)
             ty, sy = _crossing1(cache, y, vy, ay, c, lo_y, hi_y, tau)
@@ -159,12 +158,11 @@ def _paper_scalar(model, s, surf, cache, live, t0, el, rem):
         else:
             te, tx, ty, sx, sy = tau, math.inf, math.inf, 0, 0
         if te == tau:
-            E, G = E_t, G_t
-            xn, yn = xe, ye
+            xn, yn, vxn, vyn = xe, ye, vxe, vye
         else:
             E, G = _eg(cache, c, te)
-            xn, yn = _position(x, vx, ax, E, G), _position(y, vy, ay, E, G)
-        vxn, vyn = _velocity(vx, ax, c, E), _velocity(vy, ay, c, E)
+            xn, vxn = _closed_form(x, vx, ax, c, E, G)
+            yn, vyn = _closed_form(y, vy, ay, c, E, G)
         if not math.isfinite(xn + yn + vxn + vyn):
             left.append(k)
             continue
