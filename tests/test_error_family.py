@@ -27,9 +27,6 @@ EXPECTED_ROOTS = {"fmus.common.errors.MorphsurfError"}
 #: outside the family on purpose: a signal, not an error. It derives from KeyboardInterrupt so that
 #: ``except Exception`` (the cleanup and error paths) lets it through, as Ctrl-C itself
 SIGNALS = {"orchestrator.cosim.signals.Interrupted"}
-#: 2026-12-25: classes re-based on the branches plantcore/runner/hilwire, which own their files;
-#: the lead removes this allowance at merge (the scan must then pass with it empty)
-ALLOWANCE = {"SimulationError", "StepBudgetError"}
 #: classes the scan must find (reference: read by hand from the source), each reached another way:
 #: through a base of the same module, an imported base, a base re-exported by another module, a
 #: base of another package, and the signal; 37 classes in all on 2026-12-25
@@ -229,9 +226,9 @@ def test_every_exception_class_of_the_project_is_a_morphsurf_error(scan):
     exc = scan.exceptions()
     assert KNOWN <= set(exc), sorted(KNOWN - set(exc))   # the scan sees through imports and bases
     roots = _roots(exc)
-    assert {c for c in roots if _short(c) not in ALLOWANCE} == EXPECTED_ROOTS | SIGNALS, sorted(roots)
+    assert roots == EXPECTED_ROOTS | SIGNALS, sorted(roots)
     outside = {c for c in exc if c not in EXPECTED_ROOTS and not _ancestors(exc, c) & EXPECTED_ROOTS}
-    assert {c for c in outside if _short(c) not in ALLOWANCE} == SIGNALS, sorted(outside)
+    assert outside == SIGNALS, sorted(outside)
     for c in exc:   # the imported classes agree with the scan
         assert "<locals>" not in c, f"{c}: an exception class defined in a function (define it in the module)"
         obj = _imported(scan, c)
@@ -314,8 +311,6 @@ def test_docs_errors_md_is_the_family_tree_and_the_cli_table(scan):
     assert len(names) == len(exc) - len(SIGNALS), "two classes of one name: the page names classes by name"
     assert set(doc) == set(names), (sorted(set(names) - set(doc)), sorted(set(doc) - set(names)))
     for name, (parent, where, also, rc) in doc.items():
-        if name in ALLOWANCE:
-            continue   # moved and re-based on their own branches: checked after the merge
         c = names[name]
         proj = [b[1].rsplit(".", 1)[1] for b in exc[c] if b[0] == "project"]
         built = [b[1] for b in exc[c] if b[0] == "builtin" and (proj or b[1] != "Exception")]  # the root's own
