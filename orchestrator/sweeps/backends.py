@@ -31,7 +31,7 @@ from functools import partial
 
 from orchestrator.cosim.progress import runs
 from orchestrator.sweeps.child import execute_runs, install_bundle
-from orchestrator.sweeps.localdask import DASK_SETTINGS, NO_WORKER_TIMEOUT, SCHEMES, LocalDask, allowed_failures
+from orchestrator.sweeps.localdask import DASK_SETTINGS, NO_WORKER_TIMEOUT, SCHEMES, LocalDask, allowed_failures, close_client
 from orchestrator.sweeps.pool import process_pool
 from orchestrator.sweeps.specs import FmuBundle, RunSpec, SweepError, execute_run
 from orchestrator.sweeps.watchdog import WorkerWatch
@@ -298,12 +298,7 @@ class DaskBackend(Backend):
                     ac.add(submit())
 
     def close(self) -> None:
-        if self.client is not None:
-            try:
-                self.client.close(timeout=2)
-            except Exception:  # noqa: BLE001 - closing a client whose scheduler is gone
-                pass
-            self.client = None
+        self.client = close_client(self.client)
         if self.local_cluster is not None:
             self.local_cluster.close()
             self.local_cluster = None

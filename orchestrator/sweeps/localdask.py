@@ -124,12 +124,7 @@ class LocalDask:
     def close(self) -> None:
         """End every process of the cluster (idempotent): SIGTERM to their groups, SIGKILL to
         what is left after ``grace`` s; remove the folder of logs and worker files."""
-        if self.client is not None:
-            try:
-                self.client.close(timeout=2)
-            except Exception:  # noqa: BLE001 - closing a client whose scheduler is gone
-                pass
-            self.client = None
+        self.client = close_client(self.client)
         for sig, patience in ((signal.SIGTERM, self.grace), (signal.SIGKILL, 5.0)):
             alive = [p for p in self.procs if p.poll() is None]
             for p in alive:
@@ -152,6 +147,17 @@ class LocalDask:
         if self.dir is not None:
             shutil.rmtree(self.dir, ignore_errors=True)
             self.dir = None
+
+
+def close_client(client) -> None:
+    """Close a Dask client if there is one (a client whose scheduler is gone may fail to close:
+    that is not an error here); returns None, the client's new value."""
+    if client is not None:
+        try:
+            client.close(timeout=2)
+        except Exception:  # noqa: BLE001 - closing a client whose scheduler is gone
+            pass
+    return None
 
 
 def allowed_failures(n=None, dask_scheduler=None):
