@@ -197,6 +197,8 @@ SLOW_MODULES = {
 #: 95f97c9 (docs/testing.md has the measurement); the fast tier keeps one end-to-end test per
 #: mode (FAST_END_TO_END) and the contract and closed-form tests
 SLOW_TESTS = {
+    # a wheel built in an isolated build environment (about 15 s)
+    "tests/test_packaging.py": ["test_the_wheel_builds_without_a_deprecation_line_and_says_its_license"],
     # scenario A in the paper's units on ten unseen layouts, track and the wave (about 60 s)
     "tests/test_control_plan.py": ["test_planning_track_beats_the_wave_within_60_s_in_paper_units_on_unseen_layouts",
                                    "test_the_controller_fmu_runs_the_planning_law_as_in_process"],
