@@ -54,6 +54,16 @@ def test_hil_without_its_extra_names_it(tmp_path, module):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("kind", ["pil", "sil"])
+def test_run_board_control_without_pyserial_names_the_extra(tmp_path, kind):
+    # the board's law runs over a serial link (pyserial, extra 'hil'), PIL and SIL alike
+    out = tmp_path / "o"
+    r = _cli(["run", "prototype_t", "--board-control", kind, "--out", str(out)], ["serial"])
+    assert r.returncode == 2, r.stderr
+    assert _line(r) == "morphsurf: error: " + _need(f"morphsurf run --board-control {kind}", "hil", "serial")
+    assert not out.exists()
+
+
 def test_calibrate_without_opencv_names_the_extra(tmp_path):
     png = tmp_path / "board.png"
     r = _cli(["calibrate", "--print-board", str(png)], ["cv2"])

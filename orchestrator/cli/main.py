@@ -124,7 +124,9 @@ def _run(a, ssp) -> int:
 
     sc = scenario_of(ssp) if ssp else _scenario(a)
     replace, kinds, runs = None, ("plant", "actuators", "controller"), None
-    if a.board_control:  # checked before anything is written: the law, the tools, the MCU
+    if a.board_control:  # checked before anything is written: the extra, the law, the tools, the MCU
+        # the board's law talks to the board (simavr's pty for sil and pil) over pyserial
+        require("hil", f"morphsurf run --board-control {a.board_control}", "serial")
         from orchestrator.hil.backtoback import BoardControlArgs, check_board_control, make_board_controller
         rs = system.resolve(sc, a.seed)
         check_board_control(rs, a.board_control)
