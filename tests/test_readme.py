@@ -67,3 +67,15 @@ def test_readme_and_help_state_the_measured_times():
             assert main(argv) == 0
         assert mainjob.measured() in " ".join(buf.getvalue().split()), argv
     assert "about a minute" not in text and "about two minutes" not in text
+
+
+def test_the_calibration_the_hil_examples_read_is_the_one_calibrate_writes():
+    # the README's and docs/hil.md's `hil --calibration FILE` read what their `calibrate --out
+    # FILE` writes (reference: the same file name; cam.yml against cam.yaml was issue 30's drift)
+    import re
+
+    for page in (README, README.parent / "docs" / "hil.md"):
+        text = page.read_text()
+        written = set(re.findall(r"calibrate [^`]*?--out (\S+?)`?\s", text))
+        read = set(re.findall(r"--calibration (\S+?)\]?\s", text))
+        assert written and read and read <= written, (page.name, read, written)
