@@ -51,10 +51,19 @@ def test_sweep_command_passes_the_users_set_fields_through(tmp_path):
                "--set", "run.stop_time=3.0", *sets, "--out", str(out)]
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
+        # the table's non-planarity column names its unit (the scenario's length unit, m)
+        header = next(ln for ln in r.stdout.splitlines() if ln.startswith("law "))
+        assert header.split()[-3:] == ["max", "nonplanarity", "m"], header
         with open(out / "lag_sweep.csv", newline="") as f:
             return {row["law"]: float(row["max_nonplanarity"]) for row in csv.DictReader(f)}
 
     shaped = sweep("on")
+    # the report rebuilt from the store prints the same header
+    r = subprocess.run([sys.executable, "-m", "orchestrator.cli.main", "report", str(tmp_path / "on" / "store"),
+                        "--out", str(tmp_path / "rep")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert any(ln.startswith("law ") and ln.split()[-3:] == ["max", "nonplanarity", "m"]
+               for ln in r.stdout.splitlines()), r.stdout
     assert set(shaped) == {"wave", "track"}
     assert max(shaped.values()) < 0.01, shaped
     # --set controller.shape=0 turns it off: the slew then warps cells by centimetres

@@ -155,6 +155,26 @@ def test_distribution_and_lag_sweep_figures(tmp_path, figures):
     assert ticks == [f"{law}\n{20 - i}/20" for i, law in enumerate(laws)]
 
 
+def test_the_lag_sweep_shows_every_law_when_their_values_are_equal(tmp_path, figures):
+    """Five laws with the same means and none unsettled (issue 30: lag_sweep.png hid laws behind
+    each other): in the left panel every law's points sit at their own place (reference: five
+    distinct positions at each tau, all within half a tick of it), with its own marker; in the
+    right panel each law's count is written, "0/8" included."""
+    taus = [0.0, 0.3, 3.0]
+    laws = ("wave", "distributed", "funnel", "blend", "track")
+    sweep = {(law, t): Stats(law, [30.0 + j] * 8) for law in laws for j, t in enumerate(taus)}
+    plots.plot_lag_sweep(sweep, taus, tmp_path / "lag_sweep.png", "lag sweep")
+    left, right = figures["lag_sweep.png"].axes[:2]
+    lines = [ln for ln in left.lines if ln.get_label() in laws]
+    assert [ln.get_label() for ln in lines] == list(laws)
+    for j in range(len(taus)):
+        xs = [float(ln.get_xdata()[j]) for ln in lines]
+        assert len(set(xs)) == 5 and all(abs(x - j) < 0.5 for x in xs), xs
+    assert len({ln.get_marker() for ln in lines}) == 5
+    labels = [t.get_text() for t in right.texts]
+    assert labels.count("0/8") == len(laws) * len(taus), labels
+
+
 def test_the_layout_checks_can_fail(figures, tmp_path):
     """The measures above see what they claim to: a legend on the data and crowded tick labels
     of an old-style figure are both reported."""

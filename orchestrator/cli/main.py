@@ -270,7 +270,7 @@ def cmd_sweep(a) -> int:
         rows = sweep_rows(sweep, slew)
         ex.write_table(rows, od.file("lag_sweep.csv"))
         print(format_sweep(rows, f"{sc.name} [{sc['units']} units], {len(seeds)} layouts, "
-                                 f"slew {slew if slew else 'none'}"))
+                                 f"slew {slew if slew else 'none'}", sc["length_unit"]))
         plot_lag_sweep(sweep, taus, od.file("lag_sweep.png"),
                        f"{sc.name} ({sc['units']}): convergence against actuator lag")
     print(f"wrote {out / 'lag_sweep.csv'}, {out / 'lag_sweep.png'}")

@@ -203,23 +203,43 @@ def plot_distributions(tables: dict[str, list], path: Path, title: str) -> Path:
     return _save(fig, path)
 
 
+#: the lag sweep's marker and line style per law: equal values stay visible side by side
+_LAW_STYLE = {"wave": ("o", "-"), "distributed": ("s", "--"), "funnel": ("^", "-."), "blend": ("D", ":"),
+              "track": ("v", "-")}
+
+
 def plot_lag_sweep(sweep: dict, taus, path: Path, title: str) -> Path:
-    """Mean convergence time of settled layouts and share of unsettled ones against actuator
-    tau; the legend below the panels."""
-    order = ("wave", "distributed", "funnel", "blend", "track")
+    """Mean convergence time of settled layouts and the number of unsettled ones against
+    actuator tau; the legend below the panels. No law hides another: each law has its own
+    marker and line style and is drawn a little beside the others at each tau (the dodge, a
+    fixed share of the tick spacing), and the unsettled layouts are grouped bars, each labelled
+    with its count "n/N" (a zero is written, not left invisible)."""
+    order = tuple(_LAW_STYLE)
     laws = sorted({k[0] for k in sweep}, key=lambda s: order.index(s) if s in order else 9)
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.6), layout="constrained")
     x = np.arange(len(taus))
-    for law in laws:
+    width = 0.8 / max(1, len(laws))
+    for i, law in enumerate(laws):
         st = [sweep[(law, t)] for t in taus]
-        ax[0].plot(x, [s.mean() for s in st], "o-", label=law)
-        ax[1].plot(x, [s.never / max(1, len(s.times)) for s in st], "o-", label=law)
+        marker, style = _LAW_STYLE.get(law, ("x", "-"))
+        dx = (i - (len(laws) - 1) / 2) * width
+        color = f"C{i}"
+        ax[0].plot(x + dx * 0.5, [s.mean() for s in st], marker=marker, linestyle=style, color=color,
+                   label=law, markersize=6, markerfacecolor="none" if i % 2 else color)
+        never = [s.never for s in st]
+        bars = ax[1].bar(x + dx, [n / max(1, len(s.times)) for n, s in zip(never, st)], width * 0.9,
+                         color=color, label=law)
+        for b, n, s in zip(bars, never, st):
+            ax[1].annotate(f"{n}/{len(s.times)}", (b.get_x() + b.get_width() / 2, b.get_height()),
+                           xytext=(0, 2), textcoords="offset points", ha="center", va="bottom",
+                           fontsize=6, rotation=90)
     for a in ax:
         a.set_xticks(x, [f"{t:g}" for t in taus])
         a.set_xlabel("actuator time constant tau [s]")
         a.grid(alpha=0.3)
     ax[0].set_ylabel("mean convergence time of settled layouts [s]")
     ax[1].set_ylabel("share of layouts not settled (docs/metrics.md)")
+    ax[1].set_ylim(0, 1.15)
     handles, labels = ax[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=len(laws), fontsize=9)
     fig.suptitle(title)

@@ -3,6 +3,7 @@ results store alone: one table per recorded experiment, from the stored runs it 
 """
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -26,14 +27,17 @@ def sweep_rows(sweep: dict, slew: float) -> list[dict]:
     return rows
 
 
-def format_sweep(rows: list[dict], title: str) -> str:
-    """The lag-sweep table as ``morphsurf sweep`` prints it."""
+def format_sweep(rows: list[dict], title: str, length_unit: str = "m") -> str:
+    """The lag-sweep table as ``morphsurf sweep`` prints it; ``length_unit`` is the scenario's
+    (the non-planarity is a length: a cell's |Z1 - Z2 + Z3 - Z4|, the twist a rigid panel would
+    have to take, docs/model.md)."""
+    head = f"max nonplanarity {length_unit}"
     lines = [title, "mean s: convergence time over the settled runs only (docs/metrics.md)"
              + ("; '-': none settled" if any(not r["settled"] for r in rows) else ""),
-             f"{'law':<12}{'tau s':>7}{'runs':>6}{'settled':>8}{'mean s':>9}{'max nonplanarity':>18}"]
+             f"{'law':<12}{'tau s':>7}{'runs':>6}{'settled':>8}{'mean s':>9}{head:>21}"]
     for r in rows:
         lines.append(f"{r['law']:<12}{r['tau_s']:>7g}{r['runs']:>6}{r['settled']:>8}"
-                     f"{ex.num(r['mean_settled_s'], 9)}{ex.num(r['max_nonplanarity'], 18, '.3g')}")
+                     f"{ex.num(r['mean_settled_s'], 9)}{ex.num(r['max_nonplanarity'], 21, '.3g')}")
     return "\n".join(lines)
 
 
@@ -98,8 +102,9 @@ def report(store, out=None, stream=None) -> list[Path]:
                     sweep[(law, tau)] = st
             slew = first["actuators.v_max"]
             table = sweep_rows(sweep, slew)
+            unit = json.loads(first["scenario_json"]).get("length_unit", "m")
             text = format_sweep(table, f"{name} [{units} units], {len(seeds)} layouts, slew "
-                                       f"{slew if slew else 'none'}")
+                                       f"{slew if slew else 'none'}", unit)
             plot = plot_lag_sweep(sweep, taus, out / f"{stem}.png",
                                   f"{name} ({units}): convergence against actuator lag")
         ex.write_table(table, out / f"{stem}.csv")
