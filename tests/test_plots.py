@@ -134,6 +134,25 @@ def test_a_delivered_object_line_ends_at_its_delivery_with_a_mark(tmp_path, figu
     assert mark.get_ydata()[0] == pytest.approx(r.x[k, 0], abs=1e-12)
 
 
+@pytest.mark.parametrize("which", ["A", "T"])
+def test_positions_and_velocities_mark_when_the_run_converged_and_came_to_rest(tmp_path, figures, runs, which):
+    """Issue 30: a positions plot marked "converged at" while objects still moved. Both plots
+    now draw the run's convergence time and its rest time as vertical lines at the metrics'
+    values (reference: summary's convergence_time_s and rest_time_s, exact), labelled so; a run
+    that did not converge (A stopped at 40 s, still moving) has neither mark."""
+    sc, r = runs[which]
+    m = r.metrics
+    assert m.converged == (which == "T"), (which, m.verdict)
+    want = {f"converged at {m.convergence_time_s:.1f} s": m.convergence_time_s,
+            f"at rest from {m.rest_time_s:.1f} s": m.rest_time_s} if m.converged else {}
+    plots.plot_run(r, sc.grid(), sc["controller.reference"], tmp_path, sc["run.snapshots"], sc["length_unit"])
+    for name in ("positions.png", "velocities.png"):
+        for ax in figures[name].axes[:2]:
+            marks = {ln.get_label(): ln.get_xdata()[0] for ln in ax.lines
+                     if ln.get_label().startswith(("converged at", "at rest from"))}
+            assert marks == want, (name, marks)
+
+
 def _stats(law, mu, n, miss, rng):
     return Stats(law, list(rng.normal(mu, 0.15 * mu, n - miss)) + [None] * miss)
 

@@ -96,9 +96,7 @@ def plot_run(result, grid, ref, out_dir: Path, snapshots=(), unit="m") -> list[P
         if d:  # where and when each delivered object (of those drawn) left through the exit
             a.plot(t_all[at[d]], np.asarray(data)[at[d], d], "kx", ms=7,
                    label=f"delivered through the exit ({int(gone.sum())})")
-        if m.convergence_time_s is not None:
-            a.axvline(m.convergence_time_s, color="k", ls="--", lw=0.8,
-                      label=f"converged at {m.convergence_time_s:.1f} s")
+        _time_marks(a, m)
         a.set_ylabel(f"{lab} [{unit}]")
         a.grid(alpha=0.3)
     _legend_right(fig, ax[0])
@@ -117,8 +115,11 @@ def plot_run(result, grid, ref, out_dir: Path, snapshots=(), unit="m") -> list[P
     ax[0].axhline(m.speed_bound, color="k", ls=":", lw=0.8,
                   label=f"at-rest bound ±{m.speed_bound:.3g} {unit}/s")
     ax[0].axhline(-m.speed_bound, color="k", ls=":", lw=0.8)
+    for a in ax:
+        _time_marks(a, m)
     _legend_right(fig, ax[0])
-    ax[0].set_title(f"{head}: object velocities", fontsize=10)
+    ax[0].set_title(f"{head}: object velocities" + (
+        f", every object at rest from {m.rest_time_s:.1f} s" if m.rest_time_s is not None else ""), fontsize=10)
     ax[1].set_xlabel("time [s]")
     paths.append(_save(fig, out_dir / "velocities.png"))
 
@@ -128,6 +129,18 @@ def plot_run(result, grid, ref, out_dir: Path, snapshots=(), unit="m") -> list[P
     if len(result.z_time) and snaps:
         paths.append(_surface(result, grid, ref, out_dir, snaps, skipped, unit, head))
     return paths
+
+
+def _time_marks(a, m) -> None:
+    """The run's two times as vertical lines (docs/metrics.md): converged (from then on every
+    object stays at its goal) dashed, and at rest (every object at its goal and slower than the
+    speed bound, to the end) dotted; objects may still creep, under the bound, after both."""
+    if m.convergence_time_s is not None:
+        a.axvline(m.convergence_time_s, color="k", ls="--", lw=0.8,
+                  label=f"converged at {m.convergence_time_s:.1f} s")
+    if m.rest_time_s is not None:
+        a.axvline(m.rest_time_s, color="tab:gray", ls=":", lw=1.0,
+                  label=f"at rest from {m.rest_time_s:.1f} s")
 
 
 def _surface(result, grid, ref, out_dir, snaps, skipped, unit, head) -> Path:
