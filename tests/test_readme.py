@@ -60,7 +60,7 @@ def test_readme_and_help_state_the_measured_times():
     assert mainjob.measured() in text
     for name, units in (("paper_grid", "paper units"), ("paper_grid_si", "SI")):
         margin = mainjob.TABLE_STOP[name] - mainjob.SLOWEST_S[name]
-        assert f"{margin:.0f} s" in text and f"{mainjob.SLOWEST_S[name]} s" in text, (name, margin)
+        assert f"{margin:.1f} s" in text and f"{mainjob.SLOWEST_S[name]} s" in text, (name, margin)
     for argv in (["--help"], ["main", "--help"]):
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
@@ -79,3 +79,15 @@ def test_the_calibration_the_hil_examples_read_is_the_one_calibrate_writes():
         written = set(re.findall(r"calibrate [^`]*?--out (\S+?)`?\s", text))
         read = set(re.findall(r"--calibration (\S+?)\]?\s", text))
         assert written and read and read <= written, (page.name, read, written)
+
+
+def test_the_main_jobs_margin_line_adds_up_to_the_stop_time():
+    # by hand: 330 - 214.5 = 115.5 and 160 - 121.5 = 38.5; a slowest time of 214.54 s prints as
+    # 214.5 s and its margin from that printed time (it printed "115 s" against the README's
+    # "116 s" before: issue 30's drift)
+    from orchestrator.cli.mainjob import slowest_line
+
+    assert slowest_line("paper_grid", 214.54, "funnel") == \
+        "slowest settled layout: funnel at 214.5 s, 115.5 s before the stop time"
+    assert slowest_line("paper_grid_si", 121.4545, "wave") == \
+        "slowest settled layout: wave at 121.5 s, 38.5 s before the stop time"

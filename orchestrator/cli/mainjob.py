@@ -24,8 +24,17 @@ __all__ = ["add_parser", "cmd_main", "TABLE_STOP", "PAPER", "SLOWEST_S", "MEASUR
 #: slowest settled layout settled
 TABLE_STOP = {"paper_grid": 330.0, "paper_grid_si": 160.0}
 #: the slowest settled layout of the tables as measured (20 layouts, issue 18's run at commit
-#: 56b624b): paper units funnel 214.5 s, SI wave 121.5 s (README quotes them)
+#: 56b624b, the same at 19838c2 on 25 Dec): paper units funnel 214.5 s, SI wave 121.5 s
+#: (README quotes them and the margins slowest_line prints from them)
 SLOWEST_S = {"paper_grid": 214.5, "paper_grid_si": 121.5}
+
+
+def slowest_line(name: str, time_s: float, law: str) -> str:
+    """The job's line on its slowest settled layout: the time to 0.1 s and the margin to the
+    table's stop time computed from that printed time (so the two figures add up)."""
+    shown = round(time_s, 1)
+    return (f"slowest settled layout: {law} at {shown:.1f} s, "
+            f"{TABLE_STOP[name] - shown:.1f} s before the stop time")
 #: the main job's wall time as measured, s, set-up done, 2 cores (./scripts/main.sh, 25 Dec,
 #: after issue 27's planning law: 94 at load 1.7-1.8, the law's co-simulated runs in the paper's
 #: units take 4.5 s of it); it was 38-69 s at commit b9fb985 (21 Dec) and 179-266 s before
@@ -128,8 +137,7 @@ def cmd_main(a) -> int:
             print(text)
             slow = max(((t, s.law) for s in stats for t in s.converged), default=None)
             if slow is not None:
-                print(f"slowest settled layout: {slow[1]} at {slow[0]:.1f} s, "
-                      f"{TABLE_STOP[name] - slow[0]:.0f} s before the stop time")
+                print(slowest_line(name, *slow))
             ex.write_table(rows, od.file(f"{name}_table.csv"))
             tables[f"{name} ({sc['units']})"] = stats
             report[name] = rows
