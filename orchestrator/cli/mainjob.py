@@ -150,22 +150,28 @@ def _showcase(sc, law: str):
 
 
 def _expect(built: dict, seeds: int, workers) -> None:
-    """Print the job's expected duration from probes timed here now: a 5 s run of each
-    scenario through its FMUs (the showcase runs, one after the other) and in-process (the
-    tables, on the pool); the plots and the FMU builds come on top."""
+    """Print the job's expected duration from probes timed here now (the model:
+    :class:`orchestrator.sweeps.experiments.Probe`): per scenario, a whole in-process run of
+    each law to the table's stop time, and a short run through the FMUs, whose extra cost per
+    simulated second over the in-process short run is what the FMUs add; the showcase runs
+    (FMUs, one after the other) and the tables (in-process, on the pool) from them. The plots
+    and the FMU builds come on top."""
     parts, total = [], 0.0
     n = ex.cap_workers(workers, len(LAWS) * seeds, io.StringIO())  # the pool says it again
     for name, paths in built.items():
-        sc = load(name)
-        fmu = ex.probe(sc, "fmu", paths)
-        inproc = ex.probe(sc, "inprocess")
-        show = len(LAWS) * fmu.run_s(TABLE_STOP[name])
-        table = inproc.expected_s(TABLE_STOP[name], len(LAWS) * seeds, n)
+        stop = TABLE_STOP[name]
+        sc = load(name).with_overrides({"run.stop_time": stop})
+        fmu = ex.probe(sc.with_overrides({"controller.law": LAWS[0]}), "fmu", paths, seed=0, whole=False)
+        laws = {law: ex.probe(sc.with_overrides({"controller.law": law}), "inprocess", seed=0) for law in LAWS}
+        extra = max(0.0, fmu.per_sim_s - laws[LAWS[0]].per_sim_s) * stop + fmu.setup_s
+        show = sum(p.run_s(stop) - p.setup_s + extra for p in laws.values())
+        longest = max(laws.values(), key=lambda p: p.whole_s or 0.0)  # the longest share measured
+        table = sum(p.run_s(stop) for p in laws.values()) * seeds / n * longest.contention(n)
         total += show + table
         parts.append(f"{name} {ex.duration(show)} + {ex.duration(table)}")
     print(f"expected about {ex.duration(total)} of runs ({'; '.join(parts)}: layout 0 through the "
-          f"FMUs + the tables on {n} processes), from 5 s probes timed here at load "
-          f"{inproc.load:.1f}; FMU builds and plots on top")
+          f"FMUs + the tables on {n} processes), from probes timed here at load "
+          f"{fmu.load:.1f}; FMU builds and plots on top")
 
 
 def _order(rows) -> list[str]:

@@ -8,6 +8,7 @@ layouts are chaotic, so laws are compared on means and spreads over layouts.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 import sys
@@ -22,7 +23,7 @@ from orchestrator.scenarios.schema import Scenario
 from orchestrator.sweeps.backends import cap_workers, default_workers, run_in_order
 from orchestrator.sweeps.specs import RESULT, make_specs
 
-__all__ = ["LAW_ORDER", "Stats", "Probe", "probe", "duration", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table", "compare_table",
+__all__ = ["LAW_ORDER", "Stats", "Probe", "probe", "moving_curve", "fit_rates", "duration", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table", "compare_table",
            "format_table", "num"]
 
 LAW_ORDER = ("wave", "distributed", "funnel")
@@ -70,33 +71,120 @@ class Stats:
 
 @dataclass
 class Probe:
-    """What one short run of a scenario cost on this machine, now: ``setup_s`` (instantiation)
-    and ``per_sim_s`` (wall seconds per simulated second), from ``seconds`` s simulated."""
+    """What runs of a scenario cost on this machine, now, from probe runs timed here.
+
+    The cost model. A run's wall time is its set-up (instantiation, ``setup_s``) plus its
+    stepping, and stepping costs a fixed part per simulated second (the master, the controller,
+    the actuators, the plant's own step: ``fixed_per_sim_s``) plus a part per *moving* object
+    per simulated second (``object_per_sim_s``): objects at rest are skipped by the plant's
+    resting shortcut (fmus/surface_plant/core/stepping.py), so a run costs less once its
+    objects rest, and a line through its first seconds overstates it (4-5x before this model).
+    Two measurements fix the two rates: a short probe (``seconds`` s simulated, every object
+    moving, ``per_sim_s`` wall s per simulated s) and a whole run of the same scenario and
+    layout (``whole_s`` of stepping over ``whole_stop`` s), each with its moving
+    object-seconds counted from the recorded velocities (an object moves at a sample where a
+    speed exceeds the run's speed bound: :func:`moving_curve`). The whole run's curve of moving object-seconds, ``moving`` (times,
+    cumulative object-seconds), stands for the other layouts' (their own is unknown before
+    they run). Without a whole run the model is the line through the short probe.
+
+    Many runs (:meth:`expected_s`): ``runs`` runs on ``workers`` processes take the runs' sum
+    divided by the workers, times :meth:`contention`: with ``L`` other busy programs on ``C``
+    cores, each of ``n`` busy processes gets ``min(1, C / (n + L))`` of a core. The whole probe
+    run measures its own share, ``share`` (CPU seconds over wall seconds, timed alone here), so
+    ``L = C / share - 1`` when it got under 0.9 of a core; with a core to itself it only says
+    ``L <= C - 1``, and the 1-minute load average ``load`` (taken before the probes) is used,
+    capped there. Each worker then runs ``share / min(1, C / (n + L))`` times slower than the
+    probe did. (The fork-started pool costs next to nothing to start, and the workers' runs are
+    the same runs the probe timed, so neither has a term of its own.)
+    """
 
     setup_s: float
     per_sim_s: float
     seconds: float
     wall_s: float
     load: float = 0.0
+    fixed_per_sim_s: float | None = None
+    object_per_sim_s: float = 0.0
+    moving: tuple = ((), ())
+    whole_s: float | None = None
+    whole_stop: float | None = None
+    share: float | None = None
+
+    def moving_s(self, stop_time: float) -> float:
+        """Moving object-seconds up to ``stop_time`` on the whole probe run's curve (beyond its
+        end, at the rate of its last sample)."""
+        t, m = self.moving
+        if len(t) < 2:
+            return 0.0
+        if stop_time <= t[-1]:
+            return float(np.interp(stop_time, t, m))
+        rate = (m[-1] - m[-2]) / max(t[-1] - t[-2], 1e-12)
+        return float(m[-1] + rate * (stop_time - t[-1]))
 
     def run_s(self, stop_time: float) -> float:
-        """Expected wall time of one run to ``stop_time``."""
-        return self.setup_s + self.per_sim_s * stop_time
+        """Expected wall time of one run to ``stop_time``: set-up + fixed part + moving objects."""
+        if self.fixed_per_sim_s is None:
+            return self.setup_s + self.per_sim_s * stop_time
+        return self.setup_s + self.fixed_per_sim_s * stop_time + self.object_per_sim_s * self.moving_s(stop_time)
 
     def contention(self, workers: int) -> float:
         """How much slower each of ``workers`` processes runs than the probe did: the cores
         shared with the load the probe saw (its 1-minute load average, other programs)."""
         cores = os.cpu_count() or 1
-        return max(1.0, (workers + self.load) / cores) / max(1.0, (1 + self.load) / cores)
+        if self.share is None:  # no whole run: the load average alone
+            return max(1.0, (workers + self.load) / cores) / max(1.0, (1 + self.load) / cores)
+        return self.share / min(1.0, cores / (workers + self.others(cores)))
+
+    def others(self, cores: int) -> float:
+        """The busy programs beside the probe (``L`` of the model): from its share of a core,
+        or, where it had a core to itself, the load average capped at ``cores - 1``."""
+        share = min(1.0, max(self.share or 1.0, 1e-3))
+        if share < 0.9:
+            return cores / share - 1.0
+        return min(max(self.load, 0.0), cores - 1.0)
 
     def expected_s(self, stop_time: float, runs: int, workers: int) -> float:
-        """Expected wall time of ``runs`` runs on ``workers`` processes (whole waves)."""
-        return self.run_s(stop_time) * math.ceil(runs / max(1, workers)) * self.contention(workers)
+        """Expected wall time of ``runs`` runs on ``workers`` processes sharing the cores."""
+        w = max(1, min(workers, runs))
+        return self.run_s(stop_time) * runs / w * self.contention(w)
 
 
-def probe(sc, mode: str, fmu_paths=None, seconds: float = 5.0) -> Probe:
+def moving_curve(r) -> tuple:
+    """(times, cumulative moving object-seconds) of a run result: an object moves at a sample
+    where its speed exceeds the run's speed bound (docs/metrics.md: the bound below which an
+    object at its goal counts as at rest); objects at rest, or creeping below it, cost the
+    plant little (no crossings, no sliding events; skipped outright at rest)."""
+    vx, vy = np.nan_to_num(np.asarray(r.vx, float)), np.nan_to_num(np.asarray(r.vy, float))
+    t = np.asarray(r.time, float)
+    if vx.ndim != 2 or len(t) < 2:
+        return (), ()
+    n = (np.hypot(vx, vy) > r.metrics.speed_bound).sum(axis=1).astype(float)
+    cum = np.concatenate([[0.0], np.cumsum(0.5 * (n[1:] + n[:-1]) * np.diff(t))])
+    return tuple(t.tolist()), tuple(cum.tolist())
+
+
+def fit_rates(short_s: float, short_t: float, short_m: float, whole_s: float, whole_t: float,
+              whole_m: float) -> tuple[float, float]:
+    """(fixed, per object) wall seconds per simulated second from two runs' stepping times
+    ``*_s``, simulated times ``*_t`` and moving object-seconds ``*_m``: the solution of
+    ``s = fixed * t + per_object * m`` for both, each rate kept >= 0 (when the two runs cannot
+    tell the parts apart, e.g. the objects never rest, the whole run's mean rate is all fixed)."""
+    det = short_t * whole_m - whole_t * short_m
+    mean = whole_s / max(whole_t, 1e-12)
+    if abs(det) <= 1e-9 * max(short_t * whole_m, whole_t * short_m, 1e-12):
+        return mean, 0.0
+    fixed = (short_s * whole_m - whole_s * short_m) / det
+    obj = (short_t * whole_s - whole_t * short_s) / det
+    if fixed < 0 or obj < 0:  # noise in the short probe: all of the whole run's cost, one part
+        return (0.0, whole_s / whole_m) if fixed < 0 and whole_m > 0 else (mean, 0.0)
+    return fixed, obj
+
+
+def probe(sc, mode: str, fmu_paths=None, seconds: float = 5.0, seed: int | None = None,
+          whole: bool = True) -> Probe:
     """Time a run of ``sc`` cut to about ``seconds`` s of simulated time (whole base steps) in
-    this process: the measurement behind the expected durations printed before a sweep."""
+    this process and, with ``whole``, the same run to its stop time: the measurements behind
+    the expected durations printed before a sweep (the model: :class:`Probe`)."""
     from orchestrator.scenarios.schema import timing
 
     tm = timing(sc)
@@ -104,10 +192,23 @@ def probe(sc, mode: str, fmu_paths=None, seconds: float = 5.0) -> Probe:
     n = min(max(tm.dec_controller, round(seconds / tm.base_step)), round(tm.stop_time / tm.base_step))
     short = sc.with_overrides({"run.stop_time": n * tm.base_step, "run.snapshots": [0.0]})
     t0 = time.perf_counter()
-    r = system.run(short, mode=mode, fmu_paths=fmu_paths, record_z=False)
+    r = system.run(short, seed=seed, mode=mode, fmu_paths=fmu_paths, record_z=False)
     wall = time.perf_counter() - t0
     setup = r.extra.get("setup_time_s", 0.0)
-    return Probe(setup, r.wall_time / max(r.simulated_time, 1e-9), r.simulated_time, wall, load)
+    p = Probe(setup, r.wall_time / max(r.simulated_time, 1e-9), r.simulated_time, wall, load)
+    if not whole or n * tm.base_step >= tm.stop_time:
+        return p
+    c0, t0 = time.process_time(), time.perf_counter()
+    w = system.run(sc.with_overrides({"run.snapshots": [0.0]}), seed=seed, mode=mode,
+                   fmu_paths=fmu_paths, record_z=False)
+    share = (time.process_time() - c0) / max(time.perf_counter() - t0, 1e-9)
+    curve = moving_curve(w)
+    short_m = moving_curve(r)[1][-1] if len(r.time) > 1 else 0.0
+    whole_m = curve[1][-1] if curve[1] else 0.0
+    fixed, obj = fit_rates(r.wall_time, r.simulated_time, short_m, w.wall_time, w.simulated_time, whole_m)
+    return dataclasses.replace(p, fixed_per_sim_s=fixed, object_per_sim_s=obj, moving=curve,
+                               whole_s=w.wall_time, whole_stop=w.simulated_time,
+                               setup_s=w.extra.get("setup_time_s", setup), share=min(1.0, share))
 
 
 def duration(seconds: float) -> str:

@@ -219,23 +219,29 @@ class Runner:
             self.stats.update(backend.stats)
 
     def _expect(self, todo: list[RunSpec], paths: dict, workers: int, backend: Backend) -> None:
-        """Print the expected duration of ``todo`` from a probe of its first run, timed here."""
+        """Print the expected duration of ``todo`` from probes timed here: the first run of each
+        law, whole (the model: :class:`orchestrator.sweeps.experiments.Probe`)."""
         if not self.estimate or not todo:
             return
         stream = self.progress_stream or sys.stderr
-        first = todo[0]
+        probes = {}
         try:
-            p = probe(Scenario(first.scenario), first.mode, paths[first.key])
+            for s in todo:
+                law = s.scenario.get("controller", {}).get("law")
+                if law not in probes:
+                    probes[law] = probe(Scenario(s.scenario), s.mode, paths[s.key], seed=s.seed)
         except Exception as e:  # noqa: BLE001 - only the estimate is lost; the run reports it
             stream.write(f"no estimate of the duration: the probe run failed "
                          f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})\n")
             return
-        stops = [timing(Scenario(s.scenario)).stop_time for s in todo]
+        p = max(probes.values(), key=lambda q: q.whole_s or 0.0)  # the longest share measured
+        costs = [probes[s.scenario.get("controller", {}).get("law")].run_s(timing(Scenario(s.scenario)).stop_time)
+                 for s in todo]
         w = max(1, min(workers, len(todo)))
         # on this machine's cores (the pool, a LocalDask), shared with its load
-        total = sum(p.run_s(t) for t in stops) / w * (p.contention(w) if backend.local else 1.0)
+        total = sum(costs) / w * (p.contention(w) if backend.local else 1.0)
         self.stats["expected_s"] = total
         stream.write(f"expected about {duration(total)} for {len(todo)} runs on {workers} {backend.what} "
                      f"(a {p.seconds:g} s probe of the first took {p.wall_s:.2f} s here at load "
-                     f"{p.load:.1f}; the ETA below follows the runs)\n")
+                     f"{p.load:.1f}, then a whole run of each law; the ETA below follows the runs)\n")
         stream.flush()

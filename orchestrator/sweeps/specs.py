@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import time
 import traceback
 from dataclasses import dataclass
@@ -93,8 +94,12 @@ BUNDLES: dict[str, dict] = {}
 
 
 def worker_name() -> str:
-    """The Dask worker's address, or ``pool:HOST:PID`` in a pool process."""
+    """The Dask worker's address, or ``pool:HOST:PID`` in a pool process (which does not import
+    distributed for it: a Dask worker has it imported, and the import cost each pool process
+    about 0.5 s on its first run)."""
     try:
+        if "distributed" not in sys.modules:
+            raise ImportError("not a Dask worker")
         from distributed import get_worker
 
         return get_worker().address
