@@ -67,6 +67,12 @@ def test_readme_and_help_state_the_measured_times():
             assert main(argv) == 0
         assert mainjob.measured() in " ".join(buf.getvalue().split()), argv
     assert "about a minute" not in text and "about two minutes" not in text
+    # the big compare's figures, pool and LocalCluster, from their one record (experiments.py
+    # MEASURED_RUNS, measured by benchmarks/bench_estimates.py --record)
+    from orchestrator.sweeps.experiments import measured_runs
+    for phrase in measured_runs():
+        assert phrase in text, phrase
+    assert "47 s" not in text and "~36 min" not in text  # the figures before the record
 
 
 def test_the_calibration_the_hil_examples_read_is_the_one_calibrate_writes():

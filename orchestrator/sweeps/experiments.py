@@ -23,7 +23,7 @@ from orchestrator.scenarios.schema import Scenario
 from orchestrator.sweeps.backends import cap_workers, default_workers, run_in_order
 from orchestrator.sweeps.specs import RESULT, make_specs
 
-__all__ = ["LAW_ORDER", "Stats", "Probe", "probe", "moving_curve", "fit_rates", "duration", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table", "compare_table",
+__all__ = ["LAW_ORDER", "Stats", "Probe", "probe", "moving_curve", "fit_rates", "MEASURED_RUNS", "measured_runs", "duration", "default_workers", "cap_workers", "run_many", "compare", "lag_sweep", "slew_defaults", "write_table", "compare_table",
            "format_table", "num"]
 
 LAW_ORDER = ("wave", "distributed", "funnel")
@@ -218,6 +218,24 @@ def duration(seconds: float) -> str:
     if seconds < 5400:
         return f"{seconds / 60:.1f} min"
     return f"{seconds / 3600:.1f} h"
+
+
+#: the README's big-compare figures (``compare paper_grid``, 600 s simulated per run, default
+#: FMU mode, 2 cores), as ``benchmarks/bench_estimates.py --record`` measured them: runs and wall
+#: seconds on the process pool and on a LocalCluster (from the printed estimate to the last run
+#: done: the runs, the cluster's start and the probes before them not counted), and the load
+#: averages it saw (25 Dec, this cost model, issue 30)
+MEASURED_RUNS = {"pool": (30, 14.5), "cluster": (12, 7.3), "load": "1.7-1.8"}
+
+
+def measured_runs() -> tuple[str, str]:
+    """The README's two statements of :data:`MEASURED_RUNS`: the 600-run command's comment and
+    the sentence after the commands."""
+    (n, s), (m, c) = MEASURED_RUNS["pool"], MEASURED_RUNS["cluster"]
+    return (f"600 runs, ~{duration(600 / m * c)} on 2 cores",
+            f"measured at load {MEASURED_RUNS['load']} on 2 cores, {n} of them took {s:g} s on the "
+            f"process pool ({duration(600 / n * s)} for 600) and {m} took {c:g} s on the "
+            f"LocalCluster ({duration(600 / m * c)} for 600)")
 
 
 def run_many(tasks, workers: int | None = None, label: str = "runs"):
