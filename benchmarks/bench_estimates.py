@@ -106,7 +106,12 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=10, help="compare layouts per law (default 10)")
     ap.add_argument("--main-seeds", type=int, default=20, help="main job layouts per law (default 20; 0: skip)")
     ap.add_argument("--record", action="store_true", help="also the README's big-compare figures")
+    ap.add_argument("--only", default="inprocess,fmu,sweep,main",
+                    help="commands, comma-separated, of inprocess, fmu, sweep, main (default all)")
     a = ap.parse_args()
+    only = a.only.split(",")
+    if bad := set(only) - {"inprocess", "fmu", "sweep", "main"}:
+        ap.error(f"--only: unknown {', '.join(sorted(bad))}")
     loops = [multiprocessing.Process(target=busy, daemon=True) for _ in range(max(0, a.load - 1))]
     for p in loops:
         p.start()
@@ -115,13 +120,16 @@ def main() -> int:
         if loops:
             time.sleep(a.warm)
         s = str(a.seeds)
-        bench(f"compare inprocess --seeds {s}", ["compare", "paper_grid_si", "--seeds", s,
-              "--first-seed", "5000", "--mode", "inprocess"])
-        bench(f"compare fmu --seeds {s}", ["compare", "paper_grid_si", "--seeds", s,
-              "--first-seed", "5100", "--mode", "fmu"])
-        bench("sweep 2 laws x 2 taus x 4 seeds", ["sweep", "paper_grid_si", "--taus", "0,0.3", "--laws",
-              "wave,funnel", "--seeds", "4", "--mode", "inprocess"])
-        if a.main_seeds:
+        if "inprocess" in only:
+            bench(f"compare inprocess --seeds {s}", ["compare", "paper_grid_si", "--seeds", s,
+                  "--first-seed", "5000", "--mode", "inprocess"])
+        if "fmu" in only:
+            bench(f"compare fmu --seeds {s}", ["compare", "paper_grid_si", "--seeds", s,
+                  "--first-seed", "5100", "--mode", "fmu"])
+        if "sweep" in only:
+            bench("sweep 2 laws x 2 taus x 4 seeds", ["sweep", "paper_grid_si", "--taus", "0,0.3", "--laws",
+                  "wave,funnel", "--seeds", "4", "--mode", "inprocess"])
+        if a.main_seeds and "main" in only:
             bench(f"main --seeds {a.main_seeds}", ["main", "--seeds", str(a.main_seeds)], main=True)
         if a.record:
             bench("compare paper_grid --seeds 10 (pool)", ["compare", "paper_grid", "--seeds", "10",
