@@ -3,14 +3,9 @@
 limit); docs/control.md."""
 from __future__ import annotations
 
-import numpy as np
-
 from orchestrator.cli.support import OUT_HELP, SET_HELP, flat_sets, float_list, int_at_least
 from orchestrator.cosim.errors import ConfigError
-from orchestrator.design.control_design import stroke_bound
 from orchestrator.scenarios.outputs import OutputDir
-from orchestrator.scenarios.schema import load
-from orchestrator.sweeps.stability_map import plot_map, stability_map, write_map
 
 __all__ = ["add_parsers"]
 
@@ -30,6 +25,11 @@ def add_parsers(sub) -> None:
 
 
 def cmd_bound(a) -> int:
+    import numpy as np
+
+    from orchestrator.design.control_design import stroke_bound
+    from orchestrator.scenarios.schema import load
+
     sc = load(a.scenario)
     for how in ("fixed", "whole"):
         t = np.array(stroke_bound(sc, range(a.seeds), how))
@@ -64,6 +64,9 @@ def add_stability(sub) -> None:
 
 
 def cmd_stability(a) -> int:
+    from orchestrator.scenarios.schema import load
+    from orchestrator.sweeps.stability_map import plot_map, stability_map, write_map
+
     sc = load(a.scenario)
     over = flat_sets(a.set)
     if a.controller:

@@ -7,8 +7,6 @@ from pathlib import Path
 
 from orchestrator.cli.support import command_line, fmus_summary
 from orchestrator.cosim.errors import ConfigError, MorphsurfError, require
-from orchestrator.cosim.observers import Observer
-from orchestrator.cosim.progress import Progress
 
 __all__ = ["add_parser", "cmd_hil"]
 
@@ -33,7 +31,7 @@ def add_parser(sub) -> None:
     import argparse
 
     from orchestrator.cli.support import OUT_HELP, run_options
-    from orchestrator.scenarios.schema import SCENARIO_DIR
+    from orchestrator.scenarios import SCENARIO_DIR
 
     names = ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.toml")))
     q = sub.add_parser("hil", help="run a scenario in the loop with the prototype (real or simulated)",
@@ -60,36 +58,43 @@ def add_parser(sub) -> None:
     q.add_argument("--out", required=True, help=OUT_HELP)
 
 
-class _Live(Observer):
-    """One progress line a second on stderr (a cosim.progress.Progress written as lines): time,
-    tracked objects, surface mode, overruns."""
+def _live(K: int):
+    """The live progress observer of a HIL run (its class made on first use: its base imports numpy)."""
+    from orchestrator.cosim.observers import Observer
+    from orchestrator.cosim.progress import Progress
 
-    def __init__(self, K: int, stream=None, interval: float = 1.0):
-        self.K, self.stream, self.interval = K, stream, interval
+    class _Live(Observer):
+        """One progress line a second on stderr (a cosim.progress.Progress written as lines): time,
+        tracked objects, surface mode, overruns."""
 
-    def on_start(self, cosim) -> None:
-        self.cosim = cosim
-        names = [f"vision.obj[{k}].{f}" for k in range(1, self.K + 1) for f in ("x", "y", "delivered")]
-        self.read = cosim.reader(names + [f"vision.lost[{k}]" for k in range(1, self.K + 1)] +
-                                 ["actuators.mode"])
-        self.t = cosim.time
-        self.line = Progress(self._text, None, self.stream, in_place=False, every=self.interval)
+        def __init__(self, K: int, stream=None, interval: float = 1.0):
+            self.K, self.stream, self.interval = K, stream, interval
 
-    def on_tick(self, k, t) -> None:
-        self.t = t
-        self.line.update()
+        def on_start(self, cosim) -> None:
+            self.cosim = cosim
+            names = [f"vision.obj[{k}].{f}" for k in range(1, self.K + 1) for f in ("x", "y", "delivered")]
+            self.read = cosim.reader(names + [f"vision.lost[{k}]" for k in range(1, self.K + 1)] +
+                                     ["actuators.mode"])
+            self.t = cosim.time
+            self.line = Progress(self._text, None, self.stream, in_place=False, every=self.interval)
 
-    def _text(self, _) -> str:
-        v = self.read()
-        objs = []
-        for i in range(self.K):
-            x, y, d = v[3 * i:3 * i + 3]
-            lost = v[3 * self.K + i]
-            objs.append(f"#{i + 1} " + ("delivered" if d > 0.5 else f"({x:.0f},{y:.0f})" + (" lost" if lost else "")))
-        mode = ("control", "hold", "level", "stopped")[int(v[-1])]
-        p = self.cosim.pacer
-        late = f"  overruns {p.report.overruns}/{p.report.ticks}" if p is not None else ""
-        return f"t = {self.t:6.2f} s  {'  '.join(objs)}  surface {mode}{late}"
+        def on_tick(self, k, t) -> None:
+            self.t = t
+            self.line.update()
+
+        def _text(self, _) -> str:
+            v = self.read()
+            objs = []
+            for i in range(self.K):
+                x, y, d = v[3 * i:3 * i + 3]
+                lost = v[3 * self.K + i]
+                objs.append(f"#{i + 1} " + ("delivered" if d > 0.5 else f"({x:.0f},{y:.0f})" + (" lost" if lost else "")))
+            mode = ("control", "hold", "level", "stopped")[int(v[-1])]
+            p = self.cosim.pacer
+            late = f"  overruns {p.report.overruns}/{p.report.ticks}" if p is not None else ""
+            return f"t = {self.t:6.2f} s  {'  '.join(objs)}  surface {mode}{late}"
+
+    return _Live(K)
 
 
 #: files of a HIL run, registered in the output folder's manifest before they are written
@@ -147,7 +152,7 @@ def cmd_hil(a) -> int:
                           calibration=a.calibration, controller="inprocess" if a.inprocess else "fmu",
                           fmu_paths=paths, video=not a.no_video, progress=False,
                           stop_when_done=not a.full_time, board_control=a.board_control)
-        opts.observers = [_Live(sc["objects.count"])]
+        opts.observers = [_live(sc["objects.count"])]
         # Ctrl-C and SIGTERM stop the run between ticks; the surface is levelled and stopped,
         # and the files written so far are kept (run_command prints the one line)
         r = run_hil(rs, opts, out_dir=out)

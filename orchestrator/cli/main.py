@@ -1,5 +1,9 @@
 """``morphsurf`` command line: build FMUs, run a scenario, compare controllers, sweep lag, and
-the main job (scenario A co-simulated for the three controllers, with tables and plots)."""
+the main job (scenario A co-simulated for the three controllers, with tables and plots).
+
+Imports on first use: the parser and ``--help`` import no numerical module (numpy, fmpy, the
+FMU builder, the system, the sweeps, matplotlib ...); each command imports what it runs, in
+its own body (tests/test_cli_start.py holds it)."""
 from __future__ import annotations
 
 import argparse
@@ -8,8 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-from fmus.build import BuildError, build_all
-from fmus.controller.core import LAWS
+from fmus.common import params as table
+from fmus.common.errors import BuildError
 from hardware.vision import cli as vision_cli
 from orchestrator.cli.support import (
     OUT_HELP,
@@ -30,14 +34,14 @@ from orchestrator.cli.support import (
     run_options,
 )
 from orchestrator.cosim.errors import MorphsurfError, require
-from orchestrator.scenarios import system
+from orchestrator.scenarios import SCENARIO_DIR
 from orchestrator.scenarios.guards import MAX_SEED
-from orchestrator.scenarios.metrics import verdict_of
 from orchestrator.scenarios.outputs import OutputDir
-from orchestrator.scenarios.schema import SCENARIO_DIR, load
-from orchestrator.sweeps import experiments as ex
 
 __all__ = ["main"]
+
+#: the control laws (fmus/controller/core.py LAWS, the codes of controller.law)
+LAWS = table.codes("controller.law")
 
 
 def _read_mask(path: str):
@@ -46,6 +50,10 @@ def _read_mask(path: str):
 
 
 def cmd_build(a) -> int:
+    from fmus.build import build_all
+    from orchestrator.scenarios import system
+    from orchestrator.scenarios.schema import load
+
     if a.scenario:
         for opt in ("cols", "rows", "objects", "mask", "ref", "stroke", "tau", "W", "L"):
             if getattr(a, opt) is not None:
@@ -95,6 +103,8 @@ def cmd_build(a) -> int:
 
 
 def _scenario(a):
+    from orchestrator.scenarios.schema import load
+
     sc = load(a.scenario)
     over = flat_sets(a.set)
     if getattr(a, "controller", None):
@@ -119,6 +129,8 @@ def cmd_run(a) -> int:
 
 
 def _run(a, ssp) -> int:
+    from orchestrator.scenarios import system
+    from orchestrator.scenarios.metrics import verdict_of
     from orchestrator.scenarios.plots import plot_run, thinning_note
     from orchestrator.ssp.run import scenario_of
 
@@ -220,7 +232,9 @@ _MANY = ("This command ran these FMUs for many runs (laws, layouts, lags): each 
 
 
 def cmd_compare(a) -> int:
+    from orchestrator.scenarios import system
     from orchestrator.scenarios.plots import plot_distributions
+    from orchestrator.sweeps import experiments as ex
 
     if a.first_seed + a.seeds - 1 > MAX_SEED:
         raise MorphsurfError(f"--first-seed {a.first_seed} --seeds {a.seeds}: the last seed "
@@ -248,7 +262,9 @@ def cmd_compare(a) -> int:
 
 
 def cmd_sweep(a) -> int:
+    from orchestrator.scenarios import system
     from orchestrator.scenarios.plots import plot_lag_sweep
+    from orchestrator.sweeps import experiments as ex
     from orchestrator.sweeps.report import format_sweep, sweep_rows
 
     _cluster_extra(a)

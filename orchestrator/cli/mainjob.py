@@ -8,14 +8,8 @@ from __future__ import annotations
 import io
 import time
 
-import numpy as np
-
 from orchestrator.cli.support import fmus_summary
-from orchestrator.scenarios import system
-from orchestrator.scenarios.metrics import inside_cell
 from orchestrator.scenarios.outputs import OutputDir
-from orchestrator.scenarios.schema import load
-from orchestrator.sweeps import experiments as ex
 
 __all__ = ["add_parser", "cmd_main", "TABLE_STOP", "PAPER", "SLOWEST_S", "MEASURED_S", "measured"]
 
@@ -39,8 +33,20 @@ def measured() -> str:
     return f"{lo} s on 2 cores (measured)" if lo == hi else f"{lo}-{hi} s on 2 cores (measured)"
 #: the paper's convergence times of scenario A, s
 PAPER = {"wave": 70.0, "distributed": 130.0, "funnel": 200.0}
-#: the laws the main job runs: the paper's three, then the designed law (docs/control.md)
-LAWS = ex.LAW_ORDER + ("track",)
+
+
+def _laws() -> tuple:
+    """The laws the main job runs: the paper's three, then the designed law (docs/control.md)."""
+    from orchestrator.sweeps.experiments import LAW_ORDER
+
+    return LAW_ORDER + ("track",)
+
+
+def __getattr__(name: str):
+    """``LAWS`` (:func:`_laws`), read on first use: the sweeps import numpy, the parser must not."""
+    if name == "LAWS":
+        return _laws()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def add_parser(sub, workers) -> None:
@@ -69,8 +75,12 @@ def _int1(text):
 
 def _reentries(r, ref) -> int:
     """How often an object left the reference cell again after being in it (all objects)."""
-    g = r.scenario["surface"]
+    import numpy as np
+
     from fmus.common.geometry import Grid
+    from orchestrator.scenarios.metrics import inside_cell
+
+    g = r.scenario["surface"]
     grid = Grid(g["cols"], g["rows"], g["W"], g["L"])
     inside = inside_cell(grid, r.x, r.y, ref) | r.delivered
     return int(np.sum(inside[:-1] & ~inside[1:]))
@@ -78,14 +88,20 @@ def _reentries(r, ref) -> int:
 
 def _peak_speed_cells(r) -> float:
     """Highest object speed over the run, in cell widths per second."""
+    import numpy as np
+
     v = np.hypot(r.vx, r.vy)
     return float(v.max()) / r.scenario["surface"]["W"]
 
 
 def cmd_main(a) -> int:
+    from orchestrator.scenarios import system
     from orchestrator.scenarios.metrics import verdict_of
     from orchestrator.scenarios.plots import plot_distributions, plot_run
+    from orchestrator.scenarios.schema import load
+    from orchestrator.sweeps import experiments as ex
 
+    LAWS = _laws()
     t0 = time.perf_counter()
     seeds = list(range(a.seeds))
     print(f"main job: scenario A, layout 0 co-simulated through the FMUs for {', '.join(LAWS)} "
@@ -153,6 +169,10 @@ def _expect(built: dict, seeds: int, workers) -> None:
     """Print the job's expected duration from probes timed here now: a 5 s run of each
     scenario through its FMUs (the showcase runs, one after the other) and in-process (the
     tables, on the pool); the plots and the FMU builds come on top."""
+    from orchestrator.scenarios.schema import load
+    from orchestrator.sweeps import experiments as ex
+
+    LAWS = _laws()
     parts, total = [], 0.0
     n = ex.cap_workers(workers, len(LAWS) * seeds, io.StringIO())  # the pool says it again
     for name, paths in built.items():
@@ -176,6 +196,8 @@ def _order(rows) -> list[str]:
 
 def _reading(report, show) -> list[str]:
     """Sentences computed from the tables and the showcase runs (no fixed conclusion)."""
+    from orchestrator.sweeps.experiments import LAW_ORDER
+
     out = []
     paper = {r["law"]: r for r in report["paper_grid"]}
     parts = []
@@ -196,7 +218,7 @@ def _reading(report, show) -> list[str]:
         return out + _track_line(report)
     rev = "reverses" if o_si == o_paper[::-1] else "changes"
     out.append(f"SI {rev} the ordering. Measured on layout 0 (FMU runs):")
-    for law in ex.LAW_ORDER:
+    for law in LAW_ORDER:
         a_, b_ = show["paper_grid"][law], show["paper_grid_si"][law]
         ref = a_.scenario["controller"]["reference"]
         out.append(f"  {law:<12} peak speed {_peak_speed_cells(a_):.2f} cells/s (paper units) vs "

@@ -11,8 +11,6 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from fmus.common import params as table
 from hardware.link_errors import LinkError
 from orchestrator.cosim import signals
@@ -33,8 +31,9 @@ OUT_HELP = ("output folder (made if missing; locked while the command runs; the 
 
 def run_options(q) -> None:
     """--controller, --seed and --set of a command that runs one scenario (run, ssp, hil)."""
-    from fmus.controller.core import LAWS
     from orchestrator.scenarios.guards import MAX_SEED
+
+    LAWS = table.codes("controller.law")  # fmus.controller.core's LAWS, without numpy
 
     q.add_argument("--controller", choices=sorted(LAWS), metavar="LAW",
                    help=f"control law, one of {', '.join(sorted(LAWS))} (default: the scenario's "
@@ -155,6 +154,8 @@ def read_mask(path: str, option: str = "--mask"):
     """Mask file: one line per row from north to south, ``1``/``#`` present, ``0``/``.`` absent
     (one notation per file); blank lines and lines starting with ``# `` followed by text are
     comments. Returns the mask indexed [I-1, J-1]."""
+    import numpy as np
+
     from fmus.common.inputs import read_input
 
     raw = read_input(path, f"{option} {path}", MASK_BYTES, MaskError)

@@ -20,13 +20,11 @@ from fmus.common.geometry import GeometryError, Grid
 from fmus.common.inputs import read_text_input
 from hardware.prototype import PrototypeError, fill_scenario
 from orchestrator.cosim.errors import ConfigError
-from orchestrator.scenarios import guards
+from orchestrator.scenarios import SCENARIO_DIR, guards  # SCENARIO_DIR: defined numpy-free
 from orchestrator.scenarios.metrics import default_speed_bound
 
 __all__ = ["ScenarioError", "Scenario", "load", "SCENARIO_DIR", "find", "apply_overrides",
            "random_layout", "Timing", "timing"]
-
-SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
 
 
 class ScenarioError(ConfigError):
