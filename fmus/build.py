@@ -7,9 +7,14 @@ that code (``msurf_plant_<digest>_lib``, ...), so FMUs built from different code
 side in one process, each running its own. The FMI binary inside (fmus/common/fmi2_layer.c)
 is built with zig's C compiler (PyPI ``ziglang``) for glibc 2.17 and for 64-bit Windows, with
 no path of this machine in it.
+
+Built FMUs are cached (:func:`build_fmu`): keyed by the digest of everything that determines
+their bytes, checked against the digest of their own bytes when reused, so that a second run of
+a scenario builds nothing (docs/fmi.md, "The build cache").
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import logging
 import os
@@ -27,7 +32,8 @@ from .common.block import BlockError
 from .common.errors import BuildError
 from .common.geometry import GeometryError, Grid
 
-__all__ = ["KINDS", "BuildError", "normalize_structure", "validate", "build_fmu", "build_all"]
+__all__ = ["KINDS", "BuildError", "normalize_structure", "validate", "build_fmu", "build_all", "cache_root",
+           "BUILDS", "CACHE_ENTRIES", "CACHE_ENV"]
 
 log = logging.getLogger(__name__)
 HERE = Path(__file__).resolve().parent
@@ -167,7 +173,7 @@ def fmi_binary(platform: str = "linux64") -> Path:
         flags += ["-fPIC", "-fvisibility=hidden", "-D_GNU_SOURCE"]
     libs = ["-ldl", "-lpthread", "-lm"] if platform == "linux64" else []
     key = hashlib.sha1(src.read_bytes() + repr((flags, libs, zig_version)).encode())
-    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "morphsurf"
+    cache = cache_root()
     out = cache / f"fmi2_layer_{platform}_{key.hexdigest()[:12]}{suffix}"
     if out.exists():
         return out
@@ -186,6 +192,73 @@ def fmi_binary(platform: str = "linux64") -> Path:
     return out
 
 
+def cache_root() -> Path:
+    """``$XDG_CACHE_HOME/morphsurf`` (or ~/.cache/morphsurf): the compiled FMI binaries, and
+    the built FMUs in ``fmus/`` below it."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "morphsurf"
+
+
+#: the environment variable that turns the FMU cache off ("0") or on ("1", the default)
+CACHE_ENV = "MORPHSURF_FMU_CACHE"
+#: FMUs the cache keeps, the most recently used (about 0.2 MB each: three a run, 32 runs)
+CACHE_ENTRIES = 96
+#: FMUs this process built with pythonfmu and copied from the cache (tests and benchmarks count them)
+BUILDS = {"built": 0, "cached": 0}
+
+
+def _cache_on() -> bool:
+    value = os.environ.get(CACHE_ENV, "1")
+    if value not in ("0", "1"):
+        raise BuildError(f"{CACHE_ENV}={value!r}: give 1 (reuse built FMUs, the default) or 0 (build every time)")
+    return value == "1"
+
+
+def _file_digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def _build_key(kind: str, s: dict, step_size: float, stop_time: float | None, block_mod: str,
+               binaries: dict[str, Path]) -> str:
+    """The digest of everything that determines an FMU's bytes but its GUID and date: the kind
+    and block, the structure with every start value, the DefaultExperiment, the model code and
+    the FMI layer's source (what the module name's digest covers), this builder, the documentation,
+    the FMI binaries' bytes, and the versions of Python, zlib (the archive's compression),
+    pythonfmu, numpy and morphsurf."""
+    import zlib
+
+    h = hashlib.sha256(repr((kind, block_mod, sorted(s.items()), float(step_size), stop_time,
+                             tuple(sys.version_info[:3]), zlib.ZLIB_RUNTIME_VERSION, _dist_version("pythonfmu"),
+                             np.__version__, _dist_version("morphsurf"))).encode())
+    for f in _code_files(kind) + [HERE / "common" / _LAYER, HERE / "documentation.py", Path(__file__)]:
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    for platform in sorted(binaries):
+        h.update(platform.encode() + b"\0" + binaries[platform].read_bytes())
+    return h.hexdigest()[:24]
+
+
+def _lookup(folder: Path, stem: str) -> Path | None:
+    """The cached FMU ``stem_<digest of its bytes>.fmu`` whose bytes still have that digest; an
+    entry that does not (truncated, altered) is removed, never used."""
+    for p in sorted(folder.glob(f"{stem}_*.fmu")):
+        if _file_digest(p) == p.stem.rsplit("_", 1)[1]:
+            return p
+        log.warning("removing the damaged cached FMU %s", p)
+        p.unlink(missing_ok=True)
+    return None
+
+
+def _store(folder: Path, stem: str, built: Path) -> None:
+    """Keep ``built`` as ``stem_<digest>.fmu`` (written beside, then renamed: a whole file or
+    none), and only the :data:`CACHE_ENTRIES` most recently used entries."""
+    tmp = folder / f".{stem}.{os.getpid()}.tmp"
+    shutil.copyfile(built, tmp)
+    os.replace(tmp, folder / f"{stem}_{_file_digest(tmp)}.fmu")
+    entries = sorted(folder.glob("*.fmu"), key=lambda p: p.stat().st_mtime, reverse=True)
+    for old in entries[CACHE_ENTRIES:]:
+        old.unlink(missing_ok=True)
+        old.with_name(old.stem.rsplit("_", 1)[0] + ".lock").unlink(missing_ok=True)
+
+
 def _dist_version(name: str) -> str:
     from importlib.metadata import version
     return version(name)
@@ -196,9 +269,9 @@ def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
     """Build one FMU (``kind`` in :data:`KINDS`) into ``out_dir``; returns its path.
 
     ``step_size``/``stop_time`` become the DefaultExperiment (default step: the
-    controller's sample period)."""
-    from pythonfmu.builder import FmuBuilder
-
+    controller's sample period). An FMU built before from the same inputs (:func:`_build_key`)
+    is copied from the cache (``cache_root()/fmus``) instead, its bytes checked against their
+    digest first; ``MORPHSURF_FMU_CACHE=0`` builds every time."""
     if kind not in KINDS:
         raise BuildError(f"kind must be one of {sorted(KINDS)}, got {kind!r}")
     s = validate(structure)
@@ -214,6 +287,34 @@ def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
         block_mod, block_cls = "mujoco_block", "MujocoPlantBlock"
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    dest = out_dir / f"{model}.fmu"
+    if not _cache_on():
+        return _build(kind, s, dest, step_size, stop_time, block_mod, block_cls, binaries)
+    folder = cache_root() / "fmus"
+    folder.mkdir(parents=True, exist_ok=True)
+    stem = f"{model}_{_build_key(kind, s, step_size, stop_time, block_mod, binaries)}"
+    with open(folder / f"{stem}.lock", "w") as lock:  # one builder of an entry at a time
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        hit = _lookup(folder, stem)
+        if hit is None:
+            _build(kind, s, dest, step_size, stop_time, block_mod, block_cls, binaries)
+            _store(folder, stem, dest)
+            return dest
+        tmp = dest.with_suffix(f".fmu.{os.getpid()}.tmp")
+        shutil.copyfile(hit, tmp)
+        os.replace(tmp, dest)
+        os.utime(hit)  # most recently used
+    BUILDS["cached"] += 1
+    log.info("copied %s from the cache (%s)", dest, hit)
+    return dest
+
+
+def _build(kind: str, s: dict, dest: Path, step_size: float, stop_time: float | None, block_mod: str,
+           block_cls: str, binaries: dict[str, Path]) -> Path:
+    """Build the FMU with pythonfmu into ``dest`` (see :func:`build_fmu`)."""
+    from pythonfmu.builder import FmuBuilder
+
+    sub, _, model = KINDS[kind]
     with tempfile.TemporaryDirectory(prefix="msurf_build_") as tmp:
         tmp = Path(tmp)
         lib = _stage_library(kind, tmp, "_mujoco" if block_mod == "mujoco_block" else "")
@@ -237,13 +338,13 @@ def build_fmu(kind: str, structure: dict, out_dir: str | Path, *,
             "    STRUCTURE = STRUCTURE\n"
             f"    STEP_SIZE = {float(step_size)!r}\n"
             f"    STOP_TIME = {None if stop_time is None else float(stop_time)!r}\n")
-        dest = out_dir / f"{model}.fmu"
         if dest.exists():
             dest.unlink()
         raw = tmp / f"{model}.pythonfmu.fmu"
         FmuBuilder.build_FMU(script, dest=raw, project_files=[tmp / lib, entry],
                              needsExecutionTool="false")  # see slave.CAPABILITIES
         _finish_archive(raw, dest, model, module, lib, binaries, s, kind)
+    BUILDS["built"] += 1
     log.info("built %s", dest)
     return dest
 

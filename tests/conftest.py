@@ -197,6 +197,8 @@ SLOW_MODULES = {
 #: 95f97c9 (docs/testing.md has the measurement); the fast tier keeps one end-to-end test per
 #: mode (FAST_END_TO_END) and the contract and closed-form tests
 SLOW_TESTS = {
+    # two whole FMU runs of single_cell, the second from the FMU cache (about 12 s)
+    "tests/test_fmu_cache.py": ["test_a_second_run_of_a_scenario_builds_nothing"],
     # a wheel built in an isolated build environment (about 15 s)
     "tests/test_packaging.py": ["test_the_wheel_builds_without_a_deprecation_line_and_says_its_license"],
     # scenario A in the paper's units on ten unseen layouts, track and the wave (about 60 s)
