@@ -14,6 +14,7 @@ a scenario builds nothing (docs/fmi.md, "The build cache").
 """
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import hashlib
 import logging
@@ -22,6 +23,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 import zipfile
 from pathlib import Path
 
@@ -257,6 +259,10 @@ def _store(folder: Path, stem: str, built: Path) -> None:
     for old in entries[CACHE_ENTRIES:]:
         old.unlink(missing_ok=True)
         old.with_name(old.stem.rsplit("_", 1)[0] + ".lock").unlink(missing_ok=True)
+    for left in folder.glob(".*.tmp"):  # of a builder killed between write and rename
+        with contextlib.suppress(OSError):
+            if time.time() - left.stat().st_mtime > 3600:
+                left.unlink()
 
 
 def _dist_version(name: str) -> str:

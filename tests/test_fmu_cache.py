@@ -144,3 +144,13 @@ def test_a_second_run_of_a_scenario_builds_nothing(cache, tmp_path):
     sa, sb = ({k: v for k, v in json.loads((d / "summary.json").read_text()).items() if k not in timed}
               for d in (a, b))
     assert sa == sb and sa["converged"] is True
+
+
+def test_a_killed_builders_leftover_goes_after_an_hour(cache, tmp_path):
+    cache.mkdir(parents=True)
+    old, new = cache / ".MorphsurfActuators_x.1.tmp", cache / ".MorphsurfActuators_y.2.tmp"
+    for p in (old, new):
+        p.write_bytes(b"partial")
+    os.utime(old, (old.stat().st_mtime - 7200, old.stat().st_mtime - 7200))
+    build_fmu("actuators", STRUCTURE, tmp_path / "a")  # a miss: stored, then the folder tidied
+    assert not old.exists() and new.exists()  # a builder of this hour may still rename it
