@@ -228,14 +228,22 @@ def _build_key(kind: str, s: dict, step_size: float, stop_time: float | None, bl
     pythonfmu, numpy and morphsurf."""
     import zlib
 
+    from .common.slave import generation_tool  # the versions of morphsurf and pythonfmu it writes
+
     h = hashlib.sha256(repr((kind, block_mod, sorted(s.items()), float(step_size), stop_time,
-                             tuple(sys.version_info[:3]), zlib.ZLIB_RUNTIME_VERSION, _dist_version("pythonfmu"),
-                             np.__version__, _dist_version("morphsurf"))).encode())
+                             tuple(sys.version_info[:3]), zlib.ZLIB_RUNTIME_VERSION, generation_tool(),
+                             _pythonfmu_version(), np.__version__)).encode())
     for f in _code_files(kind) + [HERE / "common" / _LAYER, HERE / "documentation.py", Path(__file__)]:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     for platform in sorted(binaries):
         h.update(platform.encode() + b"\0" + binaries[platform].read_bytes())
     return h.hexdigest()[:24]
+
+
+def _pythonfmu_version() -> str:
+    import pythonfmu
+
+    return getattr(pythonfmu, "__version__", "?")
 
 
 def _lookup(folder: Path, stem: str) -> Path | None:
