@@ -146,6 +146,19 @@ def _stage_library(kind: str, dest: Path, variant: str = "") -> str:
     return lib
 
 
+def _reach(lib: str, root: Path) -> None:
+    """Let a package ``lib`` imported before in this process from a folder since removed (a
+    cached FMU's resources, loaded and unloaded; an earlier build) find the modules it had not
+    imported then (pythonfmu's build imports ``common.slave``, which no run does) in ``root``,
+    the same code staged again: each of its packages' ``__path__`` gets the new folder first."""
+    for name, mod in list(sys.modules.items()):
+        path = getattr(mod, "__path__", None)
+        if path is not None and (name == lib or name.startswith(lib + ".")):
+            where = str(root.joinpath(*name.split(".")[1:]))
+            if where not in path:
+                path.insert(0, where)
+
+
 def _digest(kind: str, s: dict, extra: str = "") -> str:
     h = hashlib.sha1(repr(sorted(s.items())).encode() + extra.encode())
     for f in _code_files(kind) + [HERE / "common" / _LAYER]:
@@ -332,6 +345,7 @@ def _build(kind: str, s: dict, dest: Path, step_size: float, stop_time: float | 
     with tempfile.TemporaryDirectory(prefix="msurf_build_") as tmp:
         tmp = Path(tmp)
         lib = _stage_library(kind, tmp, "_mujoco" if block_mod == "mujoco_block" else "")
+        _reach(lib, tmp / lib)
         module = f"msurf_{kind}_{_digest(kind, s, repr((step_size, stop_time)))}"
         entry = tmp / f"{module}_entry.py"
         entry.write_text(

@@ -154,3 +154,30 @@ def test_a_killed_builders_leftover_goes_after_an_hour(cache, tmp_path):
     os.utime(old, (old.stat().st_mtime - 7200, old.stat().st_mtime - 7200))
     build_fmu("actuators", STRUCTURE, tmp_path / "a")  # a miss: stored, then the folder tidied
     assert not old.exists() and new.exists()  # a builder of this hour may still rename it
+
+
+REACH = """
+import json, sys
+import fmpy
+import fmus.build as b
+if sys.argv[1] == "off":
+    b._reach = lambda lib, root: None
+a = b.build_fmu("actuators", {"n": 2, "m": 1, "objects": 1, "params": {}}, sys.argv[2] + "/a")
+fmpy.simulate_fmu(str(a), stop_time=0.2)  # its bundled package imported from a folder since removed
+b.build_fmu("actuators", {"n": 2, "m": 1, "objects": 1, "params": {"tau": float(sys.argv[3])}}, sys.argv[2] + "/b")
+print(json.dumps(b.BUILDS))
+"""
+
+
+def test_a_build_after_a_cached_fmu_ran_in_the_process(cache, tmp_path):
+    # the cached FMU's run imports its package without common.slave, from its extraction
+    # folder, removed after the run; the next build of that kind imports common.slave from it
+    build_fmu("actuators", STRUCTURE, tmp_path / "first")
+    r = subprocess.run([sys.executable, "-c", REACH, "on", str(tmp_path), "0.25"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(r.stdout.strip().splitlines()[-1]) == {"built": 1, "cached": 1}
+    # without the package reaching the new staging folder the build fails: the case is real
+    r = subprocess.run([sys.executable, "-c", REACH, "off", str(tmp_path / "x"), "0.35"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert r.returncode != 0 and "common.slave" in r.stderr, r.stderr[-2000:]

@@ -4,9 +4,13 @@ summary.json, plots) plus camera.avi and hil_events.json."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from orchestrator.cli.support import command_line, fmus_summary
 from orchestrator.cosim.errors import ConfigError, MorphsurfError, require
+
+if TYPE_CHECKING:  # imported by _live on first use (it imports numpy); named here for readers and tools
+    from orchestrator.cosim.observers import Observer
 
 __all__ = ["add_parser", "cmd_hil"]
 
@@ -58,7 +62,7 @@ def add_parser(sub) -> None:
     q.add_argument("--out", required=True, help=OUT_HELP)
 
 
-def _live(K: int):
+def _live(K: int) -> Observer:
     """The live progress observer of a HIL run (its class made on first use: its base imports numpy)."""
     from orchestrator.cosim.observers import Observer
     from orchestrator.cosim.progress import Progress
