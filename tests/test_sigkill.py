@@ -14,10 +14,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+
+from tests.support.waiting import poll_until
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "orchestrator.cli.main"]
@@ -46,7 +47,7 @@ def _env(tmpdir: Path) -> dict:
     return dict(os.environ, TMPDIR=str(tmpdir), PYTHONUNBUFFERED="1")
 
 
-def _kill_when(args, tmp_path, ready, timeout=240.0):
+def _kill_when(args, tmp_path, ready, polls=4800):
     """Start ``morphsurf ARGS``, SIGKILL its process once ``ready(p)`` holds; return the
     TMPDIR. Whatever is left when the test fails is killed."""
     tmpdir = tmp_path / "tmp"
@@ -54,17 +55,13 @@ def _kill_when(args, tmp_path, ready, timeout=240.0):
     p = subprocess.Popen(CLI + args, cwd=tmp_path, env=_env(tmpdir), start_new_session=True,
                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        t0 = time.monotonic()
-        while not ready(p):
+        if not poll_until(lambda: ready(p), proc=p, polls=polls):
             assert p.poll() is None, f"ended before the kill: {p.communicate()[1].decode()[-2000:]}"
-            assert time.monotonic() - t0 < timeout, "never got to work"
-            time.sleep(0.05)
+            raise AssertionError("never got to work")
         p.kill()
         p.wait()
         p.stderr.close()
-        t0 = time.monotonic()
-        while _carrying(str(tmpdir)) and time.monotonic() - t0 < 60:
-            time.sleep(0.05)
+        poll_until(lambda: not _carrying(str(tmpdir)), polls=1200)   # the parent-death signals land
         left = _carrying(str(tmpdir))
         assert left == [], [Path(f"/proc/{q}/cmdline").read_bytes()[:200] for q in left]
     finally:

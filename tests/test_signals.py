@@ -9,13 +9,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 from test_cli_guards import _session  # processes of a session still alive
 
 from orchestrator.sweeps.store import Store
+from tests.support.waiting import poll_until
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -30,14 +30,11 @@ def _start(args, tmp_path, session=False):
     return p, tmpdir
 
 
-def _wait_rows(csv_path: Path, rows: int, p, timeout=240.0):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if p.poll() is not None:
-            pytest.fail(f"finished before the signal: {p.communicate()}")
-        if csv_path.exists() and csv_path.read_bytes().count(b"\n") > rows:
-            return
-        time.sleep(0.05)
+def _wait_rows(csv_path: Path, rows: int, p, polls=4800):
+    if poll_until(lambda: csv_path.exists() and csv_path.read_bytes().count(b"\n") > rows, proc=p, polls=polls):
+        return
+    if p.poll() is not None:
+        pytest.fail(f"finished before the signal: {p.communicate()}")
     p.kill()
     pytest.fail("no rows appeared")
 
@@ -80,13 +77,10 @@ def test_pool_experiment_stops_cleanly_on_sigterm(tmp_path):
     p, tmpdir = _start(["compare", "paper_grid_si", "--mode", "inprocess", "--seeds", "6",
                         "--workers", "2", "--out", str(out)], tmp_path, session=True)
     runs = out / "store" / "runs"
-    t0 = time.monotonic()
     # the pool is at work: its processes started, a run finished and was stored (a Parquet
     # file appears whole, renamed from a temporary name), and the other 17 are still to come
-    while not (runs.is_dir() and any(runs.glob("*.parquet"))):
-        assert p.poll() is None, p.communicate()
-        assert time.monotonic() - t0 < 300
-        time.sleep(0.05)
+    stored_one = poll_until(lambda: runs.is_dir() and any(runs.glob("*.parquet")), proc=p)
+    assert stored_one and p.poll() is None, p.communicate()
     os.killpg(p.pid, signal.SIGSTOP)
     try:
         stored = len(Store(out / "store", create=False).keys())
@@ -129,15 +123,15 @@ def test_stability_map_stops_cleanly_on_sigint(tmp_path, group):
                          env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True,
                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        t0 = time.monotonic()
         term = 1 << (signal.SIGTERM - 1)
-        while True:
-            assert p.poll() is None, p.communicate()
-            assert time.monotonic() - t0 < 240, "the pool's processes never became ready"
+
+        def ready():
             kids = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
-            if len([k for k in kids if _caught(int(k)) & term]) == 2:
-                break
-            time.sleep(0.05)
+            return len([k for k in kids if _caught(int(k)) & term]) == 2
+
+        ok = poll_until(ready, proc=p, polls=4800)
+        assert p.poll() is None, p.communicate()
+        assert ok, "the pool's processes never became ready"
         (os.killpg if group else os.kill)(p.pid, signal.SIGINT)
         _, err = p.communicate(timeout=120)
     except BaseException:  # a failed wait or a hung command: the whole session goes
@@ -172,11 +166,8 @@ def test_sigterm_while_plotting_many_objects_ends_the_command(tmp_path):
     out = tmp_path / "out"
     p, tmpdir = _start(["run", "single_cell", "--inprocess", "--set", "objects.count=20000",
                         "objects.layout='random'", "run.stop_time=1.0", "--out", str(out)], tmp_path)
-    t0 = time.monotonic()
-    while not (out / "summary.json").exists():
-        assert p.poll() is None, p.communicate()
-        assert time.monotonic() - t0 < 300
-        time.sleep(0.02)
+    written = poll_until((out / "summary.json").exists, proc=p, every=0.02, polls=15000)
+    assert written and p.poll() is None, p.communicate()
     p.send_signal(signal.SIGTERM)
     _, stderr = p.communicate(timeout=120)
     assert p.returncode == 143, stderr.decode()
