@@ -162,6 +162,11 @@ class ControllerBlock(Block):
         if self.shape and self.v_max > 0:
             Z = core.shape_command(Z, self.z_hat, self.gap, p.stroke, self.grid.node_mask)
             d1, d2 = Z[:-1, 0] - Z[1:, 0], Z[0, :-1] - Z[0, 1:]
+        self._publish(buf, t, Z, d1, d2)
+
+    def _publish(self, buf: np.ndarray, t: float, Z, d1, d2) -> None:
+        """One control instant's outputs: the node heights, the differences, the sample count
+        (and the command kept for the state)."""
         self._last = (t, Z)
         buf[self._cmd] = Z[self._ia, self._ja]
         buf[self._d1] = d1

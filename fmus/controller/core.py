@@ -14,7 +14,7 @@ import numpy as np
 from ..common import params as table
 from ..common.geometry import Grid, clip, separable_heights
 from ..common.lag import lag_slew
-from .plan import planned
+from .plan import active_states, planned
 
 __all__ = ["LAWS", "ControlParams", "occupied", "funnel", "distributed", "wave", "blend",
            "single_cell", "track", "command", "OCCUPANCY_LAWS", "occupancy", "occupancy_command",
@@ -425,12 +425,7 @@ def track(grid: Grid, p: ControlParams, x, y, vx, vy, active=None, dz1_hat=None,
         return planned(grid, p, x, y, vx, vy, active,
                        np.zeros(grid.n) if dz1_hat is None else dz1_hat,
                        np.zeros(grid.m) if dz2_hat is None else dz2_hat)
-    x = np.asarray(x, float)
-    y = np.asarray(y, float)
-    act = np.ones(x.shape, bool) if active is None else np.asarray(active, bool)
-    xa, ya = x[act], y[act]
-    ua, va = np.asarray(vx, float)[act], np.asarray(vy, float)[act]
-    ci, cj = grid.locate(xa, ya)
+    xa, ya, ua, va, ci, cj = active_states(grid, x, y, vx, vy, active)
     h1 = np.zeros(grid.n) if dz1_hat is None else np.asarray(dz1_hat, float)
     h2 = np.zeros(grid.m) if dz2_hat is None else np.asarray(dz2_hat, float)
     ax, ay = p.a * p.stroke, (1.0 - p.a) * p.stroke

@@ -164,15 +164,21 @@ def allocate_span(demand, brake, reach, share, r):
     return d
 
 
-def planned(grid, p, x, y, vx, vy, active, h1, h2):
-    """Law 'track' with ``p.plan`` = 1: (Z, dz1, dz2) of the planned command (module doc).
-    ``h1``, ``h2``: the estimated actual differences of the columns and rows."""
+def active_states(grid, x, y, vx, vy, active):
+    """The states of the objects still on the surface (``active``: a mask, None for all) and
+    the cells they are in: (x, y, vx, vy, column, row), arrays over those objects."""
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     act = np.ones(x.shape, bool) if active is None else np.asarray(active, bool)
     xa, ya = x[act], y[act]
-    ua, va = np.asarray(vx, float)[act], np.asarray(vy, float)[act]
     ci, cj = grid.locate(xa, ya)
+    return xa, ya, np.asarray(vx, float)[act], np.asarray(vy, float)[act], ci, cj
+
+
+def planned(grid, p, x, y, vx, vy, active, h1, h2):
+    """Law 'track' with ``p.plan`` = 1: (Z, dz1, dz2) of the planned command (module doc).
+    ``h1``, ``h2``: the estimated actual differences of the columns and rows."""
+    xa, ya, ua, va, ci, cj = active_states(grid, x, y, vx, vy, active)
     b = p.b / p.mass
     horizon = p.tau + 0.5 * p.period
     ax, ay = p.a * p.stroke, (1.0 - p.a) * p.stroke

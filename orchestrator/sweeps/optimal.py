@@ -256,11 +256,7 @@ class MpcControllerBlock(ControllerBlock):
         Z = (zc - zc.min())[:, None] + (zr - zr.min())[None, :]
         Z = np.clip(Z, 0.0, p.stroke)
         d1, d2 = Z[:-1, 0] - Z[1:, 0], Z[0, :-1] - Z[0, 1:]
-        self._last = (t, Z)
-        buf[self._cmd] = Z[self._ia, self._ja]
-        buf[self._d1] = d1
-        buf[self._d2] = d2
-        buf[self._is] += 1
+        self._publish(buf, t, Z, d1, d2)
 
 
 class _WholeBlock(MpcControllerBlock):
