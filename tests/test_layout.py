@@ -56,4 +56,4 @@ def test_the_run_time_packages_never_import_the_test_support():
                 found += [f"{p.relative_to(ROOT)}: {n}" for n in names if n == "tests" or n.startswith("tests.")]
     assert found == []
     assert not (ROOT / "orchestrator" / "validation").exists()
-    assert sorted(p.name for p in (ROOT / "tests" / "support").glob("*.py")) == ["__init__.py", "conformance.py", "crossval.py"]
+    assert sorted(p.name for p in (ROOT / "tests" / "support").glob("*.py")) == ["__init__.py", "conformance.py", "crossval.py", "waiting.py"]
